@@ -39,6 +39,7 @@ __all__ = [
     "wrap_angle",
     "step",
     "check_states",
+    "product_axes",
 ]
 
 V_MAX = 2.2
@@ -56,6 +57,12 @@ def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     return torch.remainder(theta + math.pi, 2.0 * math.pi) - math.pi
 
 
+def _all_finite(t: torch.Tensor) -> bool:
+    """Whether ``t`` is free of NaN and inf: ``0 * t`` sums to 0 exactly unless ``t`` has one
+    (``0 * inf`` and ``0 * NaN`` are NaN); two operations instead of ``isfinite(t).all()``'s five."""
+    return bool((t * 0).sum() == 0)
+
+
 def check_states(states: torch.Tensor, name: str = "states", dim: int = 4) -> None:
     """Raise ``ValueError`` unless ``states`` is a floating tensor ``(..., dim)`` free of NaN/inf."""
     if not isinstance(states, torch.Tensor):
@@ -64,7 +71,7 @@ def check_states(states: torch.Tensor, name: str = "states", dim: int = 4) -> No
         raise ValueError(f"{name} must have shape (..., {dim}), got {tuple(states.shape)}")
     if not states.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor, got {states.dtype}")
-    if not torch.isfinite(states).all():
+    if not _all_finite(states):
         bad = (~torch.isfinite(states)).any(-1).nonzero()
         raise ValueError(f"{name} contains NaN or inf (first bad index {bad[0].tolist()})")
 
@@ -126,6 +133,11 @@ def step(states: torch.Tensor, controls: torch.Tensor, h: float = DEFAULT_H,
     check_states(controls, "controls", 2)
     if not h > 0:
         raise ValueError(f"time step h must be positive, got {h}")
+    return _step(states, controls, h, v_max)
+
+
+def _step(states: torch.Tensor, controls: torch.Tensor, h: float, v_max: float = V_MAX) -> torch.Tensor:
+    """:func:`step` without the input checks (for loops whose states are finite by construction)."""
     x, y, th, v = states.unbind(-1)
     w, a = controls.unbind(-1)
     nx = x + h * v * torch.cos(th)
@@ -133,3 +145,25 @@ def step(states: torch.Tensor, controls: torch.Tensor, h: float = DEFAULT_H,
     nth = wrap_angle(th + h * w)
     nv = (v + h * a).clamp(0.0, v_max)
     return torch.stack(torch.broadcast_tensors(nx, ny, nth, nv), -1)
+
+
+def product_axes(controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The axes of a product control set in omega-major order, or ``None``.
+
+    Args:
+        controls: ``(U, 2)`` controls ``(omega [rad/s], a [m/s^2])``.
+
+    Returns:
+        ``omegas (Nw,)`` and ``accels (Na,)``, increasing, with
+        ``controls[i * Na + j] == (omegas[i], accels[j])``, if the set is such a
+        grid (as :class:`ControlSet` makes it); ``None`` otherwise.
+    """
+    check_states(controls, "controls", 2)
+    if controls.dim() != 2:
+        raise ValueError(f"controls must have shape (U, 2), got {tuple(controls.shape)}")
+    w = torch.unique(controls[:, 0])
+    a = torch.unique(controls[:, 1])
+    grid = torch.stack(torch.meshgrid(w, a, indexing="ij"), -1).reshape(-1, 2)
+    if grid.shape != controls.shape or not torch.equal(grid, controls):
+        return None
+    return w, a

@@ -66,7 +66,10 @@ Randomness. ``generator`` is a ``torch.Generator`` (or ``None`` for torch's
 global RNG), or a :class:`TrajectoryRNG`: per-trajectory counter-based streams
 keyed by one seed per trajectory, with which a trajectory's result does not
 depend on the other trajectories of the batch (a batch of ``B`` gives the same
-numbers as ``B`` runs of one).
+numbers as ``B`` runs of one). The re-draw set (and its jitter) is built only on
+steps where some trajectory re-draws; a :class:`TrajectoryRNG` then skips the
+jitter's draw, so its streams do not depend on that, while a ``torch.Generator``
+draws the jitter only on such steps.
 
 The time loop is the only Python loop.
 """
@@ -79,7 +82,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .belief import Belief
-from .dynamics import check_states, wrap_angle
+from .dynamics import check_states, product_axes, wrap_angle
 
 __all__ = ["FilterConfig", "TrajectoryRNG", "IntentFilter", "FilterRun", "run_filter", "redraw_set",
            "control_grid", "interpolation_weights", "control_log_likelihood", "systematic_resample",
@@ -179,23 +182,36 @@ class FilterConfig:
 
 
 # -- randomness ----------------------------------------------------------------
-_M32 = 0xFFFFFFFF
+_M64 = (1 << 64) - 1
+_GOLDEN = 0x9E3779B97F4A7C15
+_C1, _C2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
 
 
-def _mul32(x: torch.Tensor, c: int) -> torch.Tensor:
-    """``x * c mod 2^32`` for ``0 <= x < 2^32`` held in int64, without int64 overflow."""
-    lo, hi = c & 0xFFFF, c >> 16
-    return (x * lo + (((x * hi) & 0xFFFF) << 16)) & _M32
+def _signed64(c: int) -> int:
+    """The int64 with the bits of ``c mod 2^64``."""
+    c &= _M64
+    return c - (1 << 64) if c >> 63 else c
 
 
-def _hash32(x: torch.Tensor) -> torch.Tensor:
-    """A 32-bit integer mixing function (xor-shift / multiply rounds) on int64 tensors."""
-    x = x & _M32
-    x = x ^ (x >> 16)
-    x = _mul32(x, 0x7FEB352D)
-    x = x ^ (x >> 15)
-    x = _mul32(x, 0x846CA68B)
-    return x ^ (x >> 16)
+def _mix64_int(x: int) -> int:
+    """SplitMix64's finalizer on a Python int (mod 2^64): the reference of :func:`_mix64`."""
+    x &= _M64
+    x = ((x ^ (x >> 30)) * _C1) & _M64
+    x = ((x ^ (x >> 27)) * _C2) & _M64
+    return x ^ (x >> 31)
+
+
+def _lsr(x: torch.Tensor, s: int) -> torch.Tensor:
+    """Logical right shift of int64 bits (``>>`` on int64 tensors is arithmetic)."""
+    return (x >> s) & ((1 << (64 - s)) - 1)
+
+
+def _mix64(x: torch.Tensor) -> torch.Tensor:
+    """SplitMix64's finalizer on int64 tensors, elementwise, with wrapping multiplication
+    (two's complement, as torch's integer arithmetic does on every backend)."""
+    x = (x ^ _lsr(x, 30)) * _signed64(_C1)
+    x = (x ^ _lsr(x, 27)) * _signed64(_C2)
+    return x ^ _lsr(x, 31)
 
 
 class TrajectoryRNG:
@@ -205,7 +221,13 @@ class TrajectoryRNG:
     element index)``, so the numbers of trajectory ``b`` do not depend on which
     other trajectories share the batch: ``rng.index([b])`` reproduces them
     exactly. The object is stateful like a ``torch.Generator``: each draw call
-    advances one counter shared by the batch.
+    advances one counter shared by the batch (:meth:`skip` advances it without drawing).
+
+    The generator is SplitMix64: draw ``c`` of trajectory ``b`` keys the stream
+    ``k = mix(seed_b xor mix(c))`` and element ``i`` is ``mix(k + (i + 1) phi)``
+    (``phi`` the 64-bit golden ratio, ``mix`` SplitMix64's finalizer), 64 bits that
+    give two 32-bit halves: two uniforms (24 bits each), or one Box-Muller pair of
+    normals.
 
     Args:
         seeds: ``(B,)`` int64 seeds, one per trajectory (e.g. trajectory ids).
@@ -221,12 +243,9 @@ class TrajectoryRNG:
 
     @classmethod
     def from_seed(cls, seed: int, batch_size: int, device=None) -> "TrajectoryRNG":
-        """Streams for ``batch_size`` trajectories derived from one seed (trajectory ``b`` gets ``hash(seed, b)``)."""
+        """Streams for ``batch_size`` trajectories derived from one seed (trajectory ``b`` gets ``mix(mix(seed) + b phi)``)."""
         b = torch.arange(batch_size, dtype=torch.int64, device=device)
-        s = torch.full_like(b, int(seed) & _M32)
-        hi = torch.full_like(b, (int(seed) >> 32) & _M32)
-        top = _hash32(_hash32(s ^ 0x5BD1E995) ^ hi) & 0x7FFFFFFF  # 31 bits: no int64 overflow
-        return cls((top << 32) | (_hash32(b ^ top) ^ _hash32(b + 0x3C6EF372)))
+        return cls(_mix64(b * _signed64(_GOLDEN) + _signed64(_mix64_int(int(seed)))))
 
     @property
     def batch_size(self) -> int:
@@ -237,31 +256,39 @@ class TrajectoryRNG:
         s = self.seeds[idx]
         return TrajectoryRNG(s.reshape(-1), self.counter)
 
+    def skip(self, calls: int = 1) -> None:
+        """Advance the counter as ``calls`` draw calls would, without drawing."""
+        self.counter += int(calls)
+
     def _bits(self, n: int, device) -> torch.Tensor:
+        """``(B, n)`` int64 of 64 random bits each; advances the counter."""
         seeds = self.seeds.to(device)
-        lo, hi = seeds & _M32, (seeds >> 32) & _M32
         c = self.counter
         self.counter += 1
-        k = _hash32(_hash32(lo ^ 0x68E31DA4) ^ hi)
-        k = _hash32(k ^ _hash32(torch.tensor(c & _M32, device=device) + 0x1B873593)
-                    ^ ((c >> 32) & _M32))  # (B,)
-        k2 = _hash32(k ^ 0x27D4EB2F)
-        i = torch.arange(n, dtype=torch.int64, device=device)
-        return _hash32(_hash32(k[:, None] ^ i[None, :]) + k2[:, None])  # (B, n) in [0, 2^32)
+        key = _mix64(seeds ^ _signed64(_mix64_int(c * _GOLDEN + 0x632BE59BD9B4E019)))  # (B,)
+        i = torch.arange(1, n + 1, dtype=torch.int64, device=device) * _signed64(_GOLDEN)
+        return _mix64(key[:, None] + i[None, :])
 
     def rand(self, shape: tuple[int, ...], dtype=torch.float32, device=None) -> torch.Tensor:
         """``(B, *shape)`` uniforms in the open interval (0, 1), 24-bit resolution."""
         n = math.prod(shape)
-        bits = self._bits(n, device if device is not None else self.seeds.device)
-        u = ((bits >> 8).to(torch.float64) + 0.5) / float(1 << 24)
-        return u.to(dtype).reshape((self.batch_size, *shape))
+        bits = self._bits((n + 1) // 2, device if device is not None else self.seeds.device)
+        halves = torch.stack([_lsr(bits, 40), (bits >> 8) & 0xFFFFFF], -1).reshape(self.batch_size, -1)[:, :n]
+        u = ((halves.to(torch.float64) + 0.5) * (1.0 / (1 << 24))).to(dtype)
+        if dtype != torch.float64:  # (2^24 - 1/2) / 2^24 may round up to 1 in a narrower type
+            u = u.clamp_(max=torch.nextafter(torch.ones((), dtype=dtype), torch.zeros((), dtype=dtype)).item())
+        return u.reshape((self.batch_size, *shape))
 
     def randn(self, shape: tuple[int, ...], dtype=torch.float32, device=None) -> torch.Tensor:
-        """``(B, *shape)`` standard normals (Box-Muller on two uniform draws)."""
-        u1 = self.rand(shape, torch.float64, device)
-        u2 = self.rand(shape, torch.float64, device)
-        z = torch.sqrt(-2.0 * torch.log(u1)) * torch.cos(2.0 * math.pi * u2)
-        return z.to(dtype)
+        """``(B, *shape)`` standard normals (Box-Muller, both outputs of each pair)."""
+        n = math.prod(shape)
+        m = (n + 1) // 2
+        bits = self._bits(m, device if device is not None else self.seeds.device)
+        u1 = (_lsr(bits, 32).to(torch.float64) + 0.5) * (1.0 / (1 << 32))  # (0, 1)
+        u2 = (bits & 0xFFFFFFFF).to(torch.float64) * (2.0 * math.pi / (1 << 32))
+        r = torch.sqrt(-2.0 * torch.log(u1))
+        z = torch.cat([r * torch.cos(u2), r * torch.sin(u2)], -1)[:, :n]
+        return z.to(dtype).reshape((self.batch_size, *shape))
 
 
 def _draw(gen, B: int, shape: tuple[int, ...], dtype, device, normal: bool) -> torch.Tensor:
@@ -313,14 +340,11 @@ def control_grid(controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         ValueError: the set is not such a product grid (continuous controls
             then cannot be interpolated; control indices still work).
     """
-    check_states(controls, "controls", 2)
-    w = torch.unique(controls[:, 0])
-    a = torch.unique(controls[:, 1])
-    grid = torch.stack(torch.meshgrid(w, a, indexing="ij"), -1).reshape(-1, 2)
-    if grid.shape != controls.shape or not torch.equal(grid, controls):
+    axes = product_axes(controls)
+    if axes is None:
         raise ValueError("the policy's controls are not an omega-major product grid of increasing values; "
                          "continuous controls cannot be interpolated (pass control indices instead)")
-    return w, a
+    return axes
 
 
 def _axis_weights(x: torch.Tensor, nodes: torch.Tensor):
@@ -613,19 +637,32 @@ class IntentFilter(torch.nn.Module):
         gen = _check_generator(generator, B)
         states = states.to(device=device, dtype=dtype)
         controls = self._check_controls(controls, B, mask, device, dtype)
+        idx, wts = self._control_weights(controls, dtype)  # (B, C) corners and weights (C = 4, or 1 for indices)
         states = torch.where(mask[:, None], states, torch.zeros_like(states))
         bad = ~torch.isfinite(states).all(-1)
         if bool(bad.any()):
             raise ValueError(f"states contains NaN or inf (first bad trajectory {int(bad.nonzero()[0])})")
         cfg = self.config
 
-        lp = self.policy.log_probs_grid(states, belief.goals, belief.betas, belief.gammas)  # (B,G,Nb,Ng,U)
-        lp = lp.to(dtype)
-        ll = self._loglik(lp, controls)  # (B, G, Nb, Ng)
-        # model-mismatch index from the predictive before the update
-        log_pred = torch.logsumexp(belief.log_w[..., None] + lp, dim=(1, 2, 3))  # (B, U)
-        log_pred_obs = self._loglik(log_pred, controls)  # (B,)
-        zeta_now = (1.0 - torch.exp(log_pred_obs - log_pred.max(-1).values)).clamp(0.0, 1.0)
+        # log P = beta A - log Z with the advantages A <= 0 of one policy call: the
+        # likelihood needs A at the observed control only, the predictive exp(beta A)
+        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas).to(dtype)  # (B, G, Ng, U)
+        betas = belief.betas.to(dtype)
+        Nb, (Ng, U) = betas.numel(), adv.shape[2:]
+        C = idx.shape[1]
+        x_obs = adv.gather(-1, idx.reshape(B, 1, 1, C).expand(B, G, Ng, C)).unsqueeze(2) * betas[:, None, None]
+        # unnormalized probabilities, beta-major (B, Nb, G, Ng, U): a contiguous product per beta
+        p = torch.mul(adv.unsqueeze(1), betas.reshape(1, Nb, 1, 1, 1)).exp_()
+        log_z = p.sum(-1).log_().permute(0, 2, 1, 3)  # (B, G, Nb, Ng)
+        if C == 1:
+            ll = x_obs.squeeze(-1) - log_z
+        else:
+            ll = torch.logsumexp(x_obs + wts.log().reshape(B, 1, 1, 1, C), -1) - log_z  # (B, G, Nb, Ng)
+        # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h
+        a = (belief.log_w - log_z).exp_().permute(0, 2, 1, 3).reshape(B, 1, -1)  # beta-major like p
+        pbar = torch.bmm(a, p.reshape(B, -1, U)).reshape(B, U)
+        pbar_obs = (pbar.gather(-1, idx) * wts).sum(-1)
+        zeta_now = (1.0 - pbar_obs / pbar.amax(-1)).clamp(0.0, 1.0)
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now
 
         log_w = belief.log_w + ll
@@ -650,11 +687,14 @@ class IntentFilter(torch.nn.Module):
                          betas=new.betas, gammas=new.gammas, zeta=new.zeta, redraws=new.redraws)
         # re-draw where the model does not fit
         if math.isfinite(cfg.zeta_threshold):
-            redraw = zeta > cfg.zeta_threshold
-            fresh = Belief(goals=self.spread_goals(states, G, gen), log_w=self.prior_log_w(B, G, dtype, device),
-                           betas=belief.betas, gammas=belief.gammas, zeta=torch.zeros_like(zeta),
-                           redraws=belief.redraws + 1)
-            new = _select(redraw, fresh, new)
+            redraw = (zeta > cfg.zeta_threshold) & mask
+            if bool(redraw.any()):
+                fresh = Belief(goals=self.spread_goals(states, G, gen), log_w=self.prior_log_w(B, G, dtype, device),
+                               betas=belief.betas, gammas=belief.gammas, zeta=torch.zeros_like(zeta),
+                               redraws=belief.redraws + 1)
+                new = _select(redraw, fresh, new)
+            elif isinstance(gen, TrajectoryRNG) and any(j > 0 for j in cfg.redraw_jitter):
+                gen.skip()  # the jitter draw of spread_goals: the streams stay those of a batch that re-draws
         return _select(mask, new, belief)
 
     def _check_controls(self, controls, B, mask, device, dtype):
@@ -671,9 +711,7 @@ class IntentFilter(torch.nn.Module):
             bad = ~torch.isfinite(controls).all(-1)
             if bool(bad.any()):
                 raise ValueError(f"controls contains NaN or inf (first bad trajectory {int(bad.nonzero()[0])})")
-            # raises on out-of-bounds controls
-            interpolation_weights(controls, self.omegas, self.accels, self.config.control_tolerance)
-            return controls
+            return controls  # the range is checked by _control_weights
         if controls.dtype not in (torch.int64, torch.int32, torch.int16, torch.uint8, torch.int8):
             raise ValueError(f"control indices must be an integer tensor, got {controls.dtype}")
         if tuple(controls.shape) != (B,):
@@ -685,8 +723,12 @@ class IntentFilter(torch.nn.Module):
             raise ValueError(f"control index {int(controls[i])} of trajectory {i} is outside [0, {U})")
         return controls
 
-    def _loglik(self, log_probs, controls):
-        return control_log_likelihood(log_probs, controls, self.omegas, self.accels, self.config.control_tolerance)
+    def _control_weights(self, controls, dtype):
+        """``idx (B, C)`` int64 grid controls and ``w (B, C)`` weights of checked controls: the
+        four bilinear corners of continuous ones (``C = 4``), or the index itself (``C = 1``)."""
+        if controls.is_floating_point():  # raises on controls outside the grid's range
+            return interpolation_weights(controls, self.omegas, self.accels, self.config.control_tolerance)
+        return controls[:, None], torch.ones(controls.shape[0], 1, dtype=dtype, device=controls.device)
 
 
 def _check_batch_states(states, name):

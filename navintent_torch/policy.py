@@ -2,14 +2,24 @@
 
 ``beta`` is optimality: ``beta -> 0`` gives the uniform policy, large ``beta``
 the arg-max of ``Q``. Everything is returned in log space (log-softmax).
+
+The policy is computed from the *advantages* ``A(z, u) = Q(z, u) - max_u' Q(z, u')``
+(s, ``<= 0``, exactly 0 at the best control): ``log P = beta A - logsumexp_u(beta A)``.
+``beta A`` is at most 0, so ``exp(beta A)`` neither overflows nor loses the likely
+controls, and one ``A`` serves every ``beta`` (the filter's hot path uses this:
+:meth:`BoltzmannPolicy.advantages_grid`). A policy on another value (e.g.
+:class:`~navintent_torch.residual.ResidualPolicy`) overrides the two
+``advantages`` methods only.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from .dynamics import check_states
-from .value import QFunction, discounted_cost
+from .value import QFunction
 
 __all__ = ["BoltzmannPolicy"]
 
@@ -30,6 +40,45 @@ class BoltzmannPolicy(torch.nn.Module):
         """``(U, 2)`` controls ``(omega [rad/s], a [m/s^2])``."""
         return self.q.controls
 
+    def advantages(self, states: torch.Tensor, goals: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
+        """``A = Q - max_u Q`` for broadcastable hypotheses.
+
+        Args:
+            states: ``(..., 4)`` world-frame states.
+            goals: ``(..., 3)`` goal poses, broadcast against ``states``.
+            gamma: discount in (0, 1], a float or a tensor broadcast against ``(...)``.
+
+        Returns:
+            ``(..., U)`` advantages (s), ``<= 0``, 0 at the best control.
+        """
+        ttr = self.q.ttr_next(states, goals)  # (..., U), checks the states
+        gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
+        return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
+
+    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
+        """Advantages over a grid of goals and discounts.
+
+        Args:
+            states: ``(B, 4)`` world-frame states.
+            goals: ``(B, G, 3)`` goal hypotheses per trajectory.
+            gammas: ``(Ng,)`` discounts.
+
+        Returns:
+            ``(B, G, Ng, U)`` advantages (s); the successor states and the TTR
+            look-ups are computed once per (trajectory, goal, control).
+        """
+        check_states(states, "states", 4)
+        check_states(goals, "goals", 3)
+        if states.dim() != 2 or goals.dim() != 3 or goals.shape[0] != states.shape[0]:
+            raise ValueError(f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} "
+                             f"and {tuple(goals.shape)}")
+        return self.advantages_from_ttr(self.q.ttr_next(states[:, None, :], goals), gammas)
+
+    def advantages_from_ttr(self, ttr: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
+        """``(..., U)`` next-state TTR (s) -> ``(..., Ng, U)`` advantages (s) of the TTR value."""
+        gammas = _check_gamma(torch.as_tensor(gammas, dtype=ttr.dtype, device=ttr.device).reshape(-1))
+        return _advantages_from_ttr(ttr.unsqueeze(-2), gammas[:, None], self.q.h)
+
     def forward(self, states: torch.Tensor, goals: torch.Tensor,
                 beta: torch.Tensor | float, gamma: torch.Tensor | float) -> torch.Tensor:
         """Log-probabilities for broadcastable hypotheses.
@@ -43,12 +92,18 @@ class BoltzmannPolicy(torch.nn.Module):
         Returns:
             ``(..., U)`` log P(u | z; beta, gamma, g), normalized over ``U``.
         """
-        qv = self.q(states, goals, gamma)
-        beta = torch.as_tensor(beta, dtype=qv.dtype, device=qv.device)
-        if (beta < 0).any() or not torch.isfinite(beta).all():
-            raise ValueError("beta must be finite and >= 0")
-        logits = (beta.unsqueeze(-1) if beta.dim() else beta) * qv
-        return torch.log_softmax(logits, -1)
+        return torch.log_softmax(self.scaled_advantages(states, goals, beta, gamma), -1)
+
+    def scaled_advantages(self, states: torch.Tensor, goals: torch.Tensor,
+                          beta: torch.Tensor | float, gamma: torch.Tensor | float) -> torch.Tensor:
+        """``beta A``: the log-probabilities up to their normalization.
+
+        Same arguments as :meth:`forward`. Returns ``(..., U)`` values ``<= 0``
+        (0 at the best control) with ``log P = beta A - logsumexp(beta A)``.
+        """
+        adv = self.advantages(states, goals, gamma)
+        beta = _check_beta(torch.as_tensor(beta, dtype=adv.dtype, device=adv.device))
+        return (beta.unsqueeze(-1) if beta.dim() else beta) * adv
 
     def log_probs_grid(self, states: torch.Tensor, goals: torch.Tensor,
                        betas: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
@@ -65,29 +120,54 @@ class BoltzmannPolicy(torch.nn.Module):
             TTR lookups are computed once per (trajectory, goal, control) and
             serve every (beta, gamma).
         """
-        check_states(states, "states", 4)
-        check_states(goals, "goals", 3)
-        if states.dim() != 2 or goals.dim() != 3 or goals.shape[0] != states.shape[0]:
-            raise ValueError(f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} "
-                             f"and {tuple(goals.shape)}")
-        ttr = self.q.ttr_next(states[:, None, :], goals)  # (B, G, U)
-        return self.log_probs_from_ttr(ttr, betas, gammas)
+        return _log_softmax_betas(self.advantages_grid(states, goals, gammas), betas)
 
     def log_probs_from_ttr(self, ttr: torch.Tensor, betas: torch.Tensor,
                            gammas: torch.Tensor) -> torch.Tensor:
-        """``(..., U)`` next-state TTR (s) -> ``(..., Nb, Ng, U)`` log-probabilities."""
-        betas = torch.as_tensor(betas, dtype=ttr.dtype, device=ttr.device).reshape(-1)
-        gammas = torch.as_tensor(gammas, dtype=ttr.dtype, device=ttr.device).reshape(-1)
-        if (betas < 0).any():
-            raise ValueError("betas must be >= 0")
-        h = self.q.h
-        if ((gammas <= 0) | (gammas >= 1)).any():  # gamma = 1 (or a bad value, which raises there)
-            qv = discounted_cost(ttr.unsqueeze(-2), gammas[:, None], h)  # (..., Ng, U)
-            logits = betas[:, None, None] * qv.unsqueeze(-3)  # (..., Nb, Ng, U)
-            return torch.log_softmax(logits, -1)
-        # gamma < 1: beta Q = (beta c_gamma) expm1((ttr / h + 1) log gamma), c_gamma = -h / expm1(log gamma),
-        # the formula of discounted_cost with the per-(beta, gamma) factors folded into one
-        lg = torch.log(gammas)[:, None]  # (Ng, 1)
-        e = ((ttr / h).add_(1.0).unsqueeze(-2) * lg).expm1_()  # (..., Ng, U)
-        coef = betas[:, None, None] * (-h / torch.expm1(lg))  # (Nb, Ng, 1)
-        return torch.log_softmax(coef * e.unsqueeze(-3), -1)
+        """``(..., U)`` next-state TTR (s) -> ``(..., Nb, Ng, U)`` log-probabilities of the TTR value."""
+        return _log_softmax_betas(BoltzmannPolicy.advantages_from_ttr(self, ttr, gammas), betas)
+
+
+def _check_beta(beta: torch.Tensor) -> torch.Tensor:
+    if not bool(((beta >= 0) & (beta < math.inf)).all()):  # NaN fails both
+        raise ValueError("beta must be finite and >= 0")
+    return beta
+
+
+def _check_gamma(gamma: torch.Tensor) -> torch.Tensor:
+    if not bool(((gamma > 0) & (gamma <= 1)).all()):
+        raise ValueError("gamma must lie in (0, 1]")
+    return gamma
+
+
+def _log_softmax_betas(adv: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
+    """``(..., Ng, U)`` advantages and ``(Nb,)`` betas -> ``(..., Nb, Ng, U)`` log-probabilities."""
+    betas = _check_beta(torch.as_tensor(betas, dtype=adv.dtype, device=adv.device).reshape(-1))
+    return torch.log_softmax(betas[:, None, None] * adv.unsqueeze(-3), -1)
+
+
+def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float) -> torch.Tensor:
+    """``Q - max_u Q`` (s) from the next-state TTR ``ttr (..., U)`` (s) and ``gamma`` broadcast
+    against ``(..., 1)``; checked by the callers.
+
+    With ``K = ttr / h`` and ``Q = -c (1 - gamma^(K+1))``, ``c = h / (1 - gamma)``, the best
+    control has the least TTR ``t*`` and
+
+        ``Q - Q* = -c gamma^(K*+1) (1 - gamma^((ttr - t*) / h))``,
+
+    computed as ``f (exp((ttr - t*) log(gamma) / h) - 1)`` with ``f = c gamma^(K*+1)`` per
+    (state, goal, gamma): exactly 0 at the best control, no cancellation for
+    ``gamma`` near 1, one exponential per (state, goal, gamma, control). For
+    ``gamma = 1`` it is ``-(ttr - t*)``.
+    """
+    tmin = ttr.amin(-1, keepdim=True)
+    dt = ttr - tmin  # >= 0
+    one = gamma >= 1.0
+    if bool(one.all()):
+        return (-dt).expand(torch.broadcast_shapes(dt.shape, gamma.shape)).clone()
+    lg = torch.log(torch.where(one, torch.full_like(gamma, 0.5), gamma))
+    adv = (dt * (lg / h)).exp_().sub_(1.0)  # gamma^((ttr - t*) / h) - 1, in (-1, 0]
+    adv.mul_((-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg))
+    if bool(one.any()):
+        adv = torch.where(one, -dt, adv)
+    return adv

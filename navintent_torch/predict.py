@@ -40,7 +40,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .belief import Belief
-from .dynamics import V_MAX, check_states, step, wrap_angle
+from .dynamics import V_MAX, _step, check_states, step, wrap_angle
 from .predictions import ParticlePrediction
 
 __all__ = ["predict_pf", "predict_bf", "occupancy_grid", "SequencePrediction", "BF_MAX_STEPS",
@@ -141,11 +141,12 @@ def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         index of zero probability is never returned.
     """
     cdf = probs.cumsum(-1)
-    v = u * cdf[..., -1:]
-    idx = torch.searchsorted(cdf.contiguous(), v.contiguous(), right=True)
-    n = probs.shape[-1]
-    last_pos = n - 1 - (probs > 0).flip(-1).to(torch.int64).argmax(-1, keepdim=True)
-    return torch.minimum(idx, last_pos)
+    total = cdf[..., -1:]
+    # v < total, so the draw is at most the last index of positive probability (whose
+    # cumulative sum is the total); an index of zero probability repeats the previous
+    # cumulative sum, and searchsorted (right) never stops at it
+    v = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+    return torch.searchsorted(cdf, v, right=True)
 
 
 # ---------------------------------------------------------------------------
@@ -229,9 +230,9 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         z = torch.stack([z[..., 0], z[..., 1], wrap_angle(z[..., 2]), z[..., 3].clamp(0.0, V_MAX)], -1)
     out = {}
     for t in tqdm(range(K), desc="PF prediction", disable=not progress):
-        lp = policy(z, goals, beta, gamma).to(dtype)  # (B, M, U)
-        u = _inverse_cdf(lp.exp(), noise[:, 1 + t, :, None]).squeeze(-1)  # (B, M)
-        z = step(z, controls[u], h)
+        p = policy.scaled_advantages(z, goals, beta, gamma).to(dtype).exp_()  # (B, M, U) unnormalized
+        u = _inverse_cdf(p, noise[:, 1 + t, :, None]).squeeze(-1)  # (B, M)
+        z = _step(z, controls[u], h)
         if t + 1 in steps:
             out[t + 1] = ParticlePrediction(states=z, log_w=log_w)
     return out if as_dict else out[steps[0]]

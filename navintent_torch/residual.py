@@ -267,43 +267,36 @@ class ResidualPolicy(BoltzmannPolicy):
         feats = residual_features(gf, self.q.controls)
         return self.residual(feats).to(states.dtype)
 
-    def forward(self, states: torch.Tensor, goals: torch.Tensor,
-                beta: torch.Tensor | float, gamma: torch.Tensor | float) -> torch.Tensor:
-        """Log-probabilities for broadcastable hypotheses.
+    def advantages(self, states: torch.Tensor, goals: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
+        """``A = (Q_TTR + r_phi) - max_u (Q_TTR + r_phi)`` for broadcastable hypotheses.
 
         Args:
             states: ``(..., 4)`` world-frame states.
-            goals: ``(..., 3)`` goal poses.
-            beta: optimality (>= 0), a float or tensor broadcast against ``(...)``.
-            gamma: discount in (0, 1], likewise.
+            goals: ``(..., 3)`` goal poses, broadcast against ``states``.
+            gamma: discount in (0, 1], a float or a tensor broadcast against ``(...)``.
 
         Returns:
-            ``(..., U)`` ``log_softmax(beta (Q_TTR + r_phi))``, normalized over ``U``.
+            ``(..., U)`` advantages (s), ``<= 0``, 0 at the best control.
         """
-        lp = super().forward(states, goals, beta, gamma)  # log_softmax(beta Q_TTR), checks beta
-        r = self.residual_values(states, goals).to(lp.dtype)
-        b = torch.as_tensor(beta, dtype=lp.dtype, device=lp.device)
-        b = b.unsqueeze(-1) if b.dim() else b
-        return torch.log_softmax(lp + b * r, -1)
+        adv = super().advantages(states, goals, gamma)  # checks the states and gamma
+        val = adv + self.residual_values(states, goals).to(adv.dtype)
+        return val - val.amax(-1, keepdim=True)
 
-    def log_probs_grid(self, states: torch.Tensor, goals: torch.Tensor,
-                       betas: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
-        """Log-probabilities over the joint hypothesis grid.
+    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
+        """Advantages of ``Q_TTR + r_phi`` over a grid of goals and discounts.
 
         Args:
             states: ``(B, 4)`` world-frame states.
             goals: ``(B, G, 3)`` goal hypotheses per trajectory.
-            betas: ``(Nb,)`` optimality values.
             gammas: ``(Ng,)`` discounts.
 
         Returns:
-            ``(B, G, Nb, Ng, U)`` log-probabilities; the TTR look-ups and the residual are
-            computed once per (trajectory, goal, control) and serve every (beta, gamma).
+            ``(B, G, Ng, U)`` advantages (s); the TTR look-ups and the residual are
+            computed once per (trajectory, goal, control) and serve every gamma.
         """
-        lp = super().log_probs_grid(states, goals, betas, gammas)  # checks the shapes
-        r = self.residual_values(states[:, None, :], goals).to(lp.dtype)  # (B, G, U)
-        b = torch.as_tensor(betas, dtype=lp.dtype, device=lp.device).reshape(-1)
-        return torch.log_softmax(lp + b[:, None, None] * r[:, :, None, None, :], -1)
+        adv = super().advantages_grid(states, goals, gammas)  # checks the shapes
+        val = adv + self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :]
+        return val - val.amax(-1, keepdim=True)
 
 
 # -- data ----------------------------------------------------------------------------------

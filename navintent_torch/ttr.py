@@ -195,7 +195,9 @@ class TTRTable(torch.nn.Module):
         vc = v.clamp(0.0, s.v_max)
         v_lo, v_hi = torch.aminmax(v)
         extra_v = (v - vc).abs_().div_(s.a_max) if (float(v_lo) < 0.0 or float(v_hi) > s.v_max) else None
-        vidx = s.v_axis.to_unit(vc).mul_(L - 1)
+        # grid coordinate of the (heading, speed) node j L + l is 2 (j L + l) / (D - 1) - 1:
+        # the speed term at the shape of v, the heading term at the shape of theta
+        vs = s.v_axis.to_unit(vc).mul_(2.0 * (L - 1) / (D - 1)).sub_(1.0)
         # heading part, at the shape of theta: continuous node index in [0, J), i.e.
         # theta_axis.to_index(th) with the period removed by floor (cheaper than remainder)
         ti = (th + math.pi).mul_(1.0 / s.theta_axis.spacing)
@@ -204,19 +206,23 @@ class TTRTable(torch.nn.Module):
         frac = ti - j0
         # planar sample grid (coordinate, point), read through a strided (P, 3) view
         grid = torch.empty((3,) + tuple(shape), dtype=vol.dtype, device=vol.device)
-        if torch.broadcast_shapes(vidx.shape, j0.shape) == shape:  # width: the (heading, speed) node
-            torch.add(vidx, j0, alpha=L, out=grid[0])
+        js = j0.mul_(2.0 * L / (D - 1))
+        if torch.broadcast_shapes(vs.shape, js.shape) == shape:  # width: the (heading, speed) node
+            torch.add(vs, js, out=grid[0])
         else:
-            grid[0] = torch.add(vidx, j0, alpha=L)
-        grid[0].mul_(2.0).div_(D - 1).sub_(1.0)
+            grid[0] = vs + js
         grid[1] = gxy[1]  # height: y
         grid[2] = gxy[0]  # depth: x
-        del j0
+        del j0, js
         nb = _grid_batches(P) if vol.device.type == "cpu" else 1
         pts = grid.reshape(3, nb, 1, 1, P // nb).permute(1, 2, 3, 4, 0)  # (nb, 1, 1, P / nb, 3) view
         out = F.grid_sample(vol.expand(nb, 2, N, N, D), pts, mode="bilinear", padding_mode="border",
                             align_corners=True).reshape(nb, 2, P // nb)
-        ttr = torch.lerp(out[:, 0], out[:, 1], frac.expand(shape).reshape(nb, P // nb)).reshape(shape)
+        if nb == 1:  # the heading weight broadcasts from the shape of theta
+            out = out.reshape((2,) + tuple(shape))
+            ttr = torch.lerp(out[0], out[1], frac)
+        else:
+            ttr = torch.lerp(out[:, 0], out[:, 1], frac.expand(shape).reshape(nb, P // nb)).reshape(shape)
         if extra_d is not None:
             ttr.add_(extra_d)
         if extra_v is not None:
@@ -224,10 +230,13 @@ class TTRTable(torch.nn.Module):
         # the target ball: only where the position is within it
         r2 = s.target_radius ** 2
         pos2 = xy.mul_(xy).sum(0)
-        if bool((pos2 <= r2).any()):
+        near = pos2 <= r2
+        if bool(near.any()):  # the few points whose position is in the ball: test them alone
             w = ti.mul_(s.theta_axis.spacing).sub_(math.pi)  # wrap(theta) in [-pi, pi)
-            on_target = (pos2 + w * w + v * v) <= r2
-            ttr.masked_fill_(on_target.expand(shape), 0.0)
+            idx = near.expand(shape).nonzero(as_tuple=True)
+            d2 = pos2.expand(shape)[idx] + w.expand(shape)[idx] ** 2 + v.expand(shape)[idx] ** 2
+            hit = d2 <= r2
+            ttr[tuple(i[hit] for i in idx)] = 0.0
         return ttr
 
     # -- persistence --------------------------------------------------------

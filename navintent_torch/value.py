@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from .dynamics import DEFAULT_H, V_MAX, check_states, default_controls, step, wrap_angle
+from .dynamics import DEFAULT_H, V_MAX, check_states, default_controls, product_axes, step, wrap_angle
 from .ttr import TTRTable
 
 __all__ = ["to_goal_frame", "discounted_cost", "QFunction"]
@@ -72,6 +72,13 @@ class QFunction(torch.nn.Module):
         self.table = table
         self.h = float(h)
         self.register_buffer("controls", controls.to(table.values.dtype))
+        # a product set (omega-major) lets the look-up work per turn rate and per
+        # acceleration instead of per control (7 + 5 instead of 35 for the default set)
+        axes = product_axes(self.controls)
+        self._product = axes is not None
+        if axes is not None:
+            self.register_buffer("_omegas", axes[0], persistent=False)
+            self.register_buffer("_accels", axes[1], persistent=False)
 
     @property
     def num_controls(self) -> int:
@@ -98,7 +105,9 @@ class QFunction(torch.nn.Module):
         frame share one position (``x + h v cos(theta - theta_g)``, ...) and
         differ only in heading and speed. The table does the position part of
         the lookup once per (state, goal), not once per control, and the speed
-        part once per state, not once per goal.
+        part once per state, not once per goal; for a product control set the
+        heading part is done once per turn rate and the speed part once per
+        acceleration.
         """
         check_states(states, "states", 4)
         check_states(goals, "goals", 3)
@@ -111,6 +120,11 @@ class QFunction(torch.nn.Module):
         hv = h * v
         lx = c * dx + s * dy + hv * torch.cos(lth)
         ly = c * dy - s * dx + hv * torch.sin(lth)
+        if self._product:
+            nth = (lth.unsqueeze(-1) + h * self._omegas).unsqueeze(-1)  # (..., Nw, 1), unwrapped
+            nv = (v.unsqueeze(-1) + h * self._accels).clamp(0.0, V_MAX).unsqueeze(-2)  # (..., 1, Na)
+            ttr = self.table.lookup(lx[..., None, None], ly[..., None, None], nth, nv)  # (..., Nw, Na)
+            return ttr.flatten(-2)  # omega-major, the order of the controls
         w, a = self.controls.unbind(-1)  # (U,)
         nth = lth.unsqueeze(-1) + h * w  # unwrapped: the table wraps headings
         nv = (v.unsqueeze(-1) + h * a).clamp(0.0, V_MAX)

@@ -180,6 +180,25 @@ def test_structured_lookup_equals_stacked_states(small_table, shapes):
         assert_close(table.lookup(x, y, th, v), table(full), atol=1e-12)
 
 
+def test_structured_lookup_on_the_target_ball(small_table):
+    """The factored shapes of QFunction.ttr_next (position per goal, heading per turn rate, speed
+    per acceleration) with points on and near the target ball: zeros exactly where the stacked
+    states have them."""
+    table = copy.deepcopy(small_table).double()
+    gen = torch.Generator().manual_seed(6)
+    x = torch.randn(8, 5, 1, 1, generator=gen, dtype=torch.float64) * 0.12
+    y = torch.randn(8, 5, 1, 1, generator=gen, dtype=torch.float64) * 0.12
+    th = torch.randn(8, 5, 1, 1, generator=gen, dtype=torch.float64) * 0.1 + torch.linspace(-0.3, 0.3, 7)[:, None]
+    v = (torch.rand(8, 1, 1, 1, generator=gen, dtype=torch.float64) * 0.2 + torch.linspace(-0.2, 0.2, 5)).clamp(min=0)
+    full = torch.stack(torch.broadcast_tensors(x, y, th, v), -1)
+    with torch.no_grad():
+        got = table.lookup(x, y, th, v)
+    expect = table(full.requires_grad_(True)).detach()  # the plain (autograd) formulation
+    assert got.shape == (8, 5, 7, 5) and 0 < int((expect == 0).sum()) < expect.numel()
+    assert torch.equal(got == 0, expect == 0)
+    assert_close(got, expect, atol=1e-12)
+
+
 def test_lookup_independent_of_threads(small_table):
     """Splitting the samples over threads does not change a single number."""
     gen = torch.Generator().manual_seed(5)

@@ -240,7 +240,7 @@ def test_trajectory_rng_streams():
     n = rng.randn((20000,), torch.float64)
     assert_close(n.mean(1), 0.0, atol=0.03)
     assert_close(n.std(1), 1.0, atol=0.03)
-    assert rng.counter == 3
+    assert rng.counter == 2
     # a sub-batch reproduces its rows, draws differ between rows and between calls
     again = TrajectoryRNG(torch.tensor([0, 1, 2 ** 62, -5]))
     first = again.rand((5,))
