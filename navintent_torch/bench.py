@@ -17,7 +17,9 @@ goals (:func:`~navintent_torch.synth.make_dataset`, continuous controls):
 * **latency** of one person: one update plus a particle forecast
   (:func:`~navintent_torch.predict.predict_pf`, ``M`` particles) ``horizon_s``
   seconds ahead (all steps returned), median and 95th percentile over
-  consecutive steps of a walk; the same for several people in one batched
+  consecutive steps of a walk, at the run's threads (``latency_ms``) and on one
+  core, i.e. one thread (``latency_per_core_ms``, the figure of the target:
+  people per core); the same for several people in one batched
   call (``latency_people_ms``); ``people_realtime`` is how many people one
   process serves within one step of ``h = 0.2`` s, one at a time or batched.
 * **bf_ms**: the exact prediction (:func:`~navintent_torch.predict.predict_bf`)
@@ -92,7 +94,7 @@ class BenchSettings:
     reference_trajectories: int = 64
     latency_particles: int = 200
     horizon_s: float = 3.0
-    latency_repeats: int = 60
+    latency_repeats: int = 100
     latency_people: tuple[int, ...] = (1, 10)
     bf_steps: tuple[int, ...] = (1, 2, 3)
     bf_repeats: int = 3
@@ -134,7 +136,8 @@ QUICK = BenchSettings(batch_sizes=(1, 8), n_goals=10, reference_trajectories=4, 
 
 TARGETS = {
     "speedup_at_1024": (">=", 20.0, "batched update at B = 1024 vs the B = 1 reference loop"),
-    "latency_median_ms": ("<=", 20.0, "one person: update + 3 s PF prediction (M = 200), median"),
+    "latency_median_ms": ("<=", 20.0, "one person: update + 3 s PF prediction (M = 200), median, on one core "
+                                      "(one thread)"),
     "lookup_ratio": (">=", 0.5, "TTR look-ups per second inside the filter / look-up alone, B = 1024"),
     "peak_memory_mb": ("<", 2048.0, "peak resident memory of the B = 1024 case"),
 }
@@ -456,7 +459,7 @@ def _plot(result: dict, path: Path) -> Path:
 # -- the whole run ----------------------------------------------------------------------
 def _targets(result: dict) -> dict:
     values = {"speedup_at_1024": result["update"].get("1024", {}).get("speedup"),
-              "latency_median_ms": result["latency_ms"]["median"],
+              "latency_median_ms": result["latency_per_core_ms"]["median"],
               "lookup_ratio": result["lookup_ratio"],
               "peak_memory_mb": result["peak_memory_mb"] if result["peak_memory_batch"] == 1024 else None}
     out = {}
@@ -559,6 +562,18 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     result["latency_ms"] = {"median": 1e3 * med, "p95": 1e3 * _percentile(times, 0.95), "min": 1e3 * min(times),
                             "max": 1e3 * max(times), "calls": len(times), "particles": s.latency_particles,
                             "horizon_steps": k, "horizon_s": k * w.h, "goals": s.n_goals}
+    # the target is per core: the same case on one thread (small tensors gain nothing from
+    # more threads, and waking them costs)
+    if threads > 1:
+        torch.set_num_threads(1)
+        try:
+            t1, _, _, _ = _latency_case(w, s.latency_particles, s.latency_repeats, s.warmup, 1)
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        t1 = times
+    result["latency_per_core_ms"] = {"median": 1e3 * statistics.median(t1), "p95": 1e3 * _percentile(t1, 0.95),
+                                     "min": 1e3 * min(t1), "max": 1e3 * max(t1), "calls": len(t1), "threads": 1}
     realtime = {"one_at_a_time": w.h / med}
     together = {}
     for P in s.latency_people:
@@ -569,7 +584,8 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
         together[str(P)] = {"median": 1e3 * mp, "p95": 1e3 * _percentile(tp, 0.95)}
         realtime[f"batched_{P}"] = P * w.h / mp
     result["latency_people_ms"] = together
-    result["people_realtime"] = {"per_process": max(realtime.values()), **realtime, "step_s": w.h,
+    result["people_realtime"] = {"per_process": max(realtime.values()), **realtime,
+                                 "per_core_one_at_a_time": w.h / statistics.median(t1), "step_s": w.h,
                                  "threads": threads,
                                  "note": "people whose update + forecast fit in one step of h s in one process: "
                                          "one at a time (B = 1 calls) or P people per batched call"}
@@ -645,10 +661,13 @@ def summary(result: dict) -> str:
         lines.append(f"| {B} | {f['batched_steps_per_s']:,.0f} | {f['reference_steps_per_s']:,.0f} | "
                      f"{f['speedup']:.1f}x |")
     lat = result["latency_ms"]
+    core = result["latency_per_core_ms"]
     lines += ["", f"One person, update + PF {lat['horizon_s']:g} s ahead (M = {lat['particles']}): median "
-              f"{lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms ({result['people_realtime']['one_at_a_time']:.1f} people "
-              f"in real time one at a time" + "".join(f"; {P} people in one batch: {v['median']:.1f} ms"
-                                                       for P, v in result["latency_people_ms"].items()) + ").",
+              f"{lat['median']:.1f} ms, p95 {lat['p95']:.1f} ms at {m['threads']} thread(s); on one core (one thread) "
+              f"median {core['median']:.1f} ms, p95 {core['p95']:.1f} ms "
+              f"({result['people_realtime']['one_at_a_time']:.1f} people in real time one at a time" +
+              "".join(f"; {P} people in one batch: {v['median']:.1f} ms"
+                      for P, v in result["latency_people_ms"].items()) + ").",
               "BF prediction: " + ", ".join(f"k = {k}: {v:.1f} ms" for k, v in result["bf_ms"].items()) + ".",
               f"Peak memory (B = {result['peak_memory_batch']}): {result['peak_memory_mb']:.0f} MB "
               f"({result['memory']['before_updates_mb']:.0f} MB before the first update).",

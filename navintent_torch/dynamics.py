@@ -60,7 +60,7 @@ def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
 def _all_finite(t: torch.Tensor) -> bool:
     """Whether ``t`` is free of NaN and inf: ``0 * t`` sums to 0 exactly unless ``t`` has one
     (``0 * inf`` and ``0 * NaN`` are NaN); two operations instead of ``isfinite(t).all()``'s five."""
-    return bool((t * 0).sum() == 0)
+    return bool((t * 0.0).sum() == 0.0)
 
 
 def check_states(states: torch.Tensor, name: str = "states", dim: int = 4) -> None:

@@ -55,6 +55,23 @@ class BoltzmannPolicy(torch.nn.Module):
         gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
         return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
 
+    def advantages_local(self, states: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
+        """:meth:`advantages` of states given in their goal's frame.
+
+        Args:
+            states: ``(..., 4)`` goal-frame states (goal pose at the origin): e.g.
+                ``to_goal_frame(z, g)``; the dynamics commute with rigid motions, so a
+                predictor can step its particles in their goals' frames.
+            gamma: discount in (0, 1], a float or a tensor broadcast against ``(...)``.
+
+        Returns:
+            ``(..., U)`` advantages (s), the numbers of :meth:`advantages` for the
+            world-frame state and goal of this relative pose.
+        """
+        ttr = self.q.ttr_next_local(states)
+        gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
+        return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
+
     def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
         """Advantages over a grid of goals and discounts.
 
@@ -162,12 +179,13 @@ def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float) -> to
     """
     tmin = ttr.amin(-1, keepdim=True)
     dt = ttr - tmin  # >= 0
-    one = gamma >= 1.0
-    if bool(one.all()):
+    g_lo, g_hi = (float(g) for g in torch.aminmax(gamma)) if gamma.numel() > 1 else (float(gamma),) * 2
+    if g_lo >= 1.0:
         return (-dt).expand(torch.broadcast_shapes(dt.shape, gamma.shape)).clone()
-    lg = torch.log(torch.where(one, torch.full_like(gamma, 0.5), gamma))
+    one = gamma >= 1.0 if g_hi >= 1.0 else None
+    lg = torch.log(gamma if one is None else torch.where(one, torch.full_like(gamma, 0.5), gamma))
     adv = (dt * (lg / h)).exp_().sub_(1.0)  # gamma^((ttr - t*) / h) - 1, in (-1, 0]
     adv.mul_((-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg))
-    if bool(one.any()):
+    if one is not None:
         adv = torch.where(one, -dt, adv)
     return adv

@@ -42,6 +42,7 @@ from tqdm.auto import tqdm
 from .belief import Belief
 from .dynamics import V_MAX, _step, check_states, step, wrap_angle
 from .predictions import ParticlePrediction
+from .value import from_goal_frame, to_goal_frame
 
 __all__ = ["predict_pf", "predict_bf", "occupancy_grid", "SequencePrediction", "BF_MAX_STEPS",
            "BF_CHUNK_POINTS"]
@@ -111,6 +112,10 @@ def _check_inputs(states: torch.Tensor, belief: Belief) -> Belief:
         t = getattr(belief, name)
         if t.dim() != 1 or t.numel() == 0 or not torch.isfinite(t).all():
             raise ValueError(f"belief.{name} must be a non-empty finite 1-D tensor, got {t}")
+    if bool((belief.betas < 0).any()):
+        raise ValueError(f"belief.betas must be >= 0, got {belief.betas}")
+    if not bool(((belief.gammas > 0) & (belief.gammas <= 1)).all()):
+        raise ValueError(f"belief.gammas must lie in (0, 1], got {belief.gammas}")
     belief = belief.to(device=states.device, dtype=states.dtype)
     total = torch.logsumexp(belief.log_w.reshape(B, -1), -1)
     tol = 1e-3 if states.dtype in (torch.float16, torch.bfloat16, torch.float32) else 1e-8
@@ -229,13 +234,39 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         z = z + state_std.to(dtype)[:, None, :] * eps
         z = torch.stack([z[..., 0], z[..., 1], wrap_angle(z[..., 2]), z[..., 3].clamp(0.0, V_MAX)], -1)
     out = {}
+    # each particle is stepped in its goal's frame (the dynamics commute with rigid motions),
+    # so the policy needs no frame change per step; the kept steps go back to the world at the end
+    local = _has_local_advantages(policy)
+    if local:
+        z = to_goal_frame(z, goals)
+    beta = beta[..., None]
+    kept = []
+    draws = noise[:, 1:, :, None].unbind(1)  # K of (B, M, 1)
     for t in tqdm(range(K), desc="PF prediction", disable=not progress):
-        p = policy.scaled_advantages(z, goals, beta, gamma).to(dtype).exp_()  # (B, M, U) unnormalized
-        u = _inverse_cdf(p, noise[:, 1 + t, :, None]).squeeze(-1)  # (B, M)
+        adv = policy.advantages_local(z, gamma) if local else policy.advantages(z, goals, gamma)
+        p = torch.mul(adv.to(dtype), beta).exp_()  # (B, M, U) unnormalized probabilities
+        u = _inverse_cdf(p, draws[t]).squeeze(-1)  # (B, M)
         z = _step(z, controls[u], h)
         if t + 1 in steps:
-            out[t + 1] = ParticlePrediction(states=z, log_w=log_w)
+            kept.append(z)
+    if kept:
+        zk = torch.stack(kept)  # (S, B, M, 4)
+        if local:
+            zk = from_goal_frame(zk, goals)
+        for k, zs in zip([k for k in range(1, K + 1) if k in steps], zk.unbind(0)):
+            out[k] = ParticlePrediction(states=zs, log_w=log_w)
     return out if as_dict else out[steps[0]]
+
+
+def _has_local_advantages(policy) -> bool:
+    """Whether ``policy.advantages_local`` belongs with its ``advantages`` (a subclass that
+    overrides only :meth:`~navintent_torch.policy.BoltzmannPolicy.advantages` is stepped in
+    the world frame)."""
+    from .policy import BoltzmannPolicy
+    cls = type(policy)
+    if not isinstance(policy, BoltzmannPolicy):
+        return False
+    return (cls.advantages is BoltzmannPolicy.advantages) or (cls.advantages_local is not BoltzmannPolicy.advantages_local)
 
 
 # ---------------------------------------------------------------------------

@@ -282,6 +282,13 @@ class ResidualPolicy(BoltzmannPolicy):
         val = adv + self.residual_values(states, goals).to(adv.dtype)
         return val - val.amax(-1, keepdim=True)
 
+    def advantages_local(self, states: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
+        """:meth:`advantages` of states given in their goal's frame (``(..., 4)`` -> ``(..., U)``, s)."""
+        adv = super().advantages_local(states, gamma)
+        feats = residual_features(self.q.next_states(states), self.q.controls)  # goal-frame successors
+        val = adv + self.residual(feats).to(adv.dtype)
+        return val - val.amax(-1, keepdim=True)
+
     def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
         """Advantages of ``Q_TTR + r_phi`` over a grid of goals and discounts.
 

@@ -98,7 +98,8 @@ class TTRTable(torch.nn.Module):
         x, y, th, v = states.to(self.values.dtype).unbind(-1)
         return self.lookup(x, y, th, v)
 
-    def lookup(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    def lookup(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor, *,
+               speed_in_range: bool = False) -> torch.Tensor:
         """TTR (s) of goal-frame states given by their components, which broadcast together.
 
         The same numbers as :meth:`forward` on ``stack(broadcast(x, y, theta, v), -1)``,
@@ -113,6 +114,9 @@ class TTRTable(torch.nn.Module):
             theta: goal-frame heading (rad), any real value (wrapped here).
             v: speed (m/s).
 
+            speed_in_range: the caller guarantees ``0 <= v <= v_max`` (e.g. speeds it
+                clipped itself), which saves the test for the speed continuation.
+
         Returns:
             ``(...)`` time to reach (s), the broadcast shape, the dtype of the table.
         """
@@ -120,7 +124,7 @@ class TTRTable(torch.nn.Module):
         x, y, theta, v = (t.to(dt) for t in (x, y, theta, v))
         if torch.is_grad_enabled() and any(t.requires_grad for t in (x, y, theta, v, self.values)):
             return self._lookup_autograd(x, y, theta, v)
-        return self._lookup_fast(x, y, theta, v)
+        return self._lookup_fast(x, y, theta, v, speed_in_range)
 
     def _lookup_autograd(self, x, y, th, v):
         """Plain out-of-place lookup (differentiable); the reference for :meth:`_lookup_fast`."""
@@ -172,7 +176,7 @@ class TTRTable(torch.nn.Module):
             self._pair_cache = cache
         return cache[1]
 
-    def _lookup_fast(self, x, y, th, v):
+    def _lookup_fast(self, x, y, th, v, speed_in_range=False):
         """The lookup without autograd: the arithmetic of :meth:`_lookup_autograd`, done at
         each component's own shape, in place where possible, with one ``grid_sample``
         sample per state on the two-channel volume of :meth:`_pair_volume` (heading
@@ -188,32 +192,29 @@ class TTRTable(torch.nn.Module):
         xy = torch.stack(torch.broadcast_tensors(x, y))
         xyc = xy.clamp(-E, E)
         gxy = s.x_axis.to_unit(xyc).clamp_(-1.0, 1.0)
-        outside = bool((xyc != xy).any())
-        extra_d = torch.hypot(xy[0] - xyc[0], xy[1] - xyc[1]).div_(s.v_max) if outside else None
+        extra_d = torch.hypot(xy[0] - xyc[0], xy[1] - xyc[1]).div_(s.v_max)  # 0 inside the grid
         del xyc
         # speed part, at the shape of v
         vc = v.clamp(0.0, s.v_max)
-        v_lo, v_hi = torch.aminmax(v)
-        extra_v = (v - vc).abs_().div_(s.a_max) if (float(v_lo) < 0.0 or float(v_hi) > s.v_max) else None
+        extra_v = None
+        if not speed_in_range:
+            v_lo, v_hi = torch.aminmax(v)
+            if float(v_lo) < 0.0 or float(v_hi) > s.v_max:
+                extra_v = (v - vc).abs_().div_(s.a_max)
         # grid coordinate of the (heading, speed) node j L + l is 2 (j L + l) / (D - 1) - 1:
         # the speed term at the shape of v, the heading term at the shape of theta
         vs = s.v_axis.to_unit(vc).mul_(2.0 * (L - 1) / (D - 1)).sub_(1.0)
         # heading part, at the shape of theta: continuous node index in [0, J), i.e.
         # theta_axis.to_index(th) with the period removed by floor (cheaper than remainder)
         ti = (th + math.pi).mul_(1.0 / s.theta_axis.spacing)
-        ti.sub_(torch.floor(ti * (1.0 / J)), alpha=J)
-        j0 = torch.floor(ti).clamp_(0, J - 1)
+        ti.sub_(torch.floor(ti * (1.0 / J)), alpha=float(J))
+        j0 = torch.floor(ti).clamp_(0.0, float(J - 1))
         frac = ti - j0
-        # planar sample grid (coordinate, point), read through a strided (P, 3) view
-        grid = torch.empty((3,) + tuple(shape), dtype=vol.dtype, device=vol.device)
-        js = j0.mul_(2.0 * L / (D - 1))
-        if torch.broadcast_shapes(vs.shape, js.shape) == shape:  # width: the (heading, speed) node
-            torch.add(vs, js, out=grid[0])
-        else:
-            grid[0] = vs + js
-        grid[1] = gxy[1]  # height: y
-        grid[2] = gxy[0]  # depth: x
-        del j0, js
+        # planar sample grid (coordinate, point): width the (heading, speed) node, height y,
+        # depth x; read through a strided (P, 3) view
+        grid = torch.stack([torch.add(vs, j0.mul_(2.0 * L / (D - 1))).expand(shape),
+                            gxy[1].expand(shape), gxy[0].expand(shape)])
+        del j0
         nb = _grid_batches(P) if vol.device.type == "cpu" else 1
         pts = grid.reshape(3, nb, 1, 1, P // nb).permute(1, 2, 3, 4, 0)  # (nb, 1, 1, P / nb, 3) view
         out = F.grid_sample(vol.expand(nb, 2, N, N, D), pts, mode="bilinear", padding_mode="border",
@@ -223,8 +224,7 @@ class TTRTable(torch.nn.Module):
             ttr = torch.lerp(out[0], out[1], frac)
         else:
             ttr = torch.lerp(out[:, 0], out[:, 1], frac.expand(shape).reshape(nb, P // nb)).reshape(shape)
-        if extra_d is not None:
-            ttr.add_(extra_d)
+        ttr.add_(extra_d)
         if extra_v is not None:
             ttr.add_(extra_v)
         # the target ball: only where the position is within it

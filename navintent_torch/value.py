@@ -12,7 +12,7 @@ import torch
 from .dynamics import DEFAULT_H, V_MAX, check_states, default_controls, product_axes, step, wrap_angle
 from .ttr import TTRTable
 
-__all__ = ["to_goal_frame", "discounted_cost", "QFunction"]
+__all__ = ["to_goal_frame", "from_goal_frame", "discounted_cost", "QFunction"]
 
 
 def to_goal_frame(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -35,6 +35,26 @@ def to_goal_frame(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
     lx = c * dx + s * dy
     ly = -s * dx + c * dy
     return torch.stack(torch.broadcast_tensors(lx, ly, wrap_angle(th - gth), v), -1)
+
+
+def from_goal_frame(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """The inverse of :func:`to_goal_frame`.
+
+    Args:
+        states: ``(..., 4)`` goal-frame ``(x [m], y [m], theta [rad], v [m/s])``.
+        goals: ``(..., 3)`` goal poses ``(x_g [m], y_g [m], theta_g [rad])``, broadcast.
+
+    Returns:
+        ``(..., 4)`` world-frame states: ``(x_g, y_g) + R(theta_g) (x, y)``, ``wrap(theta + theta_g)``, ``v``.
+    """
+    check_states(states, "states", 4)
+    check_states(goals, "goals", 3)
+    x, y, th, v = states.unbind(-1)
+    gx, gy, gth = goals.unbind(-1)
+    c, s = torch.cos(gth), torch.sin(gth)
+    wx = gx + c * x - s * y
+    wy = gy + s * x + c * y
+    return torch.stack(torch.broadcast_tensors(wx, wy, wrap_angle(th + gth), v), -1)
 
 
 def discounted_cost(ttr: torch.Tensor, gamma: torch.Tensor | float, h: float = DEFAULT_H) -> torch.Tensor:
@@ -120,15 +140,38 @@ class QFunction(torch.nn.Module):
         hv = h * v
         lx = c * dx + s * dy + hv * torch.cos(lth)
         ly = c * dy - s * dx + hv * torch.sin(lth)
+        return self._ttr_successors(lx, ly, lth, v)
+
+    def ttr_next_local(self, states: torch.Tensor) -> torch.Tensor:
+        """TTR (s) after each control, from states already in the goal's frame.
+
+        Args:
+            states: ``(..., 4)`` goal-frame states (goal pose at the origin).
+
+        Returns:
+            ``(..., U)`` TTR of ``f(z, u)``: the numbers of :meth:`ttr_next` for the
+            world-frame state and goal whose relative pose this is.
+        """
+        check_states(states, "states", 4)
+        x, y, th, v = states.unbind(-1)
+        hv = self.h * v
+        return self._ttr_successors(x + hv * torch.cos(th), y + hv * torch.sin(th), th, v)
+
+    def _ttr_successors(self, lx, ly, lth, v):
+        """TTR of the successors at goal-frame position ``(lx, ly) (...)`` (after the step, shared by
+        every control), from heading ``lth`` and speed ``v`` (before the step): ``(..., U)``."""
+        h = self.h
         if self._product:
             nth = (lth.unsqueeze(-1) + h * self._omegas).unsqueeze(-1)  # (..., Nw, 1), unwrapped
             nv = (v.unsqueeze(-1) + h * self._accels).clamp(0.0, V_MAX).unsqueeze(-2)  # (..., 1, Na)
-            ttr = self.table.lookup(lx[..., None, None], ly[..., None, None], nth, nv)  # (..., Nw, Na)
+            ttr = self.table.lookup(lx[..., None, None], ly[..., None, None], nth, nv,  # (..., Nw, Na)
+                                    speed_in_range=self.table.settings.v_max >= V_MAX)
             return ttr.flatten(-2)  # omega-major, the order of the controls
         w, a = self.controls.unbind(-1)  # (U,)
         nth = lth.unsqueeze(-1) + h * w  # unwrapped: the table wraps headings
         nv = (v.unsqueeze(-1) + h * a).clamp(0.0, V_MAX)
-        return self.table.lookup(lx.unsqueeze(-1), ly.unsqueeze(-1), nth, nv)
+        return self.table.lookup(lx.unsqueeze(-1), ly.unsqueeze(-1), nth, nv,
+                                 speed_in_range=self.table.settings.v_max >= V_MAX)
 
     def forward(self, states: torch.Tensor, goals: torch.Tensor,
                 gamma: torch.Tensor | float) -> torch.Tensor:

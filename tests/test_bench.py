@@ -71,8 +71,12 @@ def test_latency_bf_memory_and_lookup_figures(quick_run):
     assert 0 < lat["min"] <= lat["median"] <= lat["p95"] <= lat["max"]
     assert lat["calls"] == bench.QUICK.latency_repeats
     assert lat["horizon_steps"] == 15 and lat["particles"] == bench.QUICK.latency_particles
+    core = r["latency_per_core_ms"]
+    assert 0 < core["min"] <= core["median"] <= core["p95"] <= core["max"] and core["threads"] == 1
+    assert r["targets"]["latency_median_ms"]["value"] == core["median"]
     rt = r["people_realtime"]
     assert rt["one_at_a_time"] == pytest.approx(0.2 / (1e-3 * lat["median"]), rel=1e-9)
+    assert rt["per_core_one_at_a_time"] == pytest.approx(0.2 / (1e-3 * core["median"]), rel=1e-9)
     together = r["latency_people_ms"]
     assert set(together) == {str(p) for p in bench.QUICK.latency_people if p > 1}
     for P, v in together.items():
