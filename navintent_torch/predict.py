@@ -151,6 +151,8 @@ def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     # cumulative sum is the total); an index of zero probability repeats the previous
     # cumulative sum, and searchsorted (right) never stops at it
     v = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
+    if probs.shape[-1] <= 64:  # the index is the number of cumulative sums <= v: one compare and a sum
+        return (cdf.unsqueeze(-2) <= v.unsqueeze(-1)).sum(-1)
     return torch.searchsorted(cdf, v, right=True)
 
 
