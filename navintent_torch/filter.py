@@ -9,8 +9,14 @@ likelihood and renormalizes, in log space::
 
     log w'(h) = log w(h) + log P(u_t | z_t; h) - logsumexp_h [log w(h) + log P(u_t | z_t; h)]
 
-with one :meth:`~navintent_torch.policy.BoltzmannPolicy.log_probs_grid` call per
-step for all ``B x G x Nb x Ng`` hypotheses.
+with one :meth:`~navintent_torch.policy.BoltzmannPolicy.advantages_grid` call per
+step for all ``B x G x Ng`` (trajectory, goal, gamma) triples: the advantages
+``A = Q - max_u Q <= 0`` serve every beta, ``log P(u; h) = beta A_u - log Z_h``
+with ``Z_h = sum_u exp(beta A_u)``. The step computes ``exp(beta A)`` once
+(beta-major, so that the product with beta runs over contiguous memory), sums
+it for ``Z``, reads ``beta A`` at the observed control for the likelihood, and
+gets the predictive below as one batched matrix product of the weights
+``w_h / Z_h`` with ``exp(beta A)``.
 
 Continuous controls. The policy is over the discrete product grid
 ``omegas x accels``. A continuous control ``(omega, a)`` gets the bilinear

@@ -23,11 +23,15 @@ Level ``t < k`` keeps ``U^t H`` log-weights; the last level is mixed over the
 hypotheses chunk by chunk, so only ``U^k`` weights, states and sequences are
 stored there (about ``(U^(k-1) H + 8 U^k) B`` numbers: 0.6 M for ``k = 3,
 G = 50, Nb = Ng = 2, B = 1``), plus the work of one policy call of at most
-``BF_CHUNK_POINTS`` look-ups (~100 MB). Measured on one CPU thread with the
-small test table (``SMALL_SETTINGS``), ``B = 1, G = 50, Nb = Ng = 2``:
-``k = 1`` 1.5 ms, ``k = 2`` 20 ms, ``k = 3`` 0.5-0.6 s and ~120 MB peak; time
-and memory grow linearly in ``B`` and ``G``. The particle forecast with
-``M = 200`` takes ~6 ms per step per trajectory.
+``BF_CHUNK_POINTS`` look-ups (~100 MB). Time and memory grow linearly in
+``B`` and ``G``; ``navintent bench`` measures both predictors (the default
+table, ``B = 1, G = 50``: of the order of 1 / 5 / 120 ms for ``k = 1 / 2 / 3``, and
+about 1 ms per step for the particle forecast with ``M = 200``).
+
+The particle forecast steps every particle in its own goal's frame (the Euler
+step commutes with rigid motions), so the policy needs no change of frame per
+step (:meth:`~navintent_torch.policy.BoltzmannPolicy.advantages_local`); the
+kept steps are moved back to the world frame at the end.
 """
 
 from __future__ import annotations

@@ -80,3 +80,15 @@ def test_bad_states_raise(bad, match):
 def test_bad_step_raises():
     with pytest.raises(ValueError, match="positive"):
         step(torch.zeros(4), torch.zeros(2), h=0.0)
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_check_states_finds_any_non_finite_value(bad):
+    from navintent_torch.dynamics import _all_finite, check_states
+    big = torch.full((3, 5, 4), 3e38)  # large but finite: the sum of 0 * t stays 0
+    assert _all_finite(big) and _all_finite(torch.empty(0, 4))
+    z = big.clone()
+    z[2, 1, 3] = bad
+    assert not _all_finite(z)
+    with pytest.raises(ValueError, match=r"NaN or inf \(first bad index \[2, 1\]\)"):
+        check_states(z)

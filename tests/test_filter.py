@@ -431,3 +431,32 @@ def test_bad_update_input_raises(small_policy):
 def test_bad_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FilterConfig(**kwargs)
+
+
+def test_trajectory_rng_is_splitmix64():
+    """Known answers: SplitMix64's first output for seed 1234567 (the reference implementation's
+    6457827717110365317), and the tensor mixer against the Python-int one on edge values."""
+    from navintent_torch.filter import _GOLDEN, _mix64, _mix64_int, _signed64
+    assert _mix64_int(1234567 + _GOLDEN) == 6457827717110365317
+    xs = [0, 1, -1, 2 ** 62, 2 ** 63 - 1, -2 ** 63, 123456789123, -987654321]
+    assert _mix64(torch.tensor(xs, dtype=torch.int64)).tolist() == [_signed64(_mix64_int(x)) for x in xs]
+    # the element stream of a draw is SplitMix64's sequence from the draw's key
+    rng = TrajectoryRNG(torch.tensor([42]))
+    bits = rng._bits(3, torch.device("cpu"))[0].tolist()
+    key = _mix64_int(42 ^ _mix64_int(0 * _GOLDEN + 0x632BE59BD9B4E019))
+    assert bits == [_signed64(_mix64_int(key + (i + 1) * _GOLDEN)) for i in range(3)]
+    # skip() advances the counter like a draw
+    a, b = TrajectoryRNG(torch.tensor([3, 4])), TrajectoryRNG(torch.tensor([3, 4]))
+    a.rand((2,))
+    b.skip()
+    assert torch.equal(a.rand((4,)), b.rand((4,)))
+
+
+def test_trajectory_rng_normals_pass_a_ks_test():
+    from scipy import stats
+    z = TrajectoryRNG.from_seed(11, 2).randn((20001,), torch.float64)
+    assert z.shape == (2, 20001)
+    for row in z:
+        assert stats.kstest(row.numpy(), "norm").pvalue > 1e-3
+    u = TrajectoryRNG.from_seed(12, 1).rand((20001,), torch.float32)
+    assert stats.kstest(u[0].double().numpy(), "uniform").pvalue > 1e-3 and float(u.max()) < 1.0

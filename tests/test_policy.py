@@ -76,3 +76,33 @@ def test_bad_input(policy, scene):
         policy(z[:, None], g, -1.0, 0.9)
     with pytest.raises(ValueError, match="expected states"):
         policy.log_probs_grid(z[0], g, torch.tensor([1.0]), torch.tensor([0.9]))
+
+
+def test_advantages_are_q_minus_its_maximum(policy, scene):
+    """A = Q - max_u Q for gamma < 1, gamma = 1 and a mix of both; 0 at the best control."""
+    z, g = scene
+    for gamma in (0.9, 0.99, 0.999, 1.0):
+        qv = policy.q(z[:, None], g, gamma)
+        adv = policy.advantages(z[:, None], g, gamma)
+        assert_close(adv, qv - qv.amax(-1, keepdim=True), atol=1e-9)
+        assert (adv <= 0).all() and (adv.amax(-1) == 0).all()
+    gam = torch.tensor([[0.9, 1.0, 0.99]] * 2, dtype=torch.float64)
+    qv = torch.stack([policy.q(z[:, None], g, float(c))[:, i] for i, c in enumerate(gam[0])], 1)
+    assert_close(policy.advantages(z[:, None], g, gam), qv - qv.amax(-1, keepdim=True), atol=1e-9)
+
+
+def test_goal_frame_and_grid_advantages(policy, scene):
+    from navintent_torch.value import to_goal_frame
+    z, g = scene
+    gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
+    grid = policy.advantages_grid(z, g, gammas)  # (B, G, Ng, U)
+    for k, c in enumerate(gammas.tolist()):
+        assert_close(grid[:, :, k], policy.advantages(z[:, None], g, c), atol=1e-12)
+        assert_close(policy.advantages_local(to_goal_frame(z[:, None], g), c), grid[:, :, k], atol=1e-9)
+    # scaled advantages are the log-probabilities up to their normalization
+    sa = policy.scaled_advantages(z[:, None], g, 3.0, 0.9)
+    assert_close(torch.log_softmax(sa, -1), policy(z[:, None], g, 3.0, 0.9), atol=1e-12)
+    with pytest.raises(ValueError, match="gamma"):
+        policy.advantages_local(to_goal_frame(z[:, None], g), 1.5)
+    with pytest.raises(ValueError, match="beta"):
+        policy.scaled_advantages(z[:, None], g, float("nan"), 0.9)

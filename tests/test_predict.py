@@ -1,3 +1,4 @@
+import copy
 import math
 
 import numpy as np
@@ -450,3 +451,38 @@ def test_pf_state_std_spreads_the_start_and_zero_changes_nothing(policy):
     assert torch.allclose(got, std[:, :2], atol=0.02)
     with pytest.raises(ValueError, match="state_std"):
         predict_pf(policy, z, belief, 1, n_particles=10, state_std=-torch.ones(B, 4))
+
+
+class _WorldFramePolicy(BoltzmannPolicy):
+    """Overrides only ``advantages``: the PF must then step particles in the world frame."""
+
+    def advantages(self, states, goals, gamma):
+        return super().advantages(states, goals, gamma)
+
+
+def test_pf_in_the_goals_frames_equals_the_world_frame_forecast():
+    """Stepping each particle in its goal's frame (the default) gives the particles of the plain
+    world-frame forecast (same random numbers), up to float64 round-off."""
+    from navintent_torch.predict import _has_local_advantages
+    q = QFunction(copy.deepcopy(load_or_build(SMALL_SETTINGS, progress=False)).double())
+    local, world = BoltzmannPolicy(q), _WorldFramePolicy(q)
+    assert _has_local_advantages(local) and not _has_local_advantages(world)
+    belief = make_belief(3, 6, dtype=torch.float64, seed=4)
+    z = torch.tensor([[0.0, 0.0, 0.0, 1.0], [2.0, 1.0, 1.0, 0.5], [-1.0, 3.0, -2.0, 1.5]], dtype=torch.float64)
+    a = predict_pf(local, z, belief, 8, n_particles=300, generator=5)
+    b = predict_pf(world, z, belief, 8, n_particles=300, generator=5)
+    assert sorted(a) == sorted(b) == list(range(1, 9))
+    for k in a:
+        assert_close(a[k].states, b[k].states, atol=1e-9)
+
+
+def test_inverse_cdf_by_counting_equals_searchsorted():
+    from navintent_torch.predict import _inverse_cdf
+    gen = torch.Generator().manual_seed(7)
+    p = torch.rand(50, 35, generator=gen, dtype=torch.float64) ** 4
+    p[p < 0.05] = 0.0
+    u = torch.rand(50, 9, generator=gen, dtype=torch.float64)
+    cdf = p.cumsum(-1)
+    v = torch.minimum(u * cdf[:, -1:], torch.nextafter(cdf[:, -1:], torch.zeros(1, dtype=torch.float64)))
+    assert torch.equal(_inverse_cdf(p, u), torch.searchsorted(cdf, v, right=True))
+    assert (p.gather(-1, _inverse_cdf(p, u)) > 0).all()

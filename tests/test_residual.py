@@ -523,3 +523,19 @@ def test_fit_residual_command_on_sfu_store_nav(tmp_path, small_table):
     with pytest.raises(CheckpointError, match="TTR table"):
         load_residual(out, TTRTable(torch.zeros(TTRSettings(n_xy=5, n_theta=4, n_v=2).shape),
                                     TTRSettings(n_xy=5, n_theta=4, n_v=2)))
+
+
+def test_residual_advantages_in_goal_frame_grid_and_world_agree(q64, scene):
+    """With a nonzero residual, the goal-frame, grid and world-frame advantages are one function,
+    and its log-softmax is the documented policy log_softmax(beta (Q_TTR + r))."""
+    z, g = scene
+    rp = ResidualPolicy(q64, random_mlp(3, scale=0.5))
+    gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
+    grid = rp.advantages_grid(z, g, gammas)
+    for k, c in enumerate(gammas.tolist()):
+        world = rp.advantages(z[:, None], g, c)
+        assert_close(grid[:, :, k], world, atol=1e-12)
+        assert_close(rp.advantages_local(to_goal_frame(z[:, None], g), c), world, atol=1e-9)
+        val = q64(z[:, None], g, c) + rp.residual_values(z[:, None], g)
+        assert_close(rp(z[:, None], g, 2.0, c), torch.log_softmax(2.0 * val, -1), atol=1e-10)
+    assert (grid.amax(-1) == 0).all()

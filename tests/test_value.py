@@ -6,7 +6,7 @@ import torch
 from navintent_torch.dynamics import default_controls, step
 from navintent_torch.testing import assert_close
 from navintent_torch.ttr import SMALL_SETTINGS, load_or_build
-from navintent_torch.value import QFunction, discounted_cost, to_goal_frame
+from navintent_torch.value import QFunction, discounted_cost, from_goal_frame, to_goal_frame
 
 
 @pytest.fixture(scope="module")
@@ -89,3 +89,35 @@ def test_bad_input(q):
         q(torch.zeros(1, 4, dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64), 0.9)
     with pytest.raises(ValueError, match="NaN"):
         q(torch.full((1, 4), float("nan"), dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64), 0.9)
+
+
+def test_from_goal_frame_inverts_to_goal_frame():
+    gen = torch.Generator().manual_seed(8)
+    z = torch.cat([torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
+                   (torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi,
+                   torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2], -1)
+    g = torch.cat([torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
+                   torch.randn(30, 1, generator=gen, dtype=torch.float64) * 4], -1)
+    back = from_goal_frame(to_goal_frame(z, g), g)
+    assert_close(back[:, [0, 1, 3]], z[:, [0, 1, 3]], atol=1e-12)
+    assert_close(torch.sin(back[:, 2] - z[:, 2]), torch.zeros(30, dtype=torch.float64), atol=1e-12)
+    assert ((back[:, 2] >= -math.pi) & (back[:, 2] < math.pi)).all()
+
+
+@pytest.mark.parametrize("product", [True, False])
+def test_ttr_next_local_equals_world_frame(q, product):
+    """Goal-frame states give the TTR of the world-frame state and goal; for a product control set
+    (looked up per turn rate and per acceleration) and for a permuted, non-product order alike."""
+    gen = torch.Generator().manual_seed(9)
+    qq = q if product else QFunction(q.table, default_controls(torch.float64).flip(0))
+    assert qq._product == product
+    z = torch.cat([torch.randn(12, 1, 2, generator=gen, dtype=torch.float64) * 4,
+                   torch.randn(12, 1, 1, generator=gen, dtype=torch.float64) * 3,
+                   torch.rand(12, 1, 1, generator=gen, dtype=torch.float64) * 2.2], -1)
+    g = torch.cat([torch.randn(12, 5, 2, generator=gen, dtype=torch.float64) * 4,
+                   torch.randn(12, 5, 1, generator=gen, dtype=torch.float64) * 3], -1)
+    world = qq.ttr_next(z, g)
+    assert_close(qq.ttr_next_local(to_goal_frame(z, g)), world, atol=1e-9)
+    # and both equal the table at the goal-frame successors, control by control
+    nxt = step(z[..., None, :], qq.controls, qq.h)
+    assert_close(world, qq.table(to_goal_frame(nxt, g[..., None, :])), atol=1e-9)
