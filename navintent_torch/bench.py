@@ -40,7 +40,8 @@ goals (:func:`~navintent_torch.synth.make_dataset`, continuous controls):
   its share of the update time.
 
 The JSON also holds the machine (cores, CPU model, torch version, threads, the
-load average before and after), the settings, the targets of issue 7 with
+load average before and after, and which successor look-up ran: the fused C++
+kernel of :mod:`navintent_torch.fused` or ``grid_sample``), the settings, the targets of issue 7 with
 whether they were met, and the top operators of one profiled update.
 """
 
@@ -544,7 +545,10 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     result["settings"]["gammas"] = list(w.filt(1).config.gammas)
     bar.update(1)
 
-    _warm_up(w)
+    _warm_up(w)  # also builds (or loads) the fused look-up
+    from .fused import fused_enabled, load_kernel
+    fused_on = fused_enabled() and w.table.values.device.type == "cpu" and load_kernel() is not None
+    result["machine"]["lookup_backend"] = "fused C++ kernel (navintent_torch.fused)" if fused_on else "grid_sample"
     update = {}
     for B in s.batch_sizes:
         stage(f"update B={B}")
@@ -655,7 +659,8 @@ def summary(result: dict) -> str:
     """A Markdown summary of a result (the tables for the README)."""
     m = result["machine"]
     lines = [f"Machine: {m['cpu_model']}, {m['cores_available']} core(s) available, torch {m['torch']}, "
-             f"{m['threads']} thread(s); load average at start {m['loadavg_start']}, at end {m.get('loadavg_end')}.",
+             f"{m['threads']} thread(s); load average at start {m['loadavg_start']}, at end {m.get('loadavg_end')}; "
+             f"successor look-up: {m.get('lookup_backend')}.",
              "", "| B | batched (steps/s) | reference B=1 loop (steps/s) | speedup |", "|---|---|---|---|"]
     for B, f in result["update"].items():
         lines.append(f"| {B} | {f['batched_steps_per_s']:,.0f} | {f['reference_steps_per_s']:,.0f} | "

@@ -126,6 +126,27 @@ class TTRTable(torch.nn.Module):
             return self._lookup_autograd(x, y, theta, v)
         return self._lookup_fast(x, y, theta, v, speed_in_range)
 
+    def lookup_product(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+        """TTR (s) of the successors of states under a product control set.
+
+        Args:
+            x, y: ``(...)`` goal-frame position (m) after the step, shared by every control.
+            theta: ``(..., Nw)`` goal-frame headings (rad), one per turn rate, any real value.
+            v: ``(..., Na)`` speeds (m/s), one per acceleration; leading dimensions broadcast.
+
+        Returns:
+            ``(..., Nw, Na)`` time to reach (s): the numbers of
+            ``lookup(x[..., None, None], y[..., None, None], theta[..., :, None], v[..., None, :])``.
+            On CPU without autograd this runs the fused kernel of :mod:`navintent_torch.fused`
+            when it is available, else the ``grid_sample`` path.
+        """
+        from .fused import successor_lookup
+        out = successor_lookup(self, x, y, theta, v)
+        if out is not None:
+            return out
+        return self.lookup(x[..., None, None], y[..., None, None], theta.unsqueeze(-1), v.unsqueeze(-2),
+                           speed_in_range=bool(((v >= 0) & (v <= self.settings.v_max)).all()))
+
     def _lookup_autograd(self, x, y, th, v):
         """Plain out-of-place lookup (differentiable); the reference for :meth:`_lookup_fast`."""
         s = self.settings

@@ -162,11 +162,9 @@ class QFunction(torch.nn.Module):
         every control), from heading ``lth`` and speed ``v`` (before the step): ``(..., U)``."""
         h = self.h
         if self._product:
-            nth = (lth.unsqueeze(-1) + h * self._omegas).unsqueeze(-1)  # (..., Nw, 1), unwrapped
-            nv = (v.unsqueeze(-1) + h * self._accels).clamp(0.0, V_MAX).unsqueeze(-2)  # (..., 1, Na)
-            ttr = self.table.lookup(lx[..., None, None], ly[..., None, None], nth, nv,  # (..., Nw, Na)
-                                    speed_in_range=self.table.settings.v_max >= V_MAX)
-            return ttr.flatten(-2)  # omega-major, the order of the controls
+            nth = lth.unsqueeze(-1) + h * self._omegas  # (..., Nw), unwrapped: the table wraps headings
+            nv = (v.unsqueeze(-1) + h * self._accels).clamp(0.0, V_MAX)  # (..., Na)
+            return self.table.lookup_product(lx, ly, nth, nv).flatten(-2)  # omega-major, the controls' order
         w, a = self.controls.unbind(-1)  # (U,)
         nth = lth.unsqueeze(-1) + h * w  # unwrapped: the table wraps headings
         nv = (v.unsqueeze(-1) + h * a).clamp(0.0, V_MAX)

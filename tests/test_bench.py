@@ -97,6 +97,7 @@ def test_machine_scaling_targets_and_plot(quick_run):
     out, r = quick_run
     m = r["machine"]
     assert m["cpu_count"] >= 1 and m["cores_available"] >= 1
+    assert m["lookup_backend"] in ("fused C++ kernel (navintent_torch.fused)", "grid_sample")
     assert m["torch"] == torch.__version__ and m["threads"] == 1
     assert "loadavg_start" in m and "loadavg_end" in m
     sc = r["scaling"]
