@@ -33,9 +33,13 @@ goals (:func:`~navintent_torch.synth.make_dataset`, continuous controls):
 * **lookup bound**: TTR look-ups per second achieved inside the filter at
   ``B = lookup_batch`` (``B N_g U`` look-ups per update over the update time,
   i.e. counting only the look-ups, not the rest of the update) over the rate of
-  the look-up alone (:meth:`~navintent_torch.ttr.TTRTable.forward` on as many
-  random goal-frame states, uniform over the grid box): ``lookup_ratio``;
-  beside it the rate of the filter's own look-up call
+  the look-up alone: the filter's look-up routine
+  (:meth:`~navintent_torch.ttr.TTRTable.lookup_product`, the successors of a
+  state under the 7 turn rates x 5 accelerations, on whichever backend the
+  filter uses) on ``B N_g`` random goal-frame states, uniform over the grid box:
+  ``lookup_ratio``. Beside it the point-wise look-up
+  (:meth:`~navintent_torch.ttr.TTRTable.forward`, ``grid_sample``, on as many
+  independent random states), the rate of the filter's own look-up call
   (:meth:`~navintent_torch.value.QFunction.ttr_next`) alone on its states, and
   its share of the update time.
 
@@ -348,6 +352,24 @@ def _lookup_alone(w: _Workload, n: int) -> list[float]:
         return _timed(lambda: w.table(z), w.settings.warmup, w.settings.repeats)
 
 
+def _lookup_alone_product(w: _Workload, n_states: int) -> list[float]:
+    """Seconds of ``table.lookup_product`` for ``n_states`` random goal-frame states (uniform over the
+    grid box), each with the successor headings and speeds of the policy's product control set."""
+    st = w.table.settings
+    q = w.policy.q
+    g = torch.Generator().manual_seed(w.settings.seed + 13)
+    dtype = w.table.values.dtype
+
+    def u(lo, hi, *shape):
+        return lo + (hi - lo) * torch.rand(shape or (n_states,), generator=g, dtype=dtype)
+
+    x, y = u(-st.extent, st.extent), u(-st.extent, st.extent)
+    th = u(-math.pi, math.pi)[:, None] + q.h * q._omegas.to(dtype)
+    v = (u(0.0, st.v_max)[:, None] + q.h * q._accels.to(dtype)).clamp(0.0, st.v_max)
+    with torch.no_grad():
+        return _timed(lambda: w.table.lookup_product(x, y, th, v), w.settings.warmup, w.settings.repeats)
+
+
 def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[dict]:
     """Self CPU time of the top operators of one update at ``B`` (torch.profiler)."""
     from torch.profiler import ProfilerActivity, profile
@@ -602,7 +624,9 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     stage("lookup alone")
     LB = s.lookup_batch
     n_lookups = LB * s.n_goals * U
-    alone = statistics.median(_lookup_alone(w, n_lookups))
+    pointwise = statistics.median(_lookup_alone(w, n_lookups))
+    alone = (statistics.median(_lookup_alone_product(w, LB * s.n_goals)) if w.policy.q._product
+             else pointwise)  # a non-product control set is looked up point-wise
     step_s = 1e-3 * update[str(LB)]["batched_step_ms"]
     in_filter = n_lookups / step_s
     z_lb = w.slice(LB)[0][:, s.warmup + s.repeats]
@@ -610,12 +634,16 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
         ttr_next = statistics.median(_timed(lambda: w.policy.q.ttr_next(z_lb[:, None], lookup_belief.goals),
                                             s.warmup, s.repeats))
     result["lookup"] = {"batch": LB, "lookups": n_lookups, "alone_per_s": n_lookups / alone,
-                        "alone_ms": 1e3 * alone, "in_filter_per_s": in_filter,
+                        "alone_ms": 1e3 * alone, "pointwise_alone_per_s": n_lookups / pointwise,
+                        "in_filter_per_s": in_filter,
                         "ttr_next_per_s": n_lookups / ttr_next, "ttr_next_share_of_update": ttr_next / step_s,
+                        "backend": result["machine"]["lookup_backend"],
                         "note": "in_filter counts only the B N_g U look-ups of an update, over the whole update time; "
-                                "alone is TTRTable.forward on as many random goal-frame states (uniform over the grid); "
-                                "ttr_next is the filter's own look-up call (QFunction.ttr_next: goal frame, successors "
-                                "and look-ups) on its states, alone"}
+                                "alone is the filter's look-up routine (TTRTable.lookup_product: successors under "
+                                "the product control set) on B N_g random goal-frame states (uniform over the grid); "
+                                "pointwise_alone is TTRTable.forward (grid_sample) on B N_g U independent random "
+                                "states; ttr_next is the filter's own look-up call (QFunction.ttr_next: goal frame, "
+                                "successors and look-ups) on its states, alone"}
     result["lookup_ratio"] = in_filter / (n_lookups / alone)
     bar.update(1)
 
@@ -677,7 +705,8 @@ def summary(result: dict) -> str:
               f"Peak memory (B = {result['peak_memory_batch']}): {result['peak_memory_mb']:.0f} MB "
               f"({result['memory']['before_updates_mb']:.0f} MB before the first update).",
               f"Look-up bound at B = {result['lookup']['batch']}: {result['lookup']['in_filter_per_s'] / 1e6:.1f} M/s in "
-              f"the filter vs {result['lookup']['alone_per_s'] / 1e6:.1f} M/s alone, ratio {result['lookup_ratio']:.2f}.",
+              f"the filter vs {result['lookup']['alone_per_s'] / 1e6:.1f} M/s alone, ratio {result['lookup_ratio']:.2f} "
+              f"(point-wise grid_sample look-up alone: {result['lookup']['pointwise_alone_per_s'] / 1e6:.1f} M/s).",
               "", "| target | value | bound | met |", "|---|---|---|---|"]
     for name, t in result["targets"].items():
         v = "n/a" if t["value"] is None else f"{t['value']:.3g}"

@@ -83,6 +83,7 @@ The time loop is the only Python loop.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 
 import torch
@@ -286,12 +287,19 @@ class TrajectoryRNG:
         return u.reshape((self.batch_size, *shape))
 
     def randn(self, shape: tuple[int, ...], dtype=torch.float32, device=None) -> torch.Tensor:
-        """``(B, *shape)`` standard normals (Box-Muller, both outputs of each pair)."""
+        """``(B, *shape)`` standard normals (Box-Muller, both outputs of each pair).
+
+        Computed in float64 for float64 output, else in float32 from 24-bit uniforms
+        (the largest normal is then about 5.9)."""
         n = math.prod(shape)
         m = (n + 1) // 2
         bits = self._bits(m, device if device is not None else self.seeds.device)
-        u1 = (_lsr(bits, 32).to(torch.float64) + 0.5) * (1.0 / (1 << 32))  # (0, 1)
-        u2 = (bits & 0xFFFFFFFF).to(torch.float64) * (2.0 * math.pi / (1 << 32))
+        if dtype == torch.float64:
+            u1 = (_lsr(bits, 32).to(torch.float64) + 0.5) * (1.0 / (1 << 32))  # (0, 1)
+            u2 = (bits & 0xFFFFFFFF).to(torch.float64) * (2.0 * math.pi / (1 << 32))
+        else:
+            u1 = (_lsr(bits, 40).to(torch.float32) + 0.5) * (1.0 / (1 << 24))  # (0, 1), exact in float32
+            u2 = ((bits >> 8) & 0xFFFFFF).to(torch.float32) * (2.0 * math.pi / (1 << 24))
         r = torch.sqrt(-2.0 * torch.log(u1))
         z = torch.cat([r * torch.cos(u2), r * torch.sin(u2)], -1)[:, :n]
         return z.to(dtype).reshape((self.batch_size, *shape))
@@ -652,18 +660,26 @@ class IntentFilter(torch.nn.Module):
 
         # log P = beta A - log Z with the advantages A <= 0 of one policy call: the
         # likelihood needs A at the observed control only, the predictive exp(beta A)
-        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas).to(dtype)  # (B, G, Ng, U)
         betas = belief.betas.to(dtype)
-        Nb, (Ng, U) = betas.numel(), adv.shape[2:]
+        Nb, Ng, U = betas.numel(), belief.gammas.numel(), self.num_controls
+        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas,
+                                          out=self._workspace("adv", (B, G, Ng, U), dtype, device))
+        adv = adv.to(dtype)  # (B, G, Ng, U)
         C = idx.shape[1]
-        x_obs = adv.gather(-1, idx.reshape(B, 1, 1, C).expand(B, G, Ng, C)).unsqueeze(2) * betas[:, None, None]
-        # unnormalized probabilities, beta-major (B, Nb, G, Ng, U): a contiguous product per beta
-        p = torch.mul(adv.unsqueeze(1), betas.reshape(1, Nb, 1, 1, 1)).exp_()
-        log_z = p.sum(-1).log_().permute(0, 2, 1, 3)  # (B, G, Nb, Ng)
+        # unnormalized probabilities, beta-major (B, Nb, G, Ng, U): a contiguous product per beta,
+        # written into a buffer kept between steps (no fresh pages for the largest tensor)
+        p = torch.mul(adv.unsqueeze(1), betas.reshape(1, Nb, 1, 1, 1),
+                      out=self._workspace("p", (B, Nb, G, Ng, U), dtype, device)).exp_()
+        log_z = p.sum(-1).log_().permute(0, 2, 1, 3).contiguous()  # (B, G, Nb, Ng)
+        # beta A at the observed control's corners, corner- and beta-major (C, Nb, B, G, Ng): the
+        # small dimensions outermost, so every operation runs over contiguous (B, G, Ng) blocks
+        a_obs = adv.gather(-1, idx.reshape(B, 1, 1, C).expand(B, G, Ng, C)).permute(3, 0, 1, 2).contiguous()
+        x_obs = betas.reshape(1, Nb, 1, 1, 1) * a_obs.unsqueeze(1)
         if C == 1:
-            ll = x_obs.squeeze(-1) - log_z
-        else:
-            ll = torch.logsumexp(x_obs + wts.log().reshape(B, 1, 1, 1, C), -1) - log_z  # (B, G, Nb, Ng)
+            ll_b = x_obs[0]
+        else:  # log sum_c w_c exp(beta A_c), in log space
+            ll_b = torch.logsumexp(x_obs + wts.log().t().reshape(C, 1, B, 1, 1), 0)
+        ll = ll_b.permute(1, 2, 0, 3) - log_z  # (B, G, Nb, Ng)
         # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h
         a = (belief.log_w - log_z).exp_().permute(0, 2, 1, 3).reshape(B, 1, -1)  # beta-major like p
         pbar = torch.bmm(a, p.reshape(B, -1, U)).reshape(B, U)
@@ -701,7 +717,7 @@ class IntentFilter(torch.nn.Module):
                 new = _select(redraw, fresh, new)
             elif isinstance(gen, TrajectoryRNG) and any(j > 0 for j in cfg.redraw_jitter):
                 gen.skip()  # the jitter draw of spread_goals: the streams stay those of a batch that re-draws
-        return _select(mask, new, belief)
+        return new if bool(mask.all()) else _select(mask, new, belief)
 
     def _check_controls(self, controls, B, mask, device, dtype):
         if not isinstance(controls, torch.Tensor):
@@ -729,11 +745,28 @@ class IntentFilter(torch.nn.Module):
             raise ValueError(f"control index {int(controls[i])} of trajectory {i} is outside [0, {U})")
         return controls
 
+    def _workspace(self, name, shape, dtype, device) -> torch.Tensor:
+        """A scratch tensor of ``shape`` for this thread, reused by the next update of the same shape
+        (large fresh tensors cost page faults on every step)."""
+        key = (threading.get_ident(), name)
+        ws = self.__dict__.setdefault("_scratch", {})
+        buf = ws.get(key)
+        if buf is None or tuple(buf.shape) != tuple(shape) or buf.dtype != dtype or buf.device != torch.device(device):
+            buf = torch.empty(shape, dtype=dtype, device=device)
+            ws[key] = buf
+        return buf
+
     def _control_weights(self, controls, dtype):
         """``idx (B, C)`` int64 grid controls and ``w (B, C)`` weights of checked controls: the
         four bilinear corners of continuous ones (``C = 4``), or the index itself (``C = 1``)."""
         if controls.is_floating_point():  # raises on controls outside the grid's range
-            return interpolation_weights(controls, self.omegas, self.accels, self.config.control_tolerance)
+            idx, wts = interpolation_weights(controls, self.omegas, self.accels, self.config.control_tolerance)
+            # drop the corners of zero weight where every row has them (controls on grid lines)
+            keep = int((wts > 0).sum(1).max())
+            if keep < wts.shape[1]:
+                order = torch.argsort(wts, dim=1, descending=True, stable=True)[:, :keep]
+                idx, wts = idx.gather(1, order), wts.gather(1, order)
+            return idx, wts
         return controls[:, None], torch.ones(controls.shape[0], 1, dtype=dtype, device=controls.device)
 
 

@@ -72,13 +72,16 @@ class BoltzmannPolicy(torch.nn.Module):
         gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
         return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
 
-    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
+    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor,
+                        out: torch.Tensor | None = None) -> torch.Tensor:
         """Advantages over a grid of goals and discounts.
 
         Args:
             states: ``(B, 4)`` world-frame states.
             goals: ``(B, G, 3)`` goal hypotheses per trajectory.
             gammas: ``(Ng,)`` discounts.
+            out: optional ``(B, G, Ng, U)`` tensor to write the result into (used when its
+                shape, dtype and device fit).
 
         Returns:
             ``(B, G, Ng, U)`` advantages (s); the successor states and the TTR
@@ -89,7 +92,12 @@ class BoltzmannPolicy(torch.nn.Module):
         if states.dim() != 2 or goals.dim() != 3 or goals.shape[0] != states.shape[0]:
             raise ValueError(f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} "
                              f"and {tuple(goals.shape)}")
-        return self.advantages_from_ttr(self.q.ttr_next(states[:, None, :], goals), gammas)
+        ttr = self.q.ttr_next(states[:, None, :], goals)  # (B, G, U), ours to overwrite
+        gammas = _check_gamma(torch.as_tensor(gammas, dtype=ttr.dtype, device=ttr.device).reshape(-1))
+        shape = (*ttr.shape[:-1], gammas.numel(), ttr.shape[-1])
+        if out is not None and (out.dtype != ttr.dtype or out.device != ttr.device or tuple(out.shape) != shape):
+            out = None
+        return _advantages_from_ttr(ttr.unsqueeze(-2), gammas[:, None], self.q.h, out=out, inplace=True)
 
     def advantages_from_ttr(self, ttr: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
         """``(..., U)`` next-state TTR (s) -> ``(..., Ng, U)`` advantages (s) of the TTR value."""
@@ -163,7 +171,8 @@ def _log_softmax_betas(adv: torch.Tensor, betas: torch.Tensor) -> torch.Tensor:
     return torch.log_softmax(betas[:, None, None] * adv.unsqueeze(-3), -1)
 
 
-def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float) -> torch.Tensor:
+def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: torch.Tensor | None = None,
+                         inplace: bool = False) -> torch.Tensor:
     """``Q - max_u Q`` (s) from the next-state TTR ``ttr (..., U)`` (s) and ``gamma`` broadcast
     against ``(..., 1)``; checked by the callers.
 
@@ -175,17 +184,21 @@ def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float) -> to
     computed as ``f (exp((ttr - t*) log(gamma) / h) - 1)`` with ``f = c gamma^(K*+1)`` per
     (state, goal, gamma): exactly 0 at the best control, no cancellation for
     ``gamma`` near 1, one exponential per (state, goal, gamma, control). For
-    ``gamma = 1`` it is ``-(ttr - t*)``.
+    ``gamma = 1`` it is ``-(ttr - t*)``. ``out``: a tensor of the result's shape to
+    write into; ``inplace``: ``ttr`` may be overwritten.
     """
     tmin = ttr.amin(-1, keepdim=True)
-    dt = ttr - tmin  # >= 0
+    dt = ttr.sub_(tmin) if inplace else ttr - tmin  # >= 0
     g_lo, g_hi = (float(g) for g in torch.aminmax(gamma)) if gamma.numel() > 1 else (float(gamma),) * 2
     if g_lo >= 1.0:
-        return (-dt).expand(torch.broadcast_shapes(dt.shape, gamma.shape)).clone()
+        res = (-dt).expand(torch.broadcast_shapes(dt.shape, gamma.shape))
+        return out.copy_(res) if out is not None else res.clone()
     one = gamma >= 1.0 if g_hi >= 1.0 else None
     lg = torch.log(gamma if one is None else torch.where(one, torch.full_like(gamma, 0.5), gamma))
-    adv = (dt * (lg / h)).exp_().sub_(1.0)  # gamma^((ttr - t*) / h) - 1, in (-1, 0]
-    adv.mul_((-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg))
+    f = (-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg)  # c gamma^(K* + 1) per (state, gamma)
+    adv = torch.mul(dt, lg / h, out=out).exp_()  # gamma^((ttr - t*) / h), in (0, 1]
+    adv.mul_(f).sub_(f)  # f (gamma^(...) - 1): exactly 0 at the best control
     if one is not None:
-        adv = torch.where(one, -dt, adv)
+        res = torch.where(one, -dt, adv)
+        adv = adv.copy_(res) if out is not None else res
     return adv

@@ -289,21 +289,26 @@ class ResidualPolicy(BoltzmannPolicy):
         val = adv + self.residual(feats).to(adv.dtype)
         return val - val.amax(-1, keepdim=True)
 
-    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
+    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor,
+                        out: torch.Tensor | None = None) -> torch.Tensor:
         """Advantages of ``Q_TTR + r_phi`` over a grid of goals and discounts.
 
         Args:
             states: ``(B, 4)`` world-frame states.
             goals: ``(B, G, 3)`` goal hypotheses per trajectory.
             gammas: ``(Ng,)`` discounts.
+            out: optional ``(B, G, Ng, U)`` tensor to write the result into.
 
         Returns:
             ``(B, G, Ng, U)`` advantages (s); the TTR look-ups and the residual are
             computed once per (trajectory, goal, control) and serve every gamma.
         """
-        adv = super().advantages_grid(states, goals, gammas)  # checks the shapes
-        val = adv + self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :]
-        return val - val.amax(-1, keepdim=True)
+        adv = super().advantages_grid(states, goals, gammas)  # checks the shapes; a fresh tensor
+        val = adv.add_(self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :])
+        amax = val.amax(-1, keepdim=True)
+        if out is not None and out.shape == val.shape and out.dtype == val.dtype and out.device == val.device:
+            return torch.sub(val, amax, out=out)
+        return val.sub_(amax)
 
 
 # -- data ----------------------------------------------------------------------------------
