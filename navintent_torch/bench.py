@@ -109,7 +109,7 @@ class BenchSettings:
     scaling_goals: tuple[int, ...] = (10, 25, 50, 100, 200)
     scaling_particles: tuple[int, ...] = (50, 100, 200, 400, 800, 1600)
     warmup: int = 2
-    repeats: int = 5
+    repeats: int = 9
     seed: int = 0
 
     def __post_init__(self):
@@ -247,46 +247,62 @@ def _warm_up(w: _Workload) -> None:
                    generator=torch.Generator().manual_seed(0))
 
 
-def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool):
-    """Time the batched update (and the ``B = 1`` loop) over consecutive steps."""
+def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone=None):
+    """Time the batched update (and the ``B = 1`` loop, and ``alone()``) over consecutive steps.
+
+    The measurements are interleaved step by step (batched update, then the reference loop on
+    the same step, then ``alone``), so that a slow spell of the machine falls on both sides of
+    a ratio; ratios are medians of the per-step ratios."""
     from .filter import TrajectoryRNG
     s = w.settings
     states, controls, mask = w.slice(B)
     filt = w.filt(n_goals)
     seed = s.seed + 17
     out = {}
+    n = min(B, s.reference_trajectories)
     with torch.no_grad():
         rng = TrajectoryRNG.from_seed(seed, B)
         belief = filt.init(states[:, 0], rng)
-        times = []
+        if with_reference:
+            streams = [TrajectoryRNG.from_seed(seed, B).index([b]) for b in range(n)]
+            beliefs = [filt.init(states[b:b + 1, 0], streams[b]) for b in range(n)]
+        times, rtimes, atimes = [], [], []
         for t in range(s.warmup + s.repeats):
             t0 = time.perf_counter()
             belief = filt.update(belief, states[:, t], controls[:, t], mask[:, t], rng)
             dt = time.perf_counter() - t0
+            if with_reference:
+                t0 = time.perf_counter()
+                for b in range(n):  # the reference path: one trajectory at a time
+                    beliefs[b] = filt.update(beliefs[b], states[b:b + 1, t], controls[b:b + 1, t],
+                                             mask[b:b + 1, t], streams[b])
+                rt = time.perf_counter() - t0
+            if alone is not None:
+                t0 = time.perf_counter()
+                alone()
+                at = time.perf_counter() - t0
             if t >= s.warmup:
                 times.append(dt)
+                if with_reference:
+                    rtimes.append(rt)
+                if alone is not None:
+                    atimes.append(at)
         med = statistics.median(times)
-        out.update(batched_step_ms=1e3 * med, batched_steps_per_s=B / med)
+        out.update(batched_step_ms=1e3 * med, batched_steps_per_s=B / med,
+                   batched_step_ms_each=[1e3 * x for x in times])
+        if alone is not None:
+            out.update(alone_ms=1e3 * statistics.median(atimes), alone_ms_each=[1e3 * x for x in atimes],
+                       alone_over_update=statistics.median([a / b for a, b in zip(atimes, times)]))
         if not with_reference:
             return out, belief
-        n = min(B, s.reference_trajectories)
-        streams = [TrajectoryRNG.from_seed(seed, B).index([b]) for b in range(n)]
-        beliefs = [filt.init(states[b:b + 1, 0], streams[b]) for b in range(n)]
-        rtimes = []
-        for t in range(s.warmup + s.repeats):
-            t0 = time.perf_counter()
-            for b in range(n):  # the reference path: one trajectory at a time
-                beliefs[b] = filt.update(beliefs[b], states[b:b + 1, t], controls[b:b + 1, t],
-                                         mask[b:b + 1, t], streams[b])
-            dt = time.perf_counter() - t0
-            if t >= s.warmup:
-                rtimes.append(dt)
         rmed = statistics.median(rtimes)
         ref_p = torch.cat([bel.log_w for bel in beliefs], 0).exp()
         diff = float((ref_p - belief.log_w[:n].exp()).abs().max())
         out.update(reference_steps_per_s=n / rmed, reference_trajectories_timed=n,
                    reference_step_ms_per_trajectory=1e3 * rmed / n,
-                   speedup=(B / med) / (n / rmed), reference_max_abs_diff=diff)
+                   reference_loop_ms_each=[1e3 * x for x in rtimes],
+                   speedup=statistics.median([(B / b) / (n / r) for b, r in zip(times, rtimes)]),
+                   reference_max_abs_diff=diff)
     return out, belief
 
 
@@ -337,8 +353,9 @@ def _bf_case(w: _Workload, belief, z, k: int):
         return _timed(lambda: predict_bf(w.policy, z, belief, k), 1, s.bf_repeats)
 
 
-def _lookup_alone(w: _Workload, n: int) -> list[float]:
-    """Seconds of ``table(states)`` on ``n`` random goal-frame states, uniform over the grid box."""
+def _pointwise_fn(w: _Workload, n: int):
+    """A callable running ``table(states)`` (point-wise, ``grid_sample``) on ``n`` random goal-frame
+    states, uniform over the grid box."""
     st = w.table.settings
     g = torch.Generator().manual_seed(w.settings.seed + 11)
     dtype = w.table.values.dtype
@@ -348,13 +365,24 @@ def _lookup_alone(w: _Workload, n: int) -> list[float]:
 
     z = torch.stack([u(-st.extent, st.extent), u(-st.extent, st.extent), u(-math.pi, math.pi), u(0.0, st.v_max)],
                     -1)
-    with torch.no_grad():
-        return _timed(lambda: w.table(z), w.settings.warmup, w.settings.repeats)
+
+    def run():
+        with torch.no_grad():
+            return w.table(z)
+    return run
 
 
-def _lookup_alone_product(w: _Workload, n_states: int) -> list[float]:
-    """Seconds of ``table.lookup_product`` for ``n_states`` random goal-frame states (uniform over the
-    grid box), each with the successor headings and speeds of the policy's product control set."""
+def _lookup_alone(w: _Workload, n: int) -> list[float]:
+    """Seconds of ``table(states)`` on ``n`` random goal-frame states, uniform over the grid box."""
+    return _timed(_pointwise_fn(w, n), w.settings.warmup, w.settings.repeats)
+
+
+def _lookup_alone_product_fn(w: _Workload, n_states: int):
+    """A callable that runs the filter's look-up routine alone on ``n_states`` random goal-frame
+    states (uniform over the grid box): ``table.lookup_product`` with the successor headings and
+    speeds of the policy's product control set, or the point-wise look-up for another control set."""
+    if not w.policy.q._product:
+        return _pointwise_fn(w, n_states * w.policy.controls.shape[0])
     st = w.table.settings
     q = w.policy.q
     g = torch.Generator().manual_seed(w.settings.seed + 13)
@@ -366,8 +394,10 @@ def _lookup_alone_product(w: _Workload, n_states: int) -> list[float]:
     x, y = u(-st.extent, st.extent), u(-st.extent, st.extent)
     th = u(-math.pi, math.pi)[:, None] + q.h * q._omegas.to(dtype)
     v = (u(0.0, st.v_max)[:, None] + q.h * q._accels.to(dtype)).clamp(0.0, st.v_max)
-    with torch.no_grad():
-        return _timed(lambda: w.table.lookup_product(x, y, th, v), w.settings.warmup, w.settings.repeats)
+    def run():
+        with torch.no_grad():
+            return w.table.lookup_product(x, y, th, v)
+    return run
 
 
 def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[dict]:
@@ -574,7 +604,8 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     update = {}
     for B in s.batch_sizes:
         stage(f"update B={B}")
-        fig, belief = _update_case(w, B, s.n_goals, with_reference=True)
+        alone = _lookup_alone_product_fn(w, B * s.n_goals) if B == s.lookup_batch else None
+        fig, belief = _update_case(w, B, s.n_goals, with_reference=True, alone=alone)
         fig["lookups_per_update"] = B * s.n_goals * U
         update[str(B)] = fig
         if B == s.lookup_batch:
@@ -625,9 +656,10 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     LB = s.lookup_batch
     n_lookups = LB * s.n_goals * U
     pointwise = statistics.median(_lookup_alone(w, n_lookups))
-    alone = (statistics.median(_lookup_alone_product(w, LB * s.n_goals)) if w.policy.q._product
-             else pointwise)  # a non-product control set is looked up point-wise
-    step_s = 1e-3 * update[str(LB)]["batched_step_ms"]
+    fig = update[str(LB)]
+    alone = 1e-3 * fig.pop("alone_ms")  # timed step by step beside the batched update
+    alone_each = fig.pop("alone_ms_each")
+    step_s = 1e-3 * fig["batched_step_ms"]
     in_filter = n_lookups / step_s
     z_lb = w.slice(LB)[0][:, s.warmup + s.repeats]
     with torch.no_grad():
@@ -637,14 +669,17 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
                         "alone_ms": 1e3 * alone, "pointwise_alone_per_s": n_lookups / pointwise,
                         "in_filter_per_s": in_filter,
                         "ttr_next_per_s": n_lookups / ttr_next, "ttr_next_share_of_update": ttr_next / step_s,
-                        "backend": result["machine"]["lookup_backend"],
+                        "backend": result["machine"]["lookup_backend"], "alone_ms_each": alone_each,
+                        "update_ms_each": fig["batched_step_ms_each"],
                         "note": "in_filter counts only the B N_g U look-ups of an update, over the whole update time; "
+                                "lookup_ratio is the median over the timed steps of (time of the look-up alone / "
+                                "time of the update), both timed on the same step; "
                                 "alone is the filter's look-up routine (TTRTable.lookup_product: successors under "
                                 "the product control set) on B N_g random goal-frame states (uniform over the grid); "
                                 "pointwise_alone is TTRTable.forward (grid_sample) on B N_g U independent random "
                                 "states; ttr_next is the filter's own look-up call (QFunction.ttr_next: goal frame, "
                                 "successors and look-ups) on its states, alone"}
-    result["lookup_ratio"] = in_filter / (n_lookups / alone)
+    result["lookup_ratio"] = fig.pop("alone_over_update")  # median over the steps of (alone time / update time)
     bar.update(1)
 
     stage("scaling N_g")

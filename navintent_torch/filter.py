@@ -662,27 +662,28 @@ class IntentFilter(torch.nn.Module):
         # likelihood needs A at the observed control only, the predictive exp(beta A)
         betas = belief.betas.to(dtype)
         Nb, Ng, U = betas.numel(), belief.gammas.numel(), self.num_controls
-        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas,
-                                          out=self._workspace("adv", (B, G, Ng, U), dtype, device))
-        adv = adv.to(dtype)  # (B, G, Ng, U)
+        ws = self._workspace("adv", (Ng, B, G, U), dtype, device)
+        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas, out=ws.permute(1, 2, 0, 3))
+        adv = adv.to(dtype).permute(2, 0, 1, 3)  # (Ng, B, G, U); contiguous when the policy used ws
         C = idx.shape[1]
-        # unnormalized probabilities, beta-major (B, Nb, G, Ng, U): a contiguous product per beta,
-        # written into a buffer kept between steps (no fresh pages for the largest tensor)
-        p = torch.mul(adv.unsqueeze(1), betas.reshape(1, Nb, 1, 1, 1),
-                      out=self._workspace("p", (B, Nb, G, Ng, U), dtype, device)).exp_()
-        log_z = p.sum(-1).log_().permute(0, 2, 1, 3).contiguous()  # (B, G, Nb, Ng)
-        # beta A at the observed control's corners, corner- and beta-major (C, Nb, B, G, Ng): the
-        # small dimensions outermost, so every operation runs over contiguous (B, G, Ng) blocks
-        a_obs = adv.gather(-1, idx.reshape(B, 1, 1, C).expand(B, G, Ng, C)).permute(3, 0, 1, 2).contiguous()
+        # everything below runs hypothesis-major, (Nb, Ng, B, G, ...): the per-(beta, gamma)
+        # factors broadcast over whole contiguous blocks. Unnormalized probabilities exp(beta A),
+        # written into a buffer kept between steps (no fresh pages for the largest tensor):
+        p = torch.mul(adv.unsqueeze(0), betas.reshape(Nb, 1, 1, 1, 1),
+                      out=self._workspace("p", (Nb, Ng, B, G, U), dtype, device)).exp_()
+        log_z = p.sum(-1).log_()  # (Nb, Ng, B, G)
+        # beta A at the observed control's corners, corner-major (C, Nb, Ng, B, G)
+        a_obs = adv.gather(-1, idx.reshape(1, B, 1, C).expand(Ng, B, G, C)).permute(3, 0, 1, 2).contiguous()
         x_obs = betas.reshape(1, Nb, 1, 1, 1) * a_obs.unsqueeze(1)
         if C == 1:
-            ll_b = x_obs[0]
+            ll = x_obs[0] - log_z
         else:  # log sum_c w_c exp(beta A_c), in log space
-            ll_b = torch.logsumexp(x_obs + wts.log().t().reshape(C, 1, B, 1, 1), 0)
-        ll = ll_b.permute(1, 2, 0, 3) - log_z  # (B, G, Nb, Ng)
-        # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h
-        a = (belief.log_w - log_z).exp_().permute(0, 2, 1, 3).reshape(B, 1, -1)  # beta-major like p
-        pbar = torch.bmm(a, p.reshape(B, -1, U)).reshape(B, U)
+            ll = torch.logsumexp(x_obs + wts.log().t().reshape(C, 1, 1, B, 1), 0) - log_z
+        ll = ll.permute(2, 3, 0, 1)  # (B, G, Nb, Ng)
+        # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h,
+        # one batched product per (beta, gamma, trajectory) summed over (beta, gamma)
+        a = (belief.log_w.permute(2, 3, 0, 1) - log_z).exp_()  # (Nb, Ng, B, G)
+        pbar = torch.bmm(a.reshape(Nb * Ng * B, 1, G), p.reshape(Nb * Ng * B, G, U)).reshape(Nb * Ng, B, U).sum(0)
         pbar_obs = (pbar.gather(-1, idx) * wts).sum(-1)
         zeta_now = (1.0 - pbar_obs / pbar.amax(-1)).clamp(0.0, 1.0)
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now

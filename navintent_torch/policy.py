@@ -97,7 +97,11 @@ class BoltzmannPolicy(torch.nn.Module):
         shape = (*ttr.shape[:-1], gammas.numel(), ttr.shape[-1])
         if out is not None and (out.dtype != ttr.dtype or out.device != ttr.device or tuple(out.shape) != shape):
             out = None
-        return _advantages_from_ttr(ttr.unsqueeze(-2), gammas[:, None], self.q.h, out=out, inplace=True)
+        # computed gamma-major, (Ng, B, G, U), where the per-gamma factors broadcast over whole
+        # contiguous blocks; returned as the (B, G, Ng, U) view of it
+        adv = _advantages_from_ttr(ttr.unsqueeze(0), gammas.reshape(-1, 1, 1, 1), self.q.h,
+                                   out=None if out is None else out.permute(2, 0, 1, 3), inplace=True)
+        return adv.permute(1, 2, 0, 3)
 
     def advantages_from_ttr(self, ttr: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
         """``(..., U)`` next-state TTR (s) -> ``(..., Ng, U)`` advantages (s) of the TTR value."""

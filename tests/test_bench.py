@@ -51,8 +51,13 @@ def test_update_figures_for_every_batch_size(quick_run):
     for B, f in r["update"].items():
         for key in ("batched_steps_per_s", "reference_steps_per_s", "speedup"):
             assert math.isfinite(f[key]) and f[key] > 0, (B, key)
-        # the speedup is the measured ratio, and the throughput is B over the step time
-        assert f["speedup"] == pytest.approx(f["batched_steps_per_s"] / f["reference_steps_per_s"], rel=1e-9)
+        # the speedup is the median of the measured per-step ratios (interleaved timings), and the
+        # throughput is B over the median step time
+        n = f["reference_trajectories_timed"]
+        ratios = [(int(B) / b) / (n / r) for b, r in zip(f["batched_step_ms_each"], f["reference_loop_ms_each"])]
+        assert len(ratios) == bench.QUICK.repeats
+        assert f["speedup"] == pytest.approx(float(np.median(ratios)), rel=1e-9)
+        assert f["batched_step_ms"] == pytest.approx(float(np.median(f["batched_step_ms_each"])), rel=1e-9)
         assert f["batched_steps_per_s"] == pytest.approx(int(B) / (1e-3 * f["batched_step_ms"]), rel=1e-9)
         assert f["reference_trajectories_timed"] == min(int(B), bench.QUICK.reference_trajectories)
         assert f["lookups_per_update"] == int(B) * bench.QUICK.n_goals * 35
@@ -88,7 +93,9 @@ def test_latency_bf_memory_and_lookup_figures(quick_run):
     assert r["peak_memory_mb"] >= r["memory"]["before_updates_mb"] > 20
     lk = r["lookup"]
     assert lk["lookups"] == bench.QUICK.lookup_batch * bench.QUICK.n_goals * 35
-    assert r["lookup_ratio"] == pytest.approx(lk["in_filter_per_s"] / lk["alone_per_s"], rel=1e-9)
+    per_step = [a / u for a, u in zip(lk["alone_ms_each"], lk["update_ms_each"])]
+    assert r["lookup_ratio"] == pytest.approx(float(np.median(per_step)), rel=1e-9)
+    assert lk["alone_per_s"] == pytest.approx(lk["lookups"] / (1e-3 * float(np.median(lk["alone_ms_each"]))), rel=1e-9)
     assert r["lookup_ratio"] > 0
     assert lk["ttr_next_per_s"] > 0 and lk["ttr_next_share_of_update"] > 0
 
