@@ -89,6 +89,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .belief import Belief
+from .policy import check_policy
 from .dynamics import check_states, product_axes, wrap_angle
 
 __all__ = ["FilterConfig", "TrajectoryRNG", "IntentFilter", "FilterRun", "run_filter", "redraw_set",
@@ -280,10 +281,11 @@ class TrajectoryRNG:
         """``(B, *shape)`` uniforms in the open interval (0, 1), 24-bit resolution."""
         n = math.prod(shape)
         bits = self._bits((n + 1) // 2, device if device is not None else self.seeds.device)
-        halves = torch.stack([_lsr(bits, 40), (bits >> 8) & 0xFFFFFF], -1).reshape(self.batch_size, -1)[:, :n]
-        u = ((halves.to(torch.float64) + 0.5) * (1.0 / (1 << 24))).to(dtype)
-        if dtype != torch.float64:  # (2^24 - 1/2) / 2^24 may round up to 1 in a narrower type
-            u = u.clamp_(max=torch.nextafter(torch.ones((), dtype=dtype), torch.zeros((), dtype=dtype)).item())
+        halves = torch.stack([_lsr(bits, 40), (bits >> 8) & 0xFFFFFF], -1).reshape(self.batch_size, 2 * bits.shape[1])
+        u = ((halves[:, :n].to(torch.float64) + 0.5) * (1.0 / (1 << 24))).to(dtype)
+        if dtype != torch.float64:  # a narrower type may round the extremes to 0 or 1
+            below_one = torch.nextafter(torch.ones((), dtype=dtype), torch.zeros((), dtype=dtype)).item()
+            u = u.clamp_(min=torch.finfo(dtype).tiny, max=below_one)
         return u.reshape((self.batch_size, *shape))
 
     def randn(self, shape: tuple[int, ...], dtype=torch.float32, device=None) -> torch.Tensor:
@@ -298,7 +300,7 @@ class TrajectoryRNG:
             u1 = (_lsr(bits, 32).to(torch.float64) + 0.5) * (1.0 / (1 << 32))  # (0, 1)
             u2 = (bits & 0xFFFFFFFF).to(torch.float64) * (2.0 * math.pi / (1 << 32))
         else:
-            u1 = (_lsr(bits, 40).to(torch.float32) + 0.5) * (1.0 / (1 << 24))  # (0, 1), exact in float32
+            u1 = (_lsr(bits, 40).to(torch.float32) + 0.5) * (1.0 / (1 << 24))  # (0, 1]: 1 gives the normal 0
             u2 = ((bits >> 8) & 0xFFFFFF).to(torch.float32) * (2.0 * math.pi / (1 << 24))
         r = torch.sqrt(-2.0 * torch.log(u1))
         z = torch.cat([r * torch.cos(u2), r * torch.sin(u2)], -1)[:, :n]
@@ -547,6 +549,7 @@ class IntentFilter(torch.nn.Module):
         super().__init__()
         if not isinstance(config, FilterConfig):
             raise TypeError(f"config must be a FilterConfig, got {type(config).__name__}")
+        check_policy(policy)
         self.policy = policy
         self.config = config
         try:
@@ -630,8 +633,13 @@ class IntentFilter(torch.nn.Module):
             generator: ``torch.Generator``, :class:`TrajectoryRNG`, int seed or ``None``.
 
         Returns:
-            The new :class:`Belief` (the input is not modified).
+            The new :class:`Belief` (the input is not modified; unchanged parts may be shared
+            with it). The update is not differentiable: it runs without autograd.
         """
+        with torch.no_grad():
+            return self._update(belief, states, controls, mask, generator)
+
+    def _update(self, belief, states, controls, mask, generator):
         if not isinstance(belief, Belief):
             raise TypeError(f"belief must be a Belief, got {type(belief).__name__}")
         B, G = belief.goals.shape[:2]
@@ -753,6 +761,8 @@ class IntentFilter(torch.nn.Module):
         ws = self.__dict__.setdefault("_scratch", {})
         buf = ws.get(key)
         if buf is None or tuple(buf.shape) != tuple(shape) or buf.dtype != dtype or buf.device != torch.device(device):
+            if len(ws) >= 8:  # threads come and go: keep the memory bounded
+                ws.clear()
             buf = torch.empty(shape, dtype=dtype, device=device)
             ws[key] = buf
         return buf

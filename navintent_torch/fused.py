@@ -196,7 +196,8 @@ def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tenso
         ``(..., Nw, Na)`` TTR (s), or ``None``.
     """
     vals = table.values
-    if (vals.device.type != "cpu" or vals.dtype not in (torch.float32, torch.float64) or not fused_enabled()
+    if (vals.device.type != "cpu" or any(t.device.type != "cpu" for t in (x, y, theta, v))
+            or vals.dtype not in (torch.float32, torch.float64) or not fused_enabled()
             or (torch.is_grad_enabled() and any(t.requires_grad for t in (x, y, theta, v, vals)))):
         return None
     kernel = load_kernel()
@@ -217,7 +218,9 @@ def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tenso
 
 def _xy_major(table) -> torch.Tensor:
     """``(N, N, J, L)`` contiguous copy of the table's values (x, y, heading, speed), cached on the
-    table and rebuilt when ``values`` changes."""
+    table and rebuilt when ``values`` is replaced or changed by a tensor operation (its version
+    counter); writes through ``values.data`` or a NumPy view are not seen (as for
+    :meth:`~navintent_torch.ttr.TTRTable._pair_volume`)."""
     vals = table.values
     key = (vals.data_ptr(), vals._version, vals.dtype, tuple(vals.shape))
     cache = getattr(table, "_xy_major_cache", None)

@@ -8,8 +8,11 @@ The policy is computed from the *advantages* ``A(z, u) = Q(z, u) - max_u' Q(z, u
 ``beta A`` is at most 0, so ``exp(beta A)`` neither overflows nor loses the likely
 controls, and one ``A`` serves every ``beta`` (the filter's hot path uses this:
 :meth:`BoltzmannPolicy.advantages_grid`). A policy on another value (e.g.
-:class:`~navintent_torch.residual.ResidualPolicy`) overrides the two
-``advantages`` methods only.
+:class:`~navintent_torch.residual.ResidualPolicy`) overrides the ``advantages``
+methods only: ``advantages`` (required; ``advantages_grid`` then falls back to
+it), and ``advantages_grid`` and ``advantages_local`` for speed
+(:func:`check_policy` refuses subclasses that override the log-probability
+methods instead).
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ import torch
 from .dynamics import check_states
 from .value import QFunction
 
-__all__ = ["BoltzmannPolicy"]
+__all__ = ["BoltzmannPolicy", "check_policy"]
 
 
 class BoltzmannPolicy(torch.nn.Module):
@@ -68,6 +71,10 @@ class BoltzmannPolicy(torch.nn.Module):
             ``(..., U)`` advantages (s), the numbers of :meth:`advantages` for the
             world-frame state and goal of this relative pose.
         """
+        cls = type(self)
+        if cls.advantages is not BoltzmannPolicy.advantages and cls.advantages_local is BoltzmannPolicy.advantages_local:
+            raise TypeError(f"{type(self).__name__} overrides advantages() but not advantages_local(): "
+                            "override both (the particle forecast then steps in the goals' frames) or neither")
         ttr = self.q.ttr_next_local(states)
         gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
         return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
@@ -92,6 +99,11 @@ class BoltzmannPolicy(torch.nn.Module):
         if states.dim() != 2 or goals.dim() != 3 or goals.shape[0] != states.shape[0]:
             raise ValueError(f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} "
                              f"and {tuple(goals.shape)}")
+        cls = type(self)
+        if cls.advantages is not BoltzmannPolicy.advantages and cls.advantages_grid is BoltzmannPolicy.advantages_grid:
+            # a subclass with its own value and no grid method of its own: use its advantages
+            gam = torch.as_tensor(gammas, dtype=states.dtype, device=states.device).reshape(-1)
+            return self.advantages(states[:, None, None, :], goals[:, :, None, :], gam)
         ttr = self.q.ttr_next(states[:, None, :], goals)  # (B, G, U), ours to overwrite
         gammas = _check_gamma(torch.as_tensor(gammas, dtype=ttr.dtype, device=ttr.device).reshape(-1))
         shape = (*ttr.shape[:-1], gammas.numel(), ttr.shape[-1])
@@ -157,6 +169,30 @@ class BoltzmannPolicy(torch.nn.Module):
         return _log_softmax_betas(BoltzmannPolicy.advantages_from_ttr(self, ttr, gammas), betas)
 
 
+def check_policy(policy) -> None:
+    """Refuse a :class:`BoltzmannPolicy` subclass whose overrides the filter and predictors would bypass.
+
+    They compute everything from the advantages (:meth:`BoltzmannPolicy.advantages`,
+    :meth:`~BoltzmannPolicy.advantages_grid`, :meth:`~BoltzmannPolicy.advantages_local`); a
+    subclass that changes the policy by overriding ``forward``, ``log_probs_grid``,
+    ``log_probs_from_ttr`` or ``scaled_advantages`` instead would be silently ignored.
+
+    Raises:
+        TypeError: such a subclass, or an object that is not a :class:`BoltzmannPolicy`.
+    """
+    if not isinstance(policy, BoltzmannPolicy):
+        raise TypeError(f"policy must be a BoltzmannPolicy (or subclass), got {type(policy).__name__}")
+    cls = type(policy)
+    if cls.advantages is not BoltzmannPolicy.advantages:
+        return
+    other = [m for m in ("forward", "log_probs_grid", "log_probs_from_ttr", "scaled_advantages")
+             if getattr(cls, m) is not getattr(BoltzmannPolicy, m)]
+    if other:
+        raise TypeError(f"{cls.__name__} overrides {', '.join(other)} but not advantages(): the filter and the "
+                        "predictors use the advantages; override advantages (and advantages_grid, "
+                        "advantages_local for speed) instead")
+
+
 def _check_beta(beta: torch.Tensor) -> torch.Tensor:
     if not bool(((beta >= 0) & (beta < math.inf)).all()):  # NaN fails both
         raise ValueError("beta must be finite and >= 0")
@@ -186,22 +222,36 @@ def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: 
         ``Q - Q* = -c gamma^(K*+1) (1 - gamma^((ttr - t*) / h))``,
 
     computed as ``f (exp((ttr - t*) log(gamma) / h) - 1)`` with ``f = c gamma^(K*+1)`` per
-    (state, goal, gamma): exactly 0 at the best control, no cancellation for
-    ``gamma`` near 1, one exponential per (state, goal, gamma, control). For
-    ``gamma = 1`` it is ``-(ttr - t*)``. ``out``: a tensor of the result's shape to
-    write into; ``inplace``: ``ttr`` may be overwritten.
+    (state, goal, gamma): exactly 0 at the best control, one exponential per (state, goal,
+    gamma, control). In float64, and in narrower types while every ``gamma < 1`` is at most
+    0.99, ``exp(x) - 1`` is used (its absolute error, about ``eps h / (1 - gamma)`` seconds,
+    is then below 1e-5 s in float32); otherwise ``expm1`` (slower, no cancellation for
+    ``gamma`` near 1). For ``gamma = 1`` it is ``-(ttr - t*)``. ``out``: a tensor of the
+    result's shape to write into; ``inplace``: ``ttr`` may be overwritten. Under autograd
+    (an input that requires grad) everything is out of place and ``out`` is not used.
     """
+    grad = torch.is_grad_enabled() and (ttr.requires_grad or gamma.requires_grad)
+    if grad:
+        out, inplace = None, False
     tmin = ttr.amin(-1, keepdim=True)
     dt = ttr.sub_(tmin) if inplace else ttr - tmin  # >= 0
-    g_lo, g_hi = (float(g) for g in torch.aminmax(gamma)) if gamma.numel() > 1 else (float(gamma),) * 2
+    g_lo, g_hi = (float(g) for g in torch.aminmax(gamma.detach())) if gamma.numel() > 1 else (float(gamma),) * 2
     if g_lo >= 1.0:
         res = (-dt).expand(torch.broadcast_shapes(dt.shape, gamma.shape))
         return out.copy_(res) if out is not None else res.clone()
     one = gamma >= 1.0 if g_hi >= 1.0 else None
-    lg = torch.log(gamma if one is None else torch.where(one, torch.full_like(gamma, 0.5), gamma))
+    g_below = gamma if one is None else torch.where(one, torch.full_like(gamma, 0.5), gamma)
+    lg = torch.log(g_below)
     f = (-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg)  # c gamma^(K* + 1) per (state, gamma)
-    adv = torch.mul(dt, lg / h, out=out).exp_()  # gamma^((ttr - t*) / h), in (0, 1]
-    adv.mul_(f).sub_(f)  # f (gamma^(...) - 1): exactly 0 at the best control
+    exp_ok = ttr.dtype == torch.float64 or float(g_below.detach().max()) <= 0.99
+    if grad:
+        x = dt * (lg / h)
+        adv = f * (torch.exp(x) - 1.0 if exp_ok else torch.expm1(x))
+    elif exp_ok:
+        adv = torch.mul(dt, lg / h, out=out).exp_()  # gamma^((ttr - t*) / h), in (0, 1]
+        adv.mul_(f).sub_(f)  # f (gamma^(...) - 1): exactly 0 at the best control
+    else:
+        adv = torch.mul(dt, lg / h, out=out).expm1_().mul_(f)
     if one is not None:
         res = torch.where(one, -dt, adv)
         adv = adv.copy_(res) if out is not None else res

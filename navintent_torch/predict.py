@@ -46,6 +46,7 @@ from tqdm.auto import tqdm
 from .belief import Belief
 from .dynamics import V_MAX, _step, check_states, step, wrap_angle
 from .predictions import ParticlePrediction
+from .policy import check_policy
 from .value import from_goal_frame, to_goal_frame
 
 __all__ = ["predict_pf", "predict_bf", "occupancy_grid", "SequencePrediction", "BF_MAX_STEPS",
@@ -156,8 +157,8 @@ def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
     # cumulative sum, and searchsorted (right) never stops at it
     v = torch.minimum(u * total, torch.nextafter(total, torch.zeros_like(total)))
     if probs.shape[-1] <= 64:  # the index is the number of cumulative sums <= v: one compare and a sum
-        return (cdf.unsqueeze(-2) <= v.unsqueeze(-1)).sum(-1)
-    return torch.searchsorted(cdf, v, right=True)
+        return (cdf.unsqueeze(-2) <= v.unsqueeze(-1)).sum(-1).clamp_(max=probs.shape[-1] - 1)
+    return torch.searchsorted(cdf, v, right=True).clamp_(max=probs.shape[-1] - 1)
 
 
 # ---------------------------------------------------------------------------
@@ -208,6 +209,7 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         :class:`ParticlePrediction` if ``k_steps`` is an int and
         ``return_all_steps`` is false. Same dtype and device as ``states``.
     """
+    check_policy(policy)
     belief = _check_inputs(states, belief)
     steps, as_dict = _parse_steps(k_steps, return_all_steps)
     if not _is_int(n_particles) or n_particles < 1:
@@ -344,6 +346,7 @@ not renormalized: they sum to 1 by construction (up to round-off).
     Raises:
         ValueError: ``k > 3``, bad shapes, NaN, or a bad ``prune``.
     """
+    check_policy(policy)
     belief = _check_inputs(states, belief)
     steps, as_dict = _parse_steps(k_steps, return_all_steps)
     K = steps[-1]

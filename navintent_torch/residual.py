@@ -304,7 +304,11 @@ class ResidualPolicy(BoltzmannPolicy):
             computed once per (trajectory, goal, control) and serve every gamma.
         """
         adv = super().advantages_grid(states, goals, gammas)  # checks the shapes; a fresh tensor
-        val = adv.add_(self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :])
+        r = self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :]
+        if torch.is_grad_enabled() and (adv.requires_grad or r.requires_grad):  # out of place for autograd
+            val = adv + r
+            return val - val.amax(-1, keepdim=True)
+        val = adv.add_(r)
         amax = val.amax(-1, keepdim=True)
         if out is not None and out.shape == val.shape and out.dtype == val.dtype and out.device == val.device:
             return torch.sub(val, amax, out=out)

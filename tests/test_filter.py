@@ -460,3 +460,9 @@ def test_trajectory_rng_normals_pass_a_ks_test():
         assert stats.kstest(row.numpy(), "norm").pvalue > 1e-3
     u = TrajectoryRNG.from_seed(12, 1).rand((20001,), torch.float32)
     assert stats.kstest(u[0].double().numpy(), "uniform").pvalue > 1e-3 and float(u.max()) < 1.0
+
+
+def test_trajectory_rng_edge_cases():
+    assert TrajectoryRNG(torch.zeros(0, dtype=torch.int64)).rand((3,)).shape == (0, 3)
+    u = TrajectoryRNG.from_seed(1, 4).rand((5000,), torch.float16)
+    assert (u > 0).all() and (u < 1).all()

@@ -106,3 +106,79 @@ def test_goal_frame_and_grid_advantages(policy, scene):
         policy.advantages_local(to_goal_frame(z[:, None], g), 1.5)
     with pytest.raises(ValueError, match="beta"):
         policy.scaled_advantages(z[:, None], g, float("nan"), 0.9)
+
+
+def test_differentiable_in_goals_and_states(policy, scene):
+    """Gradients through the advantages (no in-place step under autograd) match finite differences."""
+    z, g = scene
+    g = g.clone().requires_grad_(True)
+    betas = torch.tensor([0.1, 10.0], dtype=torch.float64)
+    gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
+    w = torch.linspace(-1.0, 1.0, 35, dtype=torch.float64)
+
+    def f(goals):
+        return (policy.log_probs_grid(z, goals, betas, gammas) * w).sum() + (policy(z[:, None], goals, 2.0, 0.9) * w).sum()
+
+    f(g).backward()
+    num = torch.zeros_like(g)
+    eps = 1e-6
+    with torch.no_grad():
+        for idx in [(0, 0, 0), (1, 2, 1), (0, 1, 2)]:
+            d = torch.zeros_like(g)
+            d[idx] = eps
+            num[idx] = (f(g + d) - f(g - d)) / (2 * eps)
+    for idx in [(0, 0, 0), (1, 2, 1), (0, 1, 2)]:
+        assert_close(g.grad[idx], num[idx], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("gamma", [0.999, 0.9999, 0.99999])
+def test_float32_accurate_for_gamma_near_one(gamma):
+    """No cancellation in float32 as gamma -> 1 (expm1 path): log-probabilities within 1e-4 nats of float64."""
+    import copy
+    from navintent_torch.ttr import SMALL_SETTINGS, load_or_build
+    t32 = load_or_build(SMALL_SETTINGS, progress=False)
+    p32 = BoltzmannPolicy(QFunction(t32))
+    p64 = BoltzmannPolicy(QFunction(copy.deepcopy(t32).double()))
+    z = torch.tensor([[0.0, 0.0, 0.0, 1.0], [2.0, -1.0, 2.0, 0.3]])
+    g = torch.tensor([[[4.0, 1.0, 0.0], [-3.0, 2.0, 1.0]]] * 2)
+    betas = torch.tensor([10.0])
+    a = p32.log_probs_grid(z, g, betas, torch.tensor([gamma]))
+    b = p64.log_probs_grid(z.double(), g.double(), betas.double(), torch.tensor([gamma], dtype=torch.float64))
+    # the float32 table lookup itself differs by ~1e-6 s; beta = 10 and c ~ 1 / (1 - gamma) scale it
+    assert (a.double() - b).abs().max() < 1e-4 + 20.0 * 1e-6
+
+
+class _ForwardOnly(BoltzmannPolicy):
+    def forward(self, states, goals, beta, gamma):
+        return super().forward(states, goals, beta, gamma)
+
+
+class _OwnValue(BoltzmannPolicy):
+    """A different value through ``advantages`` alone: grid and forecasts must follow it."""
+
+    def advantages(self, states, goals, gamma):
+        a = super().advantages(states, goals, gamma)
+        bonus = torch.linspace(0.0, 0.5, a.shape[-1], dtype=a.dtype)
+        v = a + bonus
+        return v - v.amax(-1, keepdim=True)
+
+
+def test_check_policy_refuses_bypassed_overrides(policy, scene):
+    from navintent_torch.filter import IntentFilter
+    from navintent_torch.policy import check_policy
+    with pytest.raises(TypeError, match="forward"):
+        IntentFilter(_ForwardOnly(policy.q))
+    with pytest.raises(TypeError, match="BoltzmannPolicy"):
+        check_policy(object())
+    own = _OwnValue(policy.q)
+    check_policy(own)  # accepted: its grid falls back to its advantages
+    z, g = scene
+    betas = torch.tensor([0.1, 10.0], dtype=torch.float64)
+    gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
+    grid = own.log_probs_grid(z, g, betas, gammas)
+    for i, b in enumerate(betas.tolist()):
+        for j, c in enumerate(gammas.tolist()):
+            assert_close(grid[:, :, i, j], own(z[:, None], g, b, c), atol=1e-12)
+    assert not torch.allclose(grid, policy.log_probs_grid(z, g, betas, gammas))
+    with pytest.raises(TypeError, match="advantages_local"):
+        own.advantages_local(z, 0.9)

@@ -486,3 +486,32 @@ def test_inverse_cdf_by_counting_equals_searchsorted():
     v = torch.minimum(u * cdf[:, -1:], torch.nextafter(cdf[:, -1:], torch.zeros(1, dtype=torch.float64)))
     assert torch.equal(_inverse_cdf(p, u), torch.searchsorted(cdf, v, right=True))
     assert (p.gather(-1, _inverse_cdf(p, u)) > 0).all()
+
+
+def test_inverse_cdf_all_zero_row_stays_in_range():
+    from navintent_torch.predict import _inverse_cdf
+    out = _inverse_cdf(torch.zeros(2, 5), torch.rand(2, 3))
+    assert ((out >= 0) & (out < 5)).all()
+
+
+def test_pf_and_bf_follow_a_subclass_value_and_refuse_bypassed_overrides(policy):
+    class OwnValue(BoltzmannPolicy):
+        def advantages(self, states, goals, gamma):
+            a = super().advantages(states, goals, gamma)
+            v = a + torch.linspace(0.0, 0.5, a.shape[-1], dtype=a.dtype)
+            return v - v.amax(-1, keepdim=True)
+
+    class ForwardOnly(BoltzmannPolicy):
+        def forward(self, states, goals, beta, gamma):
+            return super().forward(states, goals, beta, gamma)
+
+    belief = make_belief(2, 3)
+    z = torch.tensor([[0.0, 0.0, 0.0, 1.0], [2.0, 1.0, 1.0, 0.5]])
+    own = OwnValue(policy.q)
+    pf = predict_pf(own, z, belief, 1, n_particles=20000, generator=1)[1]
+    bf = predict_bf(own, z, belief, 1)
+    # one step: the PF's heading/speed histogram follows the BF's exact probabilities
+    assert_close(pf.states[..., 3].mean(1), (bf.states[..., 3] * bf.log_w.exp()).sum(1), atol=0.01)
+    for fn in (lambda p: predict_pf(p, z, belief, 1, n_particles=10, generator=0), lambda p: predict_bf(p, z, belief, 1)):
+        with pytest.raises(TypeError, match="forward"):
+            fn(ForwardOnly(policy.q))

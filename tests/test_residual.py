@@ -539,3 +539,23 @@ def test_residual_advantages_in_goal_frame_grid_and_world_agree(q64, scene):
         val = q64(z[:, None], g, c) + rp.residual_values(z[:, None], g)
         assert_close(rp(z[:, None], g, 2.0, c), torch.log_softmax(2.0 * val, -1), atol=1e-10)
     assert (grid.amax(-1) == 0).all()
+
+
+def test_filter_update_with_a_residual_that_requires_grad(q64, scene):
+    """The update runs without autograd, so a trainable residual (parameters requiring grad) works
+    and gives the numbers of a no-grad run."""
+    from navintent_torch.filter import IntentFilter
+    z, g = scene
+    rp = ResidualPolicy(q64, random_mlp(2))
+    assert any(p.requires_grad for p in rp.residual.parameters())
+    filt = IntentFilter(rp, FilterConfig(**STILL))
+    bel = filt.init(z, goal_candidates=g)
+    a = filt.update(bel, z, torch.tensor([3, 17, 30]), generator=0)
+    with torch.no_grad():
+        b = filt.update(bel, z, torch.tensor([3, 17, 30]), generator=0)
+    assert not a.log_w.requires_grad
+    assert_close(a.log_w, b.log_w, atol=0)
+    # and the residual's own grid is differentiable in its parameters
+    lp = rp.log_probs_grid(z, g, torch.tensor([1.0], dtype=torch.float64), torch.tensor([0.9], dtype=torch.float64))
+    lp[..., 0].sum().backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in rp.residual.parameters())
