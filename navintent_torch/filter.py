@@ -706,9 +706,13 @@ class IntentFilter(torch.nn.Module):
             u = _uniform(gen, B, (), dtype, device)
             ess = effective_sample_size(torch.logsumexp(log_w, dim=(2, 3)))
             need = ess < cfg.ess_fraction * G
-            if bool(need.any()):
-                res = resample_belief(new, u)
-                new = _select(need, res, new)
+            if bool(need.any()):  # resample only those rows (the same numbers, less work)
+                rows = need.nonzero().squeeze(1)
+                sub = Belief(goals=new.goals[rows], log_w=new.log_w[rows], betas=new.betas, gammas=new.gammas,
+                             zeta=new.zeta[rows], redraws=new.redraws[rows])
+                res = resample_belief(sub, u[rows])
+                new = Belief(goals=new.goals.index_put((rows,), res.goals), log_w=new.log_w.index_put((rows,), res.log_w),
+                             betas=new.betas, gammas=new.gammas, zeta=new.zeta, redraws=new.redraws)
         # random walk
         sig = torch.tensor(cfg.walk_sigma, dtype=dtype, device=device)
         if bool((sig > 0).any()):
