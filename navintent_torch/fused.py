@@ -22,6 +22,7 @@ differentiable look-up.
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import sys
@@ -134,9 +135,11 @@ torch::Tensor successor_lookup(torch::Tensor vals, torch::Tensor px, torch::Tens
 }
 """
 
-# torch caches builds by name (and source hash): the name carries the source version and the torch
-# version, so a build is never loaded by another torch
-_NAME = "navintent_fused_lookup_v2_torch_" + "".join(c if c.isalnum() else "_" for c in torch.__version__)
+# torch caches builds by name: the name carries the source version, the torch version and the torch
+# installation (a build is never loaded by another torch, and two environments do not rebuild each
+# other's copy in turn)
+_NAME = ("navintent_fused_lookup_v2_torch_" + "".join(c if c.isalnum() else "_" for c in torch.__version__)
+         + "_" + hashlib.sha1(os.path.dirname(os.path.abspath(torch.__file__)).encode()).hexdigest()[:8])
 _KERNEL = None
 _TRIED = False
 _LOCK = threading.Lock()
