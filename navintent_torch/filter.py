@@ -94,7 +94,7 @@ from .dynamics import check_states, product_axes, wrap_angle
 
 __all__ = ["FilterConfig", "TrajectoryRNG", "IntentFilter", "FilterRun", "run_filter", "redraw_set",
            "control_grid", "interpolation_weights", "control_log_likelihood", "systematic_resample",
-           "resample_belief", "effective_sample_size"]
+           "resample_belief", "effective_sample_size", "check_track_batch"]
 
 
 # -- configuration -------------------------------------------------------------
@@ -785,6 +785,36 @@ class IntentFilter(torch.nn.Module):
         return controls[:, None], torch.ones(controls.shape[0], 1, dtype=dtype, device=controls.device)
 
 
+def check_track_batch(states: torch.Tensor, controls: torch.Tensor, min_states: int = 1) -> tuple[int, int, bool]:
+    """Check a batch of tracks: ``states (B, T, 4)`` floating point (m, m, rad, m/s) with
+    ``T >= min_states``, and ``controls`` either ``(B, T-1, 2)`` continuous ``(omega [rad/s],
+    a [m/s^2])`` or ``(B, T-1)`` integer control indices.
+
+    Returns:
+        ``(B, T, continuous)``.
+
+    Raises:
+        TypeError, ValueError: naming the argument and the shapes expected and found.
+    """
+    if not isinstance(states, torch.Tensor) or states.dim() != 3 or states.shape[-1] != 4:
+        raise ValueError(f"states must be (B, T, 4), got {tuple(getattr(states, 'shape', ()))}")
+    if not states.is_floating_point():
+        raise ValueError(f"states must be floating point, got {states.dtype}")
+    B, T = states.shape[:2]
+    if T < min_states:
+        raise ValueError(f"states needs at least {min_states} time step(s)" + (" (one control)" if min_states == 2 else ""))
+    if not isinstance(controls, torch.Tensor):
+        raise TypeError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
+    if controls.dim() < 1 or controls.shape[0] != B:
+        raise ValueError(f"controls has batch size {controls.shape[0] if controls.dim() else None}, states {B}")
+    cont = controls.is_floating_point()
+    expect = (B, T - 1, 2) if cont else (B, T - 1)
+    if tuple(controls.shape) != expect:
+        raise ValueError(f"controls must be {expect} for states of shape {tuple(states.shape)} "
+                         f"({'continuous (omega, a)' if cont else 'indices'}), got {tuple(controls.shape)}")
+    return B, T, cont
+
+
 def _check_batch_states(states, name):
     check_states(states, name, 4)
     if states.dim() != 2:
@@ -876,22 +906,7 @@ def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch
     Returns:
         A :class:`FilterRun`.
     """
-    if not isinstance(states, torch.Tensor) or states.dim() != 3 or states.shape[-1] != 4:
-        raise ValueError(f"states must be (B, T, 4), got {tuple(getattr(states, 'shape', ()))}")
-    if not states.is_floating_point():
-        raise ValueError(f"states must be floating point, got {states.dtype}")
-    B, T = states.shape[:2]
-    if T < 1:
-        raise ValueError("states needs at least one time step")
-    if not isinstance(controls, torch.Tensor):
-        raise TypeError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
-    if controls.shape[0] != B:
-        raise ValueError(f"controls has batch size {controls.shape[0]}, states {B}")
-    cont = controls.is_floating_point()
-    expect = (B, T - 1, 2) if cont else (B, T - 1)
-    if tuple(controls.shape) != expect:
-        raise ValueError(f"controls must be {expect} for states of shape {tuple(states.shape)} "
-                         f"({'continuous (omega, a)' if cont else 'indices'}), got {tuple(controls.shape)}")
+    B, T, _ = check_track_batch(states, controls, min_states=1)
     device = states.device
     smask = _state_mask(mask, B, T, device)
     bad = smask & ~torch.isfinite(states).all(-1)

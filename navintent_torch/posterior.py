@@ -74,7 +74,8 @@ from pathlib import Path
 import torch
 
 from .dynamics import check_states, wrap_angle
-from .filter import (FilterConfig, control_grid, control_log_likelihood, interpolation_weights, run_filter)
+from .filter import (FilterConfig, check_track_batch, control_grid, control_log_likelihood, interpolation_weights,
+                     run_filter)
 
 __all__ = [
     # goal grids and data
@@ -266,21 +267,9 @@ def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask
     Returns:
         :class:`ObservationTerms` in the dtype and on the device of ``states``.
     """
-    if not isinstance(states, torch.Tensor) or states.dim() != 3 or states.shape[-1] != 4:
-        raise ValueError(f"states must be (B, T, 4), got {tuple(getattr(states, 'shape', ()))}")
-    if not states.is_floating_point():
-        raise ValueError(f"states must be floating point, got {states.dtype}")
-    B, T = states.shape[:2]
-    if T < 2:
-        raise ValueError("states needs at least two time steps (one control)")
+    B, T, continuous = check_track_batch(states, controls, min_states=2)
+    discrete = not continuous
     dtype, device = states.dtype, states.device
-    if not isinstance(controls, torch.Tensor):
-        raise TypeError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
-    discrete = not controls.is_floating_point()
-    expect = (B, T - 1) if discrete else (B, T - 1, 2)
-    if tuple(controls.shape) != expect:
-        raise ValueError(f"controls must be {expect} ({'indices' if discrete else 'continuous (omega, a)'}) "
-                         f"for states {tuple(states.shape)}, got {tuple(controls.shape)}")
     if mask is None:
         mask = torch.ones(B, T - 1, dtype=torch.bool, device=device)
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (B, T - 1):

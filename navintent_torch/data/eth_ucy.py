@@ -44,9 +44,8 @@ import os
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from .smoothing import TrackSettings, tracks_from_samples
+from .smoothing import TrackSettings, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
 __all__ = ["load_eth_ucy", "read_eth_ucy_file", "ETH_UCY_DEFAULTS", "SOURCE"]
@@ -152,29 +151,14 @@ def load_eth_ucy(path: str | os.PathLike, h: float = ETH_UCY_DEFAULTS["h"],
 
     def parse(f):
         d = read_eth_ucy_file(f, annotation_step, frame_step, max_gap)
-        n_seg = len(d["names"])
-        first = np.searchsorted(d["seg"], np.arange(n_seg), side="left")
-        last = np.searchsorted(d["seg"], np.arange(n_seg), side="right") - 1
-        dur = d["times"][last] - d["times"][first]
+        dur = segment_durations(d["seg"], d["times"], len(d["names"]))
         if not (dur >= (settings.min_steps - 1) * h - 1e-9).any():
             raise DataError(f"{f}: no pedestrian track spans {settings.min_steps} steps of {h} s "
                             f"(longest lasts {dur.max():.3g} s)")
         return d
 
     parsed, skipped = parse_files(files, explicit, parse, progress=progress, desc="ETH/UCY files")
-    segs, times, xys, names, recs = [], [], [], [], []
-    offset = 0
-    for f, d in parsed:
-        n_seg = len(d["names"])
-        segs.append(d["seg"] + offset)
-        times.append(d["times"])
-        xys.append(d["xy"])
-        names += d["names"]
-        recs += [f.name] * n_seg
-        offset += n_seg
-    tracks, st = tracks_from_samples(torch.from_numpy(np.concatenate(segs)), torch.from_numpy(np.concatenate(times)),
-                                     torch.from_numpy(np.concatenate(xys)), names, settings, SOURCE, recs,
-                                     progress=progress)
+    tracks, st = tracks_from_files(parsed, [d["names"] for _, d in parsed], settings, SOURCE, progress=progress)
     st.update(files_read=len(parsed), files_skipped=len(skipped), rows=sum(d["rows"] for _, d in parsed),
               pedestrians=sum(d["pedestrians"] for _, d in parsed),
               gaps_split=sum(d["gaps_split"] for _, d in parsed))

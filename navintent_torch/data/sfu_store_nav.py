@@ -43,9 +43,8 @@ from __future__ import annotations
 import os
 
 import numpy as np
-import torch
 
-from .smoothing import TrackSettings, tracks_from_samples
+from .smoothing import TrackSettings, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
 __all__ = ["load_sfu_store_nav", "read_sfu_file", "SFU_DEFAULTS", "SOURCE"]
@@ -130,29 +129,15 @@ def load_sfu_store_nav(path: str | os.PathLike, h: float = SFU_DEFAULTS["h"],
 
     def parse(f):
         d = read_sfu_file(f, max_gap)
-        n_seg = int(d["seg"][-1]) + 1
-        first = np.searchsorted(d["seg"], np.arange(n_seg), side="left")
-        last = np.searchsorted(d["seg"], np.arange(n_seg), side="right") - 1
-        dur = d["times"][last] - d["times"][first]
+        dur = segment_durations(d["seg"], d["times"], int(d["seg"][-1]) + 1)
         if not (dur >= (settings.min_steps - 1) * h - 1e-9).any():
             raise DataError(f"{f}: no segment (cut at gaps > {max_gap} s) spans {settings.min_steps} steps of "
                             f"{h} s; longest lasts {dur.max():.3g} s")
         return d
 
     parsed, skipped = parse_files(files, explicit, parse, progress=progress, desc="SFU-Store-Nav files")
-    segs, times, xys, names, recs = [], [], [], [], []
-    offset = 0
-    for f, d in parsed:
-        n_seg = int(d["seg"][-1]) + 1
-        segs.append(d["seg"] + offset)
-        times.append(d["times"])
-        xys.append(d["xy"])
-        names += [f"{f.name}:seg{j:03d}" for j in range(n_seg)]
-        recs += [f.name] * n_seg
-        offset += n_seg
-    tracks, st = tracks_from_samples(torch.from_numpy(np.concatenate(segs)), torch.from_numpy(np.concatenate(times)),
-                                     torch.from_numpy(np.concatenate(xys)), names, settings, SOURCE, recs,
-                                     progress=progress)
+    names = [[f"{f.name}:seg{j:03d}" for j in range(int(d["seg"][-1]) + 1)] for f, d in parsed]
+    tracks, st = tracks_from_files(parsed, names, settings, SOURCE, progress=progress)
     st.update(files_read=len(parsed), files_skipped=len(skipped),
               rows=sum(d["rows"] for _, d in parsed),
               duplicate_times=sum(d["duplicate_times"] for _, d in parsed),

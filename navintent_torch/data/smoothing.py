@@ -52,6 +52,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
@@ -64,6 +65,8 @@ __all__ = [
     "controls_from_states",
     "TrackSettings",
     "tracks_from_samples",
+    "tracks_from_files",
+    "segment_durations",
     "UNRELIABLE_HEADING_STD",
     "DEFAULT_ACCEL_STD",
     "DEFAULT_MEAS_STD",
@@ -585,3 +588,42 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
                  position_residual_rms=tot_res, position_residual_max=float(res.max()),
                  reliable_fraction=float(reliable.sum()) / n_steps, causal=settings.causal)
     return tracks, stats
+
+
+def segment_durations(seg: np.ndarray, times: np.ndarray, n_seg: int) -> np.ndarray:
+    """``(n_seg,)`` time (s) from the first to the last sample of each segment.
+
+    Args:
+        seg: ``(N,)`` segment indices ``0..n_seg-1``, sorted (every index present).
+        times: ``(N,)`` sample times (s), increasing within a segment.
+        n_seg: the number of segments.
+    """
+    ids = np.arange(n_seg)
+    first = np.searchsorted(seg, ids, side="left")
+    last = np.searchsorted(seg, ids, side="right") - 1
+    return times[last] - times[first]
+
+
+def tracks_from_files(parsed: list, names: list[list[str]], settings: TrackSettings, source: str,
+                      progress: bool = False):
+    """:func:`tracks_from_samples` over the samples of several files, the recording of each
+    track being its file's name.
+
+    Args:
+        parsed: ``(path, d)`` pairs, ``d`` with ``"seg" (n,)`` segment indices from 0 (sorted),
+            ``"times" (n,)`` (s) and ``"xy" (n, 2)`` (m) numpy arrays.
+        names: for each file, the names of its segments (one per segment index).
+        settings, source, progress: as for :func:`tracks_from_samples`.
+
+    Returns:
+        ``(tracks, stats)`` of :func:`tracks_from_samples`.
+    """
+    segs, recs, offset = [], [], 0
+    for (f, d), nm in zip(parsed, names):
+        segs.append(d["seg"] + offset)
+        recs += [f.name] * len(nm)
+        offset += len(nm)
+    return tracks_from_samples(torch.from_numpy(np.concatenate(segs)),
+                               torch.from_numpy(np.concatenate([d["times"] for _, d in parsed])),
+                               torch.from_numpy(np.concatenate([d["xy"] for _, d in parsed])),
+                               [n for nm in names for n in nm], settings, source, recs, progress=progress)
