@@ -267,52 +267,39 @@ class ResidualPolicy(BoltzmannPolicy):
         feats = residual_features(gf, self.q.controls)
         return self.residual(feats).to(states.dtype)
 
+    # The three advantages methods take and return what BoltzmannPolicy's do (same shapes and
+    # units); each adds r_phi to the TTR advantages and re-centres so that the best control has 0.
+
     def advantages(self, states: torch.Tensor, goals: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
-        """``A = (Q_TTR + r_phi) - max_u (Q_TTR + r_phi)`` for broadcastable hypotheses.
-
-        Args:
-            states: ``(..., 4)`` world-frame states.
-            goals: ``(..., 3)`` goal poses, broadcast against ``states``.
-            gamma: discount in (0, 1], a float or a tensor broadcast against ``(...)``.
-
-        Returns:
-            ``(..., U)`` advantages (s), ``<= 0``, 0 at the best control.
-        """
+        """``(Q_TTR + r_phi) - max_u (Q_TTR + r_phi)``: ``(..., U)`` (s); see :meth:`BoltzmannPolicy.advantages`."""
         adv = super().advantages(states, goals, gamma)  # checks the states and gamma
-        val = adv + self.residual_values(states, goals).to(adv.dtype)
-        return val - val.amax(-1, keepdim=True)
+        return _recentre(adv + self.residual_values(states, goals).to(adv.dtype))
 
     def advantages_local(self, states: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
-        """:meth:`advantages` of states given in their goal's frame (``(..., 4)`` -> ``(..., U)``, s)."""
+        """:meth:`advantages` of goal-frame states (``(..., 4)`` -> ``(..., U)``, s); see
+        :meth:`BoltzmannPolicy.advantages_local`."""
         adv = super().advantages_local(states, gamma)
         feats = residual_features(self.q.next_states(states), self.q.controls)  # goal-frame successors
-        val = adv + self.residual(feats).to(adv.dtype)
-        return val - val.amax(-1, keepdim=True)
+        return _recentre(adv + self.residual(feats).to(adv.dtype))
 
     def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor,
                         out: torch.Tensor | None = None) -> torch.Tensor:
-        """Advantages of ``Q_TTR + r_phi`` over a grid of goals and discounts.
-
-        Args:
-            states: ``(B, 4)`` world-frame states.
-            goals: ``(B, G, 3)`` goal hypotheses per trajectory.
-            gammas: ``(Ng,)`` discounts.
-            out: optional ``(B, G, Ng, U)`` tensor to write the result into.
-
-        Returns:
-            ``(B, G, Ng, U)`` advantages (s); the TTR look-ups and the residual are
-            computed once per (trajectory, goal, control) and serve every gamma.
-        """
+        """:meth:`advantages` over a grid, ``(B, G, Ng, U)`` (s); see :meth:`BoltzmannPolicy.advantages_grid`.
+        The TTR look-ups and the residual are computed once per (trajectory, goal, control)."""
         adv = super().advantages_grid(states, goals, gammas)  # checks the shapes; a fresh tensor
         r = self.residual_values(states[:, None, :], goals).to(adv.dtype)[:, :, None, :]
         if torch.is_grad_enabled() and (adv.requires_grad or r.requires_grad):  # out of place for autograd
-            val = adv + r
-            return val - val.amax(-1, keepdim=True)
+            return _recentre(adv + r)
         val = adv.add_(r)
         amax = val.amax(-1, keepdim=True)
         if out is not None and out.shape == val.shape and out.dtype == val.dtype and out.device == val.device:
             return torch.sub(val, amax, out=out)
         return val.sub_(amax)
+
+
+def _recentre(val: torch.Tensor) -> torch.Tensor:
+    """``val - max_u val`` over the last dimension (controls)."""
+    return val - val.amax(-1, keepdim=True)
 
 
 # -- data ----------------------------------------------------------------------------------

@@ -3,7 +3,8 @@
 :func:`assert_close` is a thin wrapper over :func:`torch.testing.assert_close`
 that also accepts Python numbers, lists and NumPy arrays, converts the expected
 value to the actual value's dtype and device, and lets you give only one of
-``atol`` / ``rtol`` (the other is then 0).
+``atol`` / ``rtol`` (the other is then 0). :func:`reintegrate` replays a track's
+controls through the dynamics (the invariant every loader must keep).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numbers
 import numpy as np
 import torch
 
-__all__ = ["assert_close"]
+__all__ = ["assert_close", "reintegrate"]
 
 
 def _as_tensor(x, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -62,3 +63,14 @@ def assert_close(actual, expected, atol: float | None = None, rtol: float | None
         torch.testing.assert_close(a, e, equal_nan=equal_nan, **kw)
     else:
         torch.testing.assert_close(a, e, equal_nan=equal_nan, msg=lambda m: f"{msg}\n{m}", **kw)
+
+
+def reintegrate(track) -> torch.Tensor:
+    """``(T, 4)`` states from a track's first state and its ``(T-1, 2)`` controls, stepped with
+    :func:`navintent_torch.dynamics.step` at the track's ``h`` (s): equal to ``track.states``
+    when the track's controls are consistent with its states."""
+    from .dynamics import step
+    s = [track.states[0]]
+    for k in range(len(track) - 1):
+        s.append(step(s[-1], track.controls[k], track.h))
+    return torch.stack(s)

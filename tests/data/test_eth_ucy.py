@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from navintent_torch.data import DataError, load_dataset, load_eth_ucy
-from navintent_torch.dynamics import V_MAX, step, wrap_angle
+from navintent_torch.dynamics import V_MAX, wrap_angle
+from navintent_torch.testing import reintegrate
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "eth_ucy"
 
@@ -23,12 +24,6 @@ def rows_for(pid, frames, x0, y0, vx, vy, fmt="{f}\t{p}\t{x}\t{y}"):
         out.append(fmt.format(f=f, p=pid, x=round(x0 + vx * t, 6), y=round(y0 + vy * t, 6)))
     return out
 
-
-def reintegrate(tr):
-    s = [tr.states[0]]
-    for k in range(len(tr) - 1):
-        s.append(step(s[-1], tr.controls[k], tr.h))
-    return torch.stack(s)
 
 
 def test_two_pedestrians_with_a_missing_frame(tmp_path):

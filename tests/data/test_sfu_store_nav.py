@@ -12,7 +12,8 @@ import torch
 
 from navintent_torch.data import DataError, load_dataset, load_sfu_store_nav
 from navintent_torch.data.smoothing import UNRELIABLE_HEADING_STD
-from navintent_torch.dynamics import V_MAX, step, wrap_angle
+from navintent_torch.dynamics import V_MAX, wrap_angle
+from navintent_torch.testing import reintegrate
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "sfu_store_nav"
 T0 = 1575583725.0  # Unix time of the first sample
@@ -40,13 +41,6 @@ def write_csv(path, t, xy, z=1.7):
     path.write_text("\n".join(rows) + "\n")
     return path
 
-
-def reintegrate(tr):
-    """theta, v from the first state and the controls with navintent_torch.dynamics.step."""
-    s = [tr.states[0]]
-    for k in range(len(tr) - 1):
-        s.append(step(s[-1], tr.controls[k], tr.h))
-    return torch.stack(s)
 
 
 def test_standing_then_walking(tmp_path):
