@@ -138,7 +138,9 @@ class TTRTable(torch.nn.Module):
             ``(..., Nw, Na)`` time to reach (s): the numbers of
             ``lookup(x[..., None, None], y[..., None, None], theta[..., :, None], v[..., None, :])``.
             On CPU without autograd this runs the fused kernel of :mod:`navintent_torch.fused`
-            when it is available, else the ``grid_sample`` path.
+            when it is available, else the ``grid_sample`` path. Like :meth:`lookup`, no
+            input checks (the callers, e.g. :meth:`~navintent_torch.value.QFunction.ttr_next`,
+            check the states).
         """
         from .fused import successor_lookup
         out = successor_lookup(self, x, y, theta, v)

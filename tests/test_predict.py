@@ -510,8 +510,14 @@ def test_pf_and_bf_follow_a_subclass_value_and_refuse_bypassed_overrides(policy)
     own = OwnValue(policy.q)
     pf = predict_pf(own, z, belief, 1, n_particles=20000, generator=1)[1]
     bf = predict_bf(own, z, belief, 1)
-    # one step: the PF's heading/speed histogram follows the BF's exact probabilities
-    assert_close(pf.states[..., 3].mean(1), (bf.states[..., 3] * bf.log_w.exp()).sum(1), atol=0.01)
+    # one step: the PF's mean heading and speed follow the BF's exact probabilities of the subclass's
+    # policy, which differ from the base policy's (so following the base would fail here)
+    base = predict_bf(policy, z, belief, 1)
+    for d in (2, 3):
+        exact = (bf.states[..., d] * bf.log_w.exp()).sum(1)
+        assert_close(pf.states[..., d].mean(1), exact, atol=0.01)
+    heading_shift = (bf.states[..., 2] * bf.log_w.exp()).sum(1) - (base.states[..., 2] * base.log_w.exp()).sum(1)
+    assert (heading_shift.abs() > 0.05).all()  # the bonus favours left turns: 0.1 rad, ten times the tolerance
     for fn in (lambda p: predict_pf(p, z, belief, 1, n_particles=10, generator=0), lambda p: predict_bf(p, z, belief, 1)):
         with pytest.raises(TypeError, match="forward"):
             fn(ForwardOnly(policy.q))
