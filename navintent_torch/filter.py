@@ -89,6 +89,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .belief import Belief
+from .fused import filter_terms
 from .policy import check_policy
 from .dynamics import check_states, product_axes, wrap_angle
 
@@ -666,32 +667,9 @@ class IntentFilter(torch.nn.Module):
             raise ValueError(f"states contains NaN or inf (first bad trajectory {int(bad.nonzero()[0])})")
         cfg = self.config
 
-        # log P = beta A - log Z with the advantages A <= 0 of one policy call: the
-        # likelihood needs A at the observed control only, the predictive exp(beta A)
         betas = belief.betas.to(dtype)
-        Nb, Ng, U = betas.numel(), belief.gammas.numel(), self.num_controls
-        ws = self._workspace("adv", (Ng, B, G, U), dtype, device)
-        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas, out=ws.permute(1, 2, 0, 3))
-        adv = adv.to(dtype).permute(2, 0, 1, 3)  # (Ng, B, G, U); contiguous when the policy used ws
-        C = idx.shape[1]
-        # everything below runs hypothesis-major, (Nb, Ng, B, G, ...): the per-(beta, gamma)
-        # factors broadcast over whole contiguous blocks. Unnormalized probabilities exp(beta A),
-        # written into a buffer kept between steps (no fresh pages for the largest tensor):
-        p = torch.mul(adv.unsqueeze(0), betas.reshape(Nb, 1, 1, 1, 1),
-                      out=self._workspace("p", (Nb, Ng, B, G, U), dtype, device)).exp_()
-        log_z = p.sum(-1).log_()  # (Nb, Ng, B, G)
-        # beta A at the observed control's corners, corner-major (C, Nb, Ng, B, G)
-        a_obs = adv.gather(-1, idx.reshape(1, B, 1, C).expand(Ng, B, G, C)).permute(3, 0, 1, 2).contiguous()
-        x_obs = betas.reshape(1, Nb, 1, 1, 1) * a_obs.unsqueeze(1)
-        if C == 1:
-            ll = x_obs[0] - log_z
-        else:  # log sum_c w_c exp(beta A_c), in log space
-            ll = torch.logsumexp(x_obs + wts.log().t().reshape(C, 1, 1, B, 1), 0) - log_z
-        ll = ll.permute(2, 3, 0, 1)  # (B, G, Nb, Ng)
-        # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h,
-        # one batched product per (beta, gamma, trajectory) summed over (beta, gamma)
-        a = (belief.log_w.permute(2, 3, 0, 1) - log_z).exp_()  # (Nb, Ng, B, G)
-        pbar = torch.bmm(a.reshape(Nb * Ng * B, 1, G), p.reshape(Nb * Ng * B, G, U)).reshape(Nb * Ng, B, U).sum(0)
+        terms = filter_terms(self.policy, states, belief.goals, betas, belief.gammas, belief.log_w, idx, wts.log())
+        ll, pbar = terms if terms is not None else self._terms(belief, states, betas, idx, wts)
         pbar_obs = (pbar.gather(-1, idx) * wts).sum(-1)
         zeta_now = (1.0 - pbar_obs / pbar.amax(-1)).clamp(0.0, 1.0)
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now
@@ -731,6 +709,39 @@ class IntentFilter(torch.nn.Module):
             elif isinstance(gen, TrajectoryRNG) and any(j > 0 for j in cfg.redraw_jitter):
                 gen.skip()  # the jitter draw of spread_goals: the streams stay those of a batch that re-draws
         return new if bool(mask.all()) else _select(mask, new, belief)
+
+    def _terms(self, belief, states, betas, idx, wts):
+        """The likelihood terms with tensor operations (the reference for :func:`~navintent_torch.fused.filter_terms`):
+        ``ll (B, G, Nb, Ng)`` log-likelihood of the observed control per hypothesis, ``pbar (B, U)``
+        the predictive control distribution (up to a factor)."""
+        B, G = belief.goals.shape[:2]
+        dtype, device = belief.log_w.dtype, belief.log_w.device
+        # log P = beta A - log Z with the advantages A <= 0 of one policy call: the
+        # likelihood needs A at the observed control only, the predictive exp(beta A)
+        Nb, Ng, U = betas.numel(), belief.gammas.numel(), self.num_controls
+        ws = self._workspace("adv", (Ng, B, G, U), dtype, device)
+        adv = self.policy.advantages_grid(states, belief.goals, belief.gammas, out=ws.permute(1, 2, 0, 3))
+        adv = adv.to(dtype).permute(2, 0, 1, 3)  # (Ng, B, G, U); contiguous when the policy used ws
+        C = idx.shape[1]
+        # everything below runs hypothesis-major, (Nb, Ng, B, G, ...): the per-(beta, gamma)
+        # factors broadcast over whole contiguous blocks. Unnormalized probabilities exp(beta A),
+        # written into a buffer kept between steps (no fresh pages for the largest tensor):
+        p = torch.mul(adv.unsqueeze(0), betas.reshape(Nb, 1, 1, 1, 1),
+                      out=self._workspace("p", (Nb, Ng, B, G, U), dtype, device)).exp_()
+        log_z = p.sum(-1).log_()  # (Nb, Ng, B, G)
+        # beta A at the observed control's corners, corner-major (C, Nb, Ng, B, G)
+        a_obs = adv.gather(-1, idx.reshape(1, B, 1, C).expand(Ng, B, G, C)).permute(3, 0, 1, 2).contiguous()
+        x_obs = betas.reshape(1, Nb, 1, 1, 1) * a_obs.unsqueeze(1)
+        if C == 1:
+            ll = x_obs[0] - log_z
+        else:  # log sum_c w_c exp(beta A_c), in log space
+            ll = torch.logsumexp(x_obs + wts.log().t().reshape(C, 1, 1, B, 1), 0) - log_z
+        ll = ll.permute(2, 3, 0, 1)  # (B, G, Nb, Ng)
+        # model-mismatch index from the predictive before the update: Pbar = sum_h w_h p_h / Z_h,
+        # one batched product per (beta, gamma, trajectory) summed over (beta, gamma)
+        a = (belief.log_w.permute(2, 3, 0, 1) - log_z).exp_()  # (Nb, Ng, B, G)
+        pbar = torch.bmm(a.reshape(Nb * Ng * B, 1, G), p.reshape(Nb * Ng * B, G, U)).reshape(Nb * Ng, B, U).sum(0)
+        return ll, pbar
 
     def _check_controls(self, controls, B, mask, device, dtype):
         if not isinstance(controls, torch.Tensor):

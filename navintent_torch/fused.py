@@ -1,23 +1,32 @@
-"""A fused CPU kernel for the successor look-up of the TTR table (optional, built on first use).
+"""Fused CPU kernels for the TTR look-up and the filter's likelihood step (optional, built on first use).
 
-:meth:`~navintent_torch.ttr.TTRTable.lookup_product` looks up the TTR of the
-successors of many states under a product control set: one goal-frame position
-per state (shared by every control), headings per turn rate and speeds per
-acceleration. With ``grid_sample`` that is about 40 tensor operations around one
-trilinear sample per control; this module does the same arithmetic in one C++
-loop per state (warped position and speed coordinates, periodic heading,
-conservative continuation outside the grid, the target ball), parallel over
-states with ``at::parallel_for``. It is compiled with
-``torch.utils.cpp_extension.load_inline`` the first time it is needed (about
-30 s; cached by torch under ``~/.cache/torch_extensions``) and is used only for
-CPU tensors of dtype float32 or float64 without autograd.
+Two kernels, both in ``fused_kernels.cpp`` beside this file:
 
-It falls back to the ``grid_sample`` path (:meth:`~navintent_torch.ttr.TTRTable.lookup`)
-whenever it cannot be used: no C++ compiler, a failed build (reported once as a
-warning), another device or dtype, or ``NAVINTENT_FUSED=0`` in the environment.
-The two paths agree to float round-off (the kernel computes in double precision);
-``tests/test_fused.py`` checks them against each other and against the plain
-differentiable look-up.
+* :func:`successor_lookup`, behind :meth:`~navintent_torch.ttr.TTRTable.lookup_product`: the
+  TTR of the successors of many states under a product control set (one goal-frame position per
+  state, shared by every control, headings per turn rate, speeds per acceleration). With
+  ``grid_sample`` that is about 40 tensor operations around one trilinear sample per control; the
+  kernel does the same arithmetic (warped position and speed coordinates, periodic heading,
+  conservative continuation outside the grid, the target ball) in one loop per state.
+* :func:`filter_terms`, used by :meth:`~navintent_torch.filter.IntentFilter.update`: per
+  trajectory, the goal frames, the successor look-ups, the advantages ``A = Q - max Q`` per
+  discount, ``exp(beta A)`` per optimality, the normalizers, the log-likelihood of the observed
+  control and the predictive control distribution, in one pass over each trajectory with the
+  exponentials vectorized (SIMD), so that the ``(B, G, Nb, Ng, U)`` terms never go to memory. The
+  tensor path it replaces is ``IntentFilter._terms``.
+
+Both run in parallel over states or trajectories with ``at::parallel_for`` (torch's threads). They
+are compiled with ``torch.utils.cpp_extension.load_inline`` for the CPU at hand (``-march=native``,
+or the compiler's default target where that is refused) the first time they are needed (about 40 s;
+cached by torch under ``~/.cache/torch_extensions``, one build per source, CPU and torch
+installation) and are used only for CPU tensors of dtype float32 or float64 without autograd.
+
+They fall back to the tensor paths whenever they cannot be used: no C++ compiler, a failed build
+(reported once as a warning), another device or dtype, a policy on another value (e.g.
+:class:`~navintent_torch.residual.ResidualPolicy`), or ``NAVINTENT_FUSED=0`` in the environment.
+The paths agree to float round-off (the look-up computes in double precision; the likelihood step
+in the tensors' dtype, with an ``expm1`` free of cancellation for the advantages);
+``tests/test_fused.py`` checks them against each other and against the plain differentiable look-up.
 """
 
 from __future__ import annotations
@@ -31,115 +40,35 @@ import warnings
 
 import torch
 
-__all__ = ["fused_enabled", "load_kernel", "successor_lookup"]
+__all__ = ["fused_enabled", "load_kernel", "successor_lookup", "filter_terms"]
 
-_SOURCE = r"""
-#include <torch/extension.h>
-#include <ATen/Parallel.h>
-#include <algorithm>
-#include <cmath>
-#include <vector>
+_SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fused_kernels.cpp")
+_FUNCTIONS = ["successor_lookup", "filter_terms"]
 
-template <typename T>
-static void run(const T* vals, const T* px, const T* py, const T* th, const T* vv, T* out,
-                int64_t P, int64_t NW, int64_t NA, int64_t J, int64_t L, int64_t N,
-                double E, double xw, double vmax, double vw, double amax, double r) {
-  // vals is the table in x-y-major order (N, N, J, L): the (heading, speed) block of one
-  // x-y node is contiguous, so the successors of a state read a few contiguous runs
-  const double sx = xw > 0 ? std::sinh(xw) / E : 0.0;
-  const double sv = vw > 0 ? std::expm1(vw) / vmax : 0.0;
-  const double dth = 2.0 * M_PI / (double)J;
-  const int64_t JL = J * L;
-  const double r2 = r * r;
-  at::parallel_for(0, P, 256, [&](int64_t p0, int64_t p1) {
-    std::vector<int64_t> l0(NA);
-    std::vector<double> tl(NA), ev(NA), v2(NA);
-    for (int64_t p = p0; p < p1; ++p) {
-      // position (shared by every control): bilinear weights of the four x-y corners
-      const double x = (double)px[p], y = (double)py[p];
-      const double xc = std::min(std::max(x, -E), E), yc = std::min(std::max(y, -E), E);
-      const double extra_d = std::hypot(x - xc, y - yc) / vmax;
-      double gx = xw > 0 ? std::asinh(xc * sx) / xw : xc / E;
-      double gy = xw > 0 ? std::asinh(yc * sx) / xw : yc / E;
-      gx = std::min(std::max(gx, -1.0), 1.0);
-      gy = std::min(std::max(gy, -1.0), 1.0);
-      const double fx = (gx + 1.0) * 0.5 * (double)(N - 1), fy = (gy + 1.0) * 0.5 * (double)(N - 1);
-      const int64_t ix = std::min(std::max((int64_t)std::floor(fx), (int64_t)0), N - 2);
-      const int64_t iy = std::min(std::max((int64_t)std::floor(fy), (int64_t)0), N - 2);
-      const double tx = fx - (double)ix, ty = fy - (double)iy;
-      const double w00 = (1 - tx) * (1 - ty), w01 = (1 - tx) * ty, w10 = tx * (1 - ty), w11 = tx * ty;
-      const T* c00 = vals + (ix * N + iy) * JL;
-      const T* c01 = c00 + JL;
-      const T* c10 = c00 + N * JL;
-      const T* c11 = c10 + JL;
-      const double pos2 = x * x + y * y;
-      const bool near = pos2 <= r2;
-      // speeds (one per acceleration)
-      for (int64_t a = 0; a < NA; ++a) {
-        const double v = (double)vv[p * NA + a];
-        const double vc = std::min(std::max(v, 0.0), vmax);
-        ev[a] = std::abs(v - vc) / amax;
-        const double s = vw > 0 ? std::log1p(vc * sv) / vw : vc / vmax;
-        const double fl = s * (double)(L - 1);
-        l0[a] = std::min(std::max((int64_t)std::floor(fl), (int64_t)0), L - 2);
-        tl[a] = fl - (double)l0[a];
-        v2[a] = v * v;
-      }
-      // headings (one per turn rate), then every (turn rate, acceleration)
-      for (int64_t w = 0; w < NW; ++w) {
-        double ti = ((double)th[p * NW + w] + M_PI) / dth;
-        ti -= std::floor(ti / (double)J) * (double)J;
-        const int64_t j0 = std::min(std::max((int64_t)std::floor(ti), (int64_t)0), J - 1);
-        const int64_t j1 = (j0 + 1) % J;
-        const double fr = ti - (double)j0;
-        const double wrapped = ti * dth - M_PI;
-        const int64_t o0 = j0 * L, o1 = j1 * L;
-        for (int64_t a = 0; a < NA; ++a) {
-          const int64_t k0 = o0 + l0[a], k1 = o1 + l0[a];
-          const double u = tl[a];
-          // bilinear in x-y at the four (heading, speed) nodes, then linear in speed and heading
-          const double a0 = w00 * c00[k0] + w01 * c01[k0] + w10 * c10[k0] + w11 * c11[k0];
-          const double a1 = w00 * c00[k0 + 1] + w01 * c01[k0 + 1] + w10 * c10[k0 + 1] + w11 * c11[k0 + 1];
-          const double b0 = w00 * c00[k1] + w01 * c01[k1] + w10 * c10[k1] + w11 * c11[k1];
-          const double b1 = w00 * c00[k1 + 1] + w01 * c01[k1 + 1] + w10 * c10[k1 + 1] + w11 * c11[k1 + 1];
-          const double h0 = a0 + u * (a1 - a0), h1 = b0 + u * (b1 - b0);
-          double t = h0 + fr * (h1 - h0) + extra_d + ev[a];
-          if (near && pos2 + wrapped * wrapped + v2[a] <= r2) t = 0.0;
-          out[(p * NW + w) * NA + a] = (T)t;
-        }
-      }
-    }
-  });
-}
 
-torch::Tensor successor_lookup(torch::Tensor vals, torch::Tensor px, torch::Tensor py, torch::Tensor th,
-                               torch::Tensor vv, double E, double xw, double vmax, double vw, double amax,
-                               double r) {
-  TORCH_CHECK(vals.dim() == 4 && vals.is_contiguous(), "values must be a contiguous (N, N, J, L) tensor");
-  TORCH_CHECK(px.dim() == 1 && py.sizes() == px.sizes() && th.dim() == 2 && vv.dim() == 2 &&
-              th.size(0) == px.size(0) && vv.size(0) == px.size(0), "bad shapes");
-  TORCH_CHECK(px.is_contiguous() && py.is_contiguous() && th.is_contiguous() && vv.is_contiguous(),
-              "inputs must be contiguous");
-  TORCH_CHECK(vals.scalar_type() == px.scalar_type() && px.scalar_type() == py.scalar_type() &&
-              px.scalar_type() == th.scalar_type() && px.scalar_type() == vv.scalar_type(), "dtypes differ");
-  const int64_t P = px.size(0), NW = th.size(1), NA = vv.size(1);
-  const int64_t N = vals.size(0), J = vals.size(2), L = vals.size(3);
-  TORCH_CHECK(vals.size(1) == N && N >= 2 && L >= 2 && J >= 1, "bad table shape");
-  auto out = torch::empty({P, NW, NA}, px.options());
-  AT_DISPATCH_FLOATING_TYPES(px.scalar_type(), "successor_lookup", [&] {
-    run<scalar_t>(vals.data_ptr<scalar_t>(), px.data_ptr<scalar_t>(), py.data_ptr<scalar_t>(),
-                  th.data_ptr<scalar_t>(), vv.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(),
-                  P, NW, NA, J, L, N, E, xw, vmax, vw, amax, r);
-  });
-  return out;
-}
-"""
+def _cpu_flags() -> str:
+    """The CPU's instruction-set flags (the build targets the CPU it runs on), '' where unknown."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith(("flags", "Features")):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+    return platform.machine() + platform.processor()
 
-# torch caches builds by name: the name carries the source version, the torch version and the torch
-# installation (a build is never loaded by another torch, and two environments do not rebuild each
-# other's copy in turn)
-_NAME = ("navintent_fused_lookup_v2_torch_" + "".join(c if c.isalnum() else "_" for c in torch.__version__)
-         + "_" + hashlib.sha1(os.path.dirname(os.path.abspath(torch.__file__)).encode()).hexdigest()[:8])
+
+def _build_name(source: str) -> str:
+    """torch caches builds by name: the name carries the source, the CPU (the build uses
+    ``-march=native``), the torch version and the torch installation (a build is never loaded by
+    another torch or on another CPU, and two environments do not rebuild each other's copy in turn)."""
+    key = hashlib.sha1((source + "\0" + _cpu_flags()).encode()).hexdigest()[:10]
+    ver = "".join(c if c.isalnum() else "_" for c in torch.__version__)
+    where = hashlib.sha1(os.path.dirname(os.path.abspath(torch.__file__)).encode()).hexdigest()[:8]
+    return f"navintent_fused_{key}_torch_{ver}_{where}"
+
+
 _KERNEL = None
 _TRIED = False
 _LOCK = threading.Lock()
@@ -164,25 +93,40 @@ def load_kernel(verbose: bool = False):
         try:
             if shutil.which(os.environ.get("CXX", "c++")) is None:
                 raise RuntimeError("no C++ compiler found")
-            from torch.utils import cpp_extension
-            from torch.utils.cpp_extension import load_inline
-            try:  # say why the first call pauses (torch's build cache decides whether it compiles)
-                build_dir = cpp_extension._get_build_directory(_NAME, False)
-                fresh = not os.path.exists(os.path.join(build_dir, f"{_NAME}.so"))
-            except Exception:  # noqa: BLE001
-                fresh = False
-            if fresh:
-                print("navintent: building the fused TTR look-up (once, about 30 s; NAVINTENT_FUSED=0 skips it)",
-                      file=sys.stderr, flush=True)
-            _KERNEL = load_inline(name=_NAME, cpp_sources=[_SOURCE],
-                                  functions=["successor_lookup"], extra_cflags=["-O3", "-fopenmp"],
-                                  extra_ldflags=["-fopenmp"], verbose=verbose)
-        except Exception as exc:  # noqa: BLE001 - any build problem means: use grid_sample
-            warnings.warn(f"navintent: the fused TTR look-up could not be built ({exc}); "
-                          "using grid_sample instead", RuntimeWarning, stacklevel=2)
+            with open(_SOURCE_FILE) as f:
+                source = f.read()
+            _KERNEL = _build(source, verbose)
+        except Exception as exc:  # noqa: BLE001 - any build problem means: use the tensor paths
+            warnings.warn(f"navintent: the fused kernels could not be built ({exc}); "
+                          "using grid_sample and tensor operations instead", RuntimeWarning, stacklevel=2)
             _KERNEL = None
         _TRIED = True
     return _KERNEL
+
+
+def _build(source: str, verbose: bool):
+    """Compile (or load from torch's cache) the extension, for this CPU (``-march=native``) where the
+    compiler accepts it, else for the compiler's default target."""
+    from torch.utils import cpp_extension
+    from torch.utils.cpp_extension import load_inline
+    errors = []
+    for native in (True, False):
+        flags = ["-O3", "-fno-math-errno", "-fopenmp"] + (["-march=native"] if native else [])
+        name = _build_name(source + " ".join(flags))
+        try:  # say why the first call pauses (torch's build cache decides whether it compiles)
+            build_dir = cpp_extension._get_build_directory(name, False)
+            fresh = not os.path.exists(os.path.join(build_dir, f"{name}.so"))
+        except Exception:  # noqa: BLE001
+            fresh = False
+        if fresh:
+            print("navintent: building the fused TTR kernels (once, about 40 s; NAVINTENT_FUSED=0 skips them)",
+                  file=sys.stderr, flush=True)
+        try:
+            return load_inline(name=name, cpp_sources=[source], functions=_FUNCTIONS, extra_cflags=flags,
+                               extra_ldflags=["-fopenmp"], verbose=verbose)
+        except Exception as exc:  # noqa: BLE001
+            errors.append(str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__)
+    raise RuntimeError("; ".join(errors))
 
 
 def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor):
@@ -231,3 +175,68 @@ def _xy_major(table) -> torch.Tensor:
         cache = (key, vals.permute(2, 3, 0, 1).contiguous())
         table._xy_major_cache = cache
     return cache[1]
+
+
+def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
+                 log_w: torch.Tensor, idx: torch.Tensor, log_wc: torch.Tensor):
+    """The likelihood terms of one filter update in one fused pass, or ``None`` where the kernel
+    does not apply (then the filter uses its tensor path, which computes the same numbers).
+
+    Per trajectory, goal and control: the successor in the goal's frame and its TTR; per discount the
+    advantages ``A = Q - max Q``; per optimality ``exp(beta A)`` and its normalizer ``Z``. Nothing of
+    size ``(B, G, Nb, Ng, U)`` is written to memory: each trajectory's terms stay in cache.
+
+    Args:
+        policy: the :class:`~navintent_torch.policy.BoltzmannPolicy` (applies when it is the TTR
+            policy itself, not a subclass with another value, over a product control set).
+        states: ``(B, 4)`` world-frame states (m, m, rad, m/s), checked finite by the caller.
+        goals: ``(B, G, 3)`` goal poses (m, m, rad).
+        betas: ``(Nb,)`` optimalities (>= 0); gammas: ``(Ng,)`` discounts in (0, 1].
+        log_w: ``(B, G, Nb, Ng)`` log-weights of the belief before the update.
+        idx: ``(B, C)`` int64 indices of the observed control's grid corners; ``log_wc (B, C)``
+            their log-weights.
+
+    Returns:
+        ``(ll, pbar)``: ``ll (B, G, Nb, Ng)`` = ``log sum_c w_c P(u_c | hypothesis)`` and
+        ``pbar (B, U)`` = ``sum_hypotheses exp(log_w) P(u | hypothesis)``, the predictive (unnormalized
+        by the weights' sum), or ``None``.
+
+    Raises:
+        ValueError: goals with NaN/inf, a beta < 0 or a gamma outside (0, 1] (as the tensor path).
+    """
+    from .dynamics import V_MAX, check_states
+    from .policy import BoltzmannPolicy, _check_beta, _check_gamma
+    from .ttr import TTRTable
+    from .value import QFunction
+
+    cls = type(policy)
+    if (cls.advantages is not BoltzmannPolicy.advantages or cls.advantages_grid is not BoltzmannPolicy.advantages_grid
+            or not fused_enabled()):
+        return None
+    q = policy.q
+    if (not isinstance(q, QFunction) or type(q).ttr_next is not QFunction.ttr_next
+            or type(q)._ttr_successors is not QFunction._ttr_successors or not q._product):
+        return None
+    table = q.table
+    if not isinstance(table, TTRTable) or type(table).lookup_product is not TTRTable.lookup_product:
+        return None
+    vals = table.values
+    dt = vals.dtype
+    tensors = (states, goals, log_w, log_wc)
+    if (dt not in (torch.float32, torch.float64) or vals.device.type != "cpu"
+            or any(t.device.type != "cpu" or t.dtype != dt for t in tensors) or idx.device.type != "cpu"
+            or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors + (vals,)))):
+        return None
+    kernel = load_kernel()
+    if kernel is None or not hasattr(kernel, "filter_terms"):
+        return None
+    check_states(goals, "goals", 3)
+    betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))
+    gammas = _check_gamma(torch.as_tensor(gammas).detach().to("cpu", torch.float64).reshape(-1))
+    s = table.settings
+    ll, pbar = kernel.filter_terms(
+        _xy_major(table), states.contiguous(), goals.contiguous(), q._omegas.detach().to(torch.float64).contiguous(),
+        q._accels.detach().to(torch.float64).contiguous(), gammas.contiguous(), betas.contiguous(),
+        log_w.contiguous(), idx.to(torch.int64).contiguous(), log_wc.contiguous(), float(q.h), float(V_MAX),
+        float(s.extent), float(s.xy_warp), float(s.v_max), float(s.v_warp), float(s.a_max), float(s.target_radius))
+    return ll, pbar

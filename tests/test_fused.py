@@ -10,7 +10,9 @@ import pytest
 import torch
 
 from navintent_torch import fused
-from navintent_torch.filter import run_filter
+from navintent_torch.belief import Belief
+from navintent_torch.dynamics import ControlSet
+from navintent_torch.filter import FilterConfig, IntentFilter, run_filter
 from navintent_torch.policy import BoltzmannPolicy
 from navintent_torch.synth import make_dataset
 from navintent_torch.testing import assert_close
@@ -72,9 +74,10 @@ def test_fused_broadcasts_and_follows_value_changes(kernel, small_table):
         assert_close(table.lookup_product(x, y, th, v), 2.0 * ref, atol=1e-9)
 
 
-def test_filter_with_and_without_the_fused_kernel(kernel, small_table, monkeypatch):
-    """The whole filter gives the same beliefs on either look-up path (float64)."""
-    q = QFunction(copy.deepcopy(small_table).double())
+@pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-8), (torch.float32, 1e-4)])
+def test_filter_with_and_without_the_fused_kernel(kernel, small_table, monkeypatch, dtype, atol):
+    """The whole filter gives the same beliefs with the fused kernels and with tensor operations."""
+    q = QFunction(copy.deepcopy(small_table).to(dtype))
     policy = BoltzmannPolicy(q)
     with torch.no_grad():
         data = make_dataset(6, 3, policy=policy, t_max=3.0, min_goal_distance=3.0)
@@ -82,8 +85,82 @@ def test_filter_with_and_without_the_fused_kernel(kernel, small_table, monkeypat
     for flag in ("1", "0"):
         monkeypatch.setenv("NAVINTENT_FUSED", flag)
         runs.append(run_filter(policy, data.states, data.controls, data.state_mask, generator=4, record=False))
-    assert_close(runs[0].belief.log_w.exp(), runs[1].belief.log_w.exp(), atol=1e-8)
-    assert_close(runs[0].belief.goals, runs[1].belief.goals, atol=1e-8)
+    assert_close(runs[0].belief.log_w.exp(), runs[1].belief.log_w.exp(), atol=atol)
+    assert_close(runs[0].belief.goals, runs[1].belief.goals, atol=atol)
+    assert_close(runs[0].belief.zeta, runs[1].belief.zeta, atol=atol)
+
+
+def _terms_case(table, controls, gammas, betas, B, G, dtype, gen):
+    """A filter, a belief with uneven weights (one particle of weight 0) and states whose goals lie
+    near, far from and outside the table, for comparing the fused and tensor likelihood terms."""
+    policy = BoltzmannPolicy(QFunction(table, controls=controls))
+    filt = IntentFilter(policy, FilterConfig(n_goals=G, betas=betas, gammas=gammas))
+    states = torch.cat([torch.randn(B, 2, generator=gen, dtype=torch.float64) * 4,
+                        torch.randn(B, 1, generator=gen, dtype=torch.float64) * 3,
+                        torch.rand(B, 1, generator=gen, dtype=torch.float64) * 2.2], -1).to(dtype)
+    bel = filt.init(states, generator=3)
+    goals = bel.goals.clone()
+    goals[0, 0] = torch.cat([states[0, :2], states[0, 2:3]])  # the goal at the person: on the target ball
+    goals[1, 1, :2] = states[1, :2] + 30.0  # far outside the table
+    log_w = bel.log_w + torch.randn(bel.log_w.shape, generator=gen, dtype=torch.float64).to(dtype)
+    log_w[2, 0] = -math.inf
+    log_w = log_w - torch.logsumexp(log_w, dim=(1, 2, 3), keepdim=True)
+    bel = Belief(goals=goals, log_w=log_w, betas=bel.betas, gammas=bel.gammas, zeta=bel.zeta, redraws=bel.redraws)
+    return policy, filt, states, bel
+
+
+@pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-11), (torch.float32, 2e-5)])
+@pytest.mark.parametrize("gammas,betas", [((0.9, 0.99), (0.1, 10.0)), ((0.5, 0.995, 1.0), (0.0, 3.0, 60.0))])
+@pytest.mark.parametrize("controls", [None, ControlSet(omegas=(-1.0, 0.0, 1.5), accels=(-1.0, 0.0, 0.5, 1.0))])
+@pytest.mark.parametrize("continuous", [False, True])
+def test_filter_terms_equal_the_tensor_path(kernel, small_table, dtype, atol, gammas, betas, controls, continuous):
+    """The fused likelihood step against the filter's tensor path: log-likelihoods and the predictive,
+    with padding (37 trajectories, 7 goals, a 12-control set), gamma = 1, beta = 0, beta A far below
+    the float exponent range, a zero-weight particle, goals on the target ball and off the table."""
+    table = copy.deepcopy(small_table).to(dtype)
+    gen = torch.Generator().manual_seed(5)
+    ctl = None if controls is None else controls.tensor(dtype)
+    policy, filt, states, bel = _terms_case(table, ctl, gammas, betas, 37, 7, dtype, gen)
+    U = policy.controls.shape[0]
+    if continuous:
+        lo, hi = policy.controls.amin(0), policy.controls.amax(0)
+        c = lo + (hi - lo) * torch.rand(37, 2, generator=gen, dtype=torch.float64).to(dtype)
+        idx, wts = filt._control_weights(c, dtype)
+        assert idx.shape[1] == 4
+    else:
+        idx = torch.randint(0, U, (37, 1), generator=gen)
+        wts = torch.ones(37, 1, dtype=dtype)
+    with torch.no_grad():
+        got = fused.filter_terms(policy, states, bel.goals, bel.betas, bel.gammas, bel.log_w, idx, wts.log())
+        ll, pbar = filt._terms(bel, states, bel.betas, idx, wts)
+    assert got is not None, "the fused likelihood step did not apply to the TTR policy"
+    assert got[0].shape == ll.shape == (37, 7, len(betas), len(gammas)) and got[1].shape == pbar.shape == (37, U)
+    assert got[0].dtype == got[1].dtype == dtype
+    assert float(ll.min()) < -5.0  # unlikely controls are in the test
+    assert_close(got[0], ll, atol=atol, rtol=atol)
+    assert_close(got[1], pbar, atol=atol * float(pbar.max()), rtol=atol)
+
+
+def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, monkeypatch):
+    from navintent_torch.residual import ResidualPolicy
+    gen = torch.Generator().manual_seed(6)
+    policy, filt, states, bel = _terms_case(small_table, None, (0.9, 0.99), (0.1, 10.0), 4, 3, torch.float32, gen)
+    idx, lwc = torch.zeros(4, 1, dtype=torch.int64), torch.zeros(4, 1)
+    args = (states, bel.goals, bel.betas, bel.gammas, bel.log_w, idx, lwc)
+    assert fused.filter_terms(policy, *args) is not None
+    bad = bel.goals.clone()
+    bad[3, 2, 0] = math.nan
+    with pytest.raises(ValueError, match="goals contains NaN"):
+        fused.filter_terms(policy, states, bad, *args[2:])
+    with pytest.raises(ValueError, match="gamma"):
+        fused.filter_terms(policy, states, bel.goals, bel.betas, torch.tensor([0.9, 1.5]), *args[4:])
+    with pytest.raises(ValueError, match="beta"):
+        fused.filter_terms(policy, states, bel.goals, torch.tensor([-1.0, 1.0]), *args[3:])
+    # a policy on another value, another dtype than the table's, or the switch: the tensor path
+    assert fused.filter_terms(ResidualPolicy(policy.q), *args) is None
+    assert fused.filter_terms(policy, *(a.double() if a.is_floating_point() else a for a in args)) is None
+    monkeypatch.setenv("NAVINTENT_FUSED", "0")
+    assert fused.filter_terms(policy, *args) is None
 
 
 def test_fallbacks(small_table, monkeypatch):

@@ -1,0 +1,458 @@
+// Fused CPU kernels of navintent_torch (see fused.py, which builds this file with load_inline).
+//
+// successor_lookup: the TTR of the successors of many states under a product control set.
+// filter_terms:     one step of the intent filter's likelihood for a batch of trajectories: goal
+//                   frames, successor look-ups, advantages per discount, exp(beta A) per optimality,
+//                   the normalizers, the log-likelihood of the observed control and the predictive
+//                   control distribution, in one pass over each trajectory (everything stays in cache).
+//
+// The table is passed in x-y-major order (N, N, J, L): the (heading, speed) block of one x-y node is
+// contiguous, so the successors of a state read a few contiguous runs.
+#include <torch/extension.h>
+#include <ATen/Parallel.h>
+#include <algorithm>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <limits>
+#include <vector>
+
+namespace {
+
+// ---------------------------------------------------------------------------------------------
+// The table's geometry and the look-up of one successor set
+// ---------------------------------------------------------------------------------------------
+struct Geometry {
+  int64_t N, J, L;
+  double E, xw, vmax, vw, amax, r, sx, sv, dth, r2, inv_dth, inv_J;
+};
+
+Geometry make_geometry(int64_t N, int64_t J, int64_t L, double E, double xw, double vmax, double vw,
+                       double amax, double r) {
+  Geometry g;
+  g.N = N; g.J = J; g.L = L; g.E = E; g.xw = xw; g.vmax = vmax; g.vw = vw; g.amax = amax; g.r = r;
+  g.sx = xw > 0 ? std::sinh(xw) / E : 0.0;
+  g.sv = vw > 0 ? std::expm1(vw) / vmax : 0.0;
+  g.dth = 2.0 * M_PI / (double)J;
+  g.r2 = r * r;
+  g.inv_dth = (double)J / (2.0 * M_PI);
+  g.inv_J = 1.0 / (double)J;
+  return g;
+}
+
+// the speed part of a look-up (one per acceleration): lower node, fraction, the conservative
+// continuation beyond the speed range, and v^2 for the target ball
+struct SpeedPart {
+  std::vector<int64_t> l0;
+  std::vector<double> tl, ev, v2;
+  explicit SpeedPart(int64_t na) : l0(na), tl(na), ev(na), v2(na) {}
+  template <typename S>
+  void set(const Geometry& g, const S* vv, int64_t na) {
+    for (int64_t a = 0; a < na; ++a) {
+      const double v = (double)vv[a];
+      const double vc = std::min(std::max(v, 0.0), g.vmax);
+      ev[a] = std::abs(v - vc) / g.amax;
+      const double s = g.vw > 0 ? std::log1p(vc * g.sv) / g.vw : vc / g.vmax;
+      const double fl = s * (double)(g.L - 1);
+      l0[a] = std::min(std::max((int64_t)std::floor(fl), (int64_t)0), g.L - 2);
+      tl[a] = fl - (double)l0[a];
+      v2[a] = v * v;
+    }
+  }
+};
+
+// TTR of the NW x NA successors at goal-frame position (x, y) (shared by every control), headings
+// th[w] (any real value) and the speed part sp: out[w * NA + a]
+template <typename T, typename S, typename O>
+inline void lookup_successors(const T* vals, const Geometry& g, double x, double y, const S* th,
+                              const SpeedPart& sp, int64_t NW, int64_t NA, O* out) {
+  const int64_t N = g.N, J = g.J, L = g.L, JL = J * L;
+  const double E = g.E;
+  const double xc = std::min(std::max(x, -E), E), yc = std::min(std::max(y, -E), E);
+  const double extra_d = std::hypot(x - xc, y - yc) / g.vmax;
+  double gx = g.xw > 0 ? std::asinh(xc * g.sx) / g.xw : xc / E;
+  double gy = g.xw > 0 ? std::asinh(yc * g.sx) / g.xw : yc / E;
+  gx = std::min(std::max(gx, -1.0), 1.0);
+  gy = std::min(std::max(gy, -1.0), 1.0);
+  const double fx = (gx + 1.0) * 0.5 * (double)(N - 1), fy = (gy + 1.0) * 0.5 * (double)(N - 1);
+  const int64_t ix = std::min(std::max((int64_t)std::floor(fx), (int64_t)0), N - 2);
+  const int64_t iy = std::min(std::max((int64_t)std::floor(fy), (int64_t)0), N - 2);
+  const double tx = fx - (double)ix, ty = fy - (double)iy;
+  const double w00 = (1 - tx) * (1 - ty), w01 = (1 - tx) * ty, w10 = tx * (1 - ty), w11 = tx * ty;
+  const T* c00 = vals + (ix * N + iy) * JL;
+  const T* c01 = c00 + JL;
+  const T* c10 = c00 + N * JL;
+  const T* c11 = c10 + JL;
+  const double pos2 = x * x + y * y;
+  const bool near = pos2 <= g.r2;
+  for (int64_t w = 0; w < NW; ++w) {
+    double ti = ((double)th[w] + M_PI) * g.inv_dth;
+    ti -= std::floor(ti * g.inv_J) * (double)J;  // [0, J]; J itself (round-off) interpolates to node 0
+    const int64_t j0 = std::min(std::max((int64_t)std::floor(ti), (int64_t)0), J - 1);
+    const int64_t j1 = j0 + 1 == J ? 0 : j0 + 1;
+    const double fr = ti - (double)j0;
+    const double wrapped = ti * g.dth - M_PI;
+    const int64_t o0 = j0 * L, o1 = j1 * L;
+    for (int64_t a = 0; a < NA; ++a) {
+      const int64_t k0 = o0 + sp.l0[a], k1 = o1 + sp.l0[a];
+      const double u = sp.tl[a];
+      // bilinear in x-y at the four (heading, speed) nodes, then linear in speed and heading
+      const double a0 = w00 * c00[k0] + w01 * c01[k0] + w10 * c10[k0] + w11 * c11[k0];
+      const double a1 = w00 * c00[k0 + 1] + w01 * c01[k0 + 1] + w10 * c10[k0 + 1] + w11 * c11[k0 + 1];
+      const double b0 = w00 * c00[k1] + w01 * c01[k1] + w10 * c10[k1] + w11 * c11[k1];
+      const double b1 = w00 * c00[k1 + 1] + w01 * c01[k1 + 1] + w10 * c10[k1 + 1] + w11 * c11[k1 + 1];
+      const double h0 = a0 + u * (a1 - a0), h1 = b0 + u * (b1 - b0);
+      double t = h0 + fr * (h1 - h0) + extra_d + sp.ev[a];
+      if (near && pos2 + wrapped * wrapped + sp.v2[a] <= g.r2) t = 0.0;
+      out[w * NA + a] = (O)t;
+    }
+  }
+}
+
+template <typename T>
+void successor_lookup_run(const T* vals, const Geometry& g, const T* px, const T* py, const T* th,
+                          const T* vv, T* out, int64_t P, int64_t NW, int64_t NA) {
+  at::parallel_for(0, P, 256, [&](int64_t p0, int64_t p1) {
+    SpeedPart sp(NA);
+    for (int64_t p = p0; p < p1; ++p) {
+      sp.set(g, vv + p * NA, NA);
+      lookup_successors(vals, g, (double)px[p], (double)py[p], th + p * NW, sp, NW, NA, out + p * NW * NA);
+    }
+  });
+}
+
+// ---------------------------------------------------------------------------------------------
+// Short SIMD vectors (GCC/Clang vector extensions, 64 bytes: one AVX-512 register, or split by the
+// compiler into narrower ones) with exp and log accurate to a few units in the last place
+// ---------------------------------------------------------------------------------------------
+template <typename T> struct Vec;
+template <> struct Vec<float> {
+  typedef float V __attribute__((vector_size(64)));
+  typedef int32_t I __attribute__((vector_size(64)));
+  static constexpr int W = 16;
+  static constexpr float lo = -87.0f, hi = 88.0f;         // exp: below lo -> 0 (float32 normals end at -87.3)
+  static constexpr float magic = 12582912.0f;              // 1.5 * 2^23: adding it rounds to an integer
+  static constexpr float ln2hi = 0.693359375f, ln2lo = -2.12194440e-4f;
+  static constexpr int ndeg = 7;                            // Taylor degree on |r| <= ln2 / 2: error < 6e-9
+  static constexpr int nlog = 5;                            // atanh series terms for log
+  static constexpr int mant = 23, bias = 127;
+  static constexpr int32_t mant_mask = 0x007fffff, one_bits = 0x3f800000;
+};
+template <> struct Vec<double> {
+  typedef double V __attribute__((vector_size(64)));
+  typedef int64_t I __attribute__((vector_size(64)));
+  static constexpr int W = 8;
+  static constexpr double lo = -708.0, hi = 709.0;
+  static constexpr double magic = 6755399441055744.0;      // 1.5 * 2^52
+  static constexpr double ln2hi = 6.93147180369123816490e-01, ln2lo = 1.90821492927058770002e-10;
+  static constexpr int ndeg = 13;                           // error < 1e-17
+  static constexpr int nlog = 11;
+  static constexpr int mant = 52, bias = 1023;
+  static constexpr int64_t mant_mask = 0x000fffffffffffffLL, one_bits = 0x3ff0000000000000LL;
+};
+
+template <typename T>
+inline typename Vec<T>::V vload(const T* p) {
+  typename Vec<T>::V v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+template <typename T>
+inline void vstore(T* p, typename Vec<T>::V v) { std::memcpy(p, &v, sizeof v); }
+template <typename T>
+inline typename Vec<T>::V vset(T s) {
+  typename Vec<T>::V v = {};
+  return v + s;
+}
+template <typename T>
+inline T hsum(typename Vec<T>::V v) {  // pairwise: log2(W) dependent additions, not W
+  T a[Vec<T>::W];
+  std::memcpy(a, &v, sizeof a);
+  for (int w = Vec<T>::W / 2; w >= 1; w /= 2)
+    for (int i = 0; i < w; ++i) a[i] += a[i + w];
+  return a[0];
+}
+
+// exp(x): x = n ln2 + r, |r| <= ln2/2, Taylor polynomial of r times 2^n; 0 below lo, NaN stays NaN
+template <typename T>
+inline typename Vec<T>::V vexp(typename Vec<T>::V x) {
+  typedef Vec<T> C;
+  typedef typename C::V V;
+  typedef typename C::I I;
+  const V lo = vset<T>(C::lo), hi = vset<T>(C::hi);
+  V xc = x < lo ? lo : x;
+  xc = xc > hi ? hi : xc;
+  const V t = xc * (T)1.4426950408889634 + C::magic;
+  const V n = t - C::magic;
+  V r = xc - n * C::ln2hi;
+  r = r - n * C::ln2lo;
+  T coef[C::ndeg + 1];
+  coef[0] = 1;
+  for (int k = 1; k <= C::ndeg; ++k) coef[k] = coef[k - 1] / (T)k;
+  V p = vset<T>(coef[C::ndeg]);
+  for (int k = C::ndeg - 1; k >= 0; --k) p = p * r + coef[k];
+  const I ni = __builtin_convertvector(n, I);
+  const V scale = (V)((ni + C::bias) << C::mant);
+  const V res = p * scale;
+  return x < lo ? vset<T>(0) : res;
+}
+
+// expm1(x) = 2^n (p(r) - 1) + (2^n - 1) with p(r) - 1 = r (1 + r/2 + ...): no cancellation for
+// small |x| (n = 0); x < lo gives -1
+template <typename T>
+inline typename Vec<T>::V vexpm1(typename Vec<T>::V x) {
+  typedef Vec<T> C;
+  typedef typename C::V V;
+  typedef typename C::I I;
+  const V lo = vset<T>(C::lo), hi = vset<T>(C::hi);
+  V xc = x < lo ? lo : x;
+  xc = xc > hi ? hi : xc;
+  const V t = xc * (T)1.4426950408889634 + C::magic;
+  const V n = t - C::magic;
+  V r = xc - n * C::ln2hi;
+  r = r - n * C::ln2lo;
+  T coef[C::ndeg + 1];
+  coef[0] = 1;
+  for (int k = 1; k <= C::ndeg; ++k) coef[k] = coef[k - 1] / (T)(k + 1);  // 1/(k+1)!
+  V q = vset<T>(coef[C::ndeg - 1]);
+  for (int k = C::ndeg - 2; k >= 0; --k) q = q * r + coef[k];
+  q = q * r;  // p(r) - 1
+  const I ni = __builtin_convertvector(n, I);
+  const V scale = (V)((ni + C::bias) << C::mant);
+  const V res = scale * q + (scale - (T)1);
+  return x < lo ? vset<T>(-1) : res;
+}
+
+// log(x) for positive normal x: x = 2^e m, m in [sqrt(1/2), sqrt(2)), log m = 2 atanh((m-1)/(m+1))
+template <typename T>
+inline typename Vec<T>::V vlog(typename Vec<T>::V x) {
+  typedef Vec<T> C;
+  typedef typename C::V V;
+  typedef typename C::I I;
+  const I bits = (I)x;
+  I e = (bits >> C::mant) - C::bias;
+  V m = (V)((bits & C::mant_mask) | C::one_bits);  // [1, 2)
+  const auto big = m > vset<T>((T)1.4142135623730951);
+  m = big ? m * (T)0.5 : m;
+  e = big ? e + 1 : e;
+  const V s = (m - (T)1) / (m + (T)1);
+  const V s2 = s * s;
+  V p = vset<T>((T)1 / (T)(2 * C::nlog + 1));
+  for (int k = C::nlog - 1; k >= 0; --k) p = p * s2 + (T)1 / (T)(2 * k + 1);
+  return __builtin_convertvector(e, V) * (T)0.6931471805599453 + (T)2 * s * p;
+}
+
+inline int64_t round_up(int64_t n, int64_t w) { return (n + w - 1) / w * w; }
+
+// ---------------------------------------------------------------------------------------------
+// The filter's likelihood step
+// ---------------------------------------------------------------------------------------------
+template <typename T>
+void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const T* goals, const double* om,
+                      const double* ac, const double* gam, const double* bet, const T* logw, const int64_t* idx,
+                      const T* logwc, T* ll, T* pbar, int64_t B, int64_t G, int64_t NW, int64_t NA, int64_t NB,
+                      int64_t NG, int64_t C, double h, double v_clamp) {
+  typedef Vec<T> VT;
+  typedef typename VT::V V;
+  typedef Vec<double> VD;
+  typedef typename VD::V VDv;
+  const int64_t U = NW * NA;
+  const int64_t Up = round_up(U, 16);       // a whole number of float and double vectors
+  const int64_t H = NB * NG, GH = G * H;    // hypotheses per goal, per trajectory
+  const int64_t GHp = round_up(GH, VT::W);
+  const double inf = std::numeric_limits<double>::infinity();
+  // per discount: log gamma / h and c = -h / expm1(log gamma) = h / (1 - gamma)
+  std::vector<double> lgh(NG), lg(NG), cg(NG);
+  std::vector<char> one(NG);
+  for (int64_t k = 0; k < NG; ++k) {
+    one[k] = gam[k] >= 1.0;
+    lg[k] = one[k] ? 0.0 : std::log(gam[k]);
+    lgh[k] = lg[k] / h;
+    cg[k] = one[k] ? 0.0 : -h / std::expm1(lg[k]);
+  }
+  at::parallel_for(0, B, 4, [&](int64_t b0, int64_t b1) {
+    SpeedPart sp(NA);
+    std::vector<double> nv(NA), nth(NW), ttr(Up);
+    std::vector<T> advt(Up), ttrt(Up), ebuf((size_t)GH * Up), z(GHp), lw(GHp), lz(GHp), res(GHp), wg(GHp), mx(GHp);
+    std::vector<T> xo((size_t)C * GHp);
+    std::vector<double> aobs(C);
+    std::vector<typename VT::I> lanes(Up / VT::W);  // per chunk of controls: lane < U
+    for (int64_t q = 0; q < Up / VT::W; ++q) {
+      typename VT::I l;
+      for (int i = 0; i < VT::W; ++i) l[i] = q * VT::W + i < U ? -1 : 0;
+      lanes[q] = l;
+    }
+    const V zero = vset<T>(0);
+    for (int64_t b = b0; b < b1; ++b) {
+      const T* zb = states + b * 4;
+      const double x = zb[0], yy = zb[1], th = zb[2], v = zb[3];
+      const double cth = std::cos(th), sth = std::sin(th), hv = h * v;
+      for (int64_t a = 0; a < NA; ++a) nv[a] = std::min(std::max(v + h * ac[a], 0.0), v_clamp);
+      sp.set(geo, nv.data(), NA);  // the speeds do not depend on the goal
+      const int64_t* ib = idx + b * C;
+      const T* lwc = logwc + b * C;
+      for (int64_t g = 0; g < G; ++g) {
+        // the state in the goal's frame, stepped there (the position update is shared by every control)
+        const T* gb = goals + (b * G + g) * 3;
+        const double gth = gb[2], cgt = std::cos(gth), sgt = std::sin(gth);
+        const double dx = x - gb[0], dy = yy - gb[1];
+        const double cl = cth * cgt + sth * sgt, sl = sth * cgt - cth * sgt;  // cos, sin of th - gth
+        const double lx = cgt * dx + sgt * dy + hv * cl, ly = cgt * dy - sgt * dx + hv * sl;
+        const double lth = th - gth;
+        for (int64_t w = 0; w < NW; ++w) nth[w] = lth + h * om[w];
+        lookup_successors(vals, geo, lx, ly, nth.data(), sp, NW, NA, ttr.data());
+        for (int64_t u = U; u < Up; ++u) ttr[u] = inf;
+        VDv mv = vload<double>(&ttr[0]);
+        for (int64_t u = VD::W; u < Up; u += VD::W) {
+          const VDv t = vload<double>(&ttr[u]);
+          mv = t < mv ? t : mv;
+        }
+        double tmin = inf;
+        for (int i = 0; i < VD::W; ++i) tmin = mv[i] < tmin ? mv[i] : tmin;
+        for (int64_t u = U; u < Up; ++u) ttr[u] = tmin;
+        for (int64_t u = 0; u < Up; ++u) ttrt[u] = (T)(ttr[u] - tmin);  // >= 0, 0 at the best control
+        for (int64_t k = 0; k < NG; ++k) {
+          // advantages A = Q - max Q = f (gamma^((ttr - tmin) / h) - 1), f = c gamma^(tmin / h + 1)
+          if (one[k]) {
+            for (int64_t u = 0; u < Up; ++u) advt[u] = -ttrt[u];
+          } else {
+            const T f = (T)(cg[k] * std::exp((tmin / h + 1.0) * lg[k]));
+            const T l = (T)lgh[k];
+            for (int64_t u = 0; u < Up; u += VT::W) vstore<T>(&advt[u], f * vexpm1<T>(vload<T>(&ttrt[u]) * l));
+          }
+          for (int64_t c = 0; c < C; ++c) aobs[c] = advt[ib[c]];
+          for (int64_t j = 0; j < NB; ++j) {
+            const int64_t row = (g * NB + j) * NG + k;  // (goal, beta, gamma), the belief's order
+            const double beta = bet[j];
+            const T bt = (T)beta;
+            T* e = &ebuf[(size_t)row * Up];
+            V acc = vset<T>(0);
+            for (int64_t u = 0, q = 0; u < Up; u += VT::W, ++q) {
+              V ev = vexp<T>(vload<T>(&advt[u]) * bt);
+              ev = lanes[q] ? ev : zero;  // the padding lanes beyond U count as probability 0
+              vstore<T>(e + u, ev);
+              acc += ev;
+            }
+            z[row] = hsum<T>(acc);  // >= 1: the best control contributes exp(0)
+            // beta A + log w at the observed control's corners, and their maximum
+            T m = -std::numeric_limits<T>::infinity();
+            for (int64_t c = 0; c < C; ++c) {
+              const T xc = (T)(beta * aobs[c]) + lwc[c];
+              xo[c * GHp + row] = xc;
+              m = std::max(m, xc);
+            }
+            mx[row] = m;
+          }
+        }
+      }
+      // vectorized over the (goal, beta, gamma) rows: log Z, the log-likelihood, the predictive weights
+      const T* lwb = logw + b * GH;
+      for (int64_t r = 0; r < GHp; ++r) {
+        if (r < GH) {
+          lw[r] = lwb[r];
+        } else {
+          lw[r] = -std::numeric_limits<T>::infinity();
+          z[r] = 1;
+          mx[r] = 0;
+          for (int64_t c = 0; c < C; ++c) xo[c * GHp + r] = 0;
+        }
+      }
+      for (int64_t r = 0; r < GHp; r += VT::W) {
+        const V lzv = vlog<T>(vload<T>(&z[r]));
+        vstore<T>(&lz[r], lzv);
+        vstore<T>(&wg[r], vexp<T>(vload<T>(&lw[r]) - lzv));
+        if (C == 1) {
+          vstore<T>(&res[r], vload<T>(&xo[r]) - lzv);
+        } else {  // log sum_c w_c exp(beta A_c) = m + log sum_c exp(x_c - m), the sum >= 1
+          const V m = vload<T>(&mx[r]);
+          V s = vset<T>(0);
+          for (int64_t c = 0; c < C; ++c) s += vexp<T>(vload<T>(&xo[c * GHp + r]) - m);
+          vstore<T>(&res[r], m + vlog<T>(s) - lzv);
+        }
+      }
+      std::memcpy(ll + b * GH, res.data(), sizeof(T) * GH);
+      // predictive: sum over the rows of w / Z exp(beta A)
+      T* pb = pbar + b * U;
+      std::vector<V> accs(Up / VT::W, vset<T>(0));
+      for (int64_t r = 0; r < GH; ++r) {
+        const T wr = wg[r];
+        if (wr == 0) continue;
+        const T* e = &ebuf[(size_t)r * Up];
+        for (int64_t k = 0; k < Up / VT::W; ++k) accs[k] += wr * vload<T>(e + k * VT::W);
+      }
+      for (int64_t k = 0; k < Up / VT::W; ++k)
+        for (int64_t i = 0; i < VT::W && k * VT::W + i < U; ++i) pb[k * VT::W + i] = accs[k][i];
+    }
+  });
+}
+
+Geometry geometry_of(const torch::Tensor& vals, double E, double xw, double vmax, double vw, double amax,
+                     double r) {
+  TORCH_CHECK(vals.dim() == 4 && vals.is_contiguous(), "values must be a contiguous (N, N, J, L) tensor");
+  const int64_t N = vals.size(0), J = vals.size(2), L = vals.size(3);
+  TORCH_CHECK(vals.size(1) == N && N >= 2 && L >= 2 && J >= 1, "bad table shape");
+  return make_geometry(N, J, L, E, xw, vmax, vw, amax, r);
+}
+
+}  // namespace
+
+torch::Tensor successor_lookup(torch::Tensor vals, torch::Tensor px, torch::Tensor py, torch::Tensor th,
+                               torch::Tensor vv, double E, double xw, double vmax, double vw, double amax,
+                               double r) {
+  const Geometry g = geometry_of(vals, E, xw, vmax, vw, amax, r);
+  TORCH_CHECK(px.dim() == 1 && py.sizes() == px.sizes() && th.dim() == 2 && vv.dim() == 2 &&
+              th.size(0) == px.size(0) && vv.size(0) == px.size(0), "bad shapes");
+  TORCH_CHECK(px.is_contiguous() && py.is_contiguous() && th.is_contiguous() && vv.is_contiguous(),
+              "inputs must be contiguous");
+  TORCH_CHECK(vals.scalar_type() == px.scalar_type() && px.scalar_type() == py.scalar_type() &&
+              px.scalar_type() == th.scalar_type() && px.scalar_type() == vv.scalar_type(), "dtypes differ");
+  const int64_t P = px.size(0), NW = th.size(1), NA = vv.size(1);
+  auto out = torch::empty({P, NW, NA}, px.options());
+  AT_DISPATCH_FLOATING_TYPES(px.scalar_type(), "successor_lookup", [&] {
+    successor_lookup_run<scalar_t>(vals.data_ptr<scalar_t>(), g, px.data_ptr<scalar_t>(), py.data_ptr<scalar_t>(),
+                                   th.data_ptr<scalar_t>(), vv.data_ptr<scalar_t>(), out.data_ptr<scalar_t>(),
+                                   P, NW, NA);
+  });
+  return out;
+}
+
+std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states, torch::Tensor goals,
+                                        torch::Tensor omegas, torch::Tensor accels, torch::Tensor gammas,
+                                        torch::Tensor betas, torch::Tensor log_w, torch::Tensor idx,
+                                        torch::Tensor log_wc, double h, double v_clamp, double E, double xw,
+                                        double vmax, double vw, double amax, double r) {
+  const Geometry geo = geometry_of(vals, E, xw, vmax, vw, amax, r);
+  const auto dt = vals.scalar_type();
+  TORCH_CHECK(states.dim() == 2 && states.size(1) == 4, "states must be (B, 4)");
+  const int64_t B = states.size(0);
+  TORCH_CHECK(goals.dim() == 3 && goals.size(0) == B && goals.size(2) == 3, "goals must be (B, G, 3)");
+  const int64_t G = goals.size(1);
+  const int64_t NW = omegas.numel(), NA = accels.numel(), NG = gammas.numel(), NB = betas.numel();
+  TORCH_CHECK(log_w.dim() == 4 && log_w.size(0) == B && log_w.size(1) == G && log_w.size(2) == NB &&
+              log_w.size(3) == NG, "log_w must be (B, G, Nb, Ng)");
+  TORCH_CHECK(idx.dim() == 2 && idx.size(0) == B && idx.scalar_type() == torch::kInt64, "idx must be (B, C) int64");
+  const int64_t C = idx.size(1);
+  TORCH_CHECK(C >= 1 && log_wc.dim() == 2 && log_wc.size(0) == B && log_wc.size(1) == C, "log_wc must be (B, C)");
+  TORCH_CHECK(omegas.scalar_type() == torch::kFloat64 && accels.scalar_type() == torch::kFloat64 &&
+              gammas.scalar_type() == torch::kFloat64 && betas.scalar_type() == torch::kFloat64,
+              "omegas, accels, gammas and betas must be float64");
+  for (const auto* t : {&states, &goals, &log_w, &log_wc})
+    TORCH_CHECK(t->scalar_type() == dt && t->is_contiguous(), "states, goals, log_w and log_wc must be contiguous "
+                "and of the table's dtype");
+  TORCH_CHECK(idx.is_contiguous() && omegas.is_contiguous() && accels.is_contiguous() && gammas.is_contiguous() &&
+              betas.is_contiguous(), "inputs must be contiguous");
+  const int64_t U = NW * NA;
+  TORCH_CHECK(NW >= 1 && NA >= 1 && NG >= 1 && NB >= 1 && G >= 1, "empty control set or hypothesis grid");
+  TORCH_CHECK(idx.numel() == 0 || (idx.min().item<int64_t>() >= 0 && idx.max().item<int64_t>() < U),
+              "control index out of range");
+  auto ll = torch::empty({B, G, NB, NG}, states.options());
+  auto pbar = torch::empty({B, U}, states.options());
+  AT_DISPATCH_FLOATING_TYPES(dt, "filter_terms", [&] {
+    filter_terms_run<scalar_t>(vals.data_ptr<scalar_t>(), geo, states.data_ptr<scalar_t>(), goals.data_ptr<scalar_t>(),
+                               omegas.data_ptr<double>(), accels.data_ptr<double>(), gammas.data_ptr<double>(),
+                               betas.data_ptr<double>(), log_w.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(),
+                               log_wc.data_ptr<scalar_t>(), ll.data_ptr<scalar_t>(), pbar.data_ptr<scalar_t>(),
+                               B, G, NW, NA, NB, NG, C, h, v_clamp);
+  });
+  return {ll, pbar};
+}
