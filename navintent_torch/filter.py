@@ -669,20 +669,16 @@ class IntentFilter(torch.nn.Module):
 
         betas = belief.betas.to(dtype)
         terms = filter_terms(self.policy, states, belief.goals, betas, belief.gammas, belief.log_w, idx, wts.log())
-        ll, pbar = terms if terms is not None else self._terms(belief, states, betas, idx, wts)
+        log_w, pbar, ess = terms if terms is not None else self._terms(belief, states, betas, idx, wts)
         pbar_obs = (pbar.gather(-1, idx) * wts).sum(-1)
         zeta_now = (1.0 - pbar_obs / pbar.amax(-1)).clamp(0.0, 1.0)
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now
-
-        log_w = belief.log_w + ll
-        log_w = log_w - torch.logsumexp(log_w, dim=(1, 2, 3), keepdim=True)
         new = Belief(goals=belief.goals, log_w=log_w, betas=belief.betas, gammas=belief.gammas,
                      zeta=zeta, redraws=belief.redraws)
 
         # resampling (where the goal marginal has degenerated)
         if cfg.ess_fraction > 0:
             u = _uniform(gen, B, (), dtype, device)
-            ess = effective_sample_size(torch.logsumexp(log_w, dim=(2, 3)))
             need = ess < cfg.ess_fraction * G
             if bool(need.any()):  # resample only those rows (the same numbers, less work)
                 rows = need.nonzero().squeeze(1)
@@ -711,9 +707,10 @@ class IntentFilter(torch.nn.Module):
         return new if bool(mask.all()) else _select(mask, new, belief)
 
     def _terms(self, belief, states, betas, idx, wts):
-        """The likelihood terms with tensor operations (the reference for :func:`~navintent_torch.fused.filter_terms`):
-        ``ll (B, G, Nb, Ng)`` log-likelihood of the observed control per hypothesis, ``pbar (B, U)``
-        the predictive control distribution (up to a factor)."""
+        """The Bayes step with tensor operations (the reference for :func:`~navintent_torch.fused.filter_terms`,
+        which returns the same): ``log_w (B, G, Nb, Ng)`` the normalized posterior log-weights,
+        ``pbar (B, U)`` the predictive control distribution before the update (up to a factor) and
+        ``ess (B,)`` the effective sample size of the posterior's goal marginal."""
         B, G = belief.goals.shape[:2]
         dtype, device = belief.log_w.dtype, belief.log_w.device
         # log P = beta A - log Z with the advantages A <= 0 of one policy call: the
@@ -741,7 +738,10 @@ class IntentFilter(torch.nn.Module):
         # one batched product per (beta, gamma, trajectory) summed over (beta, gamma)
         a = (belief.log_w.permute(2, 3, 0, 1) - log_z).exp_()  # (Nb, Ng, B, G)
         pbar = torch.bmm(a.reshape(Nb * Ng * B, 1, G), p.reshape(Nb * Ng * B, G, U)).reshape(Nb * Ng, B, U).sum(0)
-        return ll, pbar
+        log_w = belief.log_w + ll
+        log_w = log_w - torch.logsumexp(log_w, dim=(1, 2, 3), keepdim=True)
+        ess = effective_sample_size(torch.logsumexp(log_w, dim=(2, 3)))
+        return log_w, pbar, ess
 
     def _check_controls(self, controls, B, mask, device, dtype):
         if not isinstance(controls, torch.Tensor):

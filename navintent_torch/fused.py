@@ -179,12 +179,14 @@ def _xy_major(table) -> torch.Tensor:
 
 def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
                  log_w: torch.Tensor, idx: torch.Tensor, log_wc: torch.Tensor):
-    """The likelihood terms of one filter update in one fused pass, or ``None`` where the kernel
-    does not apply (then the filter uses its tensor path, which computes the same numbers).
+    """The Bayes step of one filter update in one fused pass, or ``None`` where the kernel does
+    not apply (then the filter uses its tensor path, ``IntentFilter._terms``, which computes the
+    same numbers).
 
     Per trajectory, goal and control: the successor in the goal's frame and its TTR; per discount the
-    advantages ``A = Q - max Q``; per optimality ``exp(beta A)`` and its normalizer ``Z``. Nothing of
-    size ``(B, G, Nb, Ng, U)`` is written to memory: each trajectory's terms stay in cache.
+    advantages ``A = Q - max Q``; per optimality ``exp(beta A)`` and its normalizer ``Z``; then the
+    likelihood of the observed control, the posterior and the predictive. Nothing of size
+    ``(B, G, Nb, Ng, U)`` is written to memory: each trajectory's terms stay in cache.
 
     Args:
         policy: the :class:`~navintent_torch.policy.BoltzmannPolicy` (applies when it is the TTR
@@ -194,12 +196,13 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
         betas: ``(Nb,)`` optimalities (>= 0); gammas: ``(Ng,)`` discounts in (0, 1].
         log_w: ``(B, G, Nb, Ng)`` log-weights of the belief before the update.
         idx: ``(B, C)`` int64 indices of the observed control's grid corners; ``log_wc (B, C)``
-            their log-weights.
+            their log-weights (the control's likelihood is ``sum_c w_c P(u_c | hypothesis)``).
 
     Returns:
-        ``(ll, pbar)``: ``ll (B, G, Nb, Ng)`` = ``log sum_c w_c P(u_c | hypothesis)`` and
-        ``pbar (B, U)`` = ``sum_hypotheses exp(log_w) P(u | hypothesis)``, the predictive (unnormalized
-        by the weights' sum), or ``None``.
+        ``(log_w_post, pbar, ess)``: ``log_w_post (B, G, Nb, Ng)`` the posterior log-weights
+        (normalized per trajectory), ``pbar (B, U)`` the predictive control distribution before the
+        update, ``sum_hypotheses exp(log_w) P(u | hypothesis)``, and ``ess (B,)`` the effective
+        sample size ``1 / sum_g m_g^2`` of the posterior's goal marginal ``m``; or ``None``.
 
     Raises:
         ValueError: goals with NaN/inf, a beta < 0 or a gamma outside (0, 1] (as the tensor path).
@@ -234,9 +237,10 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
     betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))
     gammas = _check_gamma(torch.as_tensor(gammas).detach().to("cpu", torch.float64).reshape(-1))
     s = table.settings
-    ll, pbar = kernel.filter_terms(
-        _xy_major(table), states.contiguous(), goals.contiguous(), q._omegas.detach().to(torch.float64).contiguous(),
+    log_w_post, pbar, ess = kernel.filter_terms(
+        _xy_major(table), states.contiguous(), goals.contiguous(), torch.cos(goals[..., 2]).contiguous(),
+        torch.sin(goals[..., 2]).contiguous(), q._omegas.detach().to(torch.float64).contiguous(),
         q._accels.detach().to(torch.float64).contiguous(), gammas.contiguous(), betas.contiguous(),
         log_w.contiguous(), idx.to(torch.int64).contiguous(), log_wc.contiguous(), float(q.h), float(V_MAX),
         float(s.extent), float(s.xy_warp), float(s.v_max), float(s.v_warp), float(s.a_max), float(s.target_radius))
-    return ll, pbar
+    return log_w_post, pbar, ess

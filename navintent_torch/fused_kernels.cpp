@@ -11,6 +11,7 @@
 #include <torch/extension.h>
 #include <ATen/Parallel.h>
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
@@ -109,10 +110,24 @@ inline void lookup_successors(const T* vals, const Geometry& g, double x, double
   }
 }
 
+// f(begin, end) over [0, n) in chunks handed out one at a time to torch's threads: a thread that
+// is slowed down (a shared machine) takes fewer chunks instead of holding up the whole call
+template <typename F>
+void parallel_chunks(int64_t n, int64_t chunk, const F& f) {
+  if (n <= 0) return;
+  const int64_t nchunks = (n + chunk - 1) / chunk;
+  std::atomic<int64_t> next(0);
+  const int64_t workers = std::min<int64_t>(at::get_num_threads(), nchunks);
+  at::parallel_for(0, workers, 1, [&](int64_t, int64_t) {
+    for (int64_t c = next.fetch_add(1); c < nchunks; c = next.fetch_add(1))
+      f(c * chunk, std::min(n, (c + 1) * chunk));
+  });
+}
+
 template <typename T>
 void successor_lookup_run(const T* vals, const Geometry& g, const T* px, const T* py, const T* th,
                           const T* vv, T* out, int64_t P, int64_t NW, int64_t NA) {
-  at::parallel_for(0, P, 256, [&](int64_t p0, int64_t p1) {
+  parallel_chunks(P, 256, [&](int64_t p0, int64_t p1) {
     SpeedPart sp(NA);
     for (int64_t p = p0; p < p1; ++p) {
       sp.set(g, vv + p * NA, NA);
@@ -248,9 +263,10 @@ inline int64_t round_up(int64_t n, int64_t w) { return (n + w - 1) / w * w; }
 // The filter's likelihood step
 // ---------------------------------------------------------------------------------------------
 template <typename T>
-void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const T* goals, const double* om,
+void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const T* goals, const T* gcos,
+                      const T* gsin, const double* om,
                       const double* ac, const double* gam, const double* bet, const T* logw, const int64_t* idx,
-                      const T* logwc, T* ll, T* pbar, int64_t B, int64_t G, int64_t NW, int64_t NA, int64_t NB,
+                      const T* logwc, T* ll, T* pbar, T* ess, int64_t B, int64_t G, int64_t NW, int64_t NA, int64_t NB,
                       int64_t NG, int64_t C, double h, double v_clamp) {
   typedef Vec<T> VT;
   typedef typename VT::V V;
@@ -260,6 +276,7 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
   const int64_t Up = round_up(U, 16);       // a whole number of float and double vectors
   const int64_t H = NB * NG, GH = G * H;    // hypotheses per goal, per trajectory
   const int64_t GHp = round_up(GH, VT::W);
+  const int64_t Gp = round_up(G, Vec<double>::W);
   const double inf = std::numeric_limits<double>::infinity();
   // per discount: log gamma / h and c = -h / expm1(log gamma) = h / (1 - gamma)
   std::vector<double> lgh(NG), lg(NG), cg(NG);
@@ -270,10 +287,10 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
     lgh[k] = lg[k] / h;
     cg[k] = one[k] ? 0.0 : -h / std::expm1(lg[k]);
   }
-  at::parallel_for(0, B, 4, [&](int64_t b0, int64_t b1) {
+  parallel_chunks(B, 8, [&](int64_t b0, int64_t b1) {
     SpeedPart sp(NA);
-    std::vector<double> nv(NA), nth(NW), ttr(Up);
-    std::vector<T> advt(Up), ttrt(Up), ebuf((size_t)GH * Up), z(GHp), lw(GHp), lz(GHp), res(GHp), wg(GHp), mx(GHp);
+    std::vector<double> nv(NA), nth(NW), ttr(Up), tmin(Gp), fk(NG * Gp);
+    std::vector<T> advt(Up), ttrt((size_t)G * Up), ebuf((size_t)GH * Up), z(GHp), lw(GHp), lz(GHp), res(GHp), wg(GHp), mx(GHp);
     std::vector<T> xo((size_t)C * GHp);
     std::vector<double> aobs(C);
     std::vector<typename VT::I> lanes(Up / VT::W);  // per chunk of controls: lane < U
@@ -286,19 +303,20 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
     for (int64_t b = b0; b < b1; ++b) {
       const T* zb = states + b * 4;
       const double x = zb[0], yy = zb[1], th = zb[2], v = zb[3];
-      const double cth = std::cos(th), sth = std::sin(th), hv = h * v;
+      const double cth = std::cos(th), sth = std::sin(th), hv = h * v;  // once per trajectory
       for (int64_t a = 0; a < NA; ++a) nv[a] = std::min(std::max(v + h * ac[a], 0.0), v_clamp);
       sp.set(geo, nv.data(), NA);  // the speeds do not depend on the goal
       const int64_t* ib = idx + b * C;
       const T* lwc = logwc + b * C;
+      // 1. per goal: the state in the goal's frame, stepped there (the position update is shared by
+      // every control), the successors' TTR, its least value tmin and ttr - tmin
       for (int64_t g = 0; g < G; ++g) {
-        // the state in the goal's frame, stepped there (the position update is shared by every control)
         const T* gb = goals + (b * G + g) * 3;
-        const double gth = gb[2], cgt = std::cos(gth), sgt = std::sin(gth);
+        const double cgt = gcos[b * G + g], sgt = gsin[b * G + g];
         const double dx = x - gb[0], dy = yy - gb[1];
         const double cl = cth * cgt + sth * sgt, sl = sth * cgt - cth * sgt;  // cos, sin of th - gth
         const double lx = cgt * dx + sgt * dy + hv * cl, ly = cgt * dy - sgt * dx + hv * sl;
-        const double lth = th - gth;
+        const double lth = th - (double)gb[2];
         for (int64_t w = 0; w < NW; ++w) nth[w] = lth + h * om[w];
         lookup_successors(vals, geo, lx, ly, nth.data(), sp, NW, NA, ttr.data());
         for (int64_t u = U; u < Up; ++u) ttr[u] = inf;
@@ -307,18 +325,31 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
           const VDv t = vload<double>(&ttr[u]);
           mv = t < mv ? t : mv;
         }
-        double tmin = inf;
-        for (int i = 0; i < VD::W; ++i) tmin = mv[i] < tmin ? mv[i] : tmin;
-        for (int64_t u = U; u < Up; ++u) ttr[u] = tmin;
-        for (int64_t u = 0; u < Up; ++u) ttrt[u] = (T)(ttr[u] - tmin);  // >= 0, 0 at the best control
+        double tm = inf;
+        for (int i = 0; i < VD::W; ++i) tm = mv[i] < tm ? mv[i] : tm;
+        tmin[g] = tm;
+        T* dt = &ttrt[(size_t)g * Up];
+        for (int64_t u = 0; u < U; ++u) dt[u] = (T)(ttr[u] - tm);  // >= 0, 0 at the best control
+        for (int64_t u = U; u < Up; ++u) dt[u] = 0;
+      }
+      // 2. per discount and goal: f = c gamma^(tmin / h + 1), vectorized over the goals
+      for (int64_t g = G; g < Gp; ++g) tmin[g] = 0;
+      for (int64_t k = 0; k < NG; ++k) {
+        if (one[k]) continue;
+        for (int64_t g = 0; g < Gp; g += VD::W)
+          vstore<double>(&fk[k * Gp + g], cg[k] * vexp<double>((vload<double>(&tmin[g]) / h + 1.0) * lg[k]));
+      }
+      // 3. per goal and discount the advantages; per optimality exp(beta A), Z and the observed corners
+      for (int64_t g = 0; g < G; ++g) {
+        const T* dt = &ttrt[(size_t)g * Up];
         for (int64_t k = 0; k < NG; ++k) {
-          // advantages A = Q - max Q = f (gamma^((ttr - tmin) / h) - 1), f = c gamma^(tmin / h + 1)
+          // advantages A = Q - max Q = f (gamma^((ttr - tmin) / h) - 1)
           if (one[k]) {
-            for (int64_t u = 0; u < Up; ++u) advt[u] = -ttrt[u];
+            for (int64_t u = 0; u < Up; ++u) advt[u] = -dt[u];
           } else {
-            const T f = (T)(cg[k] * std::exp((tmin / h + 1.0) * lg[k]));
+            const T f = (T)fk[k * Gp + g];
             const T l = (T)lgh[k];
-            for (int64_t u = 0; u < Up; u += VT::W) vstore<T>(&advt[u], f * vexpm1<T>(vload<T>(&ttrt[u]) * l));
+            for (int64_t u = 0; u < Up; u += VT::W) vstore<T>(&advt[u], f * vexpm1<T>(vload<T>(dt + u) * l));
           }
           for (int64_t c = 0; c < C; ++c) aobs[c] = advt[ib[c]];
           for (int64_t j = 0; j < NB; ++j) {
@@ -370,7 +401,32 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
           vstore<T>(&res[r], m + vlog<T>(s) - lzv);
         }
       }
-      std::memcpy(ll + b * GH, res.data(), sizeof(T) * GH);
+      // the posterior log w + ll, normalized over (goal, beta, gamma), and the goal marginal's ESS
+      V mv = vset<T>(-std::numeric_limits<T>::infinity());
+      for (int64_t r = 0; r < GHp; r += VT::W) {
+        const V pv = vload<T>(&lw[r]) + vload<T>(&res[r]);  // the padding rows stay -inf
+        vstore<T>(&res[r], pv);
+        mv = pv > mv ? pv : mv;
+      }
+      T mpost = -std::numeric_limits<T>::infinity();
+      for (int i = 0; i < VT::W; ++i) mpost = mv[i] > mpost ? mv[i] : mpost;
+      V sv = vset<T>(0);
+      for (int64_t r = 0; r < GHp; r += VT::W) sv += vexp<T>(vload<T>(&res[r]) - mpost);
+      const T lse = mpost + std::log(hsum<T>(sv));
+      T* lb = ll + b * GH;
+      for (int64_t r = 0; r < GHp; r += VT::W) {
+        const V pv = vload<T>(&res[r]) - lse;
+        vstore<T>(&res[r], pv);
+        vstore<T>(&lz[r], vexp<T>(pv));  // the posterior weights (lz is free now)
+      }
+      std::memcpy(lb, res.data(), sizeof(T) * GH);
+      double s2 = 0.0;
+      for (int64_t g = 0; g < G; ++g) {
+        double mg = 0.0;
+        for (int64_t q = 0; q < H; ++q) mg += (double)lz[g * H + q];
+        s2 += mg * mg;
+      }
+      ess[b] = (T)(1.0 / s2);
       // predictive: sum over the rows of w / Z exp(beta A)
       T* pb = pbar + b * U;
       std::vector<V> accs(Up / VT::W, vset<T>(0));
@@ -417,6 +473,7 @@ torch::Tensor successor_lookup(torch::Tensor vals, torch::Tensor px, torch::Tens
 }
 
 std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states, torch::Tensor goals,
+                                        torch::Tensor goal_cos, torch::Tensor goal_sin,
                                         torch::Tensor omegas, torch::Tensor accels, torch::Tensor gammas,
                                         torch::Tensor betas, torch::Tensor log_w, torch::Tensor idx,
                                         torch::Tensor log_wc, double h, double v_clamp, double E, double xw,
@@ -436,9 +493,11 @@ std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states
   TORCH_CHECK(omegas.scalar_type() == torch::kFloat64 && accels.scalar_type() == torch::kFloat64 &&
               gammas.scalar_type() == torch::kFloat64 && betas.scalar_type() == torch::kFloat64,
               "omegas, accels, gammas and betas must be float64");
-  for (const auto* t : {&states, &goals, &log_w, &log_wc})
-    TORCH_CHECK(t->scalar_type() == dt && t->is_contiguous(), "states, goals, log_w and log_wc must be contiguous "
-                "and of the table's dtype");
+  TORCH_CHECK(goal_cos.dim() == 2 && goal_cos.size(0) == B && goal_cos.size(1) == G &&
+              goal_sin.sizes() == goal_cos.sizes(), "goal_cos and goal_sin must be (B, G)");
+  for (const auto* t : {&states, &goals, &goal_cos, &goal_sin, &log_w, &log_wc})
+    TORCH_CHECK(t->scalar_type() == dt && t->is_contiguous(), "states, goals, goal_cos, goal_sin, log_w and log_wc "
+                "must be contiguous and of the table's dtype");
   TORCH_CHECK(idx.is_contiguous() && omegas.is_contiguous() && accels.is_contiguous() && gammas.is_contiguous() &&
               betas.is_contiguous(), "inputs must be contiguous");
   const int64_t U = NW * NA;
@@ -447,12 +506,14 @@ std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states
               "control index out of range");
   auto ll = torch::empty({B, G, NB, NG}, states.options());
   auto pbar = torch::empty({B, U}, states.options());
+  auto ess = torch::empty({B}, states.options());
   AT_DISPATCH_FLOATING_TYPES(dt, "filter_terms", [&] {
     filter_terms_run<scalar_t>(vals.data_ptr<scalar_t>(), geo, states.data_ptr<scalar_t>(), goals.data_ptr<scalar_t>(),
+                               goal_cos.data_ptr<scalar_t>(), goal_sin.data_ptr<scalar_t>(),
                                omegas.data_ptr<double>(), accels.data_ptr<double>(), gammas.data_ptr<double>(),
                                betas.data_ptr<double>(), log_w.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(),
-                               log_wc.data_ptr<scalar_t>(), ll.data_ptr<scalar_t>(), pbar.data_ptr<scalar_t>(),
+                               log_wc.data_ptr<scalar_t>(), ll.data_ptr<scalar_t>(), pbar.data_ptr<scalar_t>(), ess.data_ptr<scalar_t>(),
                                B, G, NW, NA, NB, NG, C, h, v_clamp);
   });
-  return {ll, pbar};
+  return {ll, pbar, ess};
 }

@@ -132,13 +132,18 @@ def test_filter_terms_equal_the_tensor_path(kernel, small_table, dtype, atol, ga
         wts = torch.ones(37, 1, dtype=dtype)
     with torch.no_grad():
         got = fused.filter_terms(policy, states, bel.goals, bel.betas, bel.gammas, bel.log_w, idx, wts.log())
-        ll, pbar = filt._terms(bel, states, bel.betas, idx, wts)
+        log_w, pbar, ess = filt._terms(bel, states, bel.betas, idx, wts)
     assert got is not None, "the fused likelihood step did not apply to the TTR policy"
-    assert got[0].shape == ll.shape == (37, 7, len(betas), len(gammas)) and got[1].shape == pbar.shape == (37, U)
-    assert got[0].dtype == got[1].dtype == dtype
-    assert float(ll.min()) < -5.0  # unlikely controls are in the test
-    assert_close(got[0], ll, atol=atol, rtol=atol)
+    assert got[0].shape == log_w.shape == (37, 7, len(betas), len(gammas))
+    assert got[1].shape == pbar.shape == (37, U) and got[2].shape == ess.shape == (37,)
+    assert all(t.dtype == dtype for t in got)
+    # the posterior moved: some hypotheses lost more than a factor e^5 against their prior
+    assert float((log_w - bel.log_w)[torch.isfinite(bel.log_w)].min()) < -5.0
+    assert bool(torch.isneginf(got[0][2, 0]).all())  # the zero-weight particle stays at zero
+    assert_close(got[0], log_w, atol=atol, rtol=atol)
     assert_close(got[1], pbar, atol=atol * float(pbar.max()), rtol=atol)
+    assert_close(got[2], ess, atol=0, rtol=atol)
+    assert bool(((ess >= 1) & (ess <= 7 + 1e-4)).all())
 
 
 def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, monkeypatch):
