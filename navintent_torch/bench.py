@@ -601,6 +601,9 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     from .fused import fused_enabled, load_kernel
     fused_on = fused_enabled() and w.table.values.device.type == "cpu" and load_kernel() is not None
     result["machine"]["lookup_backend"] = "fused C++ kernel (navintent_torch.fused)" if fused_on else "grid_sample"
+    from .fused import filter_terms_available
+    result["machine"]["bayes_step_backend"] = ("fused C++ kernel (navintent_torch.fused.filter_terms)"
+                                               if filter_terms_available(w.policy) else "tensor operations")
     update = {}
     for B in s.batch_sizes:
         stage(f"update B={B}")
@@ -723,7 +726,7 @@ def summary(result: dict) -> str:
     m = result["machine"]
     lines = [f"Machine: {m['cpu_model']}, {m['cores_available']} core(s) available, torch {m['torch']}, "
              f"{m['threads']} thread(s); load average at start {m['loadavg_start']}, at end {m.get('loadavg_end')}; "
-             f"successor look-up: {m.get('lookup_backend')}.",
+             f"successor look-up: {m.get('lookup_backend')}; filter's Bayes step: {m.get('bayes_step_backend')}.",
              "", "| B | batched (steps/s) | reference B=1 loop (steps/s) | speedup |", "|---|---|---|---|"]
     for B, f in result["update"].items():
         lines.append(f"| {B} | {f['batched_steps_per_s']:,.0f} | {f['reference_steps_per_s']:,.0f} | "

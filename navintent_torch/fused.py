@@ -40,7 +40,7 @@ import warnings
 
 import torch
 
-__all__ = ["fused_enabled", "load_kernel", "successor_lookup", "filter_terms"]
+__all__ = ["fused_enabled", "load_kernel", "successor_lookup", "filter_terms", "filter_terms_available"]
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fused_kernels.cpp")
 _FUNCTIONS = ["successor_lookup", "filter_terms"]
@@ -177,6 +177,36 @@ def _xy_major(table) -> torch.Tensor:
     return cache[1]
 
 
+def _fused_table(policy):
+    """The TTR table of ``policy`` when the fused Bayes step computes its numbers (the TTR policy
+    itself over a product control set, the table's own look-up, fused kernels allowed), else ``None``."""
+    from .policy import BoltzmannPolicy
+    from .ttr import TTRTable
+    from .value import QFunction
+
+    cls = type(policy)
+    if (not isinstance(policy, BoltzmannPolicy) or cls.advantages is not BoltzmannPolicy.advantages
+            or cls.advantages_grid is not BoltzmannPolicy.advantages_grid or not fused_enabled()):
+        return None
+    q = policy.q
+    if (not isinstance(q, QFunction) or type(q).ttr_next is not QFunction.ttr_next
+            or type(q)._ttr_successors is not QFunction._ttr_successors or not q._product):
+        return None
+    table = q.table
+    if not isinstance(table, TTRTable) or type(table).lookup_product is not TTRTable.lookup_product:
+        return None
+    return table
+
+
+def filter_terms_available(policy) -> bool:
+    """Whether :meth:`~navintent_torch.filter.IntentFilter.update` with ``policy`` runs the fused
+    Bayes step (:func:`filter_terms`) for beliefs in the table's dtype on the CPU; builds the kernels
+    if needed."""
+    table = _fused_table(policy)
+    return (table is not None and table.values.device.type == "cpu"
+            and table.values.dtype in (torch.float32, torch.float64) and load_kernel() is not None)
+
+
 def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
                  log_w: torch.Tensor, idx: torch.Tensor, log_wc: torch.Tensor):
     """The Bayes step of one filter update in one fused pass, or ``None`` where the kernel does
@@ -208,21 +238,12 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
         ValueError: goals with NaN/inf, a beta < 0 or a gamma outside (0, 1] (as the tensor path).
     """
     from .dynamics import V_MAX, check_states
-    from .policy import BoltzmannPolicy, _check_beta, _check_gamma
-    from .ttr import TTRTable
-    from .value import QFunction
+    from .policy import _check_beta, _check_gamma
 
-    cls = type(policy)
-    if (cls.advantages is not BoltzmannPolicy.advantages or cls.advantages_grid is not BoltzmannPolicy.advantages_grid
-            or not fused_enabled()):
+    table = _fused_table(policy)
+    if table is None:
         return None
     q = policy.q
-    if (not isinstance(q, QFunction) or type(q).ttr_next is not QFunction.ttr_next
-            or type(q)._ttr_successors is not QFunction._ttr_successors or not q._product):
-        return None
-    table = q.table
-    if not isinstance(table, TTRTable) or type(table).lookup_product is not TTRTable.lookup_product:
-        return None
     vals = table.values
     dt = vals.dtype
     tensors = (states, goals, log_w, log_wc)
@@ -231,7 +252,7 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
             or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors + (vals,)))):
         return None
     kernel = load_kernel()
-    if kernel is None or not hasattr(kernel, "filter_terms"):
+    if kernel is None:
         return None
     check_states(goals, "goals", 3)
     betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))

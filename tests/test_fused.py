@@ -168,6 +168,47 @@ def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, mo
     assert fused.filter_terms(policy, *args) is None
 
 
+def test_the_filter_takes_the_fused_step_where_it_applies(kernel, small_policy, monkeypatch):
+    from navintent_torch.residual import ResidualPolicy
+    gen = torch.Generator().manual_seed(7)
+    states = torch.cat([torch.randn(5, 3, generator=gen), torch.rand(5, 1, generator=gen)], -1)
+    controls = torch.zeros(5, 2)
+    calls = []
+    real = IntentFilter._terms
+    monkeypatch.setattr(IntentFilter, "_terms", lambda self, *a: calls.append(1) or real(self, *a))
+    filt = IntentFilter(small_policy, FilterConfig(n_goals=4))
+    assert fused.filter_terms_available(small_policy)
+    filt.update(filt.init(states, generator=1), states, controls, generator=2)
+    assert calls == []  # the fused step ran
+    other = ResidualPolicy(small_policy.q)
+    assert not fused.filter_terms_available(other)
+    filt = IntentFilter(other, FilterConfig(n_goals=4))
+    filt.update(filt.init(states, generator=1), states, controls, generator=2)
+    assert calls == [1]  # the tensor path, on the residual's advantages
+    monkeypatch.setenv("NAVINTENT_FUSED", "0")
+    assert not fused.filter_terms_available(small_policy)
+
+
+def test_build_falls_back_to_the_default_target(monkeypatch):
+    """A compiler that refuses -march=native gets a second build without it."""
+    from torch.utils import cpp_extension
+    seen = []
+
+    def fake_load_inline(name, cpp_sources, functions, extra_cflags, extra_ldflags, verbose):
+        seen.append((name, tuple(extra_cflags)))
+        if "-march=native" in extra_cflags:
+            raise RuntimeError("error: unrecognized command-line option '-march=native'")
+        return "module"
+
+    monkeypatch.setattr(cpp_extension, "load_inline", fake_load_inline)
+    assert fused._build("int f() { return 1; }", False) == "module"
+    assert len(seen) == 2 and "-march=native" in seen[0][1] and "-march=native" not in seen[1][1]
+    assert seen[0][0] != seen[1][0]  # two names: the builds never share torch's cache entry
+    monkeypatch.setattr(cpp_extension, "load_inline", lambda **kw: (_ for _ in ()).throw(RuntimeError("no")))
+    with pytest.raises(RuntimeError, match="no; no"):
+        fused._build("int f() { return 1; }", False)
+
+
 def test_fallbacks(small_table, monkeypatch):
     table = small_table
     x = torch.zeros(3)
