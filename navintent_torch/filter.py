@@ -16,7 +16,11 @@ with ``Z_h = sum_u exp(beta A_u)``. The step computes ``exp(beta A)`` once
 (beta-major, so that the product with beta runs over contiguous memory), sums
 it for ``Z``, reads ``beta A`` at the observed control for the likelihood, and
 gets the predictive below as one batched matrix product of the weights
-``w_h / Z_h`` with ``exp(beta A)``.
+``w_h / Z_h`` with ``exp(beta A)`` (``IntentFilter._terms``). For the TTR policy
+on the CPU the same step runs as one fused C++ pass per trajectory
+(:func:`~navintent_torch.fused.filter_terms`: goal frames, look-ups, advantages,
+``exp(beta A)``, likelihood, posterior, predictive and ESS with the terms kept
+in cache); the tensor path is its reference and serves every other case.
 
 Continuous controls. The policy is over the discrete product grid
 ``omegas x accels``. A continuous control ``(omega, a)`` gets the bilinear
