@@ -15,11 +15,13 @@ Two kernels, both in ``fused_kernels.cpp`` beside this file:
   exponentials vectorized (SIMD), so that the ``(B, G, Nb, Ng, U)`` terms never go to memory. The
   tensor path it replaces is ``IntentFilter._terms``.
 
-Both run in parallel over states or trajectories with ``at::parallel_for`` (torch's threads). They
-are compiled with ``torch.utils.cpp_extension.load_inline`` for the CPU at hand (``-march=native``,
-or the compiler's default target where that is refused) the first time they are needed (about 40 s;
-cached by torch under ``~/.cache/torch_extensions``, one build per source, CPU and torch
-installation) and are used only for CPU tensors of dtype float32 or float64 without autograd.
+Both run in parallel over states or trajectories on torch's threads (chunks handed out one at a
+time). They are compiled with ``torch.utils.cpp_extension.load_inline`` the first time they are
+needed (about 40 s; cached by torch under ``~/.cache/torch_extensions``, one build per source,
+flags, CPU and torch installation): for the CPU at hand (``-march=native``), else for the
+compiler's default target, else without OpenMP (:data:`_ATTEMPTS`). They are used only for CPU
+tensors of dtype float32 or float64 without autograd, and only for the package's own classes (a
+subclass that changes the value or the look-up gets the tensor paths, which call its methods).
 
 They fall back to the tensor paths whenever they cannot be used: no C++ compiler, a failed build
 (reported once as a warning), another device or dtype, a policy on another value (e.g.
@@ -33,6 +35,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import shlex
 import shutil
 import sys
 import threading
@@ -43,7 +46,7 @@ import torch
 __all__ = ["fused_enabled", "load_kernel", "successor_lookup", "filter_terms", "filter_terms_available"]
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fused_kernels.cpp")
-_FUNCTIONS = ["successor_lookup", "filter_terms"]
+_FUNCTIONS = ["successor_lookup", "filter_terms", "simd_math"]
 
 
 def _cpu_flags() -> str:
@@ -91,8 +94,9 @@ def load_kernel(verbose: bool = False):
         if _TRIED:
             return _KERNEL
         try:
-            if shutil.which(os.environ.get("CXX", "c++")) is None:
-                raise RuntimeError("no C++ compiler found")
+            cxx = shlex.split(os.environ.get("CXX", "c++") or "c++")
+            if not cxx or shutil.which(cxx[0]) is None:
+                raise RuntimeError(f"no C++ compiler found ({os.environ.get('CXX', 'c++')!r})")
             with open(_SOURCE_FILE) as f:
                 source = f.read()
             _KERNEL = _build(source, verbose)
@@ -104,29 +108,45 @@ def load_kernel(verbose: bool = False):
     return _KERNEL
 
 
+_ATTEMPTS = (["-march=native", "-fopenmp"], ["-fopenmp"], [])
+"""Compiler flags tried in turn (after ``-O3 -fno-math-errno``): for this CPU, for the compiler's
+default target, and without OpenMP (e.g. a compiler that refuses ``-fopenmp``; the kernels then
+run on one thread)."""
+
+
 def _build(source: str, verbose: bool):
-    """Compile (or load from torch's cache) the extension, for this CPU (``-march=native``) where the
-    compiler accepts it, else for the compiler's default target."""
+    """Compile (or load from torch's cache) the extension with the first of :data:`_ATTEMPTS` that
+    the compiler accepts; raises ``RuntimeError`` with each attempt's compiler errors if none does."""
     from torch.utils import cpp_extension
     from torch.utils.cpp_extension import load_inline
     errors = []
-    for native in (True, False):
-        flags = ["-O3", "-fno-math-errno", "-fopenmp"] + (["-march=native"] if native else [])
+    announced = False
+    for extra in _ATTEMPTS:
+        flags = ["-O3", "-fno-math-errno"] + extra
         name = _build_name(source + " ".join(flags))
         try:  # say why the first call pauses (torch's build cache decides whether it compiles)
             build_dir = cpp_extension._get_build_directory(name, False)
             fresh = not os.path.exists(os.path.join(build_dir, f"{name}.so"))
         except Exception:  # noqa: BLE001
             fresh = False
-        if fresh:
+        if fresh and not announced:
             print("navintent: building the fused TTR kernels (once, about 40 s; NAVINTENT_FUSED=0 skips them)",
                   file=sys.stderr, flush=True)
+            announced = True
         try:
             return load_inline(name=name, cpp_sources=[source], functions=_FUNCTIONS, extra_cflags=flags,
-                               extra_ldflags=["-fopenmp"], verbose=verbose)
+                               extra_ldflags=["-fopenmp"] if "-fopenmp" in extra else [], verbose=verbose)
         except Exception as exc:  # noqa: BLE001
-            errors.append(str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__)
+            errors.append(f"[{' '.join(flags)}] {_build_error(exc)}")
     raise RuntimeError("; ".join(errors))
+
+
+def _build_error(exc: Exception) -> str:
+    """The compiler's error lines of a failed build (torch's message ends with ninja's last line)."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    found = [ln for ln in lines if "error" in ln.lower() and not ln.lower().startswith(("ninja:", "error building"))]
+    pick = found[:3] or lines[-1:] or [type(exc).__name__]
+    return " | ".join(ln[:300] for ln in pick)
 
 
 def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor):
@@ -143,7 +163,7 @@ def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tenso
         ``(..., Nw, Na)`` TTR (s), or ``None``.
     """
     vals = table.values
-    if (vals.device.type != "cpu" or any(t.device.type != "cpu" for t in (x, y, theta, v))
+    if (not _plain_table(table) or vals.device.type != "cpu" or any(t.device.type != "cpu" for t in (x, y, theta, v))
             or vals.dtype not in (torch.float32, torch.float64) or not fused_enabled()
             or (torch.is_grad_enabled() and any(t.requires_grad for t in (x, y, theta, v, vals)))):
         return None
@@ -177,11 +197,19 @@ def _xy_major(table) -> torch.Tensor:
     return cache[1]
 
 
+def _plain_table(table) -> bool:
+    """A :class:`~navintent_torch.ttr.TTRTable` whose look-up is the class's own (a subclass that
+    changes the look-up gets the tensor paths, which call its methods)."""
+    from .ttr import TTRTable
+    cls = type(table)
+    return isinstance(table, TTRTable) and all(getattr(cls, m) is getattr(TTRTable, m) for m in
+                                               ("lookup_product", "lookup", "_lookup_fast", "forward"))
+
+
 def _fused_table(policy):
     """The TTR table of ``policy`` when the fused Bayes step computes its numbers (the TTR policy
     itself over a product control set, the table's own look-up, fused kernels allowed), else ``None``."""
     from .policy import BoltzmannPolicy
-    from .ttr import TTRTable
     from .value import QFunction
 
     cls = type(policy)
@@ -193,7 +221,7 @@ def _fused_table(policy):
             or type(q)._ttr_successors is not QFunction._ttr_successors or not q._product):
         return None
     table = q.table
-    if not isinstance(table, TTRTable) or type(table).lookup_product is not TTRTable.lookup_product:
+    if not _plain_table(table):
         return None
     return table
 
@@ -254,6 +282,7 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
     kernel = load_kernel()
     if kernel is None:
         return None
+    check_states(states, "states", 4)
     check_states(goals, "goals", 3)
     betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))
     gammas = _check_gamma(torch.as_tensor(gammas).detach().to("cpu", torch.float64).reshape(-1))

@@ -517,3 +517,22 @@ std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states
   });
   return {ll, pbar, ess};
 }
+
+// The SIMD functions on a tensor, for their tests: which = 0 exp, 1 expm1, 2 log
+torch::Tensor simd_math(torch::Tensor x, int64_t which) {
+  TORCH_CHECK(x.dim() == 1 && x.is_contiguous() && x.device().is_cpu(), "x must be a contiguous 1-d CPU tensor");
+  TORCH_CHECK(which >= 0 && which <= 2, "which must be 0 (exp), 1 (expm1) or 2 (log)");
+  auto out = torch::empty_like(x);
+  AT_DISPATCH_FLOATING_TYPES(x.scalar_type(), "simd_math", [&] {
+    typedef Vec<scalar_t> C;
+    const int64_t n = x.numel(), W = C::W;
+    std::vector<scalar_t> buf(round_up(n, W), (scalar_t)1);
+    std::memcpy(buf.data(), x.data_ptr<scalar_t>(), sizeof(scalar_t) * n);
+    for (int64_t i = 0; i < (int64_t)buf.size(); i += W) {
+      const typename C::V v = vload<scalar_t>(&buf[i]);
+      vstore<scalar_t>(&buf[i], which == 0 ? vexp<scalar_t>(v) : which == 1 ? vexpm1<scalar_t>(v) : vlog<scalar_t>(v));
+    }
+    std::memcpy(out.data_ptr<scalar_t>(), buf.data(), sizeof(scalar_t) * n);
+  });
+  return out;
+}

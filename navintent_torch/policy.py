@@ -223,10 +223,10 @@ def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: 
 
     computed as ``f (exp((ttr - t*) log(gamma) / h) - 1)`` with ``f = c gamma^(K*+1)`` per
     (state, goal, gamma): exactly 0 at the best control, one exponential per (state, goal,
-    gamma, control). In float64, and in narrower types while every ``gamma < 1`` is at most
-    0.99, ``exp(x) - 1`` is used (its absolute error, about ``eps h / (1 - gamma)`` seconds,
-    is then below 1e-5 s in float32); otherwise ``expm1`` (slower, no cancellation for
-    ``gamma`` near 1). For ``gamma = 1`` it is ``-(ttr - t*)``. ``out``: a tensor of the
+    gamma, control). While every ``gamma < 1`` is at most 0.99 (float32 and narrower) or
+    ``1 - 1e-6`` (float64), ``exp(x) - 1`` is used (its absolute error, about
+    ``eps h / (1 - gamma)`` seconds, is then below 1e-5 s in float32 and 1e-9 s in float64);
+    otherwise ``expm1`` (slower, no cancellation for ``gamma`` near 1). For ``gamma = 1`` it is ``-(ttr - t*)``. ``out``: a tensor of the
     result's shape to write into; ``inplace``: ``ttr`` may be overwritten. Under autograd
     (an input that requires grad) everything is out of place and ``out`` is not used.
     """
@@ -243,7 +243,7 @@ def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: 
     g_below = gamma if one is None else torch.where(one, torch.full_like(gamma, 0.5), gamma)
     lg = torch.log(g_below)
     f = (-h / torch.expm1(lg)) * torch.exp((tmin / h + 1.0) * lg)  # c gamma^(K* + 1) per (state, gamma)
-    exp_ok = ttr.dtype == torch.float64 or float(g_below.detach().max()) <= 0.99
+    exp_ok = float(g_below.detach().max()) <= (1.0 - 1e-6 if ttr.dtype == torch.float64 else 0.99)
     if grad:
         x = dt * (lg / h)
         adv = f * (torch.exp(x) - 1.0 if exp_ok else torch.expm1(x))

@@ -109,41 +109,106 @@ def _terms_case(table, controls, gammas, betas, B, G, dtype, gen):
     return policy, filt, states, bel
 
 
-@pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-11), (torch.float32, 2e-5)])
+def _observed(filt, policy, B, dtype, gen, continuous):
+    """``idx (B, C)`` and ``wts (B, C)`` of observed controls: grid indices, or interpolated controls."""
+    if continuous:
+        lo, hi = policy.controls.amin(0), policy.controls.amax(0)
+        c = lo + (hi - lo) * torch.rand(B, 2, generator=gen, dtype=torch.float64).to(dtype)
+        idx, wts = filt._control_weights(c, dtype)
+        assert idx.shape[1] == 4
+        return idx, wts
+    return torch.randint(0, policy.controls.shape[0], (B, 1), generator=gen), torch.ones(B, 1, dtype=dtype)
+
+
+_CONTROL_SETS = [None, ControlSet(omegas=(-1.0, 0.0, 1.5), accels=(-1.0, 0.0, 0.5, 1.0)),
+                 ControlSet(omegas=(-1.5, -0.5, 0.5, 1.5), accels=(-1.0, -0.5, 0.5, 1.0))]  # 35, 12, 16 controls
+
+
 @pytest.mark.parametrize("gammas,betas", [((0.9, 0.99), (0.1, 10.0)), ((0.5, 0.995, 1.0), (0.0, 3.0, 60.0))])
-@pytest.mark.parametrize("controls", [None, ControlSet(omegas=(-1.0, 0.0, 1.5), accels=(-1.0, 0.0, 0.5, 1.0))])
+@pytest.mark.parametrize("controls", _CONTROL_SETS)
 @pytest.mark.parametrize("continuous", [False, True])
-def test_filter_terms_equal_the_tensor_path(kernel, small_table, dtype, atol, gammas, betas, controls, continuous):
-    """The fused likelihood step against the filter's tensor path: log-likelihoods and the predictive,
-    with padding (37 trajectories, 7 goals, a 12-control set), gamma = 1, beta = 0, beta A far below
-    the float exponent range, a zero-weight particle, goals on the target ball and off the table."""
+def test_filter_terms_equal_the_tensor_path(kernel, small_table, gammas, betas, controls, continuous):
+    """The fused Bayes step against the filter's tensor path, both in float64, with padding (37
+    trajectories, 7 goals, 12 controls) and without (16), gamma = 1, beta = 0, beta A far below the
+    float exponent range, a zero-weight particle, goals on the target ball and off the table."""
+    dtype = torch.float64
     table = copy.deepcopy(small_table).to(dtype)
     gen = torch.Generator().manual_seed(5)
     ctl = None if controls is None else controls.tensor(dtype)
     policy, filt, states, bel = _terms_case(table, ctl, gammas, betas, 37, 7, dtype, gen)
     U = policy.controls.shape[0]
-    if continuous:
-        lo, hi = policy.controls.amin(0), policy.controls.amax(0)
-        c = lo + (hi - lo) * torch.rand(37, 2, generator=gen, dtype=torch.float64).to(dtype)
-        idx, wts = filt._control_weights(c, dtype)
-        assert idx.shape[1] == 4
-    else:
-        idx = torch.randint(0, U, (37, 1), generator=gen)
-        wts = torch.ones(37, 1, dtype=dtype)
+    idx, wts = _observed(filt, policy, 37, dtype, gen, continuous)
     with torch.no_grad():
         got = fused.filter_terms(policy, states, bel.goals, bel.betas, bel.gammas, bel.log_w, idx, wts.log())
         log_w, pbar, ess = filt._terms(bel, states, bel.betas, idx, wts)
-    assert got is not None, "the fused likelihood step did not apply to the TTR policy"
+    assert got is not None, "the fused Bayes step did not apply to the TTR policy"
     assert got[0].shape == log_w.shape == (37, 7, len(betas), len(gammas))
     assert got[1].shape == pbar.shape == (37, U) and got[2].shape == ess.shape == (37,)
     assert all(t.dtype == dtype for t in got)
     # the posterior moved: some hypotheses lost more than a factor e^5 against their prior
     assert float((log_w - bel.log_w)[torch.isfinite(bel.log_w)].min()) < -5.0
     assert bool(torch.isneginf(got[0][2, 0]).all())  # the zero-weight particle stays at zero
-    assert_close(got[0], log_w, atol=atol, rtol=atol)
-    assert_close(got[1], pbar, atol=atol * float(pbar.max()), rtol=atol)
-    assert_close(got[2], ess, atol=0, rtol=atol)
-    assert bool(((ess >= 1) & (ess <= 7 + 1e-4)).all())
+    assert_close(got[0], log_w, atol=1e-12, rtol=1e-12)
+    assert_close(got[1], pbar, atol=1e-12 * float(pbar.max()), rtol=1e-12)
+    assert_close(got[2], ess, atol=0, rtol=1e-12)
+    assert bool(((ess >= 1) & (ess <= 7 + 1e-9)).all())
+
+
+@pytest.mark.parametrize("gammas,betas", [((0.9, 0.99), (0.1, 10.0)), ((0.5, 0.995, 1.0), (0.0, 3.0, 60.0))])
+@pytest.mark.parametrize("controls", _CONTROL_SETS[:2])
+@pytest.mark.parametrize("continuous", [False, True])
+def test_filter_terms_float32_against_float64(kernel, small_table, gammas, betas, controls, continuous):
+    """The fused step in float32 against the float64 tensor path on the same (float32) numbers: it
+    computes the look-up in double and the rest in float32 with its own exp, expm1 and log, so it
+    must stay within a few float32 round-offs (a cruder polynomial or a lost expm1 shows here)."""
+    t32 = copy.deepcopy(small_table).float()
+    t64 = copy.deepcopy(t32).double()
+    gen = torch.Generator().manual_seed(8)
+    ctl = None if controls is None else controls.tensor(torch.float32)
+    p32, f32, s32, b32 = _terms_case(t32, ctl, gammas, betas, 37, 7, torch.float32, gen)
+    p64 = BoltzmannPolicy(QFunction(t64, controls=None if ctl is None else ctl.double()))
+    f64 = IntentFilter(p64, FilterConfig(n_goals=7, betas=betas, gammas=gammas))
+    b64 = Belief(goals=b32.goals.double(), log_w=b32.log_w.double(), betas=b32.betas.double(),
+                 gammas=b32.gammas.double(), zeta=b32.zeta.double(), redraws=b32.redraws)
+    idx, wts = _observed(f32, p32, 37, torch.float32, gen, continuous)
+    with torch.no_grad():
+        got = fused.filter_terms(p32, s32, b32.goals, b32.betas, b32.gammas, b32.log_w, idx, wts.log())
+        log_w, pbar, ess = f64._terms(b64, s32.double(), b64.betas, idx, wts.double())
+    assert got is not None and all(t.dtype == torch.float32 for t in got)
+    assert_close(got[0].double(), log_w, atol=3e-6, rtol=1e-6)
+    assert_close(got[1].double(), pbar, atol=1e-6 * float(pbar.max()), rtol=1e-6)
+    assert_close(got[2].double(), ess, atol=0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype,bound", [(torch.float32, (1.5, 2.0, 3.5)), (torch.float64, (1.5, 2.0, 3.5))])
+def test_simd_exp_expm1_log_in_ulps(kernel, dtype, bound):
+    """The kernels' SIMD exp, expm1 and log against extended-precision references, in units in the
+    last place of the dtype, over their whole domains as the kernels use them."""
+    np = pytest.importorskip("numpy")
+    ld = np.longdouble
+    if np.finfo(ld).eps >= np.finfo(np.float64).eps:
+        pytest.skip("no extended precision long double here")
+    gen = torch.Generator().manual_seed(9)
+    lo = -87.0 if dtype == torch.float32 else -708.0
+    hi = 88.0 if dtype == torch.float32 else 709.0
+    u = torch.rand(20000, generator=gen, dtype=torch.float64)
+    a, b = math.log10(torch.finfo(dtype).tiny) + 1, math.log10(torch.finfo(dtype).max) - 1  # positive normals
+    tiny = (torch.rand(4000, generator=gen, dtype=torch.float64) * 2 - 1) * 10.0 ** (-30 * torch.rand(4000, generator=gen,
+                                                                                                     dtype=torch.float64))
+    xs = {0: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0, lo, hi - 1e-3])]),
+          1: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0])]),
+          2: torch.cat([10.0 ** (a + (b - a) * u), 1.0 + tiny.abs(), torch.tensor([1.0, 2.0, 0.5])])}
+    refs = {0: np.exp, 1: np.expm1, 2: np.log}
+    for which, x in xs.items():
+        x = x.to(dtype)
+        got = kernel.simd_math(x.contiguous(), which).numpy().astype(ld)
+        ref = refs[which](x.numpy().astype(ld))
+        ulp = np.abs(got - ref) / np.spacing(np.abs(ref).astype(x.numpy().dtype)).astype(ld)
+        assert float(ulp.max()) <= bound[which], (which, float(ulp.max()))
+    # below the range: exp -> 0, expm1 -> -1 (the kernels' documented clamping)
+    low = torch.tensor([lo - 1.0, -1e30, -math.inf], dtype=dtype)
+    assert kernel.simd_math(low, 0).tolist() == [0.0, 0.0, 0.0]
+    assert kernel.simd_math(low, 1).tolist() == [-1.0, -1.0, -1.0]
 
 
 def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, monkeypatch):
@@ -189,24 +254,51 @@ def test_the_filter_takes_the_fused_step_where_it_applies(kernel, small_policy, 
     assert not fused.filter_terms_available(small_policy)
 
 
-def test_build_falls_back_to_the_default_target(monkeypatch):
-    """A compiler that refuses -march=native gets a second build without it."""
+def test_build_falls_back_to_the_default_target_and_without_openmp(monkeypatch, tmp_path):
+    """A compiler that refuses -march=native, then -fopenmp, gets the next build; a failure reports
+    the compiler's error lines, not ninja's last line."""
     from torch.utils import cpp_extension
+    monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))  # keep torch's real cache clean
     seen = []
 
     def fake_load_inline(name, cpp_sources, functions, extra_cflags, extra_ldflags, verbose):
-        seen.append((name, tuple(extra_cflags)))
-        if "-march=native" in extra_cflags:
-            raise RuntimeError("error: unrecognized command-line option '-march=native'")
+        seen.append((name, tuple(extra_cflags), tuple(extra_ldflags)))
+        for bad in ("-march=native", "-fopenmp"):
+            if bad in extra_cflags:
+                raise RuntimeError(f"Error building extension '{name}':\n[1/2] c++ -c main.cpp\nFAILED: main.o\n"
+                                   f"c++: error: unrecognized command-line option '{bad}'\n"
+                                   "ninja: build stopped: subcommand failed.")
         return "module"
 
     monkeypatch.setattr(cpp_extension, "load_inline", fake_load_inline)
     assert fused._build("int f() { return 1; }", False) == "module"
-    assert len(seen) == 2 and "-march=native" in seen[0][1] and "-march=native" not in seen[1][1]
-    assert seen[0][0] != seen[1][0]  # two names: the builds never share torch's cache entry
-    monkeypatch.setattr(cpp_extension, "load_inline", lambda **kw: (_ for _ in ()).throw(RuntimeError("no")))
-    with pytest.raises(RuntimeError, match="no; no"):
+    assert [("-march=native" in f, "-fopenmp" in f) for _, f, _ in seen] == [(True, True), (False, True), (False, False)]
+    assert seen[2][2] == ()  # no OpenMP at the link either
+    assert len({n for n, _, _ in seen}) == 3  # three names: the builds never share torch's cache entry
+    monkeypatch.setattr(cpp_extension, "load_inline", lambda **kw: fake_load_inline(
+        kw["name"], None, None, kw["extra_cflags"] + ["-fopenmp"], [], False))
+    with pytest.raises(RuntimeError, match="unrecognized command-line option '-march=native'") as err:
         fused._build("int f() { return 1; }", False)
+    assert "ninja" not in str(err.value) and str(err.value).count("unrecognized") == 3
+
+
+def test_table_subclasses_with_their_own_lookup_get_the_tensor_paths(kernel, small_table):
+    from navintent_torch.ttr import TTRTable
+
+    class Doubled(TTRTable):
+        def lookup(self, *args, **kwargs):
+            return 2.0 * super().lookup(*args, **kwargs)
+
+    table = copy.deepcopy(small_table)
+    table.__class__ = Doubled
+    policy = BoltzmannPolicy(QFunction(table))
+    assert fused._fused_table(policy) is None and not fused.filter_terms_available(policy)
+    x = torch.zeros(3)
+    th, v = torch.zeros(3, 7), torch.ones(3, 5)
+    with torch.no_grad():
+        assert fused.successor_lookup(table, x + 3.0, x, th, v) is None
+        plain = TTRTable.lookup(table, (x + 3.0)[:, None, None], x[:, None, None], th[:, :, None], v[:, None, :])
+        assert_close(table.lookup_product(x + 3.0, x, th, v), 2.0 * plain, atol=1e-6)
 
 
 def test_fallbacks(small_table, monkeypatch):

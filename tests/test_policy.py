@@ -148,6 +148,16 @@ def test_float32_accurate_for_gamma_near_one(gamma):
     assert (a.double() - b).abs().max() < 1e-4 + 20.0 * 1e-6
 
 
+@pytest.mark.parametrize("eps", [1e-7, 1e-9, 1e-12, 1e-15])
+def test_float64_continuous_as_gamma_goes_to_one(policy, scene, eps):
+    """In float64 too, gamma = 1 - eps gives the gamma = 1 advantages up to O(eps K) (expm1 path:
+    exp(x) - 1 would err by about 2e-16 h / eps seconds, 4e-2 s at eps = 1e-15)."""
+    z, g = scene
+    gam = torch.tensor([1.0 - eps, 1.0], dtype=torch.float64)
+    a = policy.advantages_grid(z, g, gam)  # (B, G, 2, U)
+    assert (a[:, :, 0] - a[:, :, 1]).abs().max() < 1e-9 + 100 * eps
+
+
 class _ForwardOnly(BoltzmannPolicy):
     def forward(self, states, goals, beta, gamma):
         return super().forward(states, goals, beta, gamma)
