@@ -598,10 +598,9 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     bar.update(1)
 
     _warm_up(w)  # also builds (or loads) the fused look-up
-    from .fused import fused_enabled, load_kernel
-    fused_on = fused_enabled() and w.table.values.device.type == "cpu" and load_kernel() is not None
-    result["machine"]["lookup_backend"] = "fused C++ kernel (navintent_torch.fused)" if fused_on else "grid_sample"
-    from .fused import filter_terms_available
+    from .fused import filter_terms_available, successor_lookup_available
+    result["machine"]["lookup_backend"] = ("fused C++ kernel (navintent_torch.fused)"
+                                           if successor_lookup_available(w.table) else "grid_sample")
     result["machine"]["bayes_step_backend"] = ("fused C++ kernel (navintent_torch.fused.filter_terms)"
                                                if filter_terms_available(w.policy) else "tensor operations")
     update = {}

@@ -43,7 +43,8 @@ import warnings
 
 import torch
 
-__all__ = ["fused_enabled", "load_kernel", "successor_lookup", "filter_terms", "filter_terms_available"]
+__all__ = ["fused_enabled", "load_kernel", "successor_lookup", "successor_lookup_available", "filter_terms",
+           "filter_terms_available"]
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fused_kernels.cpp")
 _FUNCTIONS = ["successor_lookup", "filter_terms", "simd_math"]
@@ -63,8 +64,8 @@ def _cpu_flags() -> str:
 
 
 def _build_name(source: str) -> str:
-    """torch caches builds by name: the name carries the source, the CPU (the build uses
-    ``-march=native``), the torch version and the torch installation (a build is never loaded by
+    """torch caches builds by name: the name carries ``source`` (the code and the flags), the CPU
+    (a build may use ``-march=native``), the torch version and the torch installation (a build is never loaded by
     another torch or on another CPU, and two environments do not rebuild each other's copy in turn)."""
     key = hashlib.sha1((source + "\0" + _cpu_flags()).encode()).hexdigest()[:10]
     ver = "".join(c if c.isalnum() else "_" for c in torch.__version__)
@@ -162,25 +163,43 @@ def successor_lookup(table, x: torch.Tensor, y: torch.Tensor, theta: torch.Tenso
     Returns:
         ``(..., Nw, Na)`` TTR (s), or ``None``.
     """
-    vals = table.values
-    if (not _plain_table(table) or vals.device.type != "cpu" or any(t.device.type != "cpu" for t in (x, y, theta, v))
-            or vals.dtype not in (torch.float32, torch.float64) or not fused_enabled()
-            or (torch.is_grad_enabled() and any(t.requires_grad for t in (x, y, theta, v, vals)))):
+    inputs = (x, y, theta, v)
+    if any(t.device.type != "cpu" for t in inputs) or _needs_grad(inputs + (table.values,)):
         return None
-    kernel = load_kernel()
+    kernel = _kernel_for(table)
     if kernel is None:
         return None
-    dt = vals.dtype
+    dt = table.values.dtype
     lead = torch.broadcast_shapes(x.shape, y.shape, theta.shape[:-1], v.shape[:-1])
     nw, na = theta.shape[-1], v.shape[-1]
     px = x.to(dt).expand(lead).reshape(-1).contiguous()
     py = y.to(dt).expand(lead).reshape(-1).contiguous()
     th = theta.to(dt).expand(lead + (nw,)).reshape(-1, nw).contiguous()
     vv = v.to(dt).expand(lead + (na,)).reshape(-1, na).contiguous()
-    s = table.settings
-    out = kernel.successor_lookup(_xy_major(table), px, py, th, vv, float(s.extent), float(s.xy_warp),
-                                  float(s.v_max), float(s.v_warp), float(s.a_max), float(s.target_radius))
+    out = kernel.successor_lookup(_xy_major(table), px, py, th, vv, *_geometry(table))
     return out.reshape(lead + (nw, na))
+
+
+def _needs_grad(tensors) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _kernel_for(table):
+    """The compiled kernels if they compute ``table``'s look-ups (the class's own look-up, float32 or
+    float64 values on the CPU, fused kernels allowed; builds them if needed), else ``None``."""
+    vals = table.values
+    if (not _plain_table(table) or vals.device.type != "cpu" or vals.dtype not in (torch.float32, torch.float64)
+            or not fused_enabled()):
+        return None
+    return load_kernel()
+
+
+def _geometry(table) -> tuple[float, ...]:
+    """The table's geometry as the kernels take it: extent (m), x-y warp, v_max (m/s), speed warp,
+    a_max (m/s^2), target radius."""
+    s = table.settings
+    return (float(s.extent), float(s.xy_warp), float(s.v_max), float(s.v_warp), float(s.a_max),
+            float(s.target_radius))
 
 
 def _xy_major(table) -> torch.Tensor:
@@ -207,14 +226,14 @@ def _plain_table(table) -> bool:
 
 
 def _fused_table(policy):
-    """The TTR table of ``policy`` when the fused Bayes step computes its numbers (the TTR policy
-    itself over a product control set, the table's own look-up, fused kernels allowed), else ``None``."""
+    """The TTR table of ``policy`` when the fused Bayes step computes its policy's numbers (the TTR
+    policy itself over a product control set, the table's own look-up), else ``None``."""
     from .policy import BoltzmannPolicy
     from .value import QFunction
 
     cls = type(policy)
     if (not isinstance(policy, BoltzmannPolicy) or cls.advantages is not BoltzmannPolicy.advantages
-            or cls.advantages_grid is not BoltzmannPolicy.advantages_grid or not fused_enabled()):
+            or cls.advantages_grid is not BoltzmannPolicy.advantages_grid):
         return None
     q = policy.q
     if (not isinstance(q, QFunction) or type(q).ttr_next is not QFunction.ttr_next
@@ -226,13 +245,18 @@ def _fused_table(policy):
     return table
 
 
+def successor_lookup_available(table) -> bool:
+    """Whether :meth:`~navintent_torch.ttr.TTRTable.lookup_product` of ``table`` runs the fused
+    look-up (without autograd); builds the kernels if needed."""
+    return _kernel_for(table) is not None
+
+
 def filter_terms_available(policy) -> bool:
     """Whether :meth:`~navintent_torch.filter.IntentFilter.update` with ``policy`` runs the fused
     Bayes step (:func:`filter_terms`) for beliefs in the table's dtype on the CPU; builds the kernels
     if needed."""
     table = _fused_table(policy)
-    return (table is not None and table.values.device.type == "cpu"
-            and table.values.dtype in (torch.float32, torch.float64) and load_kernel() is not None)
+    return table is not None and _kernel_for(table) is not None
 
 
 def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
@@ -272,25 +296,21 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
     if table is None:
         return None
     q = policy.q
-    vals = table.values
-    dt = vals.dtype
     tensors = (states, goals, log_w, log_wc)
-    if (dt not in (torch.float32, torch.float64) or vals.device.type != "cpu"
-            or any(t.device.type != "cpu" or t.dtype != dt for t in tensors) or idx.device.type != "cpu"
-            or (torch.is_grad_enabled() and any(t.requires_grad for t in tensors + (vals,)))):
+    if (any(t.device.type != "cpu" or t.dtype != table.values.dtype for t in tensors) or idx.device.type != "cpu"
+            or _needs_grad(tensors + (table.values,))):
         return None
-    kernel = load_kernel()
+    kernel = _kernel_for(table)
     if kernel is None:
         return None
     check_states(states, "states", 4)
     check_states(goals, "goals", 3)
     betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))
     gammas = _check_gamma(torch.as_tensor(gammas).detach().to("cpu", torch.float64).reshape(-1))
-    s = table.settings
     log_w_post, pbar, ess = kernel.filter_terms(
         _xy_major(table), states.contiguous(), goals.contiguous(), torch.cos(goals[..., 2]).contiguous(),
         torch.sin(goals[..., 2]).contiguous(), q._omegas.detach().to(torch.float64).contiguous(),
         q._accels.detach().to(torch.float64).contiguous(), gammas.contiguous(), betas.contiguous(),
         log_w.contiguous(), idx.to(torch.int64).contiguous(), log_wc.contiguous(), float(q.h), float(V_MAX),
-        float(s.extent), float(s.xy_warp), float(s.v_max), float(s.v_warp), float(s.a_max), float(s.target_radius))
+        *_geometry(table))
     return log_w_post, pbar, ess

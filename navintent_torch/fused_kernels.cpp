@@ -1,10 +1,12 @@
 // Fused CPU kernels of navintent_torch (see fused.py, which builds this file with load_inline).
 //
 // successor_lookup: the TTR of the successors of many states under a product control set.
-// filter_terms:     one step of the intent filter's likelihood for a batch of trajectories: goal
-//                   frames, successor look-ups, advantages per discount, exp(beta A) per optimality,
-//                   the normalizers, the log-likelihood of the observed control and the predictive
-//                   control distribution, in one pass over each trajectory (everything stays in cache).
+// filter_terms:     the intent filter's Bayes step for a batch of trajectories: goal frames,
+//                   successor look-ups, advantages per discount, exp(beta A) per optimality, the
+//                   normalizers, the log-likelihood of the observed control, the normalized posterior,
+//                   the predictive control distribution and the goal marginal's ESS, in one pass
+//                   over each trajectory (everything stays in cache).
+// simd_math:        the SIMD exp, expm1 and log on a tensor, for their tests.
 //
 // The table is passed in x-y-major order (N, N, J, L): the (heading, speed) block of one x-y node is
 // contiguous, so the successors of a state read a few contiguous runs.
@@ -188,54 +190,60 @@ inline T hsum(typename Vec<T>::V v) {  // pairwise: log2(W) dependent additions,
   return a[0];
 }
 
-// exp(x): x = n ln2 + r, |r| <= ln2/2, Taylor polynomial of r times 2^n; 0 below lo, NaN stays NaN
 template <typename T>
-inline typename Vec<T>::V vexp(typename Vec<T>::V x) {
-  typedef Vec<T> C;
-  typedef typename C::V V;
-  typedef typename C::I I;
-  const V lo = vset<T>(C::lo), hi = vset<T>(C::hi);
-  V xc = x < lo ? lo : x;
-  xc = xc > hi ? hi : xc;
-  const V t = xc * (T)1.4426950408889634 + C::magic;
-  const V n = t - C::magic;
-  V r = xc - n * C::ln2hi;
-  r = r - n * C::ln2lo;
-  T coef[C::ndeg + 1];
-  coef[0] = 1;
-  for (int k = 1; k <= C::ndeg; ++k) coef[k] = coef[k - 1] / (T)k;
-  V p = vset<T>(coef[C::ndeg]);
-  for (int k = C::ndeg - 1; k >= 0; --k) p = p * r + coef[k];
-  const I ni = __builtin_convertvector(n, I);
-  const V scale = (V)((ni + C::bias) << C::mant);
-  const V res = p * scale;
-  return x < lo ? vset<T>(0) : res;
+inline T hmin(typename Vec<T>::V v) {
+  T m = v[0];
+  for (int i = 1; i < Vec<T>::W; ++i) m = v[i] < m ? v[i] : m;
+  return m;
+}
+template <typename T>
+inline T hmax(typename Vec<T>::V v) {
+  T m = v[0];
+  for (int i = 1; i < Vec<T>::W; ++i) m = v[i] > m ? v[i] : m;
+  return m;
 }
 
-// expm1(x) = 2^n (p(r) - 1) + (2^n - 1) with p(r) - 1 = r (1 + r/2 + ...): no cancellation for
-// small |x| (n = 0); x < lo gives -1
+// x = n ln2 + r with |r| <= ln2/2 for x clamped to [lo, hi]: returns r, sets scale = 2^n
 template <typename T>
-inline typename Vec<T>::V vexpm1(typename Vec<T>::V x) {
+inline typename Vec<T>::V reduce_exp(typename Vec<T>::V x, typename Vec<T>::V& scale) {
   typedef Vec<T> C;
   typedef typename C::V V;
   typedef typename C::I I;
   const V lo = vset<T>(C::lo), hi = vset<T>(C::hi);
   V xc = x < lo ? lo : x;
   xc = xc > hi ? hi : xc;
-  const V t = xc * (T)1.4426950408889634 + C::magic;
-  const V n = t - C::magic;
-  V r = xc - n * C::ln2hi;
-  r = r - n * C::ln2lo;
-  T coef[C::ndeg + 1];
+  const V n = (xc * (T)1.4426950408889634 + C::magic) - C::magic;  // round to the nearest integer
+  const V r = (xc - n * C::ln2hi) - n * C::ln2lo;
+  scale = (V)((__builtin_convertvector(n, I) + C::bias) << C::mant);
+  return r;
+}
+
+// q(r) = (exp(r) - 1) / r = sum_k r^k / (k+1)!, k < ndeg (Horner)
+template <typename T>
+inline typename Vec<T>::V exp_tail(typename Vec<T>::V r) {
+  typedef Vec<T> C;
+  T coef[C::ndeg];  // 1/(k+1)!
   coef[0] = 1;
-  for (int k = 1; k <= C::ndeg; ++k) coef[k] = coef[k - 1] / (T)(k + 1);  // 1/(k+1)!
-  V q = vset<T>(coef[C::ndeg - 1]);
+  for (int k = 1; k < C::ndeg; ++k) coef[k] = coef[k - 1] / (T)(k + 1);
+  typename C::V q = vset<T>(coef[C::ndeg - 1]);
   for (int k = C::ndeg - 2; k >= 0; --k) q = q * r + coef[k];
-  q = q * r;  // p(r) - 1
-  const I ni = __builtin_convertvector(n, I);
-  const V scale = (V)((ni + C::bias) << C::mant);
-  const V res = scale * q + (scale - (T)1);
-  return x < lo ? vset<T>(-1) : res;
+  return q;
+}
+
+// exp(x) = 2^n (1 + r q(r)); 0 below lo, NaN stays NaN
+template <typename T>
+inline typename Vec<T>::V vexp(typename Vec<T>::V x) {
+  typename Vec<T>::V scale;
+  const typename Vec<T>::V r = reduce_exp<T>(x, scale);
+  return x < vset<T>(Vec<T>::lo) ? vset<T>(0) : (exp_tail<T>(r) * r + (T)1) * scale;
+}
+
+// expm1(x) = 2^n r q(r) + (2^n - 1): no cancellation for small |x| (n = 0); -1 below lo
+template <typename T>
+inline typename Vec<T>::V vexpm1(typename Vec<T>::V x) {
+  typename Vec<T>::V scale;
+  const typename Vec<T>::V r = reduce_exp<T>(x, scale);
+  return x < vset<T>(Vec<T>::lo) ? vset<T>(-1) : scale * (exp_tail<T>(r) * r) + (scale - (T)1);
 }
 
 // log(x) for positive normal x: x = 2^e m, m in [sqrt(1/2), sqrt(2)), log m = 2 atanh((m-1)/(m+1))
@@ -260,13 +268,13 @@ inline typename Vec<T>::V vlog(typename Vec<T>::V x) {
 inline int64_t round_up(int64_t n, int64_t w) { return (n + w - 1) / w * w; }
 
 // ---------------------------------------------------------------------------------------------
-// The filter's likelihood step
+// The filter's Bayes step (the reference is IntentFilter._terms in filter.py)
 // ---------------------------------------------------------------------------------------------
 template <typename T>
 void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const T* goals, const T* gcos,
                       const T* gsin, const double* om,
                       const double* ac, const double* gam, const double* bet, const T* logw, const int64_t* idx,
-                      const T* logwc, T* ll, T* pbar, T* ess, int64_t B, int64_t G, int64_t NW, int64_t NA, int64_t NB,
+                      const T* logwc, T* post, T* pbar, T* ess, int64_t B, int64_t G, int64_t NW, int64_t NA, int64_t NB,
                       int64_t NG, int64_t C, double h, double v_clamp) {
   typedef Vec<T> VT;
   typedef typename VT::V V;
@@ -290,7 +298,7 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
   parallel_chunks(B, 8, [&](int64_t b0, int64_t b1) {
     SpeedPart sp(NA);
     std::vector<double> nv(NA), nth(NW), ttr(Up), tmin(Gp), fk(NG * Gp);
-    std::vector<T> advt(Up), ttrt((size_t)G * Up), ebuf((size_t)GH * Up), z(GHp), lw(GHp), lz(GHp), res(GHp), wg(GHp), mx(GHp);
+    std::vector<T> advt(Up), ttrt((size_t)G * Up), ebuf((size_t)GH * Up), z(GHp), lw(GHp), res(GHp), wg(GHp), mx(GHp), wpost(GHp);
     std::vector<T> xo((size_t)C * GHp);
     std::vector<double> aobs(C);
     std::vector<typename VT::I> lanes(Up / VT::W);  // per chunk of controls: lane < U
@@ -325,8 +333,7 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
           const VDv t = vload<double>(&ttr[u]);
           mv = t < mv ? t : mv;
         }
-        double tm = inf;
-        for (int i = 0; i < VD::W; ++i) tm = mv[i] < tm ? mv[i] : tm;
+        const double tm = hmin<double>(mv);
         tmin[g] = tm;
         T* dt = &ttrt[(size_t)g * Up];
         for (int64_t u = 0; u < U; ++u) dt[u] = (T)(ttr[u] - tm);  // >= 0, 0 at the best control
@@ -390,7 +397,6 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
       }
       for (int64_t r = 0; r < GHp; r += VT::W) {
         const V lzv = vlog<T>(vload<T>(&z[r]));
-        vstore<T>(&lz[r], lzv);
         vstore<T>(&wg[r], vexp<T>(vload<T>(&lw[r]) - lzv));
         if (C == 1) {
           vstore<T>(&res[r], vload<T>(&xo[r]) - lzv);
@@ -408,22 +414,21 @@ void filter_terms_run(const T* vals, const Geometry& geo, const T* states, const
         vstore<T>(&res[r], pv);
         mv = pv > mv ? pv : mv;
       }
-      T mpost = -std::numeric_limits<T>::infinity();
-      for (int i = 0; i < VT::W; ++i) mpost = mv[i] > mpost ? mv[i] : mpost;
+      const T mpost = hmax<T>(mv);
       V sv = vset<T>(0);
       for (int64_t r = 0; r < GHp; r += VT::W) sv += vexp<T>(vload<T>(&res[r]) - mpost);
       const T lse = mpost + std::log(hsum<T>(sv));
-      T* lb = ll + b * GH;
+      T* lb = post + b * GH;
       for (int64_t r = 0; r < GHp; r += VT::W) {
         const V pv = vload<T>(&res[r]) - lse;
         vstore<T>(&res[r], pv);
-        vstore<T>(&lz[r], vexp<T>(pv));  // the posterior weights (lz is free now)
+        vstore<T>(&wpost[r], vexp<T>(pv));
       }
       std::memcpy(lb, res.data(), sizeof(T) * GH);
       double s2 = 0.0;
       for (int64_t g = 0; g < G; ++g) {
         double mg = 0.0;
-        for (int64_t q = 0; q < H; ++q) mg += (double)lz[g * H + q];
+        for (int64_t q = 0; q < H; ++q) mg += (double)wpost[g * H + q];
         s2 += mg * mg;
       }
       ess[b] = (T)(1.0 / s2);
@@ -504,7 +509,7 @@ std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states
   TORCH_CHECK(NW >= 1 && NA >= 1 && NG >= 1 && NB >= 1 && G >= 1, "empty control set or hypothesis grid");
   TORCH_CHECK(idx.numel() == 0 || (idx.min().item<int64_t>() >= 0 && idx.max().item<int64_t>() < U),
               "control index out of range");
-  auto ll = torch::empty({B, G, NB, NG}, states.options());
+  auto post = torch::empty({B, G, NB, NG}, states.options());
   auto pbar = torch::empty({B, U}, states.options());
   auto ess = torch::empty({B}, states.options());
   AT_DISPATCH_FLOATING_TYPES(dt, "filter_terms", [&] {
@@ -512,10 +517,10 @@ std::vector<torch::Tensor> filter_terms(torch::Tensor vals, torch::Tensor states
                                goal_cos.data_ptr<scalar_t>(), goal_sin.data_ptr<scalar_t>(),
                                omegas.data_ptr<double>(), accels.data_ptr<double>(), gammas.data_ptr<double>(),
                                betas.data_ptr<double>(), log_w.data_ptr<scalar_t>(), idx.data_ptr<int64_t>(),
-                               log_wc.data_ptr<scalar_t>(), ll.data_ptr<scalar_t>(), pbar.data_ptr<scalar_t>(), ess.data_ptr<scalar_t>(),
+                               log_wc.data_ptr<scalar_t>(), post.data_ptr<scalar_t>(), pbar.data_ptr<scalar_t>(), ess.data_ptr<scalar_t>(),
                                B, G, NW, NA, NB, NG, C, h, v_clamp);
   });
-  return {ll, pbar, ess};
+  return {post, pbar, ess};
 }
 
 // The SIMD functions on a tensor, for their tests: which = 0 exp, 1 expm1, 2 log

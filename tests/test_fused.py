@@ -242,7 +242,7 @@ def test_the_filter_takes_the_fused_step_where_it_applies(kernel, small_policy, 
     real = IntentFilter._terms
     monkeypatch.setattr(IntentFilter, "_terms", lambda self, *a: calls.append(1) or real(self, *a))
     filt = IntentFilter(small_policy, FilterConfig(n_goals=4))
-    assert fused.filter_terms_available(small_policy)
+    assert fused.filter_terms_available(small_policy) and fused.successor_lookup_available(small_policy.q.table)
     filt.update(filt.init(states, generator=1), states, controls, generator=2)
     assert calls == []  # the fused step ran
     other = ResidualPolicy(small_policy.q)
@@ -252,6 +252,7 @@ def test_the_filter_takes_the_fused_step_where_it_applies(kernel, small_policy, 
     assert calls == [1]  # the tensor path, on the residual's advantages
     monkeypatch.setenv("NAVINTENT_FUSED", "0")
     assert not fused.filter_terms_available(small_policy)
+    assert not fused.successor_lookup_available(small_policy.q.table)
 
 
 def test_build_falls_back_to_the_default_target_and_without_openmp(monkeypatch, tmp_path):
@@ -293,6 +294,7 @@ def test_table_subclasses_with_their_own_lookup_get_the_tensor_paths(kernel, sma
     table.__class__ = Doubled
     policy = BoltzmannPolicy(QFunction(table))
     assert fused._fused_table(policy) is None and not fused.filter_terms_available(policy)
+    assert not fused.successor_lookup_available(table)
     x = torch.zeros(3)
     th, v = torch.zeros(3, 7), torch.ones(3, 5)
     with torch.no_grad():
