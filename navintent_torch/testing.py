@@ -5,6 +5,7 @@ that also accepts Python numbers, lists and NumPy arrays, converts the expected
 value to the actual value's dtype and device, and lets you give only one of
 ``atol`` / ``rtol`` (the other is then 0). :func:`reintegrate` replays a track's
 controls through the dynamics (the invariant every loader must keep).
+:func:`assert_grid_matches_calls` checks a policy's hypothesis grid against its one-hypothesis calls.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numbers
 import numpy as np
 import torch
 
-__all__ = ["assert_close", "reintegrate"]
+__all__ = ["assert_close", "assert_grid_matches_calls", "reintegrate"]
 
 
 def _as_tensor(x, like: torch.Tensor | None = None) -> torch.Tensor:
@@ -74,3 +75,25 @@ def reintegrate(track) -> torch.Tensor:
     for k in range(len(track) - 1):
         s.append(step(s[-1], track.controls[k], track.h))
     return torch.stack(s)
+
+
+def assert_grid_matches_calls(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor,
+                              gammas: torch.Tensor, atol: float) -> torch.Tensor:
+    """Assert that ``policy.log_probs_grid`` equals ``policy(states, goal, beta, gamma)`` for every
+    ``(beta, gamma)`` of the grid.
+
+    Args:
+        policy: a :class:`~navintent_torch.policy.BoltzmannPolicy` (or subclass).
+        states: ``(B, 4)`` world-frame states; goals: ``(B, G, 3)`` goal poses.
+        betas: ``(Nb,)``; gammas: ``(Ng,)``.
+        atol: absolute tolerance on the log-probabilities (nats).
+
+    Returns:
+        The ``(B, G, Nb, Ng, U)`` grid, for further checks.
+    """
+    grid = policy.log_probs_grid(states, goals, betas, gammas)
+    for ib, b in enumerate(betas.tolist()):
+        for ig, gm in enumerate(gammas.tolist()):
+            assert_close(grid[:, :, ib, ig], policy(states[:, None], goals, b, gm), atol=atol,
+                         msg=f"beta {b}, gamma {gm}")
+    return grid

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from navintent_torch.policy import BoltzmannPolicy
-from navintent_torch.testing import assert_close
+from navintent_torch.testing import assert_close, assert_grid_matches_calls
 from navintent_torch.ttr import SMALL_SETTINGS, load_or_build
 from navintent_torch.value import QFunction
 
@@ -57,11 +57,8 @@ def test_grid_matches_broadcast_calls(policy, scene):
     z, g = scene
     betas = torch.tensor([0.1, 10.0], dtype=torch.float64)
     gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
-    grid = policy.log_probs_grid(z, g, betas, gammas)
+    grid = assert_grid_matches_calls(policy, z, g, betas, gammas, atol=1e-10)
     assert grid.shape == (2, 3, 2, 2, 35)
-    for ib, b in enumerate(betas.tolist()):
-        for ig, gm in enumerate(gammas.tolist()):
-            assert_close(grid[:, :, ib, ig], policy(z[:, None], g, b, gm), atol=1e-10)
 
 
 def test_stable_for_huge_beta(policy, scene):
@@ -185,10 +182,7 @@ def test_check_policy_refuses_bypassed_overrides(policy, scene):
     z, g = scene
     betas = torch.tensor([0.1, 10.0], dtype=torch.float64)
     gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
-    grid = own.log_probs_grid(z, g, betas, gammas)
-    for i, b in enumerate(betas.tolist()):
-        for j, c in enumerate(gammas.tolist()):
-            assert_close(grid[:, :, i, j], own(z[:, None], g, b, c), atol=1e-12)
+    grid = assert_grid_matches_calls(own, z, g, betas, gammas, atol=1e-12)
     assert not torch.allclose(grid, policy.log_probs_grid(z, g, betas, gammas))
     with pytest.raises(TypeError, match="advantages_local"):
         own.advantages_local(z, 0.9)

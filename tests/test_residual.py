@@ -14,7 +14,7 @@ from navintent_torch.residual import (FEATURES, ControlData, FitConfig, Residual
                                       marginal_control_log_likelihood, online_control_log_likelihood,
                                       plot_loss_curves, pool_goals, residual_features, save_residual)
 from navintent_torch.synth import random_scenarios, simulate
-from navintent_torch.testing import assert_close
+from navintent_torch.testing import assert_close, assert_grid_matches_calls
 from navintent_torch.ttr import CheckpointError, TTRTable
 from navintent_torch.ttr_solver import TTRSettings
 from navintent_torch.value import QFunction, to_goal_frame
@@ -122,10 +122,7 @@ def test_residual_policy_closed_form(q64, scene):
         assert_close(rp(z[:, None], g, beta, gamma), expect, atol=1e-10)
     betas = torch.tensor([0.1, 10.0], dtype=torch.float64)
     gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
-    grid = rp.log_probs_grid(z, g, betas, gammas)
-    for ib, b in enumerate(betas.tolist()):
-        for ig, gm in enumerate(gammas.tolist()):
-            assert_close(grid[:, :, ib, ig], rp(z[:, None], g, b, gm), atol=1e-10)
+    assert_grid_matches_calls(rp, z, g, betas, gammas, atol=1e-10)
     # per-particle betas and gammas (the PF's call) broadcast like the base policy's
     bt = torch.tensor([[0.1, 10.0, 3.0, 1.0]] * 3, dtype=torch.float64)
     out = rp(z[:, None].expand(3, 4, 4), g, bt, 0.99)
