@@ -17,7 +17,7 @@ Two kernels, both in ``fused_kernels.cpp`` beside this file:
 
 Both run in parallel over states or trajectories on torch's threads (chunks handed out one at a
 time). They are compiled with ``torch.utils.cpp_extension.load_inline`` the first time they are
-needed (about 40 s; cached by torch under ``~/.cache/torch_extensions``, one build per source,
+needed (about 30 s; cached by torch under ``~/.cache/torch_extensions``, one build per source,
 flags, CPU and torch installation): for the CPU at hand (``-march=native``), else for the
 compiler's default target, else without OpenMP (:data:`_ATTEMPTS`). They are used only for CPU
 tensors of dtype float32 or float64 without autograd, and only for the package's own classes (a
@@ -131,7 +131,7 @@ def _build(source: str, verbose: bool):
         except Exception:  # noqa: BLE001
             fresh = False
         if fresh and not announced:
-            print("navintent: building the fused TTR kernels (once, about 40 s; NAVINTENT_FUSED=0 skips them)",
+            print("navintent: building the fused TTR kernels (once, about 30 s; NAVINTENT_FUSED=0 skips them)",
                   file=sys.stderr, flush=True)
             announced = True
         try:
