@@ -34,6 +34,8 @@ pytestmark = pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ comp
 
 @pytest.fixture(scope="module")
 def kernel():
+    if not fused.fused_enabled():
+        pytest.skip("the fused kernels are switched off (NAVINTENT_FUSED=0)")
     k = fused.load_kernel()
     assert k is not None, "the fused kernel did not build although a compiler is present"
     return k
