@@ -18,6 +18,7 @@ from .model.policy import BoltzmannPolicy
 from .model.ttr import SMALL_SETTINGS, TTRTable, load_or_build
 from .model.ttr_solver import TTRSettings, solve_ttr
 from .model.value import QFunction, discounted_cost, to_goal_frame
+from .online.predictor import OnlineConfig, OnlinePrediction, OnlinePredictor
 from .utils.checkpoints import CheckpointError
 
 __version__ = "0.1.0"
@@ -29,4 +30,5 @@ __all__ = [
     "FilterConfig", "FilterRun", "IntentFilter", "TrajectoryRNG", "run_filter", "HumanModel", "ForecastConfig",
     "predict_pf", "predict_bf", "occupancy_grid", "ParticlePrediction", "GaussianPrediction", "GridPrediction",
     "SyntheticBatch", "simulate", "random_scenarios", "make_dataset",
+    "OnlinePredictor", "OnlineConfig", "OnlinePrediction",
 ]

@@ -22,7 +22,7 @@ LAYERS = {
     "model": 1,
     "inference": 2,
     "data": 3, "baselines": 3,
-    "offline": 4, "learn": 4,
+    "offline": 4, "learn": 4, "online": 4,
     "evaluation": 5,
     "bench": 6, "testing": 6,
     "cli": 7,

@@ -61,6 +61,9 @@ from .tracks import Track
 
 __all__ = [
     "kalman_rts_smooth",
+    "kalman_prior",
+    "kalman_step",
+    "ca_transition",
     "heading_from_velocity",
     "controls_from_states",
     "TrackSettings",
@@ -106,6 +109,62 @@ def _ca_matrices(dt: torch.Tensor, q: float):
                          torch.stack([d4 / 8, d3 / 3, d2 / 2], -1),
                          torch.stack([d3 / 6, d2 / 2, dt], -1)], -2)
     return F, Q
+
+
+def ca_transition(dt: torch.Tensor, accel_std: float):
+    """Transition ``F (..., 3, 3)`` and process noise ``Q (..., 3, 3)`` of the constant-acceleration
+    model of :func:`kalman_rts_smooth` over steps ``dt (...)`` (s, float64), jerk noise ``accel_std``
+    (m/s^2 per sqrt(s)), for one axis with state ``(p [m], v [m/s], a [m/s^2])``."""
+    return _ca_matrices(dt, float(accel_std) ** 2)
+
+
+def kalman_prior(first_xy: torch.Tensor):
+    """The prior of :func:`kalman_rts_smooth` at a track's first sample: mean ``(first observed
+    position, 0, 0)`` and the diagonal covariance of the standard deviations (1 m, 2 m/s, 2 m/s^2).
+
+    Args:
+        first_xy: ``(B, 2)`` float64 first observed positions (m).
+
+    Returns:
+        ``(x (B, 2, 3), P (B, 3, 3))``: per track and axis the state ``(p, v, a)``, and the per-axis
+        covariance (the same for x and y), float64.
+    """
+    B = first_xy.shape[0]
+    x = torch.zeros(B, 2, 3, dtype=torch.float64, device=first_xy.device)  # (track, axis, [p v a])
+    x[:, :, 0] = first_xy
+    P = torch.diag(torch.tensor([s * s for s in _INIT_STD], dtype=torch.float64, device=first_xy.device))
+    return x, P.expand(B, 3, 3).contiguous()
+
+
+def kalman_step(x: torch.Tensor, P: torch.Tensor, F: torch.Tensor, Q: torch.Tensor, z: torch.Tensor,
+                observed: torch.Tensor, R):
+    """One step of the forward (Kalman) filter of :func:`kalman_rts_smooth`, batched over tracks:
+    predict over the step of ``F``, ``Q`` (from :func:`ca_transition`), then update with the
+    position ``z`` where ``observed``.
+
+    Args:
+        x: ``(B, 2, 3)`` filtered state per axis ``(p [m], v [m/s], a [m/s^2])`` at the previous sample.
+        P: ``(B, 3, 3)`` its per-axis covariance.
+        F, Q: ``(B, 3, 3)`` transition and process noise of the step.
+        z: ``(B, 2)`` measured position (m); ignored where not observed (must be finite: zeros there).
+        observed: ``(B,)`` float64, 1 where ``z`` is a measurement, 0 for a prediction-only time.
+        R: measurement variance (m^2): a float, or a ``(B,)`` tensor (per-track noise).
+
+    Returns:
+        ``(x_pred, P_pred, x_filt, P_filt)``: the prediction at the new time and the filtered
+        estimate after the measurement (equal to the prediction where not observed, up to the
+        symmetrisation of ``P``).
+    """
+    x = x @ F.mT  # (B, 2, 3): each axis' state times F^T
+    P = F @ P @ F.mT + Q
+    xp, Pp = x, P
+    S = P[:, 0, 0] + R  # (B,) innovation variance (same both axes)
+    K = P[:, :, 0] / S[:, None]  # (B, 3) gain
+    innov = (z - x[:, :, 0]) * observed[:, None]  # (B, 2)
+    x = x + innov[:, :, None] * K[:, None, :]
+    P = P - (observed / S)[:, None, None] * (P[:, :, :1] * P[:, None, 0, :])
+    P = 0.5 * (P + P.mT)
+    return xp, Pp, x, P
 
 
 def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor | None = None,
@@ -203,9 +262,7 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
     R = float(meas_std) ** 2
 
     first = mask.to(torch.int8).argmax(1)  # first observed sample per track
-    x = torch.zeros(B, 2, 3, dtype=f64, device=dev)  # (track, axis, [p v a])
-    x[:, :, 0] = z[first, torch.arange(B, device=dev)]
-    P = torch.diag(torch.tensor([s * s for s in _INIT_STD], dtype=f64, device=dev)).expand(B, 3, 3).contiguous()
+    x, P = kalman_prior(z[first, torch.arange(B, device=dev)])
 
     xp_all = torch.empty(T, B, 2, 3, dtype=f64, device=dev)
     Pp_all = torch.empty(T, B, 3, 3, dtype=f64, device=dev)
@@ -214,17 +271,7 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
     bar = tqdm(total=T if causal else 2 * T - 1, desc="Kalman filter" if causal else "Kalman/RTS smoother",
                disable=not progress)
     for k in range(T):  # forward filter
-        Fk = F[k]
-        x = x @ Fk.mT  # (B, 2, 3): each axis' state times F^T
-        P = Fk @ P @ Fk.mT + Q[k]
-        xp_all[k], Pp_all[k] = x, P
-        S = P[:, 0, 0] + R  # (B,) innovation variance (same both axes)
-        K = P[:, :, 0] / S[:, None]  # (B, 3) gain
-        mk = m[k]
-        innov = (z[k] - x[:, :, 0]) * mk[:, None]  # (B, 2)
-        x = x + innov[:, :, None] * K[:, None, :]
-        P = P - (mk / S)[:, None, None] * (P[:, :, :1] * P[:, None, 0, :])
-        P = 0.5 * (P + P.mT)
+        xp_all[k], Pp_all[k], x, P = kalman_step(x, P, F[k], Q[k], z[k], m[k], R)
         xf_all[k], Pf_all[k] = x, P
         bar.update()
 

@@ -48,6 +48,7 @@ from ..model.policy import check_policy
 from ..model.value import from_goal_frame, to_goal_frame
 from .belief import Belief
 from .predictions import ParticlePrediction
+from .rng import TrajectoryRNG, _normal, _uniform
 
 __all__ = ['predict_pf', 'predict_bf', 'occupancy_grid', 'SequencePrediction', 'BF_MAX_STEPS', 'BF_CHUNK_POINTS']
 
@@ -131,12 +132,13 @@ def _check_inputs(states: torch.Tensor, belief: Belief) -> Belief:
     return belief
 
 
-def _make_generator(generator) -> torch.Generator | None:
-    if generator is None or isinstance(generator, torch.Generator):
+def _make_generator(generator) -> torch.Generator | TrajectoryRNG | None:
+    if generator is None or isinstance(generator, (torch.Generator, TrajectoryRNG)):
         return generator
     if _is_int(generator):
         return torch.Generator().manual_seed(int(generator))
-    raise TypeError(f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}")
+    raise TypeError(f"generator must be a torch.Generator, a TrajectoryRNG, an int seed or None, got "
+                    f"{type(generator).__name__}")
 
 
 def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -184,7 +186,10 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     generator, predicting ``B`` trajectories at once gives the same particles
     as predicting them one at a time in order with the same generator (and the
     same ``M`` and ``K``). The uniforms are drawn on the generator's device
-    (``states``' device when ``generator`` is ``None``: the global RNG).
+    (``states``' device when ``generator`` is ``None``: the global RNG). With a
+    :class:`~navintent_torch.inference.rng.TrajectoryRNG` the same uniforms (then the normals
+    of ``state_std``) come from each trajectory's own stream, two draw calls, so a trajectory's
+    particles do not depend on the rest of the batch at all.
 
     Args:
         policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy`.
@@ -192,7 +197,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         belief: the joint belief of the ``B`` trajectories.
         k_steps: a horizon ``k >= 1`` (steps of ``policy.q.h`` s) or a list of horizons.
         n_particles: ``M``, particles per trajectory.
-        generator: a ``torch.Generator``, an int seed (a fresh CPU generator), or
+        generator: a ``torch.Generator``, an int seed (a fresh CPU generator), a
+            :class:`~navintent_torch.inference.rng.TrajectoryRNG` (per-trajectory streams), or
             ``None`` for the global RNG.
         return_all_steps: return every step ``1..max(k_steps)``.
         progress: show a progress bar over the time steps.
@@ -221,8 +227,11 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     controls = policy.controls.to(device=device, dtype=dtype)
     h = policy.q.h
 
-    noise_device = gen.device if gen is not None else device
-    noise = torch.rand((B, 1 + K, M), generator=gen, dtype=dtype, device=noise_device).to(device)
+    if isinstance(gen, TrajectoryRNG):  # per-trajectory streams: the same numbers in any batch
+        noise = _uniform(gen, B, (1 + K, M), dtype, device)
+    else:
+        noise_device = gen.device if gen is not None else device
+        noise = torch.rand((B, 1 + K, M), generator=gen, dtype=dtype, device=noise_device).to(device)
 
     # joint hypotheses, flattened (goal, beta, gamma) in C order
     hyp = _inverse_cdf(belief.log_w.reshape(B, -1).exp(), noise[:, 0])  # (B, M)
@@ -238,7 +247,10 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     if state_std is not None:
         if state_std.shape != (B, 4) or not torch.isfinite(state_std).all() or (state_std < 0).any():
             raise ValueError(f"state_std must be a finite, non-negative ({B}, 4) tensor, got {tuple(state_std.shape)}")
-        eps = torch.randn((B, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device)
+        if isinstance(gen, TrajectoryRNG):
+            eps = _normal(gen, B, (M, 4), dtype, device)
+        else:
+            eps = torch.randn((B, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device)
         z = z + state_std.to(dtype)[:, None, :] * eps
         z = torch.stack([z[..., 0], z[..., 1], wrap_angle(z[..., 2]), z[..., 3].clamp(0.0, V_MAX)], -1)
     out = {}
