@@ -22,8 +22,9 @@ def _registry():
     from .evaluate import add_evaluate
     from .fit_residual import add_fit_residual
     from .posterior_check import add_posterior_check
+    from .replay import add_replay
     from .synth import add_synth
-    return [add_ttr, add_synth, add_evaluate, add_demo, add_posterior_check, add_bench, add_fit_residual]
+    return [add_ttr, add_synth, add_evaluate, add_demo, add_posterior_check, add_bench, add_fit_residual, add_replay]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -8,16 +8,20 @@ covariance of the position, and an occupancy grid on a map grid of the caller's.
 How it works
 ------------
 * **Clock.** Model steps ("ticks") are at ``T_n = t_origin + n h`` (``h`` the model's step,
-  ``t_origin`` the first detection time unless given). A tick is processed once the clock has
-  passed it: when a frame at ``t > T_n + 1 us`` arrives, or at the end of the frame at ``T_n``
-  (within 1 us) itself. Frames must come in increasing time order (see *Faults*).
+  ``t_origin`` the first frame's time unless given). A tick is processed once the clock has
+  passed it: when a frame at ``t >= T_n + 1 us`` arrives, or when :meth:`~OnlinePredictor.predict`
+  (or :meth:`~OnlinePredictor.flush`) is called after a frame within 1 us of ``T_n``, so every
+  detection up to ``T_n`` (within 1 us, as the loaders read a grid time off a sample) counts.
+  Frames must come in increasing time order (see *Faults*); a frame within 1 us after a tick
+  that ``predict`` already processed counts toward the next tick.
 * **Front end.** Each person has a causal Kalman filter fed with their detections
   (:class:`~navintent_torch.online.tracker.StreamingTracker`, the loaders' filter); at a tick it
   gives their state on the model's grid and the control from their previous state, exactly as
   :func:`~navintent_torch.data.load_paired`'s causal tracks are made (a person's first state is at
   the first tick at or after their first detection).
-* **People** are created at their first detection and dropped at the first tick more than
-  ``drop_after`` seconds after their last one; in between a missed detection is predicted through
+* **People** are created at their first detection and dropped once the clock (a tick or a
+  frame) is more than ``drop_after`` seconds past their last one (a detection after a longer
+  gap starts a new person, as the loaders cut a track at a gap); in between a missed detection is predicted through
   (the Kalman prediction is the state, as in the loaders' tracking gaps), never a restart. Each
   person holds one slot of a batch of ``capacity`` slots: freed slots are reused, the capacity
   doubles when the slots run out and halves when fewer than a quarter are in use, so memory is
@@ -85,7 +89,7 @@ class OnlineConfig:
     """Settings of :class:`OnlinePredictor`.
 
     Attributes:
-        drop_after: a person is dropped at the first tick more than this (s) after their last
+        drop_after: a person is dropped once the clock is more than this (s) past their last
             detection; also the gap between frames counted as a clock jump.
         late: ``"drop"`` (count and ignore a frame that is not after the previous one) or ``"raise"``.
         accel_std: jerk noise of the front end's Kalman filter (m/s^2 per sqrt(s)).
@@ -397,11 +401,10 @@ class OnlinePredictor:
                 return
             self._tick(self._next_tick)
 
-    def _tick(self, n: int) -> None:
-        T = self.tick_time(n)
+    def _drop_unseen(self, now: float) -> None:
+        """Drop the people last seen more than ``drop_after`` before ``now`` (s)."""
         cfg = self.config
-        # drop the people unseen for too long
-        gone = self._occupied & (T - self._last_seen > cfg.drop_after)
+        gone = self._occupied & (now - self._last_seen > cfg.drop_after)
         if bool(gone.any()):
             for pid in self._ids[gone].tolist():  # bookkeeping of dropped ids (bounded), not numerics
                 self._dropped[pid] = None
@@ -410,6 +413,11 @@ class OnlinePredictor:
                 self._dropped.popitem(last=False)
             self._occupied &= ~gone
             self.stats["people_dropped"] += int(gone.sum())
+
+    def _tick(self, n: int) -> None:
+        T = self.tick_time(n)
+        cfg = self.config
+        self._drop_unseen(T)
         rows = self._occupied.nonzero().squeeze(1)
         self._next_tick = n + 1
         self.stats["ticks"] += 1
@@ -489,6 +497,7 @@ class OnlinePredictor:
         if self.last_t is not None and t - self.last_t > self.config.drop_after:
             self.stats["clock_jumps"] += 1
         self._advance(t - SAME_TIME)
+        self._drop_unseen(t)  # a detection after more than drop_after unseen starts a new person
         ok = torch.isfinite(xy_t).all(-1)
         if not bool(ok.all()):
             self.stats["nan_detections"] += int((~ok).sum())
@@ -518,9 +527,17 @@ class OnlinePredictor:
                 match = (ids_t[:, None] == self._ids[None, :]) & self._occupied[None, :]
                 old = match.to(torch.int8).argmax(1)
             self._last_seen[old] = t
-        if abs(t - self.tick_time(self._next_tick)) < SAME_TIME:
-            self._tick(self._next_tick)
         self.last_t = t
+
+    def flush(self) -> bool:
+        """Process the model step at the last frame's time (within 1 us) if it is still pending
+        (:meth:`predict` does this first; otherwise a step is processed when a later frame comes,
+        so that every frame within 1 us of it counts). Returns whether a step was processed."""
+        if self.last_t is None:
+            return False
+        n = self._next_tick
+        self._advance(self.last_t + SAME_TIME)
+        return self._next_tick != n and self.last_tick is not None and self.last_tick >= n
 
     def _check_frame(self, ids, xy, heading, xy_std):
         try:
@@ -594,6 +611,7 @@ class OnlinePredictor:
         """
         xe, ye = (self.x_edges, self.y_edges) if x_edges is None and y_edges is None else \
             self._check_edges(x_edges, y_edges)
+        self.flush()
         rows = self._rows(ids)
         P, K, M = int(rows.numel()), len(self.steps), self.model.forecast.n_particles
         pending = self._ids[self._occupied & (self._tracker.t["steps"] == 0)].tolist() if ids is None else []
@@ -630,13 +648,15 @@ class OnlinePredictor:
     # -- inspection ---------------------------------------------------------------------------------
     def belief(self, ids=None) -> Belief:
         """The current :class:`~navintent_torch.inference.belief.Belief` of ``ids`` (default: everyone with a
-        state), rows in the order of ``ids`` (or of :meth:`predict`'s ``ids``); a copy."""
+        state), rows in the order of ``ids`` (or of :meth:`predict`'s ``ids``); a copy (after :meth:`flush`)."""
+        self.flush()
         return self._belief.index(self._rows(ids)) if self._belief is not None else None
 
     def person(self, person_id: int) -> dict:
         """What the predictor holds about one person present: ``seed`` (their filter stream's),
         ``birth_tick``, ``steps`` (states so far), ``state`` (4,) and ``heading_std`` at the last tick,
-        ``last_seen`` (s)."""
+        ``last_seen`` (s); after :meth:`flush`."""
+        self.flush()
         rows = (self._ids == int(person_id)) & self._occupied
         if not bool(rows.any()):
             raise KeyError(f"person {person_id!r} not present; present: {self.present_ids()}")

@@ -1,0 +1,361 @@
+"""OnlinePredictor: the streaming path gives the batch evaluation's beliefs and forecasts (synthetic
+samples and an ETH/UCY cut), faults leave the other people alone, a restart from state_dict gives
+the same forecasts, and memory is bounded by the people present.
+
+"The batch evaluation" here: the loaders' causal tracks (tracks_from_samples / load_paired with
+causal=True) of the same detections, run_filter over them with per-track TrajectoryRNG streams
+(seed person_seed(seed, id, birth tick)), and at every state k the model's forecast from that state
+and belief with TrajectoryRNG(forecast_seed(...), counter=k * FORECAST_COUNTER_STRIDE) and the
+harness's start noise (0.05 m, the track's heading_std, 0.1 m/s).
+"""
+
+from __future__ import annotations
+
+import copy
+import io
+import math
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from navintent_torch import HumanModel, OnlineConfig, OnlinePredictor, TrajectoryRNG, run_filter
+from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
+from navintent_torch.inference.human_model import ForecastConfig
+from navintent_torch.online import FORECAST_COUNTER_STRIDE, forecast_seed, person_seed, synthetic_crowd
+from navintent_torch.utils.paths import default_data_dir
+
+
+def _model(small_table, h=0.2, M=40, dtype=torch.float64):
+    base = HumanModel.thesis(small_table, h=h)
+    m = HumanModel(base.policy, base.config, ForecastConfig(n_particles=M), name="test")
+    return copy.deepcopy(m).to(dtype)
+
+
+@pytest.fixture(scope="module")
+def model_h04(small_table):
+    return _model(small_table, h=0.4)
+
+
+@pytest.fixture(scope="module")
+def model_h02(small_table):
+    return _model(small_table, h=0.2)
+
+
+# -- the batch path ---------------------------------------------------------------------------
+def _stream(predictor, frames):
+    """Feed frames; after every tick record each person's belief and forecast by (id, birth, k)."""
+    seen = {}
+    for t, ids, xy in frames:
+        tick = predictor.last_tick
+        predictor.observe(t, ids, xy)
+        if predictor.flush() or predictor.last_tick != tick:
+            fc = predictor.predict()
+            bel = predictor.belief()
+            for i, pid in enumerate(fc.ids):
+                info = predictor.person(pid)
+                seen[(pid, info["birth_tick"], info["steps"] - 1)] = (bel.index([i]), fc[pid], info)
+    return seen
+
+
+def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
+    """Beliefs and forecasts of every state of every track against run_filter + model.predict."""
+    h = model.h
+    seeds, births = [], []
+    for tr in tracks:
+        birth = round((float(tr.times[0]) - predictor.t_origin) / h)
+        births.append(birth)
+        seeds.append(person_seed(predictor.config.seed, ids_of(tr), birth))
+    from navintent_torch.data import pad_tracks
+    states, controls, mask, lengths = pad_tracks(tracks)
+    run = run_filter(model.policy, states, controls, mask, config=model.config,
+                     generator=TrajectoryRNG(torch.tensor(seeds)), record_beliefs=True)
+    fseeds = torch.tensor([forecast_seed(s) for s in seeds])
+    checked = 0
+    for k in range(states.shape[1]):
+        rows = (lengths > k).nonzero().squeeze(1)
+        keys = [(ids_of(tracks[b]), births[b], k) for b in rows.tolist()]
+        assert all(key in seen for key in keys), [key for key in keys if key not in seen][:3]
+        bel = run.beliefs[k].index(rows)
+        std = torch.stack([torch.full((rows.numel(),), 0.05, dtype=states.dtype),
+                           torch.full((rows.numel(),), 0.05, dtype=states.dtype),
+                           torch.stack([tracks[b].heading_std[k] for b in rows.tolist()]),
+                           torch.full((rows.numel(),), 0.1, dtype=states.dtype)], -1)
+        ref = model.predict(states[rows, k], bel, list(predictor.steps),
+                            generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
+                            state_std=std, return_all_steps=False)
+        for j, key in enumerate(keys):
+            b_on, f_on, _ = seen[key]
+            for fl in fields(bel):
+                a, e = getattr(b_on, fl.name), getattr(bel, fl.name)
+                e = e[j:j + 1] if a.dim() and a.shape[0] == 1 and e.shape[0] == rows.numel() else e
+                torch.testing.assert_close(a, e.to(a.dtype), atol=atol, rtol=0, msg=f"{key} belief.{fl.name}")
+            torch.testing.assert_close(f_on["state"], states[rows[j], k].to(f_on["state"].dtype), atol=atol, rtol=0)
+            for ki, kk in enumerate(predictor.steps):
+                torch.testing.assert_close(f_on["particles"][ki], ref[kk].states[j].to(f_on["particles"].dtype),
+                                           atol=100 * atol, rtol=0, msg=f"{key} forecast k={kk}")
+            checked += 1
+    return checked
+
+
+def _samples(seed=0):
+    """Four people, irregular samples, entering at different times, on and off the tick lattice."""
+    rng = np.random.default_rng(seed)
+    people = []
+    for pid, t0, n, dt, v, th in ((7, 0.0, 40, "irr", 1.0, 0.3), (3, 1.2, 20, 0.4, 1.2, 2.0),
+                                  (11, 2.0, 30, "irr", 0.8, -1.0), (5, 2.8, 25, 0.4, 0.3, 1.0)):
+        if dt == "irr":
+            t = t0 + np.r_[0.0, np.cumsum(rng.uniform(0.05, 0.3, n - 1))]
+        else:  # on the tick lattice, the same time stamps for everyone there (one frame)
+            t = dt * (round(t0 / dt) + np.arange(n))
+        xy = np.stack([v * np.cos(th) * (t - t0), v * np.sin(th) * (t - t0) + 0.3 * np.sin(t)], -1)
+        people.append((pid, t, xy + rng.normal(0, 0.03, xy.shape)))
+    return people
+
+
+def _frames_of(people):
+    times = sorted({float(x) for _, t, _ in people for x in t})
+    frames = []
+    for t in times:
+        ids = [pid for pid, ts, _ in people if np.any(ts == t)]
+        xy = np.array([p[np.nonzero(ts == t)[0][0]] for _, ts, p in people if np.any(ts == t)])
+        frames.append((t, np.array(ids), xy))
+    return frames
+
+
+def test_streaming_equals_batch_on_synthetic_samples(model_h04):
+    people = _samples()
+    settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
+    seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
+    tracks, _ = tracks_from_samples(torch.from_numpy(seg), torch.from_numpy(np.concatenate([p[1] for p in people])),
+                                    torch.from_numpy(np.concatenate([p[2] for p in people])),
+                                    [str(p[0]) for p in people], settings, "test")
+    pred = OnlinePredictor(model_h04, (0.8, 1.6), OnlineConfig(drop_after=1.0, seed=5), dtype=torch.float64)
+    seen = _stream(pred, _frames_of(people))
+    n = _compare_with_batch(model_h04, tracks, seen, pred, lambda tr: int(tr.name), atol=1e-10)
+    assert n == sum(len(t) for t in tracks)
+    assert pred.stats["people_created"] == 4 and pred.stats["model_updates"] > 0
+
+
+def _zara_cut(tmp_path, t0=60.0, dur=16.0):
+    src = default_data_dir() / "eth_ucy" / "crowds_zara01.txt"
+    if not src.exists():
+        pytest.skip(f"ETH/UCY data not found at {src} (see shared/data/README.md)")
+    rows = np.loadtxt(src)
+    t = rows[:, 0] * 0.04
+    keep = (t >= t.min() + t0) & (t <= t.min() + t0 + dur)
+    path = tmp_path / "zara01_cut.txt"
+    np.savetxt(path, rows[keep], fmt="%.6f", delimiter="\t")
+    return path
+
+
+def test_streaming_equals_batch_on_eth_ucy(tmp_path, model_h04):
+    """A 16 s cut of crowds_zara01 (the loader's causal tracks vs the same frames streamed)."""
+    from navintent_torch.data import load_paired
+    from navintent_torch.online.replay import read_frames
+    path = _zara_cut(tmp_path)
+    obs, _ = load_paired("eth-ucy", path)
+    frames = read_frames("eth-ucy", path)
+    # the loader cuts a track where a frame is missing (gap > 0.6 s): drop after 0.5 s does the same
+    pred = OnlinePredictor(model_h04, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
+                           dtype=torch.float64)
+    seen = _stream(pred, frames)
+
+    def pid(tr):
+        return int(tr.name.split(":ped")[1].split(".")[0])
+    n = _compare_with_batch(model_h04, obs.tracks, seen, pred, pid, atol=1e-9)
+    assert len(obs.tracks) >= 5 and n == sum(len(t) for t in obs.tracks)
+
+
+# -- faults -------------------------------------------------------------------------------------
+def _crowd(n=4, duration=8.0, seed=1, **kw):
+    return list(synthetic_crowd(n_people=n, duration=duration, frame_dt=0.2, seed=seed, **kw))
+
+
+def _run(model, frames, **cfg):
+    cfg.setdefault("t_origin", 0.0)
+    p = OnlinePredictor(model, (0.4, 1.0), OnlineConfig(**cfg), dtype=torch.float64)
+    for t, ids, xy in frames:
+        p.observe(t, ids, xy)
+    return p
+
+
+def _assert_same_people(p, q, ids):
+    """The beliefs and forecasts of ``ids`` are the same in both predictors."""
+    bp, bq = p.belief(ids), q.belief(ids)
+    for fl in fields(bp):
+        torch.testing.assert_close(getattr(bp, fl.name), getattr(bq, fl.name), atol=1e-12, rtol=0)
+    fp, fq = p.predict(ids), q.predict(ids)
+    torch.testing.assert_close(fp.particles, fq.particles, atol=1e-12, rtol=0)
+
+
+def test_late_frames_are_dropped_and_counted(model_h02):
+    frames = _crowd()
+    clean = _run(model_h02, frames)
+    bad = list(frames)
+    t, ids, xy = frames[10]
+    bad.insert(11, (t - 0.05, ids, xy + 5.0))  # out of order: before the frame it follows
+    bad.insert(20, bad[19])                     # the same time again
+    p = _run(model_h02, bad)
+    assert p.stats["late_frames"] == 2 and p.stats["late_detections"] == 2 * len(ids)
+    _assert_same_people(p, clean, clean.present_ids())
+    strict = OnlinePredictor(model_h02, (0.4,), OnlineConfig(late="raise"), dtype=torch.float64)
+    strict.observe(1.0, [1], [[0.0, 0.0]])
+    with pytest.raises(ValueError, match="not after"):
+        strict.observe(0.9, [1], [[0.0, 0.0]])
+
+
+def test_nan_detection_is_a_missed_detection(model_h02):
+    frames = _crowd()
+    victim = int(frames[0][1][0])
+    missed, nanned = [], []
+    for i, (t, ids, xy) in enumerate(frames):
+        if 12 <= i < 15:  # three frames: victim missed / reported at NaN
+            keep = ids != victim
+            missed.append((t, ids[keep], xy[keep]))
+            xy = xy.copy()
+            xy[ids == victim] = np.nan
+        else:
+            missed.append((t, ids, xy))
+        nanned.append((t, ids, xy))
+    p, q = _run(model_h02, nanned), _run(model_h02, missed)
+    assert p.stats["nan_detections"] == 3 and q.stats["nan_detections"] == 0
+    _assert_same_people(p, q, p.present_ids())  # the victim included: NaN == not detected
+
+
+def test_empty_frames_advance_the_clock_only(model_h02):
+    frames = _crowd()
+    extra = []
+    for t, ids, xy in frames:
+        extra.append((t, ids, xy))
+        extra.append((t + 0.05, np.zeros(0, dtype=np.int64), np.zeros((0, 2))))
+    a, b = _run(model_h02, frames), _run(model_h02, extra)
+    assert b.stats["empty_frames"] == len(frames)
+    _assert_same_people(a, b, a.present_ids())
+    # an empty frame instead of a frame: everyone predicted through, as if the frame were absent
+    blank = [(t, ids[:0], xy[:0]) if i == 20 else (t, ids, xy) for i, (t, ids, xy) in enumerate(frames)]
+    gone = [f for i, f in enumerate(frames) if i != 20]
+    _assert_same_people(_run(model_h02, blank), _run(model_h02, gone), a.present_ids())
+
+
+def test_reused_id_starts_afresh_and_leaves_others_alone(model_h02):
+    frames = _crowd()
+    with_99, later_99 = [], []
+    for i, (t, ids, xy) in enumerate(frames):
+        if i < 10 or 25 <= i < 35:  # id 99 is seen, gone 3 s (> drop_after), back
+            ids, xy = np.r_[ids, 99], np.r_[xy, [[3.0 + 0.2 * i, -2.0]]]
+        with_99.append((t, ids, xy))
+        if i >= 25:
+            later_99.append((t, np.array([99])[: int(i < 35)], np.array([[3.0 + 0.2 * i, -2.0]])[: int(i < 35)]))
+    p, clean = _run(model_h02, with_99), _run(model_h02, frames)
+    assert p.stats["ids_reused"] == 1 and p.stats["people_created"] == clean.stats["people_created"] + 2
+    _assert_same_people(p, clean, clean.present_ids())
+    # the second 99 is a new person: the same as a predictor that only ever saw the second appearance
+    p2 = _run(model_h02, with_99[:34])
+    q = _run(model_h02, later_99[:9])
+    assert p2.person(99)["birth_tick"] == q.person(99)["birth_tick"] == 25
+    _assert_same_people(p2, q, [99])
+
+
+def test_clock_jump_drops_everyone_and_skips_empty_ticks(model_h02):
+    frames = _crowd(duration=12.0)
+    jumped = [(t + (30.0 if t > 4.0 else 0.0), ids, xy) for t, ids, xy in frames]
+    p = _run(model_h02, jumped)
+    assert p.stats["clock_jumps"] == 1
+    assert p.stats["ticks_skipped_empty"] > 100  # 30 s of nobody present cost nothing
+    assert p.stats["ids_reused"] == len(frames[0][1])
+    # after the jump everyone starts afresh: as a predictor that saw only the frames after it
+    q = _run(model_h02, [f for f in jumped if f[0] > 30.0])
+    _assert_same_people(p, q, p.present_ids())
+
+
+def test_bad_frames_raise_and_change_nothing(model_h02):
+    p = _run(model_h02, _crowd(duration=2.0))
+    before = p.state_dict()
+    with pytest.raises(ValueError, match="more than once"):
+        p.observe(10.0, [1, 2, 1], np.zeros((3, 2)))
+    with pytest.raises(ValueError, match=r"xy must be \(2, 2\)"):
+        p.observe(10.0, [1, 2], np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="finite"):
+        p.observe(float("nan"), [1], [[0.0, 0.0]])
+    with pytest.raises(ValueError, match="xy_std"):
+        p.observe(10.0, [1], [[0.0, 0.0]], xy_std=[-1.0])
+    with pytest.raises(ValueError, match="integers"):
+        p.observe(10.0, [1.5], [[0.0, 0.0]])
+    after = p.state_dict()
+    assert before["clock"] == after["clock"] and before["stats"] == after["stats"]
+    for k in before["slots"]:
+        assert torch.equal(before["slots"][k], after["slots"][k])
+    with pytest.raises(KeyError, match="not present"):
+        p.predict([12345])
+
+
+# -- restart, memory, slots ------------------------------------------------------------------------
+def test_restart_from_state_dict_gives_identical_forecasts(model_h02):
+    frames = _crowd(n=6, duration=10.0, stay=3.0, dropout=0.1, jitter=0.04, reuse_ids=True, seed=4)
+    a = OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(capacity=2, seed=9), dtype=torch.float64)
+    half = len(frames) // 2
+    for f in frames[:half]:
+        a.observe(*f)
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(capacity=2, seed=9), dtype=torch.float64)
+    b.load_state_dict(torch.load(buf, weights_only=False))
+    compared = 0
+    for f in frames[half:]:
+        a.observe(*f)
+        b.observe(*f)
+        fa, fb = a.predict(), b.predict()
+        assert fa.ids == fb.ids
+        assert torch.equal(fa.particles, fb.particles)
+        compared += len(fa)
+    assert compared > 20 and a.stats == b.stats
+    with pytest.raises(ValueError, match="config"):
+        OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(seed=1), dtype=torch.float64).load_state_dict(a.state_dict())
+
+
+def test_memory_is_bounded_by_people_present(model_h02):
+    frames = _crowd(n=5, duration=60.0, stay=3.0, seed=2)
+    p = OnlinePredictor(model_h02, (0.4,), OnlineConfig(capacity=4, reuse_memory=8), dtype=torch.float64)
+    peak = 0
+    for f in frames:
+        p.observe(*f)
+        peak = max(peak, p.num_present)
+        assert p.capacity < max(5, 2 * peak)  # grows by doubling only when the slots run out
+    assert p.stats["people_created"] > 4 * p.capacity  # far more people seen than slots
+    assert len(p._dropped) <= 8
+    assert p.stats["capacity_changes"] >= 2  # it grew and shrank
+
+
+def test_forecast_does_not_depend_on_slots_or_company(model_h02):
+    frames = _crowd(n=5, duration=5.0, seed=3)
+    a = _run(model_h02, frames, capacity=1)   # grows 1 -> 2 -> 4 -> 8
+    b = _run(model_h02, frames, capacity=64)
+    _assert_same_people(a, b, a.present_ids())
+    alone = [(t, ids[ids == 2], xy[ids == 2]) for t, ids, xy in frames]
+    _assert_same_people(a, _run(model_h02, alone), [2])
+
+
+def test_prediction_container_and_occupancy(model_h02):
+    xe, ye = torch.linspace(-15, 15, 61), torch.linspace(-15, 15, 61)
+    p = OnlinePredictor(model_h02, (0.4, 1.0, 2.0), OnlineConfig(), x_edges=xe, y_edges=ye)  # float32
+    for f in _crowd(duration=3.0):
+        p.observe(*f)
+    fc = p.predict()
+    P, K, M = len(fc), 3, 40
+    assert fc.steps == (2, 5, 10) and fc.particles.shape == (P, K, M, 4) and fc.particles.dtype == torch.float32
+    assert fc.occupancy.shape == (P, K, 60, 60)
+    inside = ((fc.particles[..., 0].abs() < 15) & (fc.particles[..., 1].abs() < 15)).double().mean(-1)
+    torch.testing.assert_close(fc.occupancy.sum((-1, -2)).double(), inside, atol=1e-5, rtol=0)
+    one = fc[fc.ids[0]]
+    torch.testing.assert_close(one["mean"], fc.particles[0, :, :, :2].mean(1), atol=1e-5, rtol=0)
+    assert torch.isfinite(one["cov"]).all() and (torch.linalg.eigvalsh(one["cov"].double()) >= -1e-9).all()
+    with pytest.raises(KeyError):
+        fc[424242]
+    with pytest.raises(ValueError, match="whole number"):
+        OnlinePredictor(model_h02, (0.3,))
+    with pytest.raises(ValueError, match="both"):
+        OnlinePredictor(model_h02, (0.4,), x_edges=xe)
