@@ -30,6 +30,12 @@ goals (:func:`~navintent_torch.data.synthetic.make_dataset`, continuous controls
   before the first update is reported beside it.
 * **scaling**: update time against ``B`` and against ``N_g``, and forecast time
   against ``M``, plotted (log-log) in ``<out stem>_scaling.png``.
+* **online**: the streaming predictor (:class:`~navintent_torch.online.OnlinePredictor`):
+  per-frame latency of one ``observe`` + one ``predict`` ``horizon_s`` ahead with
+  ``online_people`` people in view (``online_particles`` particles), median and p95 at 2 threads
+  and at 1, beside the model's own update + predict on the same people (its reference path);
+  and the resident memory sampled over ``online_memory_s`` simulated seconds of people coming
+  and going (``rss_growth_mb`` from the third sample to the last).
 * **lookup bound**: TTR look-ups per second achieved inside the filter at
   ``B = lookup_batch`` (``B N_g U`` look-ups per update over the update time,
   i.e. counting only the look-ups, not the rest of the update) over the rate of
@@ -67,6 +73,9 @@ from .workload import (
     _lookup_alone_product_fn,
     _machine,
     _memory_case,
+    _online_horizons,
+    _online_latency,
+    _online_memory,
     _percentile,
     _pf_only,
     _profile_update,
@@ -116,7 +125,10 @@ def _targets(result: dict) -> dict:
     values = {"speedup_at_1024": result["update"].get("1024", {}).get("speedup"),
               "latency_median_ms": result["latency_per_core_ms"]["median"],
               "lookup_ratio": result["lookup_ratio"],
-              "peak_memory_mb": result["peak_memory_mb"] if result["peak_memory_batch"] == 1024 else None}
+              "peak_memory_mb": result["peak_memory_mb"] if result["peak_memory_batch"] == 1024 else None,
+              "online_median_ms": (result["online"]["latency"]["2"]["median_ms"]
+                                   if result["online"]["people"] == 50 and "2" in result["online"]["latency"]
+                                   else None)}
     out = {}
     for name, (op, bound, meaning) in TARGETS.items():
         v = values[name]
@@ -186,7 +198,7 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     threads = torch.get_num_threads()
     result = {"machine": _machine(threads), "settings": asdict(s)}
     stages = (["data"] + [f"update B={B}" for B in s.batch_sizes] + ["latency", "bf", "lookup alone",
-              "scaling N_g", "scaling M", "memory", "profile"])
+              "scaling N_g", "scaling M", "memory", "profile", "online latency", "online memory"])
     bar = tqdm(total=len(stages), desc="bench", disable=not progress)
 
     def stage(name):
@@ -314,6 +326,24 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
     stage("profile")
     result["profile_top_ops"] = {"batch": LB, "ops": _profile_update(w, LB, s.n_goals)}
     bar.update(1)
+
+    stage("online latency")
+    cores = result["machine"]["cores_available"] or 1
+    lat = {}
+    for th in sorted({min(2, cores), 1}, reverse=True):
+        lat[str(th)] = _online_latency(w, th)
+    bar.update(1)
+    stage("online memory")
+    result["online"] = {
+        "people": s.online_people, "particles": s.online_particles, "horizons_s": list(_online_horizons(w)),
+        "goals": s.n_goals, "latency": lat, "memory": _online_memory(w),
+        "note": "latency: one OnlinePredictor.observe (the frame's detections of everyone in view) + one predict "
+                "(everyone, particles, mean, covariance; no occupancy grid) per frame at the model's step, timed "
+                "after warm-up frames, at 2 threads (where 2 cores are available) and at 1; reference: the model's "
+                "own update + predict on exactly the people present (the streaming layer's overhead is "
+                "overhead = frame / reference). memory: RSS of this process over a simulated stream of people "
+                "coming and going"}
+    bar.update(1)
     bar.close()
     try:
         result["machine"]["loadavg_end"] = list(os.getloadavg())
@@ -348,7 +378,18 @@ def summary(result: dict) -> str:
               f"Look-up bound at B = {result['lookup']['batch']}: {result['lookup']['in_filter_per_s'] / 1e6:.1f} M/s in "
               f"the filter vs {result['lookup']['alone_per_s'] / 1e6:.1f} M/s alone, ratio {result['lookup_ratio']:.2f} "
               f"(point-wise grid_sample look-up alone: {result['lookup']['pointwise_alone_per_s'] / 1e6:.1f} M/s).",
-              "", "| target | value | bound | met |", "|---|---|---|---|"]
+              ]
+    on = result.get("online")
+    if on:
+        lines.append(f"Streaming predictor, {on['people']} people in view, observe + predict "
+                     f"{on['horizons_s'][-1]:g} s ahead (M = {on['particles']}) per frame: " +
+                     "; ".join(f"{th} thread(s) median {v['median_ms']:.1f} ms, p95 {v['p95_ms']:.1f} ms "
+                               f"(model calls alone {v['reference_median_ms']:.1f} ms)" for th, v in on["latency"].items())
+                     + f". Memory over {on['memory']['simulated_s']:g} s of people coming and going "
+                     f"({on['memory']['people_seen']} seen, at most {on['memory']['present_max']} in view): RSS "
+                     f"{on['memory']['rss_base_mb']:.0f} -> {on['memory']['samples'][-1]['rss_mb']:.0f} MB "
+                     f"(growth {on['memory']['rss_growth_mb']:+.1f} MB).")
+    lines += ["", "| target | value | bound | met |", "|---|---|---|---|"]
     for name, t in result["targets"].items():
         v = "n/a" if t["value"] is None else f"{t['value']:.3g}"
         lines.append(f"| {name} | {v} | {t['target']} | {t['met']} |")

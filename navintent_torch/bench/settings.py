@@ -31,6 +31,15 @@ class BenchSettings:
         warmup: untimed calls before each measurement.
         repeats: timed calls (steps) per measurement.
         seed: of the synthetic data and the filter's random streams.
+        online_people: people in view in the streaming predictor's latency case.
+        online_particles: forecast particles ``M`` of the streaming cases.
+        online_frames: timed frames (observe + predict ``horizon_s`` ahead) per thread count.
+        online_warmup_frames: untimed frames before them (the people's tracks and beliefs start).
+        online_memory_s: simulated length (s) of the streaming memory case.
+        online_memory_people: people in view on average in it (coming and going).
+        online_memory_stay_s: mean time (s) a person stays in it.
+        online_memory_predict_every: frames between forecasts in it (every frame is observed).
+        online_memory_sample_s: simulated time (s) between memory samples.
     """
 
     batch_sizes: tuple[int, ...] = (1, 64, 1024, 4096)
@@ -50,6 +59,15 @@ class BenchSettings:
     warmup: int = 2
     repeats: int = 9
     seed: int = 0
+    online_people: int = 50
+    online_particles: int = 200
+    online_frames: int = 40
+    online_warmup_frames: int = 16
+    online_memory_s: float = 600.0
+    online_memory_people: int = 30
+    online_memory_stay_s: float = 30.0
+    online_memory_predict_every: int = 10
+    online_memory_sample_s: float = 30.0
 
     def __post_init__(self):
         for name in ("batch_sizes", "scaling_goals", "scaling_particles", "bf_steps", "latency_people"):
@@ -57,13 +75,19 @@ class BenchSettings:
             if len(v) == 0 or any(int(b) < 1 for b in v):
                 raise ValueError(f"{name} must be positive integers, got {v}")
         for name in ("n_goals", "reference_trajectories", "latency_particles", "latency_repeats", "bf_repeats",
-                     "memory_batch", "lookup_batch", "scaling_batch", "repeats"):
+                     "memory_batch", "lookup_batch", "scaling_batch", "repeats", "online_people", "online_particles",
+                     "online_frames", "online_memory_people", "online_memory_predict_every"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.warmup < 0:
             raise ValueError(f"warmup must be >= 0, got {self.warmup}")
         if not self.horizon_s > 0:
             raise ValueError(f"horizon_s must be positive, got {self.horizon_s}")
+        if self.online_warmup_frames < 0:
+            raise ValueError(f"online_warmup_frames must be >= 0, got {self.online_warmup_frames}")
+        for name in ("online_memory_s", "online_memory_stay_s", "online_memory_sample_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if 1 not in self.latency_people:
             raise ValueError(f"latency_people must include 1 (the one-person latency), got {self.latency_people}")
         if self.lookup_batch not in self.batch_sizes:
@@ -75,7 +99,10 @@ FULL = BenchSettings()
 
 QUICK = BenchSettings(batch_sizes=(1, 8), n_goals=10, reference_trajectories=4, latency_particles=50,
                       latency_repeats=5, latency_people=(1, 2), bf_repeats=1, memory_batch=8, lookup_batch=8, scaling_batch=4,
-                      scaling_goals=(5, 10), scaling_particles=(20, 50), warmup=1, repeats=2)
+                      scaling_goals=(5, 10), scaling_particles=(20, 50), warmup=1, repeats=2,
+                      online_people=4, online_particles=20, online_frames=3, online_warmup_frames=3,
+                      online_memory_s=20.0, online_memory_people=4, online_memory_stay_s=4.0,
+                      online_memory_predict_every=5, online_memory_sample_s=5.0)
 """A tiny run (seconds, small table) that produces every figure: for tests."""
 
 TARGETS = {
@@ -84,5 +111,8 @@ TARGETS = {
                                       "(one thread)"),
     "lookup_ratio": (">=", 0.5, "TTR look-ups per second inside the filter / look-up alone, B = 1024"),
     "peak_memory_mb": ("<", 2048.0, "peak resident memory of the B = 1024 case"),
+    "online_median_ms": ("<=", 100.0, "streaming predictor, 50 people in view: observe + predict 3 s ahead "
+                                      "(M = 200) per frame, median, 2 threads"),
 }
-"""Targets of issue 7 (on 2 CPU cores, full sizes, default table): name -> (comparison, bound, meaning)."""
+"""Targets of issue 7 and, for the streaming predictor, issue 15 (on 2 CPU cores, full sizes, default
+table): name -> (comparison, bound, meaning)."""

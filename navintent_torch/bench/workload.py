@@ -292,6 +292,104 @@ def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[d
              "calls": e.count} for e in rows[:top]]
 
 
+# -- the streaming predictor ---------------------------------------------------------------
+def _online_model(w: _Workload):
+    from ..inference.filter import FilterConfig
+    from ..inference.human_model import ForecastConfig, HumanModel
+    s = w.settings
+    return HumanModel(w.policy, FilterConfig(n_goals=s.n_goals), ForecastConfig(n_particles=s.online_particles),
+                      name="bench")
+
+
+def _online_horizons(w: _Workload) -> tuple:
+    """Three horizons, the last ``horizon_s`` (whole steps of ``h``)."""
+    k = max(1, round(w.settings.horizon_s / w.h))
+    return tuple(sorted({round(max(1, round(k * j / 3)) * w.h, 9) for j in (1, 2, 3)}))
+
+
+def _online_latency(w: _Workload, threads: int) -> dict:
+    """Per-frame seconds of ``observe`` + ``predict`` (everyone, ``horizon_s`` ahead) of an
+    :class:`~navintent_torch.online.OnlinePredictor` with ``online_people`` people in view, at
+    ``threads`` torch threads; beside each frame, the reference: the same model work done directly
+    (one ``HumanModel.update`` and one ``HumanModel.predict`` on exactly the people present)."""
+    from ..online.crowd import synthetic_crowd
+    from ..online.predictor import OnlineConfig, OnlinePredictor
+    from ..online.rng import SlotRNG
+    s = w.settings
+    P = s.online_people
+    model = _online_model(w)
+    horizons = _online_horizons(w)
+    steps = [round(x / w.h) for x in horizons]
+    n = s.online_warmup_frames + s.online_frames
+    frames = list(synthetic_crowd(n_people=P, duration=(n - 1) * w.h, frame_dt=w.h, area=4.0 * math.sqrt(P),
+                                  seed=s.seed + 21))
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        pred = OnlinePredictor(model, horizons, OnlineConfig(seed=s.seed, capacity=16))
+        times, ref, people = [], [], []
+        with torch.no_grad():
+            for i, (t, ids, xy) in enumerate(frames):
+                t0 = time.perf_counter()
+                pred.observe(t, ids, xy)
+                fc = pred.predict()
+                dt = time.perf_counter() - t0
+                if i < s.online_warmup_frames:
+                    continue
+                times.append(dt)
+                people.append(len(fc))
+                # the reference: the model's own batched calls on the people present, nothing else
+                bel = pred.belief()
+                z = fc.states
+                B = z.shape[0]
+                rng = SlotRNG(torch.arange(B, dtype=torch.int64), torch.zeros(B, dtype=torch.int64))
+                t0 = time.perf_counter()
+                model.update(bel, z, torch.zeros(B, 2, dtype=z.dtype), generator=rng)
+                model.predict(z, bel, steps, generator=rng, state_std=torch.full_like(z, 0.05),
+                              return_all_steps=False)
+                ref.append(time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(old)
+    med = statistics.median(times)
+    return {"threads": threads, "median_ms": 1e3 * med, "p95_ms": 1e3 * _percentile(times, 0.95),
+            "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "frames": len(times),
+            "people": {"min": min(people), "max": max(people)},
+            "reference_median_ms": 1e3 * statistics.median(ref),
+            "overhead": statistics.median([a / b for a, b in zip(times, ref)]),
+            "frame_ms_each": [1e3 * x for x in times], "reference_ms_each": [1e3 * x for x in ref]}
+
+
+def _online_memory(w: _Workload) -> dict:
+    """Resident memory over a long stream of people coming and going (``online_memory_s`` simulated
+    seconds, every frame observed, a forecast of everyone every ``online_memory_predict_every``
+    frames), sampled every ``online_memory_sample_s`` simulated seconds."""
+    from ..online.crowd import synthetic_crowd
+    from ..online.predictor import OnlineConfig, OnlinePredictor
+    s = w.settings
+    model = _online_model(w)
+    pred = OnlinePredictor(model, _online_horizons(w), OnlineConfig(seed=s.seed, capacity=16))
+    P = s.online_memory_people
+    samples, t_next = [], 0.0
+    t_wall = time.perf_counter()
+    with torch.no_grad():
+        for i, (t, ids, xy) in enumerate(synthetic_crowd(n_people=P, duration=s.online_memory_s, frame_dt=w.h,
+                                                         stay=s.online_memory_stay_s, dropout=0.05,
+                                                         area=4.0 * math.sqrt(P), seed=s.seed + 23)):
+            pred.observe(t, ids, xy)
+            if i % s.online_memory_predict_every == 0:
+                pred.predict()
+            if t >= t_next - 1e-9:
+                samples.append({"t_s": round(t, 3), "rss_mb": _rss_mb(), "present": pred.num_present,
+                                "capacity": pred.capacity, "people_seen": pred.stats["people_created"]})
+                t_next += s.online_memory_sample_s
+    base = samples[min(2, len(samples) - 1)]["rss_mb"]  # after the first minute (full settings): warm
+    return {"simulated_s": s.online_memory_s, "wall_s": time.perf_counter() - t_wall, "samples": samples,
+            "rss_growth_mb": samples[-1]["rss_mb"] - base, "rss_base_mb": base,
+            "rss_max_mb": max(x["rss_mb"] for x in samples), "people_seen": pred.stats["people_created"],
+            "present_max": max(x["present"] for x in samples), "capacity_max": max(x["capacity"] for x in samples),
+            "stats": dict(pred.stats)}
+
+
 # -- peak memory in a child process -------------------------------------------------------
 def _rss_mb() -> float:
     """Current resident memory (MB) of this process (Linux ``/proc``), else the peak so far."""

@@ -206,14 +206,14 @@ def draw_frame(ax, run: ReplayRun, i: int, vmax: float, trail: float = 4.0, t_st
                title: str = ""):
     """Draw video frame ``i`` of ``run`` on ``ax`` (cleared first); ``vmax`` tops the density scale
     (people per m^2), ``trail`` is the length (s) of the drawn paths, ``t_start`` the clock's zero.
-    Returns the density's ``QuadMesh``."""
+    Returns the density's ``AxesImage`` (the map grid's cells must be uniform)."""
     from matplotlib.colors import PowerNorm
     s = run.shots[i]
     ax.cla()
     xe, ye = run.x_edges.numpy(), run.y_edges.numpy()
     dens = np.ma.masked_less(s["density"].T, 0.02 * vmax)  # near-empty cells stay white
-    mesh = ax.pcolormesh(xe, ye, dens, cmap="YlOrRd", norm=PowerNorm(0.6, vmin=0.0, vmax=vmax), shading="flat",
-                         rasterized=True, zorder=1)
+    mesh = ax.imshow(dens, cmap="YlOrRd", norm=PowerNorm(0.6, vmin=0.0, vmax=vmax), origin="lower",
+                     extent=(xe[0], xe[-1], ye[0], ye[-1]), interpolation="nearest", aspect="equal", zorder=1)
     t = s["t"]
     p = s["person"]
     if p is not None:  # goal particles of the chosen person, under the people
@@ -289,6 +289,8 @@ def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start:
             draw_frame(ax, run, i, vmax, t_start=t_start, title=title)
             for wr, _, _ in tmp:
                 wr.grab_frame()
+            if i == 0:  # the layout of the first frame serves them all (a third of the drawing time)
+                fig.set_layout_engine("none")
             if i in snap_at:
                 p = out / f"frame_{i:04d}.png"
                 fig.savefig(p, dpi=dpi)
@@ -377,6 +379,11 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
         if config is None:
             config = OnlineConfig.for_dataset(key, seed=int(seed), bandwidth=float(cell))
         xe, ye = _map_grid(frames, cell)
+        # untimed first calls (kernels, allocator, lazy imports), so the first frame's latency is the loop's
+        warm = OnlinePredictor(model, horizons, config, x_edges=xe, y_edges=ye)
+        for j in range(3):
+            warm.observe(frames[0][0] + j * h, [0], frames[0][2][:1] if len(frames[0][2]) else [[0.0, 0.0]])
+            warm.predict()
         predictor = OnlinePredictor(model, horizons, config, x_edges=xe, y_edges=ye)
         run = run_replay(frames, predictor, person=person, progress=progress)
     finally:
