@@ -63,7 +63,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 
@@ -216,10 +216,8 @@ class OnlinePrediction:
 
 
 def _batched_fields(belief: Belief) -> list[str]:
-    """Names of the fields of ``belief`` that have a batch dimension: those that ``Belief.index``
-    indexes (the others it passes through as the same object)."""
-    probe = belief.index(torch.zeros(1, dtype=torch.int64, device=belief.log_w.device))
-    return [f.name for f in fields(belief) if getattr(probe, f.name) is not getattr(belief, f.name)]
+    """Names of the per-person (batch-first) fields of ``belief``."""
+    return list(type(belief).per_trajectory())
 
 
 def _as_time(t) -> float:
@@ -359,8 +357,7 @@ class OnlinePredictor:
         if self._belief is not None:
             fill, _ = self._filler(capacity - k)
             parts = {f: torch.cat([getattr(self._belief, f)[keep], fill[f]], 0) for f in self._bfields}
-            self._belief = self._belief.__class__(**{fl.name: parts.get(fl.name, getattr(self._belief, fl.name))
-                                                     for fl in fields(self._belief)})
+            self._belief = replace(self._belief, **parts)
         self.stats["capacity_changes"] += 1
 
     def _allocate(self, n: int) -> torch.Tensor:
@@ -452,10 +449,7 @@ class OnlinePredictor:
             rng = SlotRNG(seeds, torch.zeros_like(seeds))
             b = self.model.init(self._tracker.t["state"][new].to(self.dtype), generator=rng)
             self._counters[new] = rng.counters
-            self._belief = self._belief.__class__(**{
-                fl.name: (getattr(self._belief, fl.name).index_put((new,), getattr(b, fl.name))
-                          if fl.name in self._bfields else getattr(self._belief, fl.name))
-                for fl in fields(self._belief)})
+            self._belief = self._belief.put(new, b)
         self.last_tick = n
         self._maybe_shrink()
 

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 import torch
 
-from navintent_torch import HumanModel, OnlineConfig, OnlinePredictor, TrajectoryRNG, run_filter
+from navintent_torch import Belief, HumanModel, OnlineConfig, OnlinePredictor, TrajectoryRNG, run_filter
 from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
 from navintent_torch.inference.human_model import ForecastConfig
 from navintent_torch.online import FORECAST_COUNTER_STRIDE, forecast_seed, person_seed, synthetic_crowd
@@ -90,8 +90,9 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
             b_on, f_on, _ = seen[key]
             for fl in fields(bel):
                 a, e = getattr(b_on, fl.name), getattr(bel, fl.name)
-                e = e[j:j + 1] if a.dim() and a.shape[0] == 1 and e.shape[0] == rows.numel() else e
-                torch.testing.assert_close(a, e.to(a.dtype), atol=atol, rtol=0, msg=f"{key} belief.{fl.name}")
+                e = e[j:j + 1] if fl.name in Belief.per_trajectory() else e
+                torch.testing.assert_close(a, e.to(a.dtype), atol=atol, rtol=0, equal_nan=True,
+                                           msg=lambda m: f"{key} belief.{fl.name}: {m}")
             torch.testing.assert_close(f_on["state"], states[rows[j], k].to(f_on["state"].dtype), atol=atol, rtol=0)
             for ki, kk in enumerate(predictor.steps):
                 torch.testing.assert_close(f_on["particles"][ki], ref[kk].states[j].to(f_on["particles"].dtype),
@@ -186,7 +187,7 @@ def _assert_same_people(p, q, ids):
     """The beliefs and forecasts of ``ids`` are the same in both predictors."""
     bp, bq = p.belief(ids), q.belief(ids)
     for fl in fields(bp):
-        torch.testing.assert_close(getattr(bp, fl.name), getattr(bq, fl.name), atol=1e-12, rtol=0)
+        torch.testing.assert_close(getattr(bp, fl.name), getattr(bq, fl.name), atol=1e-12, rtol=0, equal_nan=True)
     fp, fq = p.predict(ids), q.predict(ids)
     torch.testing.assert_close(fp.particles, fq.particles, atol=1e-12, rtol=0)
 
