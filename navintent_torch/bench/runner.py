@@ -342,7 +342,8 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, tqdm) -> dict:
                 "after warm-up frames, at 2 threads (where 2 cores are available) and at 1; reference: the model's "
                 "own update + predict on exactly the people present (the streaming layer's overhead is "
                 "overhead = frame / reference). memory: RSS of this process over a simulated stream of people "
-                "coming and going"}
+                "coming and going. cpu_median_ms: the process's CPU time per frame (all threads); at 1 thread on a "
+                "machine shared with other jobs it is close to what the frame takes on an idle core"}
     bar.update(1)
     bar.close()
     try:
@@ -383,8 +384,9 @@ def summary(result: dict) -> str:
     if on:
         lines.append(f"Streaming predictor, {on['people']} people in view, observe + predict "
                      f"{on['horizons_s'][-1]:g} s ahead (M = {on['particles']}) per frame: " +
-                     "; ".join(f"{th} thread(s) median {v['median_ms']:.1f} ms, p95 {v['p95_ms']:.1f} ms "
-                               f"(model calls alone {v['reference_median_ms']:.1f} ms)" for th, v in on["latency"].items())
+                     "; ".join(f"{th} thread(s) median {v['median_ms']:.1f} ms, p95 {v['p95_ms']:.1f} ms, CPU time "
+                               f"{v['cpu_median_ms']:.1f} ms (model calls alone {v['reference_median_ms']:.1f} ms)"
+                               for th, v in on["latency"].items())
                      + f". Memory over {on['memory']['simulated_s']:g} s of people coming and going "
                      f"({on['memory']['people_seen']} seen, at most {on['memory']['present_max']} in view): RSS "
                      f"{on['memory']['rss_base_mb']:.0f} -> {on['memory']['samples'][-1]['rss_mb']:.0f} MB "

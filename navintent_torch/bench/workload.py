@@ -327,16 +327,19 @@ def _online_latency(w: _Workload, threads: int) -> dict:
     torch.set_num_threads(threads)
     try:
         pred = OnlinePredictor(model, horizons, OnlineConfig(seed=s.seed, capacity=16))
-        times, ref, people = [], [], []
+        times, cpu, ref, people = [], [], [], []
         with torch.no_grad():
             for i, (t, ids, xy) in enumerate(frames):
+                c0 = time.process_time()
                 t0 = time.perf_counter()
                 pred.observe(t, ids, xy)
                 fc = pred.predict()
                 dt = time.perf_counter() - t0
+                dc = time.process_time() - c0
                 if i < s.online_warmup_frames:
                     continue
                 times.append(dt)
+                cpu.append(dc)
                 people.append(len(fc))
                 # the reference: the model's own batched calls on the people present, nothing else
                 bel = pred.belief()
@@ -354,6 +357,7 @@ def _online_latency(w: _Workload, threads: int) -> dict:
     return {"threads": threads, "median_ms": 1e3 * med, "p95_ms": 1e3 * _percentile(times, 0.95),
             "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "frames": len(times),
             "people": {"min": min(people), "max": max(people)},
+            "cpu_median_ms": 1e3 * statistics.median(cpu),
             "reference_median_ms": 1e3 * statistics.median(ref),
             "overhead": statistics.median([a / b for a, b in zip(times, ref)]),
             "frame_ms_each": [1e3 * x for x in times], "reference_ms_each": [1e3 * x for x in ref]}

@@ -125,6 +125,31 @@ def test_machine_scaling_targets_and_plot(quick_run):
     assert f"{r['lookup_ratio']:.2f}" in text
 
 
+def test_online_figures(quick_run):
+    """The streaming predictor's section: latency at 2 threads (where there are 2 cores) and at 1,
+    with the reference beside it, and memory sampled over the stream."""
+    _, r = quick_run
+    on = r["online"]
+    q = bench.QUICK
+    assert on["people"] == q.online_people and on["particles"] == q.online_particles
+    assert on["horizons_s"][-1] == pytest.approx(q.horizon_s)
+    assert "1" in on["latency"] and ("2" in on["latency"]) == (r["machine"]["cores_available"] >= 2)
+    for th, v in on["latency"].items():
+        assert v["threads"] == int(th) and v["frames"] == q.online_frames
+        assert 0 < v["min_ms"] <= v["median_ms"] <= v["p95_ms"] <= v["max_ms"]
+        assert v["median_ms"] == pytest.approx(float(np.median(v["frame_ms_each"])), rel=1e-9)
+        assert v["people"]["min"] == v["people"]["max"] == q.online_people  # everyone in view every frame
+        assert v["reference_median_ms"] > 0 and v["overhead"] > 0
+    mem = on["memory"]
+    assert mem["simulated_s"] == q.online_memory_s
+    assert len(mem["samples"]) == int(q.online_memory_s / q.online_memory_sample_s) + 1
+    assert mem["people_seen"] > mem["present_max"] >= 1  # people came and went
+    assert all(x["capacity"] >= x["present"] for x in mem["samples"])
+    assert mem["rss_growth_mb"] == pytest.approx(mem["samples"][-1]["rss_mb"] - mem["rss_base_mb"])
+    assert r["targets"]["online_median_ms"]["met"] is None  # not 50 people in a quick run
+    assert "Streaming predictor" in bench.summary(r)
+
+
 def test_cli_registration():
     if not _cli_has_bench():
         pytest.skip("bench is not registered in navintent_torch.cli yet")

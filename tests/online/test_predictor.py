@@ -360,3 +360,22 @@ def test_prediction_container_and_occupancy(model_h02):
         OnlinePredictor(model_h02, (0.3,))
     with pytest.raises(ValueError, match="both"):
         OnlinePredictor(model_h02, (0.4,), x_edges=xe)
+
+
+def test_detected_heading_and_detection_noise(model_h02):
+    """``heading`` sets a standing person's heading; a detection with a large ``xy_std`` moves the
+    estimate less than a precise one."""
+    p = OnlinePredictor(model_h02, (0.4,), OnlineConfig(), dtype=torch.float64)
+    for k in range(4):
+        p.observe(0.2 * k, [1, 2], [[0.0, 0.0], [3.0, 0.0]], heading=[2.0, float("nan")])
+    p.flush()
+    assert p.person(1)["state"][2].item() == pytest.approx(2.0)
+    assert p.person(1)["heading_std"] == pytest.approx(0.3)
+    assert p.person(2)["heading_std"] == pytest.approx(math.pi / math.sqrt(3))  # no heading: unreliable
+    a = OnlinePredictor(model_h02, (0.4,), OnlineConfig(), dtype=torch.float64)
+    b = OnlinePredictor(model_h02, (0.4,), OnlineConfig(), dtype=torch.float64)
+    for q, sd in ((a, 0.01), (b, 1.0)):
+        q.observe(0.0, [1], [[0.0, 0.0]])
+        q.observe(0.2, [1], [[0.5, 0.0]], xy_std=[sd])
+        q.flush()
+    assert 0.0 < b.person(1)["state"][0].item() < 0.25 < 0.45 < a.person(1)["state"][0].item() <= 0.5
