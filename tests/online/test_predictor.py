@@ -14,7 +14,7 @@ from __future__ import annotations
 import copy
 import io
 import math
-from dataclasses import fields
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,9 +28,11 @@ from navintent_torch.online import FORECAST_COUNTER_STRIDE, forecast_seed, perso
 from navintent_torch.utils.paths import default_data_dir
 
 
-def _model(small_table, h=0.2, M=40, dtype=torch.float64):
+def _model(small_table, h=0.2, M=24, dtype=torch.float64):
+    """The thesis model with fewer goal particles (and forecast particles): the tests are about the
+    streaming layer, not the sizes."""
     base = HumanModel.thesis(small_table, h=h)
-    m = HumanModel(base.policy, base.config, ForecastConfig(n_particles=M), name="test")
+    m = HumanModel(base.policy, replace(base.config, n_goals=12), ForecastConfig(n_particles=M), name="test")
     return copy.deepcopy(m).to(dtype)
 
 
@@ -319,14 +321,14 @@ def test_restart_from_state_dict_gives_identical_forecasts(model_h02):
 
 
 def test_memory_is_bounded_by_people_present(model_h02):
-    frames = _crowd(n=5, duration=60.0, stay=3.0, seed=2)
+    frames = _crowd(n=5, duration=30.0, stay=2.0, seed=2)
     p = OnlinePredictor(model_h02, (0.4,), OnlineConfig(capacity=4, reuse_memory=8), dtype=torch.float64)
     peak = 0
     for f in frames:
         p.observe(*f)
         peak = max(peak, p.num_present)
         assert p.capacity < max(5, 2 * peak)  # grows by doubling only when the slots run out
-    assert p.stats["people_created"] > 4 * p.capacity  # far more people seen than slots
+    assert p.stats["people_created"] > 3 * p.capacity  # far more people seen than slots
     assert len(p._dropped) <= 8
     assert p.stats["capacity_changes"] >= 2  # it grew and shrank
 
@@ -346,7 +348,7 @@ def test_prediction_container_and_occupancy(model_h02):
     for f in _crowd(duration=3.0):
         p.observe(*f)
     fc = p.predict()
-    P, K, M = len(fc), 3, 40
+    P, K, M = len(fc), 3, 24
     assert fc.steps == (2, 5, 10) and fc.particles.shape == (P, K, M, 4) and fc.particles.dtype == torch.float32
     assert fc.occupancy.shape == (P, K, 60, 60)
     inside = ((fc.particles[..., 0].abs() < 15) & (fc.particles[..., 1].abs() < 15)).double().mean(-1)

@@ -64,15 +64,15 @@ def small_model_h04(small_table):
 
 
 def test_replay_writes_animation_and_json(tmp_path, small_model_h04):
-    path = _eth_file(tmp_path, n_frames=14)
+    path = _eth_file(tmp_path, n_frames=13)
     out = tmp_path / "out"
-    res = replay("eth-ucy", path, out, duration=None, model=small_model_h04, particles=30, snapshots=2, dpi=40,
+    res = replay("eth-ucy", path, out, duration=None, model=small_model_h04, particles=20, snapshots=2, dpi=30,
                  mp4=False, progress=False)
     assert (out / "replay.gif").exists() and (out / "replay.json").exists()
     with Image.open(out / "replay.gif") as im:
-        assert im.n_frames == res["video_frames"] == 14
+        assert im.n_frames == res["video_frames"] == 13
     saved = json.loads((out / "replay.json").read_text())
-    assert saved["latency_ms"]["median"] > 0 and len(saved["frames"]) == 14
+    assert saved["latency_ms"]["median"] > 0 and len(saved["frames"]) == 13
     assert [f["people"] for f in saved["frames"]][10] == 3
     assert all(math.isfinite(f["latency_ms"]) for f in saved["frames"])
     assert saved["person"] == 1  # seen most often
