@@ -28,7 +28,9 @@ How it works
   bounded by the number of people present, not seen.
 * **Model.** At each tick, one :meth:`HumanModel.update <navintent_torch.inference.human_model.HumanModel.update>`
   over all slots (masked to the people with a new control: the fused kernels apply) and one
-  :meth:`~navintent_torch.inference.human_model.HumanModel.init` for the people whose first state it is.
+  :meth:`~navintent_torch.inference.human_model.HumanModel.init` for the people whose first state it is,
+  both given the states' standard deviations as the evaluation harness gives them (for the
+  model's motion proposals) and the optional ``scene_goals``.
   :meth:`~OnlinePredictor.predict` makes one :meth:`HumanModel.predict
   <navintent_torch.inference.human_model.HumanModel.predict>` call for everyone asked for, from
   their state at the last tick (``OnlinePrediction.t``), started from the tracker's uncertainty
@@ -243,6 +245,9 @@ class OnlinePredictor:
             map grid of :meth:`predict`'s occupancy.
         dtype: floating dtype of the model's computations (the front end is float64).
         device: torch device of the model's computations.
+        scene_goals: optional ``(K, 3)`` goal poses (m, m, rad) of the scene (a prior the model's
+            proposals may draw from, :meth:`HumanModel.init
+            <navintent_torch.inference.human_model.HumanModel.init>`).
 
     Example::
 
@@ -252,7 +257,7 @@ class OnlinePredictor:
     """
 
     def __init__(self, model: HumanModel, horizons, config: OnlineConfig = OnlineConfig(), x_edges=None,
-                 y_edges=None, dtype: torch.dtype = torch.float32, device=None):
+                 y_edges=None, dtype: torch.dtype = torch.float32, device=None, scene_goals=None):
         if not isinstance(model, HumanModel):
             raise TypeError(f"model must be a navintent_torch.HumanModel, got {type(model).__name__}")
         if not isinstance(config, OnlineConfig):
@@ -266,6 +271,13 @@ class OnlinePredictor:
         self.dtype = dtype
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self.x_edges, self.y_edges = self._check_edges(x_edges, y_edges)
+        self.scene_goals = None
+        if scene_goals is not None:
+            sg = torch.as_tensor(scene_goals, dtype=dtype).to(self.device)
+            if sg.dim() != 2 or sg.shape[1] != 3 or sg.shape[0] < 1 or not bool(torch.isfinite(sg).all()):
+                raise ValueError(f"scene_goals must be a finite (K, 3) tensor of goal poses, got "
+                                 f"{tuple(sg.shape)}")
+            self.scene_goals = sg
         self._tracker = StreamingTracker(config.tracker_settings(self.h), config.capacity, self.device)
         self._reset_slots(config.capacity)
         self._belief: Belief | None = None
@@ -379,6 +391,15 @@ class OnlinePredictor:
             new = max(self.config.capacity, cap // 2)
             self._relayout(self._occupied.nonzero().squeeze(1), new)
 
+    def _state_std(self, heading_std: torch.Tensor) -> torch.Tensor:
+        """``(n, 4)`` standard deviations (m, m, rad, m/s) of states with ``heading_std (n,)``: the
+        configured position and speed deviations (as :meth:`EvalData.from_tracks
+        <navintent_torch.evaluation.harness.EvalData.from_tracks>`) and the tracker's heading one."""
+        n = heading_std.shape[0]
+        pos = torch.full((n,), self.config.position_std, dtype=torch.float64, device=self.device)
+        spd = torch.full((n,), self.config.speed_std, dtype=torch.float64, device=self.device)
+        return torch.stack([pos, pos, heading_std.to(torch.float64), spd], -1).to(self.dtype)
+
     # -- time -----------------------------------------------------------------------------------
     def tick_time(self, n: int) -> float:
         """Time (s) of tick ``n``."""
@@ -434,7 +455,9 @@ class OnlinePredictor:
             tr = self._tracker.t
             rng = SlotRNG(self._seeds, self._counters, active=upd)
             self._belief = self.model.update(self._belief, tr["prev_state"].to(self.dtype),
-                                             tr["control"].to(self.dtype), mask=upd, generator=rng)
+                                             tr["control"].to(self.dtype), mask=upd, generator=rng,
+                                             state_std=self._state_std(tr["prev_heading_std"]),
+                                             scene_goals=self.scene_goals)
             self._counters = rng.counters
             self.stats["model_updates"] += 1
             self.stats["controls"] += int(upd.sum())
@@ -447,7 +470,9 @@ class OnlinePredictor:
             self._fseeds[new] = torch.tensor([forecast_seed(x) for x in seeds.tolist()], dtype=torch.int64,
                                              device=self.device)
             rng = SlotRNG(seeds, torch.zeros_like(seeds))
-            b = self.model.init(self._tracker.t["state"][new].to(self.dtype), generator=rng)
+            b = self.model.init(self._tracker.t["state"][new].to(self.dtype), generator=rng,
+                                state_std=self._state_std(self._tracker.t["heading_std"][new]),
+                                scene_goals=self.scene_goals)
             self._counters[new] = rng.counters
             self._belief = self._belief.put(new, b)
         self.last_tick = n
@@ -619,10 +644,7 @@ class OnlinePredictor:
                                     occ, xe, ye, pending)
         tr = self._tracker.t
         z = tr["state"][rows].to(dt)
-        std = torch.stack([torch.full((P,), self.config.position_std, dtype=torch.float64, device=dev),
-                           torch.full((P,), self.config.position_std, dtype=torch.float64, device=dev),
-                           tr["heading_std"][rows],
-                           torch.full((P,), self.config.speed_std, dtype=torch.float64, device=dev)], -1).to(dt)
+        std = self._state_std(tr["heading_std"][rows])
         rng = SlotRNG(self._fseeds[rows], (tr["steps"][rows] - 1) * FORECAST_COUNTER_STRIDE)
         with torch.no_grad():
             preds = self.model.predict(z, self._belief.index(rows), list(self.steps), generator=rng, state_std=std,
@@ -674,7 +696,8 @@ class OnlinePredictor:
                           "last_tick": self.last_tick},
                 "slots": {name.lstrip("_"): getattr(self, name).clone() for name in self._SLOT_FIELDS},
                 "tracker": self._tracker.state_dict(), "belief": b, "belief_fields": self._bfields,
-                "stats": dict(self.stats), "dropped_ids": list(self._dropped)}
+                "stats": dict(self.stats), "dropped_ids": list(self._dropped),
+                "scene_goals": None if self.scene_goals is None else self.scene_goals.clone()}
 
     def load_state_dict(self, sd: dict) -> None:
         """Restore a :meth:`state_dict` of a predictor with the same model, settings, horizons and dtype.
@@ -690,6 +713,9 @@ class OnlinePredictor:
             if sd[key] != mine:
                 raise ValueError(f"the saved predictor's {key} differs from this one's: saved {sd[key]!r}, "
                                  f"here {mine!r}")
+        mine, saved = self.scene_goals, sd.get("scene_goals")
+        if (mine is None) != (saved is None) or (mine is not None and not torch.equal(mine.cpu(), saved.cpu())):
+            raise ValueError("the saved predictor's scene_goals differ from this one's")
         slots = sd["slots"]
         cap = int(sd["tracker"]["capacity"])
         for name in self._SLOT_FIELDS:

@@ -92,6 +92,7 @@ _FIELDS = {  # name: (trailing shape, dtype, fill)
     "state": ((4,), _F64, 0.0),          # state at the last step (x, y, theta, v)
     "prev_state": ((4,), _F64, 0.0),     # state at the step before
     "heading_std": ((), _F64, UNRELIABLE_HEADING_STD),
+    "prev_heading_std": ((), _F64, UNRELIABLE_HEADING_STD),  # at prev_state
     "control": ((2,), _F64, 0.0),        # control from prev_state to state (omega, a)
     "steps": ((), torch.int64, 0),       # states made so far
 }
@@ -177,7 +178,7 @@ class StreamingTracker:
             dict of ``(n,)`` tensors: ``first`` (bool, this is the person's first state),
             ``omega_clipped``, ``a_clipped``, ``v_clipped`` (bool, what the loaders count in
             ``clip_counts``). The new states, previous states and controls are in
-            :attr:`t` (``state``, ``prev_state``, ``control``, ``heading_std``).
+            :attr:`t` (``state``, ``prev_state``, ``control``, ``heading_std``, ``prev_heading_std``).
         """
         n = rows.numel()
         s = self.settings
@@ -238,7 +239,8 @@ class StreamingTracker:
         state = torch.cat([pos, theta[:, None], v[:, None]], -1)
         self._put(rows, x=x, P=P, t_kf=t_kf, mem_vel=mem_vel, has_mem=torch.ones_like(hit),
                   has_reliable=has_reliable, det_heading=torch.full_like(det, math.nan), state=state,
-                  prev_state=torch.where(first[:, None], state, prev), heading_std=hstd, control=control,
+                  prev_state=torch.where(first[:, None], state, prev), heading_std=hstd,
+                  prev_heading_std=torch.where(first, hstd, g["heading_std"]), control=control,
                   steps=g["steps"] + 1)
         return {"first": first, "omega_clipped": clipped[:, 0], "a_clipped": clipped[:, 1], "v_clipped": v_clipped}
 

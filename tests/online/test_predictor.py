@@ -24,21 +24,28 @@ import torch
 from navintent_torch import Belief, HumanModel, OnlineConfig, OnlinePredictor, TrajectoryRNG, run_filter
 from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
 from navintent_torch.inference.human_model import ForecastConfig
+from navintent_torch.inference.proposals import ProposalConfig
 from navintent_torch.online import FORECAST_COUNTER_STRIDE, forecast_seed, person_seed, synthetic_crowd
 from navintent_torch.utils.paths import default_data_dir
 
 
-def _model(small_table, h=0.2, M=24, dtype=torch.float64):
+def _model(small_table, h=0.2, M=24, dtype=torch.float64, extended=False):
     """The thesis model with fewer goal particles (and forecast particles): the tests are about the
-    streaming layer, not the sizes."""
+    streaming layer, not the sizes. ``extended``: with motion proposals (they use the tracker's
+    heading uncertainty), control jitter and a heavy-tailed start (more random draws)."""
     base = HumanModel.thesis(small_table, h=h)
-    m = HumanModel(base.policy, replace(base.config, n_goals=12), ForecastConfig(n_particles=M), name="test")
+    cfg = replace(base.config, n_goals=12)
+    fc = ForecastConfig(n_particles=M)
+    if extended:
+        cfg = replace(cfg, proposals=ProposalConfig(motion_fraction=0.5))
+        fc = ForecastConfig(n_particles=M, control_jitter=(0.2, 0.1), tail_fraction=0.1, tail_scale=3.0)
+    m = HumanModel(base.policy, cfg, fc, name="test")
     return copy.deepcopy(m).to(dtype)
 
 
 @pytest.fixture(scope="module")
 def model_h04(small_table):
-    return _model(small_table, h=0.4)
+    return _model(small_table, h=0.4, extended=True)
 
 
 @pytest.fixture(scope="module")
@@ -72,22 +79,32 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
         seeds.append(person_seed(predictor.config.seed, ids_of(tr), birth))
     from navintent_torch.data import pad_tracks
     states, controls, mask, lengths = pad_tracks(tracks)
-    run = run_filter(model.policy, states, controls, mask, config=model.config,
-                     generator=TrajectoryRNG(torch.tensor(seeds)), record_beliefs=True)
+    sd = torch.zeros_like(states)  # the harness's (EvalData.from_tracks) standard deviations
+    sd[..., :2], sd[..., 3] = 0.05, 0.1
+    for b, tr in enumerate(tracks):
+        sd[b, :len(tr), 2] = tr.heading_std
+        sd[b, len(tr):, 2] = tr.heading_std[-1]
+    # the harness's loop: init at the first state, then one update per step, per-track streams
+    gen = TrajectoryRNG(torch.tensor(seeds))
+    beliefs = [model.init(states[:, 0], generator=gen, state_std=sd[:, 0])]
+    for t in range(1, states.shape[1]):
+        beliefs.append(model.update(beliefs[-1], states[:, t - 1], controls[:, t - 1], mask=mask[:, t], generator=gen,
+                                    state_std=sd[:, t - 1]))
+    if not extended_ok(model):  # the thesis model: the same as run_filter
+        run = run_filter(model.policy, states, controls, mask, config=model.config,
+                         generator=TrajectoryRNG(torch.tensor(seeds)), record_beliefs=True)
+        for a, b in zip(run.beliefs, beliefs):
+            torch.testing.assert_close(a.log_w, b.log_w, atol=1e-12, rtol=0)
     fseeds = torch.tensor([forecast_seed(s) for s in seeds])
     checked = 0
     for k in range(states.shape[1]):
         rows = (lengths > k).nonzero().squeeze(1)
         keys = [(ids_of(tracks[b]), births[b], k) for b in rows.tolist()]
         assert all(key in seen for key in keys), [key for key in keys if key not in seen][:3]
-        bel = run.beliefs[k].index(rows)
-        std = torch.stack([torch.full((rows.numel(),), 0.05, dtype=states.dtype),
-                           torch.full((rows.numel(),), 0.05, dtype=states.dtype),
-                           torch.stack([tracks[b].heading_std[k] for b in rows.tolist()]),
-                           torch.full((rows.numel(),), 0.1, dtype=states.dtype)], -1)
+        bel = beliefs[k].index(rows)
         ref = model.predict(states[rows, k], bel, list(predictor.steps),
                             generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
-                            state_std=std, return_all_steps=False)
+                            state_std=sd[rows, k], return_all_steps=False)
         for j, key in enumerate(keys):
             b_on, f_on, _ = seen[key]
             for fl in fields(bel):
@@ -101,6 +118,11 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
                                            atol=100 * atol, rtol=0, msg=f"{key} forecast k={kk}")
             checked += 1
     return checked
+
+
+def extended_ok(model) -> bool:
+    """Whether the model's filter uses the heading uncertainty (motion proposals)."""
+    return model.config.proposals.motion_fraction > 0
 
 
 def _samples(seed=0):
@@ -128,7 +150,9 @@ def _frames_of(people):
     return frames
 
 
-def test_streaming_equals_batch_on_synthetic_samples(model_h04):
+@pytest.mark.parametrize("extended", [False, True], ids=["thesis", "extended"])
+def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
+    model_h04 = _model(small_table, h=0.4, extended=extended)
     people = _samples()
     settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
