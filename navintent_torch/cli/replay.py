@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
+from ..evaluation.horizons import parse_horizons
 from ..online.replay import REPLAY_DATASETS, replay
 
 __all__ = ['add_replay']
-
-
-def _horizons(text: str):
-    try:
-        return tuple(float(x) for x in text.split(",") if x.strip())
-    except ValueError:
-        raise ValueError(f"--horizons must be comma-separated seconds, got {text!r}") from None
 
 
 def add_replay(sub) -> None:
@@ -35,11 +29,12 @@ def add_replay(sub) -> None:
     p.add_argument("--dpi", type=int, default=90)
     p.add_argument("--no-mp4", action="store_true", help="no replay.mp4 even where ffmpeg is found")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's setting)")
-    p.add_argument("--overwrite", action="store_true", help="replace an earlier replay in --out")
+    p.add_argument("--overwrite", "--force", dest="overwrite", action="store_true",
+                   help="replace an earlier replay in --out (also files of it that git tracks)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args):
-        hz = _horizons(args.horizons) if args.horizons else None
+        hz = parse_horizons(args.horizons) if args.horizons else None
         if args.threads is not None and args.threads < 1:
             raise ValueError(f"--threads must be positive, got {args.threads}")
         res = replay(args.dataset, args.data, args.out, start=args.start, duration=args.duration, person=args.person,

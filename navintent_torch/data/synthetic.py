@@ -39,7 +39,7 @@ import torch
 
 from ..model.dynamics import V_MAX, check_states, step
 from ..model.value import to_goal_frame
-from ..utils.checkpoints import CheckpointError, read_versioned
+from ..utils.checkpoints import CheckpointError, atomic_save, read_versioned
 
 __all__ = ['SyntheticBatch', 'SyntheticFileError', 'simulate', 'random_scenarios', 'make_dataset', 'save_synthetic', 'load_synthetic', 'synth_command', 'SYNTH_FORMAT', 'SYNTH_VERSION']
 
@@ -263,8 +263,8 @@ def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
     z = starts
     steps = range(n_max)
     if progress:
-        from tqdm.auto import tqdm
-        steps = tqdm(steps, desc="simulate", unit="step")
+        from ..utils.progress import progress_bar
+        steps = progress_bar(steps, desc="simulate", unit="step")
     prev = torch.full((B,), -1, dtype=torch.int64, device=device)  # the habit prior's previous control
     with torch.no_grad():
         for _ in steps:
@@ -442,11 +442,7 @@ def save_synthetic(path: str | os.PathLike, batch: SyntheticBatch, info: dict | 
     payload = {"format": SYNTH_FORMAT, "version": SYNTH_VERSION, "h": float(batch.h), "info": dict(info or {})}
     for k in _TENSOR_KEYS:
         payload[k] = getattr(batch, k).detach().cpu().contiguous()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, path)
+    atomic_save(payload, path)
 
 
 def load_synthetic(path: str | os.PathLike, with_info: bool = False):
@@ -485,7 +481,8 @@ def load_synthetic(path: str | os.PathLike, with_info: bool = False):
 
 
 def synth_command(out_path: str | os.PathLike, n: int, seed: int, table=None, progress: bool = True,
-                  beta_choices=(0.1, 10.0), gamma_choices=(0.9, 0.99), t_max: float = 20.0) -> dict:
+                  beta_choices=(0.1, 10.0), gamma_choices=(0.9, 0.99), t_max: float = 20.0,
+                  force: bool = False) -> dict:
     """Generate ``n`` synthetic trajectories and save them: the body of ``navintent synth``.
 
     Args:
@@ -495,13 +492,17 @@ def synth_command(out_path: str | os.PathLike, n: int, seed: int, table=None, pr
         table: the :class:`~navintent_torch.model.ttr.TTRTable`; default the cached ``default`` table.
         progress: progress bars (table build, simulation).
         beta_choices, gamma_choices, t_max: see :func:`make_dataset`.
+        force: allow overwriting a file tracked by git.
 
     Returns:
         A JSON-serializable summary: path, n, seed, table key, steps, mean
         duration (s), share arrived, and the count of each ``(beta, gamma)``.
     """
-    if n < 1:
-        raise ValueError(f"n must be positive, got {n}")
+    from ..utils.outputs import check_output_file
+    from ..utils.validation import check_int, check_seed
+    check_int(n, "--n", 1)
+    check_seed(seed, "--seed")
+    check_output_file(out_path, force=force, what="--out file")
     t0 = time.perf_counter()
     policy = _default_policy(table, progress)
     batch = make_dataset(n, seed, beta_choices=beta_choices, gamma_choices=gamma_choices, policy=policy,

@@ -52,6 +52,11 @@ Faults (each counted in :attr:`OnlinePredictor.stats`)
 * a non-finite time: ``ValueError``; a repeated id within a frame, or ids and positions that do
   not match: ``ValueError`` before anything changes;
 * a detection with a NaN/inf position: ignored, as a missed detection (``nan_detections``);
+* a ghost (a detection far off the person's predicted path, e.g. a swapped track): held back by
+  the front end's innovation gate, the loaders' (``detections_held_back``); the
+  ``gate_max_rejections``-th outlier in a row re-starts that person's filter on them
+  (``gate_resets``), and a suspect detection shown to be the ghost by the next one is taken back
+  (``gate_retractions``);
 * an empty frame: the clock advances (ticks are processed, people predicted through and dropped
   when unseen too long; ``empty_frames``);
 * a jump of the clock (a gap between frames longer than ``drop_after``, e.g. the robot paused):
@@ -69,6 +74,7 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 
+from ..data.smoothing import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
 from ..inference.belief import Belief
 from ..inference.human_model import HumanModel
 from ..inference.predict import occupancy_grid
@@ -83,7 +89,8 @@ STATE_VERSION = 1
 
 _STAT_KEYS = ("frames", "detections", "late_frames", "late_detections", "nan_detections", "empty_frames",
               "clock_jumps", "people_created", "people_dropped", "ids_reused", "ticks", "ticks_skipped_empty",
-              "model_updates", "controls", "omega_clipped", "a_clipped", "v_clipped", "capacity_changes")
+              "model_updates", "controls", "omega_clipped", "a_clipped", "v_clipped", "capacity_changes",
+              "detections_held_back", "gate_resets", "gate_retractions")
 
 
 @dataclass(frozen=True)
@@ -106,6 +113,9 @@ class OnlineConfig:
         bandwidth: occupancy grid kernel (m, see :func:`~navintent_torch.inference.predict.occupancy_grid`);
             None: a histogram of the particles.
         reuse_memory: how many dropped ids are remembered to count ``ids_reused``.
+        gate_quantile, gate_max_rejections, gate_std: the front end's innovation gate against ghost
+            detections, the loaders' (:class:`~navintent_torch.data.smoothing.TrackSettings`);
+            ``gate_quantile`` None: no gate.
 
     The front-end defaults are the ETH/UCY loader's (:meth:`for_dataset` gives SFU-Store-Nav's).
     """
@@ -123,6 +133,9 @@ class OnlineConfig:
     t_origin: float | None = None
     bandwidth: float | None = None
     reuse_memory: int = 4096
+    gate_quantile: float | None = GATE_QUANTILE
+    gate_max_rejections: int = GATE_MAX_REJECTIONS
+    gate_std: float = GATE_STD
 
     def __post_init__(self):
         if not (isinstance(self.drop_after, (int, float)) and math.isfinite(self.drop_after) and self.drop_after > 0):
@@ -148,7 +161,9 @@ class OnlineConfig:
     def tracker_settings(self, h: float) -> TrackerSettings:
         """The front end's :class:`~navintent_torch.online.tracker.TrackerSettings` for the model step ``h`` (s)."""
         return TrackerSettings(h=h, accel_std=self.accel_std, meas_std=self.meas_std,
-                               speed_threshold=self.speed_threshold, detected_heading_std=self.detected_heading_std)
+                               speed_threshold=self.speed_threshold, detected_heading_std=self.detected_heading_std,
+                               gate_quantile=self.gate_quantile, gate_max_rejections=self.gate_max_rejections,
+                               gate_std=self.gate_std)
 
     @classmethod
     def for_dataset(cls, name: str, **kw) -> "OnlineConfig":
@@ -160,7 +175,8 @@ class OnlineConfig:
         if key not in table:
             raise ValueError(f"unknown data set {name!r}; choose from {sorted(table)}")
         d = table[key]
-        base = dict(accel_std=d["accel_std"], meas_std=d["meas_std"], speed_threshold=d["speed_threshold"])
+        base = {k: d[k] for k in ("accel_std", "meas_std", "speed_threshold", "gate_quantile", "gate_max_rejections",
+                                  "gate_std")}
         base.update(kw)
         return cls(**base)
 
@@ -419,6 +435,11 @@ class OnlinePredictor:
                 return
             self._tick(self._next_tick)
 
+    def _count_gate(self, flags: dict) -> None:
+        for key, stat in (("gated", "detections_held_back"), ("reset", "gate_resets"), ("retracted", "gate_retractions")):
+            if key in flags:
+                self.stats[stat] += int(flags[key].sum())
+
     def _drop_unseen(self, now: float) -> None:
         """Drop the people last seen more than ``drop_after`` before ``now`` (s)."""
         cfg = self.config
@@ -499,7 +520,7 @@ class OnlinePredictor:
                 or (``late="raise"``) a frame out of time order. Nothing is changed then.
         """
         t = _as_time(t)
-        ids_t, xy_t, head_t, var_t = self._check_frame(ids, xy, heading, xy_std)
+        ids_t, xy_t, head_t, std_t = self._check_frame(ids, xy, heading, xy_std)
         N = int(ids_t.numel())
         if self.last_t is not None and t <= self.last_t:
             if self.config.late == "raise":
@@ -520,14 +541,14 @@ class OnlinePredictor:
         ok = torch.isfinite(xy_t).all(-1)
         if not bool(ok.all()):
             self.stats["nan_detections"] += int((~ok).sum())
-            ids_t, xy_t, head_t, var_t = ids_t[ok], xy_t[ok], head_t[ok], var_t[ok]
+            ids_t, xy_t, head_t, std_t = ids_t[ok], xy_t[ok], head_t[ok], std_t[ok]
         if ids_t.numel():
             # which slot each detection belongs to: (N, C) comparison, no loop over people
             match = (ids_t[:, None] == self._ids[None, :]) & self._occupied[None, :]
             known = match.any(1)
             slots = match.to(torch.int8).argmax(1)
             old = slots[known]
-            self._tracker.measure(old, t, xy_t[known], var_t[known], head_t[known])
+            self._count_gate(self._tracker.measure(old, t, xy_t[known], std_t[known], head_t[known]))
             newcomers = ~known
             if bool(newcomers.any()):
                 nid = ids_t[newcomers]
@@ -539,7 +560,7 @@ class OnlinePredictor:
                 self._ids[rows] = nid
                 self._occupied[rows] = True
                 self._counters[rows] = 0
-                self._tracker.start(rows, t, xy_t[newcomers], var_t[newcomers], head_t[newcomers])
+                self._count_gate(self._tracker.start(rows, t, xy_t[newcomers], std_t[newcomers], head_t[newcomers]))
                 self.stats["people_created"] += int(nid.numel())
                 old = torch.cat([old, rows])
                 # slots may have moved when the batch grew: find everyone again
@@ -589,7 +610,7 @@ class OnlinePredictor:
             if head_t.numel() != N:
                 raise ValueError(f"heading must be ({N},), got {head_t.numel()} values")
         if xy_std is None:
-            var_t = torch.full((N,), self.config.meas_std ** 2, dtype=torch.float64, device=self.device)
+            std_t = torch.full((N,), self.config.meas_std, dtype=torch.float64, device=self.device)
         else:
             sd = torch.as_tensor(xy_std, dtype=torch.float64).reshape(-1).to(self.device)
             if sd.numel() == 1 and N != 1:
@@ -598,8 +619,8 @@ class OnlinePredictor:
                 raise ValueError(f"xy_std must be ({N},) or a number, got {sd.numel()} values")
             if not bool((torch.isfinite(sd) & (sd > 0)).all()):
                 raise ValueError("xy_std must be positive and finite (m)")
-            var_t = sd ** 2
-        return ids_t, xy_t, head_t, var_t
+            std_t = sd
+        return ids_t, xy_t, head_t, std_t
 
     def _rows(self, ids) -> torch.Tensor:
         """Slots of the people ``ids`` (None: everyone with a state), checked."""

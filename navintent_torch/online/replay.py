@@ -36,11 +36,15 @@ from ..data.eth_ucy import ETH_UCY_DEFAULTS, read_eth_ucy_file
 from ..data.sfu_store_nav import SFU_DEFAULTS, read_sfu_file
 from ..data.tracks import DataError, read_numeric_table
 from ..inference.human_model import HumanModel
+from ..utils.outputs import write_text_atomic
 from .predictor import OnlineConfig, OnlinePredictor
 
 __all__ = ["read_frames", "run_replay", "ReplayRun", "draw_frame", "render_replay", "replay", "REPLAY_DATASETS"]
 
 REPLAY_DATASETS = ("eth-ucy", "sfu-store-nav")
+
+REPLAY_FILES = ("replay.json", "replay.gif", "replay.mp4", "frame_*.png")
+"""The files :func:`replay` writes into its output folder."""
 
 _STEP = {"eth-ucy": ETH_UCY_DEFAULTS["h"], "sfu-store-nav": SFU_DEFAULTS["h"]}
 
@@ -161,13 +165,13 @@ def run_replay(frames: list, predictor: OnlinePredictor, person: int | None = No
     Returns:
         :class:`ReplayRun`.
     """
-    from tqdm.auto import tqdm
+    from ..utils.progress import progress_bar
     if predictor.x_edges is None:
         raise ValueError("run_replay needs a predictor with a map grid (x_edges, y_edges)")
     run = ReplayRun(x_edges=predictor.x_edges, y_edges=predictor.y_edges,
                     person=_most_seen(frames) if person is None else int(person))
     cell = float((predictor.x_edges[1] - predictor.x_edges[0]) * (predictor.y_edges[1] - predictor.y_edges[0]))
-    for t, ids, xy in tqdm(frames, desc="replay", unit="frame", disable=not progress):
+    for t, ids, xy in progress_bar(frames, desc="replay", unit="frame", disable=not progress):
         tick = predictor.last_tick
         t0 = time.perf_counter()
         predictor.observe(t, ids, xy)
@@ -260,9 +264,9 @@ def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start:
     ``frame_s`` seconds per frame, plus ``snapshots`` evenly spaced frames as ``frame_<i>.png``.
     Returns the names of the files written."""
     from matplotlib.animation import FFMpegWriter, PillowWriter
-    from tqdm.auto import tqdm
 
     from ..utils.plotting import make_figure
+    from ..utils.progress import progress_bar
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dens = np.concatenate([s["density"].ravel() for s in run.shots])
@@ -285,7 +289,7 @@ def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start:
     for wr, _, part in tmp:
         wr.setup(fig, str(part), dpi=dpi)
     try:
-        for i in tqdm(range(len(run.shots)), desc="draw", unit="frame", disable=not progress):
+        for i in progress_bar(range(len(run.shots)), desc="draw", unit="frame", disable=not progress):
             draw_frame(ax, run, i, vmax, t_start=t_start, title=title)
             for wr, _, _ in tmp:
                 wr.grab_frame()
@@ -335,7 +339,7 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
         snapshots: how many evenly spaced frames to also write as PNG.
         dpi: resolution of the frames.
         mp4: also write ``replay.mp4`` when ffmpeg is available.
-        overwrite: replace the outputs of an earlier replay in ``out``.
+        overwrite: replace the outputs of an earlier replay in ``out`` (and files of it that git tracks).
         progress: progress bars.
         threads: torch threads for the run (None: as set).
 
@@ -346,8 +350,9 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
         ValueError: bad arguments, or ``out`` holds an earlier replay and ``overwrite`` is false.
     """
     from ..model.ttr import PRESETS, load_or_build
+    from ..utils.outputs import check_output_dir
     key = _dataset_key(dataset)
-    out = Path(out)
+    out = check_output_dir(out, force=overwrite, what="replay output folder", writes=REPLAY_FILES)
     targets = [out / "replay.json", out / "replay.gif", out / "replay.mp4"]
     if not overwrite and any(p.exists() for p in targets):
         raise ValueError(f"{out} already holds a replay ({', '.join(p.name for p in targets if p.exists())}); "
@@ -411,7 +416,5 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
         "grid": {"cell_m": cell, "x": [float(xe[0]), float(xe[-1])], "y": [float(ye[0]), float(ye[-1])]},
         "outputs": outputs,
     }
-    tmpj = out / "replay.json.partial"
-    tmpj.write_text(json.dumps(result, indent=1))
-    os.replace(tmpj, out / "replay.json")
+    write_text_atomic(out / "replay.json", json.dumps(result, indent=1))
     return result

@@ -6,10 +6,13 @@ does, one detection or one model step at a time, what
 :func:`~navintent_torch.data.smoothing.tracks_from_samples` does to a whole segment in causal
 mode (``TrackSettings(causal=True)``):
 
-* the Kalman filter is the loaders' own (:func:`~navintent_torch.data.smoothing.kalman_prior`,
-  :func:`~navintent_torch.data.smoothing.ca_transition`,
-  :func:`~navintent_torch.data.smoothing.kalman_step`: constant acceleration, white jerk
-  ``accel_std``, position noise ``meas_std`` or the detection's own ``xy_std``);
+* the Kalman filter is the loaders' own, one step at a time
+  (:class:`~navintent_torch.data.smoothing.KalmanState`,
+  :func:`~navintent_torch.data.smoothing.kalman_gate_step`: constant acceleration, white jerk
+  ``accel_std``, position noise ``meas_std`` or the detection's own ``xy_std``), with its
+  Mahalanobis innovation gate: a ghost detection is held back (the state coasts), a run of
+  ``gate_max_rejections`` outliers re-starts the filter, a suspect accepted just before an outlier
+  that agrees with the earlier track is retracted;
 * a model step at time ``T`` (:meth:`StreamingTracker.tick`) reads the estimate at ``T``: off
   the last detection when it is within 1 us of ``T``, else the prediction from the last
   estimate, which then becomes the filter's state (the loaders insert the grid times as
@@ -31,17 +34,20 @@ deviation ``detected_heading_std``; then it is also the heading held afterwards.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
 from ..data.smoothing import (
+    GATE_MAX_REJECTIONS,
+    GATE_QUANTILE,
+    GATE_STD,
     UNRELIABLE_HEADING_STD,
-    ca_transition,
+    KalmanState,
+    chi2_2_quantile,
     controls_from_states,
     heading_from_velocity,
-    kalman_prior,
-    kalman_step,
+    kalman_gate_step,
 )
 from ..model.dynamics import V_MAX, wrap_angle
 
@@ -64,6 +70,8 @@ class TrackerSettings:
         meas_std: position noise (m) of a detection without its own ``xy_std``.
         speed_threshold: speed (m/s) above which the velocity gives the heading.
         detected_heading_std: standard deviation (rad) of a detected heading.
+        gate_quantile, gate_max_rejections, gate_std: the innovation gate (see
+            :class:`~navintent_torch.data.smoothing.TrackSettings`; ``gate_quantile`` None: no gate).
     """
 
     h: float = 0.2
@@ -71,6 +79,9 @@ class TrackerSettings:
     meas_std: float = 0.05
     speed_threshold: float = 0.15
     detected_heading_std: float = 0.3
+    gate_quantile: float | None = GATE_QUANTILE
+    gate_max_rejections: int = GATE_MAX_REJECTIONS
+    gate_std: float = GATE_STD
 
     def __post_init__(self):
         for k in ("h", "accel_std", "meas_std", "detected_heading_std"):
@@ -79,11 +90,17 @@ class TrackerSettings:
                 raise ValueError(f"{k} must be a positive number, got {v!r}")
         if not (math.isfinite(self.speed_threshold) and self.speed_threshold >= 0):
             raise ValueError(f"speed_threshold must be >= 0, got {self.speed_threshold!r}")
+        if self.gate_quantile is not None:
+            chi2_2_quantile(self.gate_quantile)  # raises outside (0, 1)
+        r = self.gate_max_rejections
+        if isinstance(r, bool) or not isinstance(r, int) or r < 1:
+            raise ValueError(f"gate_max_rejections must be an integer >= 1, got {r!r}")
+        if isinstance(self.gate_std, bool) or not (isinstance(self.gate_std, (int, float)) and
+                                                   math.isfinite(self.gate_std) and self.gate_std >= 0):
+            raise ValueError(f"gate_std must be a finite number >= 0 (m), got {self.gate_std!r}")
 
 
-_FIELDS = {  # name: (trailing shape, dtype, fill)
-    "x": ((2, 3), _F64, 0.0),            # Kalman state per axis (p, v, a)
-    "P": ((3, 3), _F64, 0.0),            # its per-axis covariance
+_OWN_FIELDS = {  # name: (trailing shape, dtype, fill); the KalmanState's fields come as "kf_<name>"
     "t_kf": ((), _F64, 0.0),             # time (s) of the Kalman state
     "mem_vel": ((2,), _F64, 0.0),        # velocity the heading is held from
     "has_mem": ((), torch.bool, False),  # a previous step exists (mem_vel is meaningful)
@@ -96,6 +113,19 @@ _FIELDS = {  # name: (trailing shape, dtype, fill)
     "control": ((2,), _F64, 0.0),        # control from prev_state to state (omega, a)
     "steps": ((), torch.int64, 0),       # states made so far
 }
+
+
+def _kalman_fields(max_rejections: int) -> dict:
+    """``{"kf_<name>": (trailing shape, dtype, fill)}`` of the tensor fields of a
+    :class:`~navintent_torch.data.smoothing.KalmanState` with room for ``max_rejections - 1``
+    held-back detections."""
+    proto = KalmanState.start(torch.zeros(1, 2, dtype=_F64), max_rejections)
+    out = {}
+    for f in fields(KalmanState):
+        v = getattr(proto, f.name)
+        if isinstance(v, torch.Tensor):
+            out["kf_" + f.name] = (tuple(v.shape[1:]), v.dtype, False if v.dtype == torch.bool else 0)
+    return out
 
 
 class StreamingTracker:
@@ -115,6 +145,8 @@ class StreamingTracker:
             raise TypeError(f"settings must be a TrackerSettings, got {type(settings).__name__}")
         self.settings = settings
         self.device = torch.device(device) if device is not None else torch.device("cpu")
+        self._fields = {**_kalman_fields(settings.gate_max_rejections), **_OWN_FIELDS}
+        self._kf_names = [k[3:] for k in self._fields if k.startswith("kf_")]
         self.capacity = 0
         self.t = {}
         self.resize(torch.arange(0), int(capacity))
@@ -126,7 +158,7 @@ class StreamingTracker:
         if capacity < keep.numel():
             raise ValueError(f"capacity {capacity} cannot keep {keep.numel()} rows")
         new = {}
-        for name, (shape, dtype, fill) in _FIELDS.items():
+        for name, (shape, dtype, fill) in self._fields.items():
             t = torch.full((capacity, *shape), fill, dtype=dtype, device=self.device)
             if keep.numel() and name in self.t:
                 t[: keep.numel()] = self.t[name][keep.to(self.device)]
@@ -138,37 +170,64 @@ class StreamingTracker:
         for name, v in values.items():
             self.t[name] = self.t[name].index_put((rows,), v.to(self.t[name].dtype))
 
-    # -- detections ------------------------------------------------------------------------
-    def start(self, rows: torch.Tensor, t: float, xy: torch.Tensor, var: torch.Tensor,
-              heading: torch.Tensor) -> None:
-        """New people in ``rows (n,)`` first detected at time ``t`` (s) at ``xy (n, 2)`` (m), position
-        variance ``var (n,)`` (m^2), detected heading ``heading (n,)`` (rad, NaN: none): the prior
-        and the first update, as at a track's first sample."""
-        n = rows.numel()
-        if n == 0:
-            return
-        x0, P0 = kalman_prior(xy)
-        F, Q = ca_transition(torch.zeros(n, dtype=_F64, device=self.device), self.settings.accel_std)
-        _, _, x, P = kalman_step(x0, P0, F, Q, xy, torch.ones(n, dtype=_F64, device=self.device), var)
-        fresh = {name: torch.full((n, *shape), fill, dtype=dtype, device=self.device)
-                 for name, (shape, dtype, fill) in _FIELDS.items()}
-        fresh.update(x=x, P=P, t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device), det_heading=heading)
-        self._put(rows, **fresh)
+    def _kalman(self, rows: torch.Tensor) -> KalmanState:
+        """The :class:`~navintent_torch.data.smoothing.KalmanState` of the people in ``rows``."""
+        return KalmanState(**{n: self.t["kf_" + n][rows] for n in self._kf_names}, quiet=None)
 
-    def measure(self, rows: torch.Tensor, t: float, xy: torch.Tensor, var: torch.Tensor,
-                heading: torch.Tensor) -> None:
-        """Detections at time ``t`` (s, not before any row's last estimate) of the people in ``rows``:
-        one Kalman step each (predict to ``t``, update with ``xy (n, 2)``, variance ``var (n,)``)."""
+    def _put_kalman(self, rows: torch.Tensor, st: KalmanState) -> None:
+        self._put(rows, **{"kf_" + n: getattr(st, n) for n in self._kf_names})
+
+    def _gate_steps(self, rows, st: KalmanState, xy, observed, dt, meas_std: torch.Tensor) -> dict:
+        """:func:`~navintent_torch.data.smoothing.kalman_gate_step` for ``rows`` (one call per distinct
+        position noise ``meas_std (n,)``, usually one); stores the new states. Returns ``(n,)`` bool
+        ``gated``, ``reset``, ``retracted``."""
+        s = self.settings
+        n = rows.numel()
+        out = {k: torch.zeros(n, dtype=torch.bool, device=self.device) for k in ("gated", "reset", "retracted")}
+        for sd in torch.unique(meas_std).tolist():
+            sel = (meas_std == sd).nonzero().squeeze(1)
+            whole = sel.numel() == n
+            sub = st if whole else KalmanState(**{k: getattr(st, k)[sel] for k in self._kf_names}, quiet=None)
+            new, step = kalman_gate_step(sub, xy if whole else xy[sel], observed if whole else observed[sel],
+                                         dt if whole else dt[sel], s.accel_std, float(sd), s.gate_quantile,
+                                         s.gate_max_rejections, s.gate_std)
+            self._put_kalman(rows[sel], new)
+            for k in out:
+                out[k][sel] = getattr(step, k)
+        return out
+
+    # -- detections ------------------------------------------------------------------------
+    def start(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor,
+              heading: torch.Tensor) -> dict:
+        """New people in ``rows (n,)`` first detected at time ``t`` (s) at ``xy (n, 2)`` (m), position
+        standard deviation ``std (n,)`` (m), detected heading ``heading (n,)`` (rad, NaN: none): the prior
+        and the first step (``dt = 0``), as at a track's first sample. Returns the gate's flags."""
         n = rows.numel()
         if n == 0:
-            return
+            return {}
+        fresh = {name: torch.full((n, *shape), fill, dtype=dtype, device=self.device)
+                 for name, (shape, dtype, fill) in _OWN_FIELDS.items()}
+        fresh.update(t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device), det_heading=heading)
+        self._put(rows, **fresh)
+        st = KalmanState.start(xy, self.settings.gate_max_rejections)
+        return self._gate_steps(rows, st, xy, torch.ones(n, dtype=torch.bool, device=self.device),
+                                torch.zeros(n, dtype=_F64, device=self.device), std)
+
+    def measure(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor,
+                heading: torch.Tensor) -> dict:
+        """Detections at time ``t`` (s, not before any row's last estimate) of the people in ``rows``:
+        one gated Kalman step each (predict to ``t``, gate ``xy (n, 2)`` with position standard
+        deviations ``std (n,)`` (m), update). Returns the gate's flags (``gated``: held back as a possible ghost)."""
+        n = rows.numel()
+        if n == 0:
+            return {}
         dt = float(t) - self.t["t_kf"][rows]
-        F, Q = ca_transition(dt, self.settings.accel_std)
-        _, _, x, P = kalman_step(self.t["x"][rows], self.t["P"][rows], F, Q, xy,
-                                 torch.ones(n, dtype=_F64, device=self.device), var)
+        flags = self._gate_steps(rows, self._kalman(rows), xy, torch.ones(n, dtype=torch.bool, device=self.device),
+                                 dt, std)
         old = self.t["det_heading"][rows]
-        self._put(rows, x=x, P=P, t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device),
+        self._put(rows, t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device),
                   det_heading=torch.where(torch.isfinite(heading), heading, old))
+        return flags
 
     # -- model steps -------------------------------------------------------------------------
     def tick(self, rows: torch.Tensor, T: float) -> dict:
@@ -185,16 +244,19 @@ class StreamingTracker:
         if n == 0:
             z = torch.zeros(0, dtype=torch.bool, device=self.device)
             return {"first": z, "omega_clipped": z, "a_clipped": z, "v_clipped": z}
-        g = {name: self.t[name][rows] for name in _FIELDS}
-        # the estimate at T: read off a detection within 1 us, else the prediction (which becomes the state)
-        dt = float(T) - g["t_kf"]
+        # the estimate at T: read off a detection within 1 us, else the prediction (an unobserved
+        # step of the filter, which becomes the state, as the loaders insert the grid times)
+        dt = float(T) - self.t["t_kf"][rows]
         hit = dt.abs() < SAME_TIME
-        F, Q = ca_transition(dt, s.accel_std)
-        _, _, xq, Pq = kalman_step(g["x"], g["P"], F, Q, torch.zeros(n, 2, dtype=_F64, device=self.device),
-                                   torch.zeros(n, dtype=_F64, device=self.device), s.meas_std ** 2)
-        x = torch.where(hit[:, None, None], g["x"], xq)
-        P = torch.where(hit[:, None, None], g["P"], Pq)
-        t_kf = torch.where(hit, g["t_kf"], torch.full_like(dt, float(T)))
+        coast = rows[~hit]
+        if coast.numel():
+            m = coast.numel()
+            self._gate_steps(coast, self._kalman(coast), torch.zeros(m, 2, dtype=_F64, device=self.device),
+                             torch.zeros(m, dtype=torch.bool, device=self.device), dt[~hit],
+                             torch.full((m,), s.meas_std, dtype=_F64, device=self.device))
+            self._put(coast, t_kf=torch.full((m,), float(T), dtype=_F64, device=self.device))
+        g = {name: self.t[name][rows] for name in self._fields}
+        x, P = g["kf_x"], g["kf_P"]
         pos, vel, var = x[:, :, 0], x[:, :, 1], P[:, 1, 1]
 
         # heading: the window (held-from velocity, new velocity)
@@ -237,7 +299,7 @@ class StreamingTracker:
         hstd = torch.sqrt(hstd ** 2 + lag ** 2).clamp(max=UNRELIABLE_HEADING_STD)
         hstd = torch.where(reliable, hstd, torch.full_like(hstd, UNRELIABLE_HEADING_STD))
         state = torch.cat([pos, theta[:, None], v[:, None]], -1)
-        self._put(rows, x=x, P=P, t_kf=t_kf, mem_vel=mem_vel, has_mem=torch.ones_like(hit),
+        self._put(rows, mem_vel=mem_vel, has_mem=torch.ones_like(hit),
                   has_reliable=has_reliable, det_heading=torch.full_like(det, math.nan), state=state,
                   prev_state=torch.where(first[:, None], state, prev), heading_std=hstd,
                   prev_heading_std=torch.where(first, hstd, g["heading_std"]), control=control,
@@ -253,9 +315,9 @@ class StreamingTracker:
         """Restore :meth:`state_dict` (checked: every field, with the right shape and dtype)."""
         cap = int(sd["capacity"])
         tensors = sd["tensors"]
-        if set(tensors) != set(_FIELDS):
-            raise ValueError(f"tracker state has fields {sorted(tensors)}, expected {sorted(_FIELDS)}")
-        for name, (shape, dtype, _) in _FIELDS.items():
+        if set(tensors) != set(self._fields):
+            raise ValueError(f"tracker state has fields {sorted(tensors)}, expected {sorted(self._fields)}")
+        for name, (shape, dtype, _) in self._fields.items():
             t = tensors[name]
             if tuple(t.shape) != (cap, *shape) or t.dtype != dtype:
                 raise ValueError(f"tracker state {name!r} is {tuple(t.shape)} {t.dtype}, expected "

@@ -136,7 +136,10 @@ def _samples(seed=0):
         else:  # on the tick lattice, the same time stamps for everyone there (one frame)
             t = dt * (round(t0 / dt) + np.arange(n))
         xy = np.stack([v * np.cos(th) * (t - t0), v * np.sin(th) * (t - t0) + 0.3 * np.sin(t)], -1)
-        people.append((pid, t, xy + rng.normal(0, 0.03, xy.shape)))
+        xy = xy + rng.normal(0, 0.03, xy.shape)
+        if pid == 7:
+            xy[15] += np.array([2.5, 2.0])  # a ghost: both front ends' gates hold it back
+        people.append((pid, t, xy))
     return people
 
 
@@ -164,6 +167,7 @@ def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
     n = _compare_with_batch(model_h04, tracks, seen, pred, lambda tr: int(tr.name), atol=1e-10)
     assert n == sum(len(t) for t in tracks)
     assert pred.stats["people_created"] == 4 and pred.stats["model_updates"] > 0
+    assert pred.stats["detections_held_back"] == 1 and pred.stats["gate_resets"] == 0
 
 
 def _zara_cut(tmp_path, t0=60.0, dur=16.0):

@@ -1,5 +1,5 @@
-"""The streaming front end against the loaders' batch path (tracks_from_samples, causal), the
-shared one-step Kalman code against kalman_rts_smooth, and the detected heading."""
+"""The streaming front end against the loaders' batch path (tracks_from_samples, causal; the
+same gated one-step Kalman filter), ghosts gated alike, and the detected heading."""
 
 from __future__ import annotations
 
@@ -9,14 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from navintent_torch.data.smoothing import (
-    TrackSettings,
-    ca_transition,
-    kalman_prior,
-    kalman_rts_smooth,
-    kalman_step,
-    tracks_from_samples,
-)
+from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
 from navintent_torch.online.tracker import SAME_TIME, StreamingTracker, TrackerSettings
 
 
@@ -73,7 +66,7 @@ def _stream(people, settings: TrackerSettings, meas_std: float):
     states = {i: [] for i in range(len(people))}
     controls = {i: [] for i in range(len(people))}
     hstd = {i: [] for i in range(len(people))}
-    var = torch.tensor([meas_std ** 2], dtype=torch.float64)
+    var = torch.tensor([meas_std], dtype=torch.float64)  # the detection's position std (m)
     nan = torch.tensor([math.nan], dtype=torch.float64)
     for t, kind, i, xy in events:
         row = torch.tensor([i])
@@ -111,26 +104,28 @@ def test_streaming_front_end_is_the_loaders_causal_path():
     assert bool(tracks[0].heading_reliable.any()) and not bool(tracks[0].heading_reliable[-3:].any())
 
 
-def test_kalman_step_chain_is_the_causal_smoother():
-    """kalman_prior + kalman_step over a sequence (one row at a time) give kalman_rts_smooth(causal=True)."""
-    g = torch.Generator().manual_seed(3)
-    T = 12
-    times = torch.cumsum(torch.rand(2, T, generator=g, dtype=torch.float64) * 0.3, 1)
-    xy = torch.randn(2, T, 2, generator=g, dtype=torch.float64)
-    mask = torch.rand(2, T, generator=g) > 0.3
-    mask[:, 0] = True
-    pos, vel, acc, cov = kalman_rts_smooth(times, xy, mask, 0.7, 0.1, return_cov=True, causal=True)
-    for b in range(2):
-        x, P = kalman_prior(xy[b:b + 1, 0])
-        t_prev = times[b, 0]
-        for k in range(T):
-            F, Q = ca_transition((times[b, k] - t_prev)[None], 0.7)
-            z = torch.where(mask[b, k], xy[b, k], torch.zeros(2, dtype=torch.float64))[None]
-            _, _, x, P = kalman_step(x, P, F, Q, z, mask[b, k:k + 1].double(), 0.1 ** 2)
-            t_prev = times[b, k]
-            torch.testing.assert_close(x[0, :, 0], pos[b, k], atol=1e-12, rtol=0)
-            torch.testing.assert_close(x[0, :, 1], vel[b, k], atol=1e-12, rtol=0)
-            torch.testing.assert_close(P[0], cov[b, k], atol=1e-12, rtol=0)
+def test_ghost_detections_are_gated_as_the_loaders_gate_them():
+    """A sample 3 m off the path (a swapped track) and a real jump of 4 m: the streaming front end's
+    gate holds back the ghost and re-starts on the jump exactly where the loaders' causal filter does."""
+    people = _people(seed=1)
+    t, xy = people[2]
+    xy = xy.copy()
+    xy[9] += np.array([3.0, -1.0])   # one ghost
+    xy[17:] += np.array([4.0, 0.0])  # the person really is elsewhere from here on
+    people[2] = (t, xy)
+    ts = TrackSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
+    tracks = _batch_tracks(people, ts)
+    states, controls, hstd = _stream(people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05,
+                                                             speed_threshold=0.15), 0.05)
+    for i, track in enumerate(tracks):
+        torch.testing.assert_close(torch.stack(states[i]), track.states, atol=1e-12, rtol=0)
+        torch.testing.assert_close(torch.stack(controls[i]), track.controls, atol=1e-12, rtol=0)
+    # the ghost did not pull the estimate (the loaders' gate at work), the jump was followed
+    assert float((tracks[2].states[9, :2] - torch.as_tensor(people[2][1][9])).norm()) > 2.0
+    assert float((tracks[2].states[-1, :2] - torch.as_tensor(people[2][1][-1])).norm()) < 0.3
+    nogate = TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, gate_quantile=None)
+    plain, _, _ = _stream(people, nogate, 0.05)
+    assert float((plain[2][9][:2] - tracks[2].states[9, :2]).norm()) > 0.5  # without the gate it differs
 
 
 def test_detected_heading_stands_in_while_standing():
@@ -138,7 +133,7 @@ def test_detected_heading_stands_in_while_standing():
     person's heading comes from the velocity whatever is detected."""
     s = TrackerSettings(h=0.2, detected_heading_std=0.25)
     tr = StreamingTracker(s, capacity=2)
-    var = torch.full((2,), 0.05 ** 2, dtype=torch.float64)
+    var = torch.full((2,), 0.05, dtype=torch.float64)
     xy = torch.tensor([[0.0, 0.0], [5.0, 0.0]], dtype=torch.float64)
     head = torch.tensor([1.0, -2.0], dtype=torch.float64)
     tr.start(torch.tensor([0, 1]), 0.0, xy, var, head)
@@ -163,7 +158,7 @@ def test_tracker_state_dict_round_trip():
     s = TrackerSettings()
     tr = StreamingTracker(s, capacity=3)
     tr.start(torch.tensor([1]), 0.0, torch.tensor([[1.0, 2.0]], dtype=torch.float64),
-             torch.tensor([0.01], dtype=torch.float64), torch.tensor([math.nan], dtype=torch.float64))
+             torch.tensor([0.1], dtype=torch.float64), torch.tensor([math.nan], dtype=torch.float64))
     tr.tick(torch.tensor([1]), 0.0)
     sd = tr.state_dict()
     other = StreamingTracker(s, capacity=1)
@@ -171,6 +166,6 @@ def test_tracker_state_dict_round_trip():
     assert other.capacity == 3
     for k, v in tr.t.items():
         assert torch.equal(v, other.t[k]) or (v.is_floating_point() and torch.equal(v.isnan(), other.t[k].isnan()))
-    bad = dict(sd, tensors={k: v for k, v in sd["tensors"].items() if k != "x"})
+    bad = dict(sd, tensors={k: v for k, v in sd["tensors"].items() if k != "kf_x"})
     with pytest.raises(ValueError, match="fields"):
         other.load_state_dict(bad)
