@@ -24,9 +24,10 @@ def _registry():
     from .fit_model import add_fit_model
     from .fit_residual import add_fit_residual
     from .posterior_check import add_posterior_check
+    from .replay import add_replay
     from .synth import add_synth
     return [add_ttr, add_synth, add_evaluate, add_demo, add_posterior_check, add_bench, add_benchmark, add_fit_model,
-            add_fit_residual]
+            add_fit_residual, add_replay]
 
 
 def build_parser() -> argparse.ArgumentParser:
