@@ -72,6 +72,9 @@ class EvalData:
             segments dropped, values clipped..., see
             :func:`~navintent_torch.workflows.evaluate.load_eval_data`); :func:`evaluate` reports them
             in its results (``"hygiene"``).
+        measured: optional ``(B, T, 2)`` measured positions (m), causal like ``states``: what a
+            model whose forecast starts from the last two measurements
+            (``ForecastConfig.start == "last_step"``) starts from; such a model needs them.
     """
 
     states: torch.Tensor
@@ -83,9 +86,12 @@ class EvalData:
     dataset: str = "synthetic"
     state_std: torch.Tensor | None = None
     stats: dict | None = None
+    measured: torch.Tensor | None = None
 
     def __post_init__(self):
         B, T = self.mask.shape
+        if self.measured is not None and self.measured.shape != (B, T, 2):
+            raise ValueError(f"measured must be (B, T, 2) = ({B}, {T}, 2), got {tuple(self.measured.shape)}")
         if self.states.shape != (B, T, 4) or self.truth.shape != (B, T, 4):
             raise ValueError(f"states and truth must be (B, T, 4) = ({B}, {T}, 4), got "
                              f"{tuple(self.states.shape)} and {tuple(self.truth.shape)}")
@@ -104,7 +110,8 @@ class EvalData:
         names = [self.names[i] for i in torch.as_tensor(idx).reshape(-1).tolist()] \
             if not isinstance(idx, slice) else self.names[idx]
         return EvalData(self.states[idx], self.controls[idx], self.truth[idx], self.mask[idx], self.h,
-                        names, self.dataset, None if self.state_std is None else self.state_std[idx], self.stats)
+                        names, self.dataset, None if self.state_std is None else self.state_std[idx], self.stats,
+                        None if self.measured is None else self.measured[idx])
 
     @classmethod
     def from_synthetic(cls, batch) -> "EvalData":
@@ -157,9 +164,21 @@ def literature_windows(data: EvalData, n_obs: int = 8, n_pred: int = 12, stride:
     tr = data.truth[rows_t[:, None], idx]
     ct = data.controls[rows_t[:, None], idx[:, :-1]]
     sd = None if data.state_std is None else data.state_std[rows_t[:, None], idx]
+    me = None if data.measured is None else data.measured[rows_t[:, None], idx]
     names = [f"{data.names[b]}@{s0}" for b, s0 in zip(rows, starts)]
     return EvalData(st, ct, tr, torch.ones(len(rows), L, dtype=torch.bool), data.h, names, data.dataset, sd,
-                    data.stats)
+                    data.stats, me)
+
+
+def _recent_xy(d: EvalData, model, active: torch.Tensor, t: int):
+    """``(A, 2, 2)`` measured positions at ``t - 1, t`` for a model starting from them, else ``None``."""
+    fc = getattr(model, "forecast", None)
+    if fc is None or fc.start != "last_step":
+        return None
+    if d.measured is None:
+        raise ValueError(f"the model {getattr(model, 'name', '')!r} starts its forecast from the last two measured "
+                         f"positions, and the {d.dataset!r} data gives none (EvalData.measured)")
+    return d.measured[active, max(t - 1, 0): t + 1] if t > 0 else d.measured[active, 0:1].expand(-1, 2, -1)
 
 
 @dataclass(frozen=True)
@@ -401,7 +420,8 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                         preds = predict_bf(model_of[m].policy, z, bel, ks, return_all_steps=True)
                     else:
                         sd = sd_all[active, t] if sd_all is not None else None
-                        preds = model_of[m].predict(z, bel, k_max, generator=gen, state_std=sd, return_all_steps=True)
+                        preds = model_of[m].predict(z, bel, k_max, generator=gen, state_std=sd, return_all_steps=True,
+                                                    recent_xy=_recent_xy(d, model_of[m], active, t))
                 elif m == "cv":
                     preds = {k: fitted.cv.predict(z, k, h) for k in range(1, k_max + 1)}
                 else:  # waca

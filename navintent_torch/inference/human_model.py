@@ -25,7 +25,36 @@ from .belief import Belief
 from .filter import FilterConfig, IntentFilter
 from .predict import predict_pf
 
-__all__ = ["ForecastConfig", "HumanModel"]
+__all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "last_step_states"]
+
+FORECAST_STARTS = ("tracker", "last_step")
+
+
+def last_step_states(states: torch.Tensor, recent_xy: torch.Tensor, dt: float) -> torch.Tensor:
+    """The constant-velocity start states from the last two measured positions.
+
+    Args:
+        states: ``(B, 4)`` the tracker's states (m, m, rad, m/s); their heading is kept where the
+            two positions coincide (no direction).
+        recent_xy: ``(B, 2, 2)`` the last two measured positions (m), older first.
+        dt: seconds between them (> 0).
+
+    Returns:
+        ``(B, 4)``: x, y the last position; theta the direction of the displacement; v its length
+        over ``dt``.
+    """
+    if recent_xy.shape != (states.shape[0], 2, 2):
+        raise ValueError(f"recent_xy must be ({states.shape[0]}, 2, 2): the last two measured positions of "
+                         f"each person, got {tuple(recent_xy.shape)}")
+    if not (dt > 0 and math.isfinite(dt)):
+        raise ValueError(f"dt must be positive and finite, got {dt}")
+    if not torch.isfinite(recent_xy).all():
+        raise ValueError("recent_xy has non-finite positions")
+    recent_xy = recent_xy.to(states.dtype)
+    d = recent_xy[:, 1] - recent_xy[:, 0]
+    dist = torch.linalg.vector_norm(d, dim=-1)
+    theta = torch.where(dist > 1e-9, torch.atan2(d[:, 1], d[:, 0]), states[:, 2])
+    return torch.stack([recent_xy[:, 1, 0], recent_xy[:, 1, 1], theta, dist / dt], -1)
 
 
 @dataclass(frozen=True)
@@ -42,6 +71,12 @@ class ForecastConfig:
             control (see :func:`~navintent_torch.inference.predict.predict_pf`); ``(0, 0)`` none.
         tail_fraction, tail_scale: a heavy-tailed start spread: that share of the particles starts
             from ``tail_scale`` times the (scaled) ``state_std``.
+        start: where the particles start. ``"tracker"`` (the thesis): the tracker's state estimate
+            passed to :meth:`HumanModel.predict`. ``"last_step"``: the last measured position with
+            the velocity of the last two measured positions (heading its direction, speed its
+            length; the tracker's heading where the two coincide), the constant-velocity estimate,
+            which does not lag a turn or a change of pace as a smoothing tracker does; the caller
+            passes the two positions as ``recent_xy`` (:func:`last_step_states`).
     """
 
     n_particles: int = 200
@@ -50,8 +85,11 @@ class ForecastConfig:
     control_jitter: tuple[float, float] = (0.0, 0.0)
     tail_fraction: float = 0.0
     tail_scale: float = 1.0
+    start: str = "tracker"
 
     def __post_init__(self):
+        if self.start not in FORECAST_STARTS:
+            raise ValueError(f"start must be one of {FORECAST_STARTS}, got {self.start!r}")
         if len(self.control_jitter) != 2 or any(not (x >= 0 and math.isfinite(x)) for x in self.control_jitter):
             raise ValueError(f"control_jitter must be two finite values >= 0, got {self.control_jitter}")
         if not 0.0 <= self.tail_fraction < 1.0 or not (self.tail_scale > 0 and math.isfinite(self.tail_scale)):
@@ -140,15 +178,25 @@ class HumanModel(torch.nn.Module):
 
     def predict(self, states: torch.Tensor, belief: Belief, k_steps, generator=None,
                 state_std: torch.Tensor | None = None, n_particles: int | None = None,
-                return_all_steps: bool = True):
+                return_all_steps: bool = True, recent_xy: torch.Tensor | None = None,
+                recent_dt: float | None = None):
         """Particle forecast ``k`` steps of ``h`` s ahead of ``states (B, 4)``.
 
         ``state_std (B, 4)`` (m, m, rad, m/s) is the tracker's uncertainty, used (times
-        ``forecast.state_noise_scale``) when ``forecast.state_noise`` is on. Returns
+        ``forecast.state_noise_scale``) when ``forecast.state_noise`` is on. With
+        ``forecast.start == "last_step"``, ``recent_xy (B, 2, 2)`` (m), the last two measured
+        positions ``recent_dt`` s apart (default ``h``), replace the start (see
+        :func:`last_step_states`); a model with that start refuses a call without them. Returns
         :func:`~navintent_torch.inference.predict.predict_pf`'s dict ``{k: ParticlePrediction}``
         (``states (B, M, 4)``).
         """
         fc = self.forecast
+        if fc.start == "last_step":
+            if recent_xy is None:
+                raise ValueError("this model's forecast starts from the last two measured positions "
+                                 "(ForecastConfig.start='last_step'): pass recent_xy (B, 2, 2), or use a copy "
+                                 "with start='tracker'")
+            states = last_step_states(states, recent_xy, self.h if recent_dt is None else float(recent_dt))
         sd = None
         if state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale

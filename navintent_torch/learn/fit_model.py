@@ -18,9 +18,13 @@
 one-step predictive log-likelihood, :func:`model_control_log_likelihood`: empirical Bayes, one
 coordinate at a time, each choice kept only if it raises the validation likelihood);
 
-5. **the forecast's spread**: the factor on the tracker's start uncertainty, a Gaussian jitter of
-   the sampled controls and a small heavy-tailed share of the particles, by the particle
-   forecast's NLL of the validation truth over the horizons (coverage is reported beside it).
+5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or the
+   last two measured positions where the data give them), the factor on the tracker's start
+   uncertainty, a Gaussian jitter of the sampled controls and a small heavy-tailed share of the
+   particles, by the particle forecast's NLL of the validation truth over the horizons (coverage
+   is reported beside it);
+6. **the habit's kind once more**, by the same forecast NLL: each kind's best prior of 1. (the
+   one-step likelihood favours a Markov prior that can forecast worse over many steps).
 
 The validation split is the last ``val_fraction`` of each training recording (or the given
 validation tracks); nothing of the data a model is scored on is used. Every choice and its
@@ -78,6 +82,8 @@ class FitModelConfig:
         walks: candidate ``(walk_sigma, zeta_threshold)`` pairs.
         em_iterations: EM steps for the (beta, gamma) prior.
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
+        starts: where the forecast may start (``ForecastConfig.start``), tried where the data
+            give the measured positions.
         spread_particles: forecast particles while choosing the spread.
         spread_every: forecast at every ``spread_every``-th state of whole validation tracks
             (``episode = None``).
@@ -106,6 +112,7 @@ class FitModelConfig:
     control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.25, 0.15), (0.5, 0.3))
     tail_fractions: tuple[float, ...] = (0.0, 0.05)
     tail_scale: float = 4.0
+    starts: tuple[str, ...] = ("tracker", "last_step")
     spread_particles: int = 200
     spread_every: int = 5
     horizons: tuple[float, ...] | None = None
@@ -122,9 +129,12 @@ class FitModelConfig:
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
         for name in ("targets", "v_maxes", "motion_fractions", "beta_grids", "gamma_grids", "walks", "noise_scales",
-                     "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts"):
+                     "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
+        from ..inference.human_model import FORECAST_STARTS
+        if any(x not in FORECAST_STARTS for x in self.starts):
+            raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
 
 
 def thesis_model(table: TTRTable | None = None, h: float = 0.2) -> HumanModel:
@@ -146,6 +156,9 @@ class FitData:
         n_obs: where only the first ``n_obs`` states are observed (windows of the standard protocol:
             8), the controls after them do not count in the likelihoods and only ``truth`` is used
             beyond; ``None``: every state is observed.
+        measured: optional ``(B, T, 2)`` measured positions (m) where the raw measurements are
+            known (the standard benchmark's windows): with them the fit also chooses where the
+            forecast starts (``ForecastConfig.start``).
     """
 
     states: torch.Tensor
@@ -155,6 +168,7 @@ class FitData:
     state_std: torch.Tensor
     names: list
     n_obs: int | None = None
+    measured: torch.Tensor | None = None
 
     @property
     def n(self) -> int:
@@ -267,7 +281,8 @@ def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode:
     """The particle forecast's mean NLL and 90 % coverage on the validation pieces (every horizon)."""
     from ..evaluation.harness import EvalConfig, EvalData, evaluate, literature_windows
     h = model.h
-    data = EvalData(p.states, p.controls, p.truth, p.mask, h, list(p.names), "fit", p.state_std)
+    data = EvalData(p.states, p.controls, p.truth, p.mask, h, list(p.names), "fit", p.state_std,
+                    measured=p.measured)
     if episode:
         n_obs = cfg.observed
         n_pred = episode - n_obs
@@ -370,6 +385,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 1. the habit prior, by held-out likelihood under p0 alone
     best_h, best_hs, best_ll = None, None, -math.inf
+    by_kind: dict = {}  # the best habit of each kind, for the forecast's own check below
     scores = []
     for kind in cfg.habit_kinds:
         for edges in cfg.habit_speed_edges:
@@ -378,6 +394,8 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                 hp = fit_habit(fit_p.states, fit_p.controls, _observed_mask(fit_p), controls, hs)
                 ll = habit_log_likelihood(hp, val_p.states, val_p.controls, _observed_mask(val_p))
                 scores.append({"habit": _jsonable(asdict(hs)), "val_ll": ll})
+                if ll > by_kind.get(kind, (None, None, -math.inf))[2]:
+                    by_kind[kind] = (hp, hs, ll)
                 if ll > best_ll:
                     best_h, best_hs, best_ll = hp, hs, ll
     record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs))})
@@ -388,9 +406,10 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     state = {"target": "pose", "v_max": 2.2, "motion": cfg.motion_fractions[0], "betas": cfg.beta_grids[0],
              "gammas": cfg.gamma_grids[0], "walk": cfg.walks[0]}
 
-    def build(st, prior=None) -> HumanModel:
+    def build(st, prior=None, habit_fit=None) -> HumanModel:
         tab = _table_for(st["target"], st["v_max"], cfg, tables, progress)
-        habit = HabitPrior(best_h.log_table.to(tab.values.dtype), controls.to(tab.values.dtype), best_hs)
+        hp, hs = (best_h, best_hs) if habit_fit is None else habit_fit
+        habit = HabitPrior(hp.log_table.to(tab.values.dtype), controls.to(tab.values.dtype), hs)
         pol = BoltzmannPolicy(QFunction(tab, h=h), habit=habit)
         bp, gp = (None, None) if prior is None else prior
         fc = FilterConfig(betas=tuple(st["betas"]), gammas=tuple(st["gammas"]), beta_prior=bp, gamma_prior=gp,
@@ -448,18 +467,21 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         say(f"[fit-model] (beta, gamma) prior by EM: {cand_prior} -> {ll:.4f} ({'kept' if prior else 'dropped'})")
     model = build(state, prior)
 
-    # 5. the forecast's spread, by the validation forecast NLL
-    spread = {"noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0]}
+    # 5. the forecast's start and spread, by the validation forecast NLL
+    spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0]}
 
-    def with_spread(sp) -> HumanModel:
+    def with_spread(sp, base=None) -> HumanModel:
+        base = model if base is None else base
         fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
                             control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
-                            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0)
-        return HumanModel(model.policy, model.config, fc, name="fit")
+                            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"])
+        return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
     record["steps"].append({"part": "spread start", "spread": _jsonable(spread), **_jsonable(sc)})
-    for label, key, cands in (("start spread", "noise", cfg.noise_scales), ("control jitter", "jitter", cfg.control_jitters),
+    starts = cfg.starts if val_p.measured is not None else ("tracker",)
+    for label, key, cands in (("forecast start", "start", starts), ("start spread", "noise", cfg.noise_scales),
+                              ("control jitter", "jitter", cfg.control_jitters),
                               ("heavy tail", "tail", cfg.tail_fractions)):
         tried = []
         for cand in cands:
@@ -474,6 +496,20 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         record["steps"].append({"part": label, "candidates": tried, "chosen": _jsonable(spread), **_jsonable(sc)})
         say(f"[fit-model] {label}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
             f"{sc['coverage_mean']:.3f}")
+
+    # 6. the habit's kind once more, by the forecast: the one-step likelihood of 1. favours a Markov
+    # prior that can forecast worse over many steps; each kind's best prior, the rest kept
+    tried = [{"habit": _jsonable(asdict(best_hs)), **_jsonable(sc)}]
+    for kind, (hp, hs, _) in by_kind.items():
+        if hs == best_hs:
+            continue
+        alt = build(state, prior, (hp, hs))
+        s2 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
+        tried.append({"habit": _jsonable(asdict(hs)), **_jsonable(s2)})
+        if s2["nll"] < sc["nll"] - 1e-6:
+            model, best_hs, sc = alt, hs, s2
+    record["steps"].append({"part": "habit by forecast", "candidates": tried, "chosen": _jsonable(asdict(best_hs))})
+    say(f"[fit-model] habit by forecast: {best_hs.kind} -> forecast NLL {sc['nll']:.3f}")
     final = with_spread(spread)
     final.forecast = replace(final.forecast, n_particles=ForecastConfig().n_particles)
     record["chosen"] = {"model": _jsonable(state), "prior": _jsonable(prior), "habit": _jsonable(asdict(best_hs)),
@@ -627,9 +663,10 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
         pol, replace(model.config, betas=tcfg.betas, gammas=tcfg.gammas, beta_prior=tcfg.beta_prior,
                      gamma_prior=tcfg.gamma_prior, walk_sigma=tcfg.walk_sigma, zeta_threshold=tcfg.zeta_threshold),
         model.forecast, name="no fitted grids")
-    # 5. the tracker's own spread
+    # 5. the tracker's own start and spread
     out["no calibrated spread"] = HumanModel(pol, model.config, replace(model.forecast, state_noise_scale=1.0,
                                                                         control_jitter=(0.0, 0.0), tail_fraction=0.0,
-                                                                        tail_scale=1.0), name="no calibrated spread")
+                                                                        tail_scale=1.0, start="tracker"),
+                                             name="no calibrated spread")
     out["thesis"] = thesis
     return out

@@ -253,7 +253,10 @@ class OnlinePredictor:
 
     Args:
         model: the :class:`~navintent_torch.inference.human_model.HumanModel`; its step ``model.h``
-            is the predictor's tick.
+            is the predictor's tick. Forecasts start from the streaming tracker's states: a model
+            whose ``forecast.start`` is ``"last_step"`` (fitted on data with raw positions at the
+            model's step) runs here with ``start="tracker"`` (detections arrive at irregular
+            times, not on the model's step); ``self.model`` is that copy.
         horizons: forecast horizons (s), each a whole number of model steps (e.g. ``(1.2, 2.4)``
             for ``h = 0.4``).
         config: :class:`OnlineConfig`.
@@ -280,6 +283,9 @@ class OnlinePredictor:
             raise TypeError(f"config must be an OnlineConfig, got {type(config).__name__}")
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
+        if model.forecast.start != "tracker":
+            model = HumanModel(model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name,
+                               info=model.info)
         self.model = model
         self.config = config
         self.h = float(model.h)

@@ -126,8 +126,10 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
     std[..., 3] = settings.speed_std
     std[:, :n_obs, 2] = hstd
     std[:, n_obs:, 2] = hstd[:, -1:]
+    measured = w.xy.clone().double()
+    measured[:, n_obs:] = math.nan  # the future is never a measurement the model sees
     return FitData(full.float(), ctrl.float(), truth.float(), torch.ones(C, L, dtype=torch.bool), std.float(),
-                   w.names(), n_obs=n_obs)
+                   w.names(), n_obs=n_obs, measured=measured.float())
 
 
 def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0, progress: bool = True,

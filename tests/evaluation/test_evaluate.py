@@ -131,3 +131,26 @@ def test_nll_and_coverage_are_scored_at_t_plus_k(small_policy, monkeypatch):
         assert r["coverage90"][key] == pytest.approx(0.9, abs=0.035)  # ~1300 draws: 3 binomial sd
         # the closed form of the NLL's mean: log(2 pi sigma^2) + 1 (E d2 / 2 = 1)
         assert r["nll"][key] == pytest.approx(math.log(2 * math.pi * sigma ** 2) + 1.0, abs=0.1)
+
+
+def test_a_last_step_model_needs_and_uses_the_measured_positions(small_policy):
+    from dataclasses import replace
+
+    from navintent_torch import FilterConfig, ForecastConfig, HumanModel
+    d = straight_tracks(B=2, T=30)
+    model = HumanModel(small_policy, FilterConfig(n_goals=6), ForecastConfig(n_particles=20, start="last_step"))
+    cfg = EvalConfig(horizons=(0.2, 1.0), methods=("pf",), warmup=3, stride=7)
+    with pytest.raises(ValueError, match="measured"):
+        evaluate(d, model, cfg, progress=False)
+    with pytest.raises(ValueError, match="measured"):
+        EvalData(d.states, d.controls, d.truth, d.mask, d.h, d.names, measured=d.states[..., :1])
+    # the tracker's states are off by 3 m; the measurements are right: the first step's error is small
+    off = d.states.clone()
+    off[..., 1] += 3.0
+    d2 = EvalData(off, d.controls, d.truth, d.mask, d.h, d.names, "lines", measured=d.truth[..., :2].clone())
+    r = evaluate(d2, model, cfg, progress=False)["methods"]["pf"]
+    r_tracker = evaluate(d2, HumanModel(model.policy, model.config, replace(model.forecast, start="tracker")), cfg,
+                         progress=False)["methods"]["pf"]
+    assert r["fde"]["1"] < 0.5 < 2.5 < r_tracker["fde"]["1"]
+    w = literature_windows(d2, 8, 12, stride=5)
+    assert torch.equal(w.measured[2], d2.measured[0, 10:30])

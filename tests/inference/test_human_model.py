@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import json
+import math
+from dataclasses import replace
 
 import pytest
 import torch
 
 from navintent_torch import FilterConfig, ForecastConfig, HumanModel, IntentFilter, TrajectoryRNG, predict_pf
 from navintent_torch.data.synthetic import make_dataset
+from navintent_torch.inference.human_model import last_step_states
 from navintent_torch.testing import assert_close
 
 
@@ -46,7 +49,44 @@ def test_same_numbers_as_filter_and_pf(small_policy):
 
 
 @pytest.mark.parametrize("kw", [dict(n_particles=0), dict(n_particles=2.5), dict(state_noise_scale=0.0),
-                                dict(state_noise_scale=float("nan"))])
+                                dict(state_noise_scale=float("nan")), dict(start="kalman")])
 def test_forecast_config_rejects(kw):
     with pytest.raises(ValueError):
         ForecastConfig(**kw)
+
+
+def test_last_step_states_closed_form():
+    z = torch.tensor([[9.0, 9.0, 0.7, 3.0], [9.0, 9.0, -1.1, 3.0]], dtype=torch.float64)
+    xy = torch.tensor([[[1.0, 2.0], [1.4, 2.3]], [[5.0, 5.0], [5.0, 5.0]]], dtype=torch.float64)
+    out = last_step_states(z, xy, 0.4)
+    assert_close(out[0], torch.tensor([1.4, 2.3, math.atan2(0.3, 0.4), 0.5 / 0.4], dtype=torch.float64), atol=1e-12)
+    # no displacement: no direction, the tracker's heading is kept, speed 0
+    assert_close(out[1], torch.tensor([5.0, 5.0, -1.1, 0.0], dtype=torch.float64), atol=0, rtol=0)
+    with pytest.raises(ValueError, match="recent_xy"):
+        last_step_states(z, xy[:, :1], 0.4)
+    with pytest.raises(ValueError, match="dt"):
+        last_step_states(z, xy, 0.0)
+    with pytest.raises(ValueError, match="non-finite"):
+        last_step_states(z, torch.full_like(xy, math.nan), 0.4)
+
+
+def test_last_step_start_is_the_tracker_start_from_those_states(small_policy):
+    """A model with start='last_step' gives the numbers of the tracker-start model run from
+    last_step_states; it refuses a call without the positions."""
+    people = make_dataset(3, seed=5, policy=small_policy, progress=False)
+    s = people.states
+    fc = ForecastConfig(n_particles=25, control_jitter=(0.2, 0.1))
+    tracker = HumanModel(small_policy, FilterConfig(n_goals=8), fc)
+    last = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="last_step"))
+    bel = tracker.init(s[:, 0], TrajectoryRNG.from_seed(1, 3))
+    xy = s[:, 2:4, :2] + 0.05
+    sd = torch.full((3, 4), 0.1)
+    p_last = last.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy,
+                          recent_dt=0.2)
+    z0 = last_step_states(s[:, 3], xy, 0.2)
+    p_ref = tracker.predict(z0, bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd)
+    assert_close(p_last[4].states, p_ref[4].states, atol=0, rtol=0)
+    assert not torch.allclose(p_last[1].states, tracker.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3),
+                                                                  state_std=sd)[1].states)
+    with pytest.raises(ValueError, match="recent_xy"):
+        last.predict(s[:, 3], bel, 4, generator=3)

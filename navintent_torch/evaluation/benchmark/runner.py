@@ -304,6 +304,7 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
         belief = model.update(belief, states[:, k], controls[:, k], generator=rng, state_std=std[:, k])
     t2 = time.perf_counter()
     preds = model.predict(states[:, -1], belief, protocol.n_pred, generator=rng, state_std=std[:, -1],
+                          recent_xy=obs[:, -2:].to(dtype), recent_dt=protocol.annotation_step,
                           n_particles=settings.n_samples)
     samples = torch.stack([preds[k].states[..., :2] for k in range(1, protocol.n_pred + 1)], 2)  # (C, S, K, 2)
     t3 = time.perf_counter()
