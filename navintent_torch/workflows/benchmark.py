@@ -163,7 +163,7 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
         val = [p for p in plan.train_files if p.parent.name == "val"]
         if not val:
             raise ValueError(f"--model fit for {plan.scene}: no val/ files of the other scenes to validate on")
-        cfg = mod.FitModelConfig(episode=20, observed=8, seed=seed, max_pieces=fit_windows, **(fit_overrides or {}))
+        cfg = mod.FitModelConfig(**{**dict(episode=20, observed=8, seed=seed, max_pieces=fit_windows), **(fit_overrides or {})})
         fit_d = benchmark_fit_data(train, cfg.max_pieces, seed)
         val_d = benchmark_fit_data(val, cfg.max_pieces, seed + 1)
         model = mod.fit_human_model([], table=table, config=cfg, progress=progress, fit=fit_d, val=val_d, h=h,
