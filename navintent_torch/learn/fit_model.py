@@ -23,8 +23,9 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
    uncertainty, a Gaussian jitter of the sampled controls and a small heavy-tailed share of the
    particles, by the particle forecast's NLL of the validation truth over the horizons (coverage
    is reported beside it);
-6. **the habit's kind once more**, by the same forecast NLL: each kind's best prior of 1. (the
-   one-step likelihood favours a Markov prior that can forecast worse over many steps).
+6. **the habit's kind and the beta grid once more**, by the same forecast NLL: each kind's best
+   prior of 1. and each beta grid (the one-step likelihood of the tracker's noisy controls
+   favours a Markov prior and a large beta, which forecast worse over many steps).
 
 The validation split is the last ``val_fraction`` of each training recording (or the given
 validation tracks); nothing of the data a model is scored on is used. Every choice and its
@@ -103,7 +104,7 @@ class FitModelConfig:
     targets: tuple[str, ...] = ("pose", "position")
     v_maxes: tuple[float, ...] = (2.2, 1.6)
     motion_fractions: tuple[float, ...] = (0.0, 0.5, 0.9)
-    beta_grids: tuple[tuple[float, ...], ...] = ((0.1, 10.0), (0.0, 1.0, 10.0))
+    beta_grids: tuple[tuple[float, ...], ...] = ((0.1, 10.0), (0.0, 1.0, 10.0), (0.0, 1.0))
     gamma_grids: tuple[tuple[float, ...], ...] = ((0.9, 0.99),)
     walks: tuple[tuple[tuple[float, float, float], float], ...] = (((0.2, 0.2, 0.1), 0.8),
                                                                    ((0.05, 0.05, 0.05), math.inf))
@@ -316,7 +317,8 @@ def _table_for(target: str, v_max: float, cfg: FitModelConfig, tables: dict, pro
 def fit_human_model(train_observed: list, train_truth: list | None = None, *, table: TTRTable | None = None,
                     val_observed: list | None = None, val_truth: list | None = None,
                     config: FitModelConfig = FitModelConfig(), seed: int | None = None, progress: bool = True,
-                    log=print, fit: FitData | None = None, val: FitData | None = None, h: float | None = None) -> HumanModel:
+                    log=print, fit: FitData | None = None, val: FitData | None = None, h: float | None = None,
+                    habit_fit: FitData | None = None, habit_val: FitData | None = None) -> HumanModel:
     """Fit a :class:`HumanModel` to training tracks (see the module docstring).
 
     Args:
@@ -335,6 +337,12 @@ def fit_human_model(train_observed: list, train_truth: list | None = None, *, ta
         fit, val, h: instead of tracks, the fitting and validation pieces as :class:`FitData` and
             their step ``h`` (s) (e.g. the standard benchmark's windows, cut and estimated exactly
             as the scored ones); ``train_observed`` is then ignored (pass ``[]``).
+        habit_fit, habit_val: the pieces the habit prior is counted on and validated against
+            (with ``fit``/``val``; default those). The habit prior is the model's account of how
+            people move, so it is fitted on motion estimated with hindsight (smoothed whole
+            tracks), not on the controls of a causal tracker's first steps, whose warm-up (a speed
+            that ramps up from the prior's zero, a heading that swings) it would learn as habit.
+            With tracks, the smoothed ``train_truth`` / ``val_truth`` tracks are used, whole.
 
     Returns:
         The fitted model, ``name="fit"``, with every choice and score in ``info["fit"]``.
@@ -351,9 +359,10 @@ def fit_human_model(train_observed: list, train_truth: list | None = None, *, ta
         if val is None or h is None:
             raise ValueError("fit pieces need val pieces and the step h")
         fit_p, val_p = fit, val
+        hab = (habit_fit or fit, habit_val or val)
     else:
-        fit_p, val_p, h = _split_tracks(train_observed, train_truth, val_observed, val_truth, cfg, dtype)
-    return _fit(fit_p, val_p, float(h), cfg, tables, progress, say, t_start)
+        fit_p, val_p, h, hab = _split_tracks(train_observed, train_truth, val_observed, val_truth, cfg, dtype)
+    return _fit(fit_p, val_p, float(h), cfg, tables, progress, say, t_start, hab)
 
 
 def _split_tracks(train_observed, train_truth, val_observed, val_truth, cfg, dtype):
@@ -372,18 +381,22 @@ def _split_tracks(train_observed, train_truth, val_observed, val_truth, cfg, dty
         raise ValueError("the training data is too short for a validation split")
     fit_p = fit_data(fit_o, fit_t, cfg.episode, cfg.max_pieces, cfg.seed, dtype)
     val_p = fit_data(val_o, val_t, cfg.episode, cfg.max_pieces, cfg.seed + 1, dtype)
-    return fit_p, val_p, h
+    hab = (fit_data(fit_t, fit_t, None, cfg.max_pieces, cfg.seed, dtype),
+           fit_data(val_t, val_t, None, cfg.max_pieces, cfg.seed + 1, dtype))
+    return fit_p, val_p, h, hab
 
 
 def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: dict, progress: bool, say,
-         t_start: float) -> HumanModel:
+         t_start: float, habit_pieces: tuple[FitData, FitData]) -> HumanModel:
     base_table = _table_for("pose", 2.2, cfg, tables, progress)
     controls = QFunction(base_table, h=h).controls
     record: dict = {"config": _jsonable(asdict(cfg)), "h": h, "n_fit_pieces": fit_p.n, "n_val_pieces": val_p.n,
                     "steps": []}
     say(f"[fit-model] {fit_p.n} fitting and {val_p.n} validation pieces, h = {h:g} s")
 
-    # 1. the habit prior, by held-out likelihood under p0 alone
+    # 1. the habit prior, by held-out likelihood under p0 alone (on the habit's own pieces)
+    hab_f, hab_v = habit_pieces
+    record["n_habit_pieces"] = [hab_f.n, hab_v.n]
     best_h, best_hs, best_ll = None, None, -math.inf
     by_kind: dict = {}  # the best habit of each kind, for the forecast's own check below
     scores = []
@@ -391,8 +404,8 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         for edges in cfg.habit_speed_edges:
             for pc in cfg.pseudo_counts:
                 hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc)
-                hp = fit_habit(fit_p.states, fit_p.controls, _observed_mask(fit_p), controls, hs)
-                ll = habit_log_likelihood(hp, val_p.states, val_p.controls, _observed_mask(val_p))
+                hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs)
+                ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
                 scores.append({"habit": _jsonable(asdict(hs)), "val_ll": ll})
                 if ll > by_kind.get(kind, (None, None, -math.inf))[2]:
                     by_kind[kind] = (hp, hs, ll)
@@ -480,36 +493,52 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
     record["steps"].append({"part": "spread start", "spread": _jsonable(spread), **_jsonable(sc)})
     starts = cfg.starts if val_p.measured is not None else ("tracker",)
-    for label, key, cands in (("forecast start", "start", starts), ("start spread", "noise", cfg.noise_scales),
-                              ("control jitter", "jitter", cfg.control_jitters),
-                              ("heavy tail", "tail", cfg.tail_fractions)):
-        tried = []
-        for cand in cands:
-            sp = dict(spread, **{key: cand})
-            if sp == spread:
-                tried.append({"value": _jsonable(cand), **_jsonable(sc)})
-                continue
-            s2 = _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
-            tried.append({"value": _jsonable(cand), **_jsonable(s2)})
-            if s2["nll"] < sc["nll"] - 1e-6:
-                spread, sc = sp, s2
-        record["steps"].append({"part": label, "candidates": tried, "chosen": _jsonable(spread), **_jsonable(sc)})
-        say(f"[fit-model] {label}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
-            f"{sc['coverage_mean']:.3f}")
 
-    # 6. the habit's kind once more, by the forecast: the one-step likelihood of 1. favours a Markov
-    # prior that can forecast worse over many steps; each kind's best prior, the rest kept
-    tried = [{"habit": _jsonable(asdict(best_hs)), **_jsonable(sc)}]
-    for kind, (hp, hs, _) in by_kind.items():
-        if hs == best_hs:
-            continue
-        alt = build(state, prior, (hp, hs))
+    def tune_spread(spread, sc, tag=""):
+        for label, key, cands in (("forecast start", "start", starts), ("start spread", "noise", cfg.noise_scales),
+                                  ("control jitter", "jitter", cfg.control_jitters),
+                                  ("heavy tail", "tail", cfg.tail_fractions)):
+            tried = []
+            for cand in cands:
+                sp = dict(spread, **{key: cand})
+                if sp == spread:
+                    tried.append({"value": _jsonable(cand), **_jsonable(sc)})
+                    continue
+                s2 = _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
+                tried.append({"value": _jsonable(cand), **_jsonable(s2)})
+                if s2["nll"] < sc["nll"] - 1e-6:
+                    spread, sc = sp, s2
+            record["steps"].append({"part": label + tag, "candidates": tried, "chosen": _jsonable(spread),
+                                    **_jsonable(sc)})
+            say(f"[fit-model] {label}{tag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
+                f"{sc['coverage_mean']:.3f}")
+        return spread, sc
+
+    spread, sc = tune_spread(spread, sc)
+
+    # 6. the habit's kind and the beta grid once more, by the forecast: the one-step likelihood of
+    # 1.-3. favours what explains the tracker's noisy controls (a Markov prior, a large beta) over
+    # what forecasts many steps ahead; each kind's best prior and each grid, the rest kept
+    tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), **_jsonable(sc)}]
+    cands = [(k, state["betas"]) for k in by_kind if by_kind[k][1] != best_hs]
+    cands += [(None, b) for b in cfg.beta_grids if tuple(b) != tuple(state["betas"])]
+    best_kind = None
+    for kind, betas in cands:
+        hfit = by_kind[kind][:2] if kind is not None else (best_h, best_hs)
+        st = dict(state, betas=tuple(betas))
+        alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
         s2 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
-        tried.append({"habit": _jsonable(asdict(hs)), **_jsonable(s2)})
+        tried.append({"habit": _jsonable(asdict(hfit[1])), "betas": _jsonable(st["betas"]), **_jsonable(s2)})
         if s2["nll"] < sc["nll"] - 1e-6:
-            model, best_hs, sc = alt, hs, s2
-    record["steps"].append({"part": "habit by forecast", "candidates": tried, "chosen": _jsonable(asdict(best_hs))})
-    say(f"[fit-model] habit by forecast: {best_hs.kind} -> forecast NLL {sc['nll']:.3f}")
+            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None)
+    if best_kind is not None:
+        (best_h, best_hs), state, prior = best_kind
+    record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,
+                            "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"])}})
+    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}, betas {tuple(state['betas'])} -> forecast "
+        f"NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f}")
+    if best_kind is not None:  # the spread once more for the model chosen
+        spread, sc = tune_spread(spread, sc, " (again)")
     final = with_spread(spread)
     final.forecast = replace(final.forecast, n_particles=ForecastConfig().n_particles)
     record["chosen"] = {"model": _jsonable(state), "prior": _jsonable(prior), "habit": _jsonable(asdict(best_hs)),

@@ -48,7 +48,7 @@ from ..evaluation.benchmark.runner import (
 )
 from ..evaluation.benchmark.sharding import DaskExecutor, InProcessExecutor, require_dask
 
-__all__ = ["run_benchmark", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
+__all__ = ["run_benchmark", "benchmark_habit_data", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
            "MODEL_SPECS", "ModelUnavailable", "check_model_spec", "scene_model", "model_is_per_scene"]
 
 MODEL_SPECS = ("fit", "thesis")
@@ -132,6 +132,20 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
                    w.names(), n_obs=n_obs, measured=measured.float())
 
 
+def benchmark_habit_data(files, max_tracks: int, seed: int):
+    """:class:`~navintent_torch.learn.fit_model.FitData` of the smoothed whole tracks of training files
+    (the loader's ``causal=False`` estimate): what the habit prior is fitted on (see
+    :func:`~navintent_torch.learn.fit_model.fit_human_model`'s ``habit_fit``)."""
+    from ..data import load_dataset
+    from ..learn.fit_model import fit_data
+    tracks = []
+    for path in files:
+        tracks.extend(load_dataset("eth-ucy", str(path), causal=False).tracks)
+    if not tracks:
+        raise ValueError(f"no track in {[p.name for p in files]}")
+    return fit_data(tracks, tracks, None, max_tracks, seed)
+
+
 def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0, progress: bool = True,
                 fit_windows: int = 800, fit_overrides: dict | None = None):
     """The :class:`~navintent_torch.inference.human_model.HumanModel` for one scene.
@@ -166,8 +180,10 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
         cfg = mod.FitModelConfig(**{**dict(episode=20, observed=8, seed=seed, max_pieces=fit_windows), **(fit_overrides or {})})
         fit_d = benchmark_fit_data(train, cfg.max_pieces, seed)
         val_d = benchmark_fit_data(val, cfg.max_pieces, seed + 1)
+        hab_f = benchmark_habit_data(train, 10 * cfg.max_pieces, seed)
+        hab_v = benchmark_habit_data(val, 10 * cfg.max_pieces, seed + 1)
         model = mod.fit_human_model([], table=table, config=cfg, progress=progress, fit=fit_d, val=val_d, h=h,
-                                    log=print if progress else None)
+                                    log=print if progress else None, habit_fit=hab_f, habit_val=hab_v)
         info = dict(getattr(model, "info", {}) or {})
         info.setdefault("benchmark_fit", {"scene_held_out": plan.scene,
                                           "train_files": [f"train/{p.name}" for p in train],
