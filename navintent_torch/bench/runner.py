@@ -138,7 +138,8 @@ def _targets(result: dict) -> dict:
 
 
 def run_bench(out_path, quick: bool = False, table=None, progress: bool = True, preset: str | None = None,
-              threads: int | None = None, settings: BenchSettings | None = None, force: bool = False) -> dict:
+              threads: int | None = None, settings: BenchSettings | None = None, force: bool = False,
+              model=None) -> dict:
     """Run the benchmark, write the JSON (and the scaling plot beside it), return the result.
 
     Args:
@@ -153,6 +154,11 @@ def run_bench(out_path, quick: bool = False, table=None, progress: bool = True, 
             ``None`` keeps the current setting.
         settings: the sizes; default :data:`QUICK` or :data:`FULL`.
         force: allow overwriting files tracked by git (the JSON and the plot are checked first).
+        model: ``None`` or ``"thesis"``: the thesis's policy and filter settings on the preset's
+            table; a :class:`~navintent_torch.inference.human_model.HumanModel` or the path of
+            one saved by ``navintent fit-model``: its policy (habit prior included), table and
+            filter grids (``n_goals`` stays the bench's). The result records which
+            (``settings.model``).
 
     Returns:
         The result dict (see the module docstring), as written to ``out_path``.
@@ -175,12 +181,16 @@ def run_bench(out_path, quick: bool = False, table=None, progress: bool = True, 
     if threads is not None:
         torch.set_num_threads(int(threads))
     try:
-        if table is None:
+        model_obj, model_rec = _bench_model(model, progress)
+        if model_obj is not None:
+            table, table_name = model_obj.policy.q.table, "the model's"
+        elif table is None:
             table = load_or_build(PRESETS[preset], progress=progress)
             table_name = preset
         else:
             table_name = "given"
-        result = _run(out_path, table, settings, progress, progress_bar)
+        result = _run(out_path, table, settings, progress, progress_bar, model_obj)
+        result["settings"]["model"] = model_rec
         result["settings"]["table"] = {"preset": table_name, "shape": list(table.settings.shape),
                                        "key": table.settings.key(), "dtype": str(table.values.dtype).replace("torch.", "")}
         result["settings"]["quick"] = bool(quick)
@@ -199,7 +209,28 @@ def run_bench(out_path, quick: bool = False, table=None, progress: bool = True, 
     return result
 
 
-def _run(out_path: Path, table, s: BenchSettings, progress: bool, progress_bar) -> dict:
+def _bench_model(model, progress: bool):
+    """``(HumanModel or None, record)`` for :func:`run_bench`'s ``model``."""
+    if model is None or (isinstance(model, str) and model == "thesis"):
+        return None, {"spec": "thesis", "name": "thesis", "habit": None}
+    from ..inference.human_model import HumanModel
+    spec = "given"
+    if not isinstance(model, HumanModel):
+        from ..learn.fit_model import load_human_model
+        path = Path(model)
+        if not path.is_file():
+            raise FileNotFoundError(f"--model {model}: no such file (thesis, or a file from navintent fit-model)")
+        spec = str(path)
+        model = load_human_model(path, progress=progress)
+    habit = getattr(model.policy, "habit", None)
+    tab = model.policy.q.table.settings
+    return model, {"spec": spec, "name": model.name, "h": model.h,
+                   "habit": None if habit is None else habit.settings.kind,
+                   "betas": list(model.config.betas), "gammas": list(model.config.gammas),
+                   "target": getattr(tab, "target", "pose"), "v_max": tab.v_max, "table_key": tab.key()}
+
+
+def _run(out_path: Path, table, s: BenchSettings, progress: bool, progress_bar, model=None) -> dict:
     threads = torch.get_num_threads()
     result = {"machine": _machine(threads), "settings": asdict(s)}
     stages = (["data"] + [f"update B={B}" for B in s.batch_sizes] + ["latency", "bf", "lookup alone",
@@ -210,7 +241,7 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, progress_bar) 
         bar.set_postfix_str(name)
 
     stage("data")
-    w = _Workload(table, s, progress=False)
+    w = _Workload(table, s, progress=False, model=model)
     U = w.policy.controls.shape[0]
     result["settings"]["controls"] = U
     result["settings"]["betas"] = list(w.filt(1).config.betas)

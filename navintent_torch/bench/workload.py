@@ -15,6 +15,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -76,13 +77,16 @@ def _machine(threads: int) -> dict:
 class _Workload:
     """The table, policy and synthetic trajectories shared by every measurement."""
 
-    def __init__(self, table, settings: BenchSettings, progress: bool):
+    def __init__(self, table, settings: BenchSettings, progress: bool, model=None):
         from ..data.synthetic import make_dataset
+        from ..inference.filter import FilterConfig
         from ..model.policy import BoltzmannPolicy
         from ..model.value import QFunction
-        self.table = table
+        self.table = table if model is None else model.policy.q.table
         self.settings = settings
-        self.policy = BoltzmannPolicy(QFunction(table))
+        # the model's policy (a fitted model's habit prior and table) and filter settings, or the thesis's
+        self.policy = BoltzmannPolicy(QFunction(table)) if model is None else model.policy
+        self.filter_config = FilterConfig() if model is None else model.config
         h = self.policy.q.h
         n = max(max(settings.batch_sizes), settings.memory_batch, settings.scaling_batch)
         steps = settings.warmup + settings.repeats + 1
@@ -96,8 +100,8 @@ class _Workload:
         self.h = h
 
     def filt(self, n_goals: int):
-        from ..inference.filter import FilterConfig, IntentFilter
-        return IntentFilter(self.policy, FilterConfig(n_goals=n_goals))
+        from ..inference.filter import IntentFilter
+        return IntentFilter(self.policy, replace(self.filter_config, n_goals=n_goals))
 
     def slice(self, B: int):
         """``states (B, T+1, 4)``, ``controls (B, T, 2)``, ``mask (B, T)`` of the first ``B`` trajectories."""
@@ -294,10 +298,9 @@ def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[d
 
 # -- the streaming predictor ---------------------------------------------------------------
 def _online_model(w: _Workload):
-    from ..inference.filter import FilterConfig
     from ..inference.human_model import ForecastConfig, HumanModel
     s = w.settings
-    return HumanModel(w.policy, FilterConfig(n_goals=s.n_goals), ForecastConfig(n_particles=s.online_particles),
+    return HumanModel(w.policy, replace(w.filter_config, n_goals=s.n_goals), ForecastConfig(n_particles=s.online_particles),
                       name="bench")
 
 
@@ -413,13 +416,22 @@ def _memory_child(spec_path: str) -> dict:
     """Run only the updates of the memory case described in ``spec_path`` (see :func:`_memory_case`)."""
     from ..inference.filter import FilterConfig, IntentFilter
     from ..inference.rng import TrajectoryRNG
+    from ..model.habit import HabitPrior, HabitSettings
     from ..model.policy import BoltzmannPolicy
     from ..model.ttr import TTRTable
     from ..model.value import QFunction
     spec = torch.load(spec_path, weights_only=True)
     torch.set_num_threads(int(spec["threads"]))
     table = TTRTable.load(spec["table"])
-    filt = IntentFilter(BoltzmannPolicy(QFunction(table)), FilterConfig(n_goals=int(spec["n_goals"])))
+    q = QFunction(table, h=float(spec["h"]))
+    habit = None
+    if spec["habit"]:
+        hb = spec["habit"]
+        habit = HabitPrior(hb["log_table"], hb["controls"], HabitSettings(
+            kind=hb["kind"], speed_edges=tuple(hb["speed_edges"]), pseudo_count=float(hb["pseudo_count"]),
+            floor=float(hb["floor"])))
+    cfg = FilterConfig(n_goals=int(spec["n_goals"]), betas=tuple(spec["betas"]), gammas=tuple(spec["gammas"]))
+    filt = IntentFilter(BoltzmannPolicy(q, habit=habit), cfg)
     states, controls, mask = spec["states"], spec["controls"], spec["mask"]
     B = states.shape[0]
     with torch.no_grad():
@@ -437,9 +449,14 @@ def _memory_case(w: _Workload, B: int, threads: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="navintent-bench-") as tmp:
         table_path = Path(tmp) / "table.pt"
         w.table.save(table_path)
+        hp = getattr(w.policy, "habit", None)
+        habit = {} if hp is None else {"log_table": hp.log_table.clone(), "controls": hp.controls.clone(),
+                                       "kind": hp.settings.kind, "speed_edges": list(hp.settings.speed_edges),
+                                       "pseudo_count": float(hp.settings.pseudo_count), "floor": float(hp.settings.floor)}
         spec = {"table": str(table_path), "states": states.clone(), "controls": controls.clone(),
                 "mask": mask.clone(), "n_goals": w.settings.n_goals, "threads": threads,
-                "seed": w.settings.seed, "steps": steps}
+                "seed": w.settings.seed, "steps": steps, "h": float(w.h), "habit": habit,
+                "betas": list(w.filter_config.betas), "gammas": list(w.filter_config.gammas)}
         spec_path = Path(tmp) / "spec.pt"
         torch.save(spec, spec_path)
         proc = subprocess.run([sys.executable, "-m", "navintent_torch.bench.workload", "--_memory-child", str(spec_path)],

@@ -12,7 +12,7 @@ __all__ = ['add_bench', 'main_from_args']
 
 def _cmd_bench(args) -> int:
     res = run_bench(args.out, quick=args.quick, progress=not args.quiet, preset=args.preset, threads=args.threads,
-                    force=args.force)
+                    force=args.force, model=args.model)
     print(summary(res))
     print(f"wrote {args.out} and {res['plot']}")
     return 0
@@ -29,6 +29,9 @@ def add_bench(subparsers) -> None:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's setting)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="allow overwriting files tracked by git")
+    p.add_argument("--model", default="thesis",
+                   help="thesis (default), or a model file from navintent fit-model: its policy, habit prior, table "
+                        "and grids are what the bench runs")
     p.set_defaults(func=_cmd_bench)
 
 

@@ -295,3 +295,23 @@ def test_folded_discounted_cost_in_the_policy_grid(small_table):
         qv = discounted_cost(ttr.unsqueeze(-2), gammas[:, None], pol.q.h)
         expect = torch.log_softmax(betas[:, None, None] * qv.unsqueeze(-3), -1)
         assert_close(pol.log_probs_from_ttr(ttr, betas, gammas), expect, atol=1e-10)
+
+
+def test_a_fitted_model_is_what_the_bench_runs(tmp_path, small_table):
+    """--model: the bench runs the model's policy (its habit prior) and grids, and records it; the
+    peak-memory child rebuilds the same policy."""
+    from navintent_torch import FilterConfig, ForecastConfig, HumanModel
+    from navintent_torch.data.synthetic import make_dataset
+    from navintent_torch.learn.habit import fit_habit
+    from navintent_torch.model.habit import HabitSettings
+    pol = BoltzmannPolicy(QFunction(small_table))
+    people = make_dataset(6, seed=2, policy=pol, progress=False)
+    hs = HabitSettings(kind="markov", pseudo_count=1.0)
+    hp = fit_habit(people.states, people.controls, None, pol.controls, hs)
+    model = HumanModel(BoltzmannPolicy(pol.q, habit=hp), FilterConfig(betas=(0.0, 1.0)), ForecastConfig(), name="fit")
+    res = bench.run_bench(tmp_path / "b.json", quick=True, progress=False, threads=1, model=model)
+    rec = res["settings"]["model"]
+    assert rec["name"] == "fit" and rec["habit"] == "markov" and rec["betas"] == [0.0, 1.0]
+    assert res["memory"]["peak_memory_mb"] > 0 and res["online"]
+    with pytest.raises(FileNotFoundError, match="no such file"):
+        bench.run_bench(tmp_path / "c.json", quick=True, progress=False, model=str(tmp_path / "none.pt"))
