@@ -520,11 +520,11 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     # 1.-3. favours what explains the tracker's noisy controls (a Markov prior, a large beta) over
     # what forecasts many steps ahead; each kind's best prior and each grid, the rest kept
     tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), **_jsonable(sc)}]
-    cands = [(k, state["betas"]) for k in by_kind if by_kind[k][1] != best_hs]
-    cands += [(None, b) for b in cfg.beta_grids if tuple(b) != tuple(state["betas"])]
+    cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids
+             if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))]
     best_kind = None
-    for kind, betas in cands:
-        hfit = by_kind[kind][:2] if kind is not None else (best_h, best_hs)
+    for kind, betas in cands:  # every pair: one coordinate at a time misses a better pair
+        hfit = by_kind[kind][:2]
         st = dict(state, betas=tuple(betas))
         alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
         s2 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
