@@ -7,7 +7,10 @@ from pathlib import Path
 from ..utils.outputs import check_output_dir
 from .evaluate import REPORT_FILES, default_data_dir, evaluate_command
 
-__all__ = ['demo_command']
+__all__ = ['demo_command', 'SFU_MODEL']
+
+SFU_MODEL = Path(__file__).resolve().parents[2] / "checkpoints" / "model-sfu.pt"
+"""The human model fitted on the first 70 % of SFU-Store-Nav (``navintent fit-model``, see README)."""
 
 
 def demo_command(out: str = "results/demo", preset: str = "default", data: str | None = None, quick: bool = False,
@@ -34,10 +37,14 @@ def demo_command(out: str = "results/demo", preset: str = "default", data: str |
     root = Path(data) if data else default_data_dir()
     sfu = root / "sfu_store_nav"
     if sfu.exists():
-        print(f"[demo] SFU-Store-Nav from {sfu}: fit on the first 70 %, score the last 30 % ...", flush=True)
+        # the fitted human model: the committed fit of the first 70 % where it matches the table
+        # preset (fitted by the command in README), else fitted here (the smaller search)
+        model = str(SFU_MODEL) if (preset == "default" and SFU_MODEL.is_file()) else "fit"
+        print(f"[demo] SFU-Store-Nav from {sfu}: fit on the first 70 %, score the last 30 % (the fitted model "
+              f"{'from ' + model if model != 'fit' else 'fitted now'}, the thesis model beside it) ...", flush=True)
         res = evaluate_command("sfu-store-nav", data=str(sfu), out=str(Path(out) / "sfu"), split=0.7,
-                               preset=preset, stride=10 if quick else 5, goal_seed="train", progress=progress,
-                               force=force)
+                               methods="pf,pf-thesis,waca,cv", preset=preset, stride=10 if quick else 5,
+                               goal_seed="train", progress=progress, force=force, model=model, quick_fit=True)
         _print_tables(res, Path(out) / "sfu")
         summary["sfu-store-nav"] = str(Path(out) / "sfu")
     else:

@@ -53,6 +53,7 @@ def test_demo_command_end_to_end(tmp_path, monkeypatch, capsys):
         assert summary == {"synthetic": str(out / "synthetic"), "sfu-store-nav": str(out / "sfu")}
         dataset, kwargs = calls[1]
         assert dataset == "sfu-store-nav" and kwargs["split"] == 0.7 and kwargs["goal_seed"] == "train"
+        assert kwargs["methods"] == "pf,pf-thesis,waca,cv" and kwargs["model"] == "fit"  # small preset: fitted now
         res = _check_results(out / "sfu", ("pf", "cv"))
         assert res["dataset"] == "sfu-store-nav" and "SFU-Store-Nav from" in printed
     else:
