@@ -3,8 +3,10 @@
 * :mod:`.tracks`: the :class:`Track` container (states, controls, times on a
   fixed step ``h``), :func:`pad_tracks` for batching, :func:`split_tracks_by_time`,
   :func:`save_tracks`/:func:`load_tracks`, :class:`DataError`, :class:`LoadResult`.
-* :mod:`.smoothing`: batched Kalman/RTS smoother (constant acceleration),
-  standing-still heading handling, bounded controls consistent with
+* :mod:`.kalman`: the Kalman front end: batched Kalman/RTS smoother (constant
+  acceleration) and its one causal step with the ghost gate (:func:`kalman_gate_step`).
+* :mod:`.smoothing`: samples to tracks on the Kalman estimates: standing-still
+  heading handling, bounded controls consistent with
   :func:`navintent_torch.model.dynamics.step`.
 * :mod:`.sfu_store_nav`, :mod:`.eth_ucy`: the file readers and loaders.
 
@@ -25,13 +27,13 @@ import math
 import os
 
 from .eth_ucy import load_eth_ucy, read_eth_ucy_file
+from .kalman import kalman_rts_smooth
 from .sfu_store_nav import load_sfu_store_nav, read_sfu_file
 from .smoothing import (
     UNRELIABLE_HEADING_STD,
     TrackSettings,
     controls_from_states,
     heading_from_velocity,
-    kalman_rts_smooth,
     tracks_from_samples,
 )
 from .tracks import (

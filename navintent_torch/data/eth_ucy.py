@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .smoothing import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD, TrackSettings, segment_durations, tracks_from_files
+from .kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
+from .smoothing import TrackSettings, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
 __all__ = ["load_eth_ucy", "read_eth_ucy_file", "ETH_UCY_DEFAULTS", "SOURCE", "ETH_UCY_SCENES", "TRAINING_ONLY",

@@ -16,7 +16,7 @@ Processing, per file:
    constant-acceleration interpolation over a couple of 0.2 s steps is sound;
    on the shipped 180 s recording this gives 2 segments; gaps cut are counted in
    ``stats["gaps_split"]``).
-3. Smoothing (:func:`~navintent_torch.data.smoothing.kalman_rts_smooth`),
+3. Smoothing (:func:`~navintent_torch.data.kalman.kalman_rts_smooth`),
    evaluated on the grid ``t_0 + k h`` of each segment, with ``meas_std``
    0.05 m and ``accel_std`` 0.5 m/s^2/sqrt(s). Vicon itself is mm-accurate, but
    the marker is on the hat and the head sways sideways by a few cm at the
@@ -45,7 +45,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .smoothing import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD, TrackSettings, segment_durations, tracks_from_files
+from .kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
+from .smoothing import TrackSettings, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
 __all__ = ["load_sfu_store_nav", "read_sfu_file", "SFU_DEFAULTS", "SOURCE"]

@@ -74,7 +74,7 @@ from dataclasses import asdict, dataclass, fields, replace
 
 import torch
 
-from ..data.smoothing import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
+from ..data.kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
 from ..inference.belief import Belief
 from ..inference.human_model import HumanModel
 from ..inference.predict import occupancy_grid

@@ -7,8 +7,8 @@ does, one detection or one model step at a time, what
 mode (``TrackSettings(causal=True)``):
 
 * the Kalman filter is the loaders' own, one step at a time
-  (:class:`~navintent_torch.data.smoothing.KalmanState`,
-  :func:`~navintent_torch.data.smoothing.kalman_gate_step`: constant acceleration, white jerk
+  (:class:`~navintent_torch.data.kalman.KalmanState`,
+  :func:`~navintent_torch.data.kalman.kalman_gate_step`: constant acceleration, white jerk
   ``accel_std``, position noise ``meas_std`` or the detection's own ``xy_std``), with its
   Mahalanobis innovation gate: a ghost detection is held back (the state coasts), a run of
   ``gate_max_rejections`` outliers re-starts the filter, a suspect accepted just before an outlier
@@ -38,17 +38,8 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from ..data.smoothing import (
-    GATE_MAX_REJECTIONS,
-    GATE_QUANTILE,
-    GATE_STD,
-    UNRELIABLE_HEADING_STD,
-    KalmanState,
-    chi2_2_quantile,
-    controls_from_states,
-    heading_from_velocity,
-    kalman_gate_step,
-)
+from ..data.kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD, KalmanState, chi2_2_quantile, kalman_gate_step
+from ..data.smoothing import UNRELIABLE_HEADING_STD, controls_from_states, heading_from_velocity
 from ..model.dynamics import V_MAX, wrap_angle
 
 __all__ = ["TrackerSettings", "StreamingTracker", "SAME_TIME"]
@@ -117,7 +108,7 @@ _OWN_FIELDS = {  # name: (trailing shape, dtype, fill); the KalmanState's fields
 
 def _kalman_fields(max_rejections: int) -> dict:
     """``{"kf_<name>": (trailing shape, dtype, fill)}`` of the tensor fields of a
-    :class:`~navintent_torch.data.smoothing.KalmanState` with room for ``max_rejections - 1``
+    :class:`~navintent_torch.data.kalman.KalmanState` with room for ``max_rejections - 1``
     held-back detections."""
     proto = KalmanState.start(torch.zeros(1, 2, dtype=_F64), max_rejections)
     out = {}
@@ -171,14 +162,14 @@ class StreamingTracker:
             self.t[name] = self.t[name].index_put((rows,), v.to(self.t[name].dtype))
 
     def _kalman(self, rows: torch.Tensor) -> KalmanState:
-        """The :class:`~navintent_torch.data.smoothing.KalmanState` of the people in ``rows``."""
+        """The :class:`~navintent_torch.data.kalman.KalmanState` of the people in ``rows``."""
         return KalmanState(**{n: self.t["kf_" + n][rows] for n in self._kf_names}, quiet=None)
 
     def _put_kalman(self, rows: torch.Tensor, st: KalmanState) -> None:
         self._put(rows, **{"kf_" + n: getattr(st, n) for n in self._kf_names})
 
     def _gate_steps(self, rows, st: KalmanState, xy, observed, dt, meas_std: torch.Tensor) -> dict:
-        """:func:`~navintent_torch.data.smoothing.kalman_gate_step` for ``rows`` (one call per distinct
+        """:func:`~navintent_torch.data.kalman.kalman_gate_step` for ``rows`` (one call per distinct
         position noise ``meas_std (n,)``, usually one); stores the new states. Returns ``(n,)`` bool
         ``gated``, ``reset``, ``retracted``."""
         s = self.settings
