@@ -56,7 +56,7 @@ from ..model.value import QFunction
 from .habit import fit_habit, habit_log_likelihood
 
 # the checkpoints' home is .model_checkpoints; re-exported here (same names from the same places)
-from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, load_human_model, save_human_model
+from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, load_human_model, save_human_model
 
 __all__ = ["FitModelConfig", "FitData", "fit_data", "fit_human_model", "ablations", "ABLATIONS", "model_control_log_likelihood", "save_human_model",
            "load_human_model", "MODEL_FORMAT", "MODEL_VERSION", "thesis_model"]
@@ -550,20 +550,6 @@ def _short(state: dict, key: str) -> str:
     if key == "target_vmax":
         return f"target {state['target']}, v_max {state['v_max']:g} m/s"
     return f"{key} {state[key]}"
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, float):
-        return x if math.isfinite(x) else str(x)
-    if isinstance(x, (int, str, bool)) or x is None:
-        return x
-    if isinstance(x, torch.Tensor):
-        return x.tolist()
-    return str(x)
 
 
 # -- ablations -------------------------------------------------------------------------------------

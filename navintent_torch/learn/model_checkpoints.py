@@ -34,8 +34,7 @@ MODEL_FORMAT = "navintent-human-model"
 MODEL_VERSION = 1
 
 
-# the same as fit_model's _jsonable (which the fitting records use): JSON-able metadata, non-finite
-# floats as strings
+# JSON-able metadata (also the fitting records of fit_model), non-finite floats as strings
 def _jsonable(x):
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
