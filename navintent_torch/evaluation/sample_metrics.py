@@ -181,7 +181,7 @@ def _step_log_density(samples, queries, compute_dtype):
 
 
 def kde_nll(samples: torch.Tensor, truth: torch.Tensor, log_pdf_floor: float = LOG_PDF_FLOOR,
-            block: int = 256, compute_dtype: torch.dtype = torch.float32) -> tuple[torch.Tensor, torch.Tensor]:
+            block: int = 256, compute_dtype: torch.dtype = torch.float32, per_step: bool = False):
     """Trajectron++'s KDE negative log-likelihood per window (module docstring).
 
     Args:
@@ -191,20 +191,27 @@ def kde_nll(samples: torch.Tensor, truth: torch.Tensor, log_pdf_floor: float = L
         block: windows evaluated at once (memory ``block * K * S`` numbers, times a few).
         compute_dtype: dtype of the sums over samples (see :func:`scott_kde_log_density`).
 
+        per_step: also return the ``(B, K)`` per-step values ``-max(log p_k(y_k), floor)``
+            (the NLL at one horizon, e.g. the last: 4.8 s on ETH/UCY).
+
     Returns:
         ``(nll (B,), singular (B,) bool)``: ``-mean_k max(log p_k(y_k), floor)`` (nats), ``nan``
-        where some step's sample covariance is singular (``singular`` True).
+        where some step's sample covariance is singular (``singular`` True); with ``per_step``
+        a third tensor ``(B, K)`` (``nan`` where that step's covariance is singular).
     """
     B, S, K = _check_samples(samples, truth)
     if not math.isfinite(log_pdf_floor):
         raise ValueError(f"log_pdf_floor must be finite, got {log_pdf_floor}")
-    out, sing = [], []
+    out, sing, steps = [], [], []
     for b0 in range(0, B, block):  # blocks of windows bound the memory
         s, t = samples[b0:b0 + block], truth[b0:b0 + block]
         lp = _step_log_density(s, t.double()[:, :, None, :], compute_dtype)[..., 0]  # (b, K)
         bad = torch.isnan(lp).any(-1)
         out.append(-lp.clamp_min(log_pdf_floor).mean(-1).masked_fill(bad, float("nan")))
         sing.append(bad)
+        steps.append(-lp.clamp_min(log_pdf_floor))  # clamp_min keeps nan
+    if per_step:
+        return torch.cat(out), torch.cat(sing), torch.cat(steps)
     return torch.cat(out), torch.cat(sing)
 
 

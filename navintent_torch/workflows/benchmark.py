@@ -239,6 +239,11 @@ def _machine() -> dict:
             "load_average_at_start": None if load is None else [round(x, 2) for x in load]}
 
 
+def _finite_mean(x):
+    ok = np.isfinite(x)
+    return float(x[ok].mean()) if ok.any() else None
+
+
 def aggregate(merged: dict, best_of: int) -> dict:
     """Per-method means of the per-window scores (``kde_nll`` over the windows with a finite value)."""
     out = {}
@@ -248,6 +253,7 @@ def aggregate(merged: dict, best_of: int) -> dict:
         out[m] = {"ade": float(s["ade"].mean()), "fde": float(s["fde"].mean()),
                   f"ade_best{best_of}": float(s["ade_best"].mean()), f"fde_best{best_of}": float(s["fde_best"].mean()),
                   "kde_nll": float(nll[ok].mean()) if ok.any() else None,
+                  "nll_final": _finite_mean(s["nll_final"]),
                   "coverage90": float(s["coverage90"].mean()),
                   "kde_singular": int(s["kde_singular"].sum()),
                   "step_error": [float(x) for x in s["step_err"].mean(0)]}
@@ -414,7 +420,8 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
                                                        "std_across": [math.sqrt(v) for v in i["cv"].var_perp]},
             "model": None if i["model"] is None else i["model"].describe(),
         }
-    keys = ["ade", "fde", f"ade_best{settings.best_of}", f"fde_best{settings.best_of}", "kde_nll", "coverage90"]
+    keys = ["ade", "fde", f"ade_best{settings.best_of}", f"fde_best{settings.best_of}", "kde_nll", "nll_final",
+            "coverage90"]
     average = {}
     for m in methods:
         average[m] = {}

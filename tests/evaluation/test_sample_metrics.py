@@ -143,3 +143,18 @@ def test_inputs_checked():
         kde_nll(s, torch.zeros(2, 3, 2))
     with pytest.raises(ValueError, match="truth must be"):
         kde_nll(torch.randn(2, 10, 3, 2), torch.zeros(2, 4, 2))
+
+
+def test_kde_nll_per_step_values_average_to_the_nll():
+    from navintent_torch.evaluation.sample_metrics import kde_nll
+    g = torch.Generator().manual_seed(4)
+    samples = torch.randn(3, 400, 5, 2, generator=g, dtype=torch.float64)
+    truth = torch.randn(3, 5, 2, generator=g, dtype=torch.float64)
+    truth[0, 2] = 100.0  # far out: its step is clamped at the floor
+    nll, sing, steps = kde_nll(samples, truth, -20.0, per_step=True)
+    assert steps.shape == (3, 5) and not sing.any()
+    assert torch.allclose(steps.mean(-1), nll)
+    assert steps[0, 2] == 20.0
+    # each step is the KDE's own NLL at that step (a one-step call)
+    one, _ = kde_nll(samples[:, :, 4:5], truth[:, 4:5], -20.0)
+    assert torch.allclose(steps[:, 4], one)

@@ -98,15 +98,16 @@ def markdown_report(res: dict, command: str | None = None) -> str:
               f"first {b} for best-of-{b}. Point forecasts: "
               + "; ".join(f"{m}: {d}" for m, d in res["point_forecast"].items()) + ".", ""]
     lines += ["| scene | windows | " + " | ".join(["method", "ADE", "FDE", f"ADE best-of-{b}", f"FDE best-of-{b}",
-                                                   "KDE-NLL", "coverage 90 % @4.8 s"]) + " |",
-              "|---|---|---|---|---|---|---|---|---|"]
+                                                   "KDE-NLL", "NLL @4.8 s", "coverage 90 % @4.8 s"]) + " |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
     rows = [(s, res["scenes"][s]["n_windows"], res["scenes"][s]["methods"]) for s in scenes]
     rows.append(("average", sum(r[1] for r in rows), res["average"]))
     for s, n, ms in rows:
         for m in res["methods"]:
             r = ms[m]
             lines.append(f"| {s} | {n} | {m} | {_f(r['ade'])} | {_f(r['fde'])} | {_f(r[f'ade_best{b}'])} | "
-                         f"{_f(r[f'fde_best{b}'])} | {_f(r['kde_nll'])} | {_f(r['coverage90'])} |")
+                         f"{_f(r[f'fde_best{b}'])} | {_f(r['kde_nll'])} | {_f(r.get('nll_final'))} | "
+                         f"{_f(r['coverage90'])} |")
     lines += ["", "Published ADE/FDE (m) on the same test files:", "",
               "| row | " + " | ".join(scenes) + " | average | source | like-for-like with |", "|---|" + "---|" * (len(scenes) + 3)]
     for key, pub in PUBLISHED.items():

@@ -318,11 +318,12 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
 def _scores(point, samples, truth, seeds, settings: BenchmarkSettings) -> dict:
     err = torch.linalg.vector_norm(point.double() - truth, dim=-1)  # (C, K)
     ade_b, fde_b = best_of_n(samples, truth, settings.best_of)
-    nll, singular = kde_nll(samples, truth, settings.log_pdf_floor)
+    nll, singular, nll_steps = kde_nll(samples, truth, settings.log_pdf_floor, per_step=True)
     z = TrajectoryRNG(seeds ^ COVERAGE_SALT).randn((settings.coverage_draws, 2), dtype=torch.float64)
     cov = kde_hdr_coverage(samples[:, :, -1], truth[:, -1], z, settings.coverage_level)
     return {"ade": err.mean(-1).numpy(), "fde": err[:, -1].numpy(), "ade_best": ade_b.numpy(),
-            "fde_best": fde_b.numpy(), "kde_nll": nll.numpy(), "kde_singular": singular.numpy(),
+            "fde_best": fde_b.numpy(), "kde_nll": nll.numpy(), "nll_final": nll_steps[:, -1].numpy(),
+            "kde_singular": singular.numpy(),
             "coverage90": cov.double().numpy(), "step_err": err.numpy()}
 
 
