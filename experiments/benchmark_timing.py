@@ -1,7 +1,7 @@
 """Timing of ``navintent benchmark``: in-process against a local 2-worker Dask cluster, same windows.
 
     python experiments/benchmark_timing.py --data ../shared/data/eth_ucy --max-windows 100 \\
-        --out results/benchmark_timing.json [--samples 2000] [--model thesis] [--workers 2]
+        --out results/benchmark_timing.json [--samples 2000] [--model thesis|fit|FILE] [--quick-fit] [--workers 2]
 
 Runs the benchmark (pf and cv, the given sample count) on the same evenly spread windows of every
 scene twice: in this process (torch's threads), then on a local Dask cluster of ``--workers``
@@ -28,6 +28,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--model", default="thesis")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--quick-fit", action="store_true", help="with --model fit: the smaller search of fit-model --quick")
     ap.add_argument("--out", default="results/benchmark_timing.json")
     args = ap.parse_args(argv)
 
@@ -38,8 +39,10 @@ def main(argv=None) -> int:
     runs = {}
     for name, kw in (("in_process", {}), (f"dask_{args.workers}_workers", {"workers": args.workers})):
         print(f"== {name}", flush=True)
+        from navintent_torch.workflows.fit_model import QUICK_FIT
         runs[name] = run_benchmark(args.data, None, None, ["pf", "cv"], args.model, settings=st,
-                                   max_windows=args.max_windows, progress=True, **kw)
+                                   max_windows=args.max_windows, progress=True,
+                                   fit_overrides=QUICK_FIT if args.quick_fit else None, **kw)
     a, b = runs.values()
     same = all(a["scenes"][s]["methods"] == b["scenes"][s]["methods"] for s in a["scenes"])
     full = sum(s["n_windows_protocol"] for s in a["scenes"].values())
