@@ -38,6 +38,8 @@ def test_demo_command_end_to_end(tmp_path, monkeypatch, capsys):
     root = default_data_dir()
     has_sfu = (root / "sfu_store_nav").exists()
     out = tmp_path / "demo"
+    if not has_sfu:
+        (tmp_path / "no-data").mkdir()  # a folder without sfu_store_nav/ (one that does not exist is an error)
     data = str(root) if has_sfu else str(tmp_path / "no-data")
     summary = demo_command(out=str(out), preset="small", data=data, quick=True, progress=False)
     printed = capsys.readouterr().out
