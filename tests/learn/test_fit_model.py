@@ -83,7 +83,7 @@ def tiny_fit(small_table, small_policy):
     people = make_dataset(16, seed=3, policy=small_policy, progress=False)
     tracks = people.to_tracks("synthetic-train")
     cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0, 0.6),
-                         beta_grids=((0.1, 10.0),), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
+                         beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
                          pseudo_counts=(1.0,), noise_scales=(1.0, 3.0), control_jitters=((0.0, 0.0), (0.3, 0.2)),
                          tail_fractions=(0.0,), em_iterations=1, spread_particles=40, max_pieces=40, horizons=(0.6, 1.2))
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
@@ -99,6 +99,14 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     parts = [s["part"] for s in rec["steps"]]
     for p in ("habit", "goal family", "goal proposals", "beta grid", "start spread", "control jitter"):
         assert p in parts
+    # step 6: every (habit kind, beta grid) pair tried by the forecast NLL, the best one kept
+    s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
+    pairs = {(c["habit"]["kind"], tuple(c["betas"])) for c in s6["candidates"]}
+    assert pairs == {(k, b) for k in ("state_free", "markov") for b in ((0.1, 10.0), (0.0, 1.0))}
+    best = min(s6["candidates"], key=lambda c: c["nll"])
+    assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
+    assert model.policy.habit.settings.kind == s6["chosen"]["habit"]["kind"]
+    assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
     # every coordinate's chosen value is the best it tried
     for s in rec["steps"]:
         if s["part"] in ("goal proposals", "beta grid") and s["candidates"]:
@@ -166,3 +174,27 @@ def test_thesis_model_saves(small_table, tmp_path):
     b = back.init(z, 0)
     assert_close(predict_pf(back.policy, z, b, 2, generator=1)[2].states,
                  predict_pf(m.policy, z, m.init(z, 0), 2, generator=1)[2].states, atol=0)
+
+
+def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
+    """habit_fit / habit_val: the habit prior is fitted on those pieces (smoothed whole tracks in
+    the benchmark), not on the filter's; here the two differ, and the model's table is the one of
+    the habit pieces."""
+    from navintent_torch.learn.fit_model import fit_data
+    a = make_dataset(8, seed=5, policy=small_policy, progress=False).to_tracks("a")
+    b = make_dataset(8, seed=6, policy=small_policy, progress=False, fixed=(10.0, 0.99)).to_tracks("b")
+    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
+                         beta_grids=((0.1, 10.0),), walks=(((0.2, 0.2, 0.1), 0.8),), habit_kinds=("state_free",),
+                         habit_speed_edges=((),), pseudo_counts=(1.0,), noise_scales=(1.0,),
+                         control_jitters=((0.0, 0.0),), tail_fractions=(0.0,), em_iterations=0, spread_particles=20,
+                         max_pieces=20, horizons=(0.6,), starts=("tracker",))
+    fit_p, val_p = fit_data(a, a, None, 20, 0), fit_data(a, a, None, 20, 1)
+    hab_f, hab_v = fit_data(b, b, None, 20, 0), fit_data(b, b, None, 20, 1)
+    m = fit_human_model([], table=small_table, config=cfg, progress=False, log=None, fit=fit_p, val=val_p, h=0.2,
+                        habit_fit=hab_f, habit_val=hab_v)
+    hs = HabitSettings(kind="state_free", pseudo_count=1.0)
+    want = fit_habit(hab_f.states, hab_f.controls, hab_f.mask, small_policy.controls, hs)
+    other = fit_habit(fit_p.states, fit_p.controls, fit_p.mask, small_policy.controls, hs)
+    assert_close(m.policy.habit.log_table, want.log_table.to(m.policy.habit.log_table.dtype), atol=1e-6)
+    assert not torch.allclose(m.policy.habit.log_table, other.log_table.to(m.policy.habit.log_table.dtype), atol=1e-3)
+    assert m.info["fit"]["n_habit_pieces"] == [hab_f.n, hab_v.n]
