@@ -136,6 +136,11 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     p1 = model.predict(z, b1, 3, generator=2)
     p2 = back.predict(z, b2, 3, generator=2)
     assert_close(p1[3].states, p2[3].states, atol=1e-6)
+    # the forecast's start travels with the model
+    from dataclasses import replace
+    last = HumanModel(model.policy, model.config, replace(model.forecast, start="last_step"), name="fit")
+    back = load_human_model(save_human_model(tmp_path / "last.pt", last), table=small_table)
+    assert back.forecast.start == "last_step" and back.forecast == last.forecast
 
 
 def test_checkpoint_refuses_changes(tiny_fit, small_table, tmp_path):
