@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from walk_helpers import assert_close, gentle_walk
 
 from navintent_torch.data.kalman import (
     _INIT_STD,
@@ -20,11 +21,6 @@ from navintent_torch.data.kalman import (
     kalman_rts_smooth,
 )
 from navintent_torch.model.dynamics import wrap_angle
-
-
-def assert_close(actual, expected, atol, rtol=0.0, msg=""):
-    torch.testing.assert_close(torch.as_tensor(actual, dtype=torch.float64),
-                               torch.as_tensor(expected, dtype=torch.float64), atol=atol, rtol=rtol, msg=msg)
 
 
 def dense_reference(times, z, mask, accel_std, meas_std):
@@ -244,15 +240,6 @@ def test_causal_needs_first_sample_observed():
 
 
 # ---------------------------------------------------------------- the innovation gate (ghosts)
-
-def gentle_walk(n=60, dt=0.1, seed=0):
-    """A person walking a gentle curve at about 1.2 m/s, sampled every ``dt`` s with 2 cm noise."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(n, dtype=torch.float64) * dt
-    xy = torch.stack([1.2 * t, 0.5 * torch.sin(0.3 * t)], -1) + 0.02 * torch.randn(n, 2, generator=g,
-                                                                                    dtype=torch.float64)
-    return t, xy
-
 
 def test_chi2_quantile_is_the_closed_form():
     # P(chi2_2 > x) = exp(-x / 2)

@@ -10,6 +10,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from walk_helpers import assert_close, gentle_walk
 
 from navintent_torch.data.smoothing import (
     UNRELIABLE_HEADING_STD,
@@ -19,11 +20,6 @@ from navintent_torch.data.smoothing import (
     tracks_from_samples,
 )
 from navintent_torch.model.dynamics import step, wrap_angle
-
-
-def assert_close(actual, expected, atol, rtol=0.0, msg=""):
-    torch.testing.assert_close(torch.as_tensor(actual, dtype=torch.float64),
-                               torch.as_tensor(expected, dtype=torch.float64), atol=atol, rtol=rtol, msg=msg)
 
 
 def test_heading_hand_case():
@@ -190,15 +186,6 @@ from pathlib import Path  # noqa: E402
 from navintent_torch.data import load_paired  # noqa: E402
 
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
-
-
-def gentle_walk(n=60, dt=0.1, seed=0):
-    """A person walking a gentle curve at about 1.2 m/s, sampled every ``dt`` s with 2 cm noise."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(n, dtype=torch.float64) * dt
-    xy = torch.stack([1.2 * t, 0.5 * torch.sin(0.3 * t)], -1) + 0.02 * torch.randn(n, 2, generator=g,
-                                                                                    dtype=torch.float64)
-    return t, xy
 
 
 @pytest.mark.parametrize("bad,match", [
