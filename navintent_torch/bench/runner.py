@@ -115,8 +115,9 @@ def _plot(result: dict, path: Path) -> Path:
         ax.set_title(title, fontsize=9)
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle(f"navintent bench: {result['machine']['cpu_model']}, {result['machine']['threads']} thread(s), "
-                 f"torch {result['machine']['torch']}", fontsize=9)
+    model = result["settings"].get("model") or {}
+    fig.suptitle(f"navintent bench, model {model.get('name', 'thesis')}: {result['machine']['cpu_model']}, "
+                 f"{result['machine']['threads']} thread(s), torch {result['machine']['torch']}", fontsize=9)
     return save_figure(fig, path)
 
 
