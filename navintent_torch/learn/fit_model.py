@@ -46,7 +46,7 @@ import torch
 from ..data import common_step, pad_tracks, split_tracks_by_time
 from ..inference.controls import control_log_likelihood
 from ..inference.filter import FilterConfig
-from ..inference.human_model import ForecastConfig, HumanModel
+from ..inference.human_model import FORECAST_STARTS, ForecastConfig, HumanModel
 from ..inference.proposals import ProposalConfig
 from ..inference.rng import TrajectoryRNG
 from ..model.habit import HabitPrior, HabitSettings
@@ -129,7 +129,6 @@ class FitModelConfig:
                      "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
-        from ..inference.human_model import FORECAST_STARTS
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
 

@@ -203,3 +203,10 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
     assert_close(m.policy.habit.log_table, want.log_table.to(m.policy.habit.log_table.dtype), atol=1e-6)
     assert not torch.allclose(m.policy.habit.log_table, other.log_table.to(m.policy.habit.log_table.dtype), atol=1e-3)
     assert m.info["fit"]["n_habit_pieces"] == [hab_f.n, hab_v.n]
+
+
+def test_config_refuses_an_unknown_start():
+    with pytest.raises(ValueError, match="starts"):
+        FitModelConfig(starts=("kalman",))
+    with pytest.raises(ValueError, match="starts"):
+        FitModelConfig(starts=())
