@@ -20,7 +20,9 @@ def add_fit_residual(sub) -> None:
     p.add_argument("--force", action="store_true", help="allow overwriting files tracked by git")
     p.add_argument("--split", type=float, default=0.7, help="SFU: fit on the first SPLIT of each recording")
     p.add_argument("--val-fraction", type=float, default=0.2, help="last share of the fitting data for validation")
-    p.add_argument("--holdout", default=None, help="ETH/UCY: the scene left out of the fit (e.g. biwi_eth)")
+    p.add_argument("--holdout", default=None,
+                   help="ETH/UCY: the scene left out of the fit (a file stem, e.g. biwi_eth; with --splits a scene, "
+                        "e.g. eth)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--epochs", type=int, default=600)
     p.add_argument("--preset", default="default", choices=["small", "coarse", "default", "fine"])
@@ -39,6 +41,13 @@ def add_fit_residual(sub) -> None:
     p.add_argument("--goals", default="filter", choices=["filter", "stops"],
                    help="goal hypotheses: the online filter's belief per step, or a window mixture over "
                         "hindsight stops")
+    p.add_argument("--base-model", default=None, metavar="FILE.pt",
+                   help="fit on top of a fitted human model (navintent fit-model's file): its table, habit prior "
+                        "and filter settings; the checkpoint records the base and loads on it only "
+                        "(default: the thesis policy on --preset's table)")
+    p.add_argument("--splits", action="store_true",
+                   help="ETH/UCY: fit on the train/ files of every scene but --holdout (a scene: eth, hotel, univ, "
+                        "zara1, ...) and validate on their val/ files (the benchmark's split)")
     p.add_argument("--quiet", action="store_true")
 
     def run(args):
@@ -50,7 +59,7 @@ def add_fit_residual(sub) -> None:
                                    args.seed, args.epochs, args.preset, args.window, hidden, args.lr,
                                    args.weight_decay, args.batch_size, args.patience, args.max_goals, args.estimate,
                                    args.max_windows, args.goals, args.episode, progress=not args.quiet,
-                                   force=args.force)
+                                   force=args.force, base_model=args.base_model, splits=args.splits)
         print(json.dumps(res, indent=2))
         return 0
     p.set_defaults(func=run)

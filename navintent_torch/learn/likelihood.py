@@ -32,7 +32,8 @@ def marginal_control_log_likelihood(policy, data: ControlData, config: FilterCon
     log P(u_t | z_t; h)]`` over ``h = (g_k, beta, gamma)`` with the candidates of ``data``
     (uniform) and the ``(beta, gamma)`` grid and prior of ``config``, held fixed over the window.
     Per-step belief (``data.log_w`` given): ``sum_t logsumexp_h [log w_t(h) + log P(u_t | z_t; h)]``
-    (then ``config.betas``/``gammas`` must be the grid of ``log_w``).
+    (then ``config.betas``/``gammas`` must be the grid of ``log_w``). A policy with a habit prior
+    gets each step's previous control from :meth:`ControlData.previous_controls`.
 
     Args:
         policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy` or :class:`ResidualPolicy`.
@@ -49,6 +50,7 @@ def marginal_control_log_likelihood(policy, data: ControlData, config: FilterCon
     states, controls = (t.to(dtype=dtype, device=device) for t in data.clean())
     goals = data.goals.to(dtype=dtype, device=device)
     cm = data.control_mask.to(device)
+    prev = data.previous_controls().to(dtype=dtype, device=device) if policy.habit is not None else None
     betas = torch.tensor(config.betas, dtype=dtype, device=device)
     gammas = torch.tensor(config.gammas, dtype=dtype, device=device)
     B = states.shape[0]
@@ -64,7 +66,8 @@ def marginal_control_log_likelihood(policy, data: ControlData, config: FilterCon
         steps = progress_bar(steps, desc="control log-likelihood", unit="step")
     with torch.no_grad():
         for t in steps:
-            lp = policy.log_probs_grid(states[:, t], goals[:, t] if data.per_step else goals, betas, gammas)
+            lp = policy.log_probs_grid(states[:, t], goals[:, t] if data.per_step else goals, betas, gammas,
+                                       prev_controls=None if prev is None else prev[:, t])
             ll = control_log_likelihood(lp, controls[:, t], omegas, accels, config.control_tolerance)
             if data.per_step:
                 step_ll = torch.logsumexp((log_w[:, t] + ll).reshape(B, -1), -1)

@@ -238,6 +238,11 @@ class ResidualPolicy(BoltzmannPolicy):
     def from_checkpoint(cls, path: str | os.PathLike, q: QFunction) -> "ResidualPolicy":
         """Load a residual saved by :func:`save_residual`, checked against ``q``'s table, step and controls."""
         residual, info = load_residual(path, q.table, h=q.h, controls=q.controls)
+        base = info.get("base_model")
+        if base is not None:
+            raise CheckpointError(f"{path} was fitted on top of the human model {base.get('name')!r} (with its habit "
+                                  f"prior and filter settings; fingerprint {str(base.get('fingerprint'))[:12]}); "
+                                  f"load it with navintent_torch.learn.residual_model.load_residual_model(path, base)")
         residual = residual.to(device=q.controls.device)
         return cls(q, residual, info=info)
 
@@ -311,7 +316,7 @@ def _jsonable(x):
 
 
 def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: float, controls: torch.Tensor,
-                  meta: dict | None = None) -> Path:
+                  meta: dict | None = None, base_model: dict | None = None) -> Path:
     """Write a fitted residual with its metadata (atomic replace).
 
     Args:
@@ -321,6 +326,9 @@ def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: floa
         h: the time step (s) of the model it was fitted with.
         controls: ``(U, 2)`` the control set.
         meta: JSON-like metadata (data set, split, seed, fit settings, losses, history...).
+        base_model: the record of the human model the residual was fitted on
+            (:func:`~navintent_torch.learn.residual_model.base_model_record`); ``None`` (the thesis
+            path) stores none, and such a file loads with :meth:`ResidualPolicy.from_checkpoint`.
 
     Returns:
         The path.
@@ -336,6 +344,10 @@ def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: floa
         "dtype": str(next(residual.parameters()).dtype).replace("torch.", ""),
         "state_dict": state, "meta": _jsonable(dict(meta or {})),
     }
+    if base_model is not None:
+        if not isinstance(base_model, dict) or not isinstance(base_model.get("fingerprint"), str):
+            raise ValueError("base_model must be a base_model_record dict (with a 'fingerprint')")
+        payload["base_model"] = _jsonable(base_model)
     if not all(bool(torch.isfinite(v).all()) for v in state.values() if v.is_floating_point()):
         raise ValueError("the residual's weights contain NaN or inf; refusing to save them")
     return write_versioned(path, payload)  # the checksum of the whole payload, atomically
@@ -354,7 +366,10 @@ def load_residual(path: str | os.PathLike, table=None, h: float | None = None,
 
     Returns:
         ``(residual, info)``: the :class:`ResidualMLP` (parameters frozen, eval mode) and the
-        file's metadata (``architecture``, ``features``, ``table``, ``h``, ``meta``...).
+        file's metadata (``architecture``, ``features``, ``table``, ``h``, ``meta``..., and
+        ``base_model``: the record of the human model it was fitted on, ``None`` for the thesis
+        path). The base itself is checked by
+        :func:`~navintent_torch.learn.residual_model.load_residual_model`.
 
     Raises:
         FileNotFoundError: no such file.
@@ -397,8 +412,12 @@ def load_residual(path: str | os.PathLike, table=None, h: float | None = None,
         saved = torch.tensor(p["controls"], dtype=torch.float64)
         if saved.shape != controls.shape or not torch.allclose(saved, controls.detach().cpu().double(), atol=1e-9):
             raise CheckpointError(f"{path} was fitted with another control set ({tuple(saved.shape)[0]} controls)")
+    base = p.get("base_model")
+    if base is not None and (not isinstance(base, dict) or not isinstance(base.get("fingerprint"), str)):
+        raise CheckpointError(f"{path} is corrupt: its base_model record has no fingerprint")
     residual.requires_grad_(False)
     residual.eval()
     info = {k: v for k, v in p.items() if k not in ("state_dict",)}
+    info.setdefault("base_model", None)
     info["path"] = str(path)
     return residual, info

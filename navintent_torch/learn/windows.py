@@ -39,6 +39,11 @@ class ControlData:
         goal_mask: ``(B, K)`` bool, real candidates (padding false); ``None`` = all real.
         names: optional ``B`` window names.
         log_w: ``None`` or ``(B, T-1, K, Nb, Ng)`` per-step log-weights (normalized over ``K, Nb, Ng``).
+        prev_controls: ``None`` or ``(B, T-1, 2)`` the previous control before each control
+            (rad/s, m/s^2; NaN for none), the context of a habit prior ``p0(u | previous control)``
+            (:func:`filter_windows` records the filter's own, which crosses window boundaries).
+            ``None``: the previous control within the window (none at its first step); see
+            :meth:`previous_controls`.
     """
 
     states: torch.Tensor
@@ -48,6 +53,7 @@ class ControlData:
     goal_mask: torch.Tensor | None = None
     names: list | None = None
     log_w: torch.Tensor | None = None
+    prev_controls: torch.Tensor | None = None
 
     def __post_init__(self):
         s, c, m, g = self.states, self.controls, self.mask, self.goals
@@ -93,6 +99,13 @@ class ControlData:
             raise ValueError("goals contains NaN or inf")
         if self.names is not None and len(self.names) != B:
             raise ValueError(f"{len(self.names)} names for {B} windows")
+        pc = self.prev_controls
+        if pc is not None:
+            if not isinstance(pc, torch.Tensor) or not pc.is_floating_point() or tuple(pc.shape) != (B, T - 1, 2):
+                raise ValueError(f"prev_controls must be a floating-point ({B}, {T - 1}, 2) tensor, got "
+                                 f"{tuple(getattr(pc, 'shape', ()))}")
+            if bool((pc == math.inf).any() | (pc == -math.inf).any()):
+                raise ValueError("prev_controls contains inf (NaN marks 'no previous control')")
 
     @property
     def batch_size(self) -> int:
@@ -119,14 +132,27 @@ class ControlData:
             sel = range(self.batch_size)[idx] if isinstance(idx, slice) else torch.as_tensor(idx).reshape(-1).tolist()
             names = [self.names[i] for i in sel]
         return ControlData(self.states[idx], self.controls[idx], self.mask[idx], self.goals[idx], self.goal_mask[idx],
-                           names, None if self.log_w is None else self.log_w[idx])
+                           names, None if self.log_w is None else self.log_w[idx],
+                           None if self.prev_controls is None else self.prev_controls[idx])
 
     def to(self, dtype=None, device=None) -> "ControlData":
         """A copy with the floating-point tensors in ``dtype`` on ``device``."""
         def f(t):
             return None if t is None else t.to(dtype=dtype or t.dtype, device=device)
         return ControlData(f(self.states), f(self.controls), self.mask.to(device), f(self.goals),
-                           self.goal_mask.to(device), self.names, f(self.log_w))
+                           self.goal_mask.to(device), self.names, f(self.log_w), f(self.prev_controls))
+
+    def previous_controls(self) -> torch.Tensor:
+        """``(B, T-1, 2)`` the previous control before each control (NaN for none): ``prev_controls``
+        where given, else control ``t - 1`` of the window where it counts (none at the first step
+        and after an invalid step)."""
+        if self.prev_controls is not None:
+            return self.prev_controls
+        c = self.controls
+        cm = self.control_mask
+        prev = torch.full_like(c, math.nan)
+        prev[:, 1:] = torch.where(cm[:, :-1, None], c[:, :-1], torch.full_like(c[:, :-1], math.nan))
+        return prev
 
     def clean(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``states`` with invalid entries zeroed and ``controls`` with unused entries zeroed."""
@@ -298,7 +324,8 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
         progress: tqdm bar of the filter.
 
     Returns:
-        :class:`ControlData` with ``goals (B, T-1, G, 3)`` and ``log_w (B, T-1, G, Nb, Ng)``.
+        :class:`ControlData` with ``goals (B, T-1, G, 3)``, ``log_w (B, T-1, G, Nb, Ng)`` and
+        ``prev_controls (B, T-1, 2)`` (the belief's last control, the habit prior's context).
     """
     from ..data import pad_tracks
     from ..inference.filter import run_filter
@@ -312,6 +339,7 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
     run = run_filter(policy, s, c, m, config, generator=seed, record=False, record_beliefs=True, progress=progress)
     goals = torch.stack([b.goals for b in run.beliefs[:-1]], 1)  # (B, T-1, G, 3)
     log_w = torch.stack([b.log_w for b in run.beliefs[:-1]], 1)  # (B, T-1, G, Nb, Ng)
+    last = torch.stack([b.last_control for b in run.beliefs[:-1]], 1)  # (B, T-1, 2): the habit's context
     rows, names = [], []
     for b, t in enumerate(tracks):  # set-up only: slicing windows
         for s0 in range(0, len(t) - 1, window - 1):
@@ -326,6 +354,7 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
     wg = goals.new_zeros(n, W - 1, G, 3)
     wl = torch.full((n, W - 1) + tuple(log_w.shape[2:]), -math.log(log_w[0, 0].numel()), dtype=log_w.dtype,
                     device=device)
+    wp = torch.full((n, W - 1, 2), math.nan, dtype=last.dtype, device=device)
     for i, (b, s0, e) in enumerate(rows):
         L = e - s0
         ws[i, :L] = s[b, s0:e]
@@ -335,4 +364,5 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
         wg[i, :L - 1] = goals[b, s0:e - 1]
         wg[i, L - 1:] = goals[b, e - 2]
         wl[i, :L - 1] = log_w[b, s0:e - 1]
-    return ControlData(ws, wc, wm, wg, None, names, wl)
+        wp[i, :L - 1] = last[b, s0:e - 1]
+    return ControlData(ws, wc, wm, wg, None, names, wl, wp)
