@@ -185,6 +185,19 @@ MUTATIONS: tuple[Mutation, ...] = (
              "const double extra_d = std::hypot(x - xc, y - yc) / g.vmax;",
              "const double extra_d = std::hypot(x - xc, y - yc) * g.vmax;",
              (T_FUSED,), None, "the fused look-up's continuation outside the grid"),
+    # -- the residual on a fitted model --------------------------------------------------------------
+    Mutation("residual-fit-drops-the-habit", P + "learn/fit.py",
+             "    base = BoltzmannPolicy(policy.q, habit=policy.habit)\n", "    base = BoltzmannPolicy(policy.q)\n",
+             ("tests/learn/test_residual_model.py",), None, "the residual's objective forgets the base's habit prior"),
+    Mutation("residual-model-drops-the-habit", P + "learn/residual_model.py",
+             "rp = ResidualPolicy(pol.q, residual, info=info, habit=pol.habit)", "rp = ResidualPolicy(pol.q, residual, info=info)",
+             ("tests/learn/test_residual_model.py",), None, "the combined model runs without the base's habit prior"),
+    Mutation("fingerprint-ignores-the-filter", P + "learn/residual_model.py",
+             '"habit": habit, "filter": _jsonable(asdict(model.config))}', '"habit": habit}',
+             ("tests/learn/test_residual_model.py",), None, "a residual loads onto a base with other filter settings"),
+    Mutation("residual-windows-restart-the-habit", P + "learn/windows.py",
+             "        wp[i, :L - 1] = last[b, s0:e - 1]\n", "",
+             ("tests/learn/test_residual_model.py",), None, "the habit's previous control is lost at window starts"),
 )
 
 

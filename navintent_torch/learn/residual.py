@@ -91,8 +91,18 @@ Loading checks the checksum, refuses NaN or infinite weights, checks everything 
 table in use and raises :class:`~navintent_torch.utils.checkpoints.CheckpointError` on any
 mismatch.
 
+On a fitted human model: ``ResidualPolicy(q, residual, habit=p0)`` is the policy
+``P ∝ p0(u | c) exp(beta (A_TTR + r_phi))`` (the habit prior is the base's, unchanged by the
+residual). :func:`~navintent_torch.learn.fit.fit_residual_on_model` fits ``r_phi`` with a base
+model's table, habit prior and filter settings, and :mod:`navintent_torch.learn.residual_model`
+records the base in the checkpoint (``base_model``, covered by the checksum), builds the combined
+:class:`~navintent_torch.inference.human_model.HumanModel` and loads it on that base only. A
+checkpoint without that record is a thesis-path residual (the TTR-only policy, the default filter
+settings) and loads with :meth:`ResidualPolicy.from_checkpoint`, which refuses one that has it.
+
 Command line: ``navintent fit-residual --dataset sfu-store-nav --data PATH --out
-checkpoints/residual-sfu.pt`` (:func:`add_fit_residual`, :func:`fit_residual_command`).
+checkpoints/residual-sfu.pt`` (:func:`add_fit_residual`, :func:`fit_residual_command`); on a
+fitted model ``navintent fit-residual ... --base-model model.pt``.
 """
 
 from __future__ import annotations
