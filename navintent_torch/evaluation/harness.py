@@ -428,7 +428,8 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                     preds = fitted.waca.predict(waca_b[active], z[:, :2], list(range(1, k_max + 1)))
                 t_spent[m] += time.perf_counter() - t0
                 acc[m]["pairs"] += int(active.numel())
-                _score(acc[m], preds, truth, t, valid_at, hsteps, config, gen)
+                point = model_of[m].forecast.point if m in fkey and hasattr(model_of[m], "forecast") else "mean"
+                _score(acc[m], preds, truth, t, valid_at, hsteps, config, gen, point)
                 if (heatmap_dir is not None and m == "pf" and ci == 0 and len(heat) < config.n_heatmaps
                         and t >= config.warmup + config.stride):
                     heat.extend(_heat_items(d, active, t, preds, beliefs["ours"].index(active), heat_steps, h,
@@ -461,15 +462,17 @@ def _mean_state(pred):
     return None
 
 
-def _score(a, preds, truth, t, valid_at, hsteps, config, gen):
-    """Add one scored step's errors to the accumulators ``a`` of one method."""
+def _score(a, preds, truth, t, valid_at, hsteps, config, gen, point: str = "mean"):
+    """Add one scored step's errors to the accumulators ``a`` of one method (``point``: the point
+    forecast, see :data:`~navintent_torch.inference.predictions.POINT_KINDS`; grids use their mean)."""
     errs = {}
     for k, pred in preds.items():
         ok = valid_at[k]
         true_xy = truth[:, t + k, :2] if t + k < truth.shape[1] else None
         if true_xy is None:
             continue
-        errs[k] = ((pred.mean_xy() - true_xy).norm(dim=-1), ok)
+        xy = pred.point_xy(point) if hasattr(pred, "point_xy") else pred.mean_xy()
+        errs[k] = ((xy - true_xy).norm(dim=-1), ok)
     for H, k in hsteps.items():
         if k not in preds:
             continue

@@ -24,6 +24,7 @@ from ..model.dynamics import DEFAULT_H
 from .belief import Belief
 from .filter import FilterConfig, IntentFilter
 from .predict import predict_pf
+from .predictions import POINT_KINDS
 
 __all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "last_step_states"]
 
@@ -77,6 +78,9 @@ class ForecastConfig:
             length; the tracker's heading where the two coincide), the constant-velocity estimate,
             which does not lag a turn or a change of pace as a smoothing tracker does; the caller
             passes the two positions as ``recent_xy`` (:func:`last_step_states`).
+        point: the point forecast of the particles (:data:`~navintent_torch.inference.predictions.POINT_KINDS`):
+            ``"mean"`` (the thesis) or ``"median"``, the geometric median, which minimises the
+            expected distance that ADE/FDE average (:meth:`HumanModel.point_xy`).
     """
 
     n_particles: int = 200
@@ -86,8 +90,11 @@ class ForecastConfig:
     tail_fraction: float = 0.0
     tail_scale: float = 1.0
     start: str = "tracker"
+    point: str = "mean"
 
     def __post_init__(self):
+        if self.point not in POINT_KINDS:
+            raise ValueError(f"point must be one of {POINT_KINDS}, got {self.point!r}")
         if self.start not in FORECAST_STARTS:
             raise ValueError(f"start must be one of {FORECAST_STARTS}, got {self.start!r}")
         if len(self.control_jitter) != 2 or any(not (x >= 0 and math.isfinite(x)) for x in self.control_jitter):
@@ -203,6 +210,11 @@ class HumanModel(torch.nn.Module):
         return predict_pf(self.policy, states, belief, k_steps, n_particles=n_particles or fc.n_particles,
                           generator=generator, return_all_steps=return_all_steps, state_std=sd,
                           control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale)
+
+    def point_xy(self, prediction) -> torch.Tensor:
+        """``(B, 2)`` the point forecast (m) of one of :meth:`predict`'s predictions, as
+        ``forecast.point`` says (the particles' weighted mean or geometric median)."""
+        return prediction.point_xy(self.forecast.point)
 
     def extra_repr(self) -> str:
         return f"name={self.name!r}, h={self.h:g}, n_particles={self.forecast.n_particles}"

@@ -14,7 +14,58 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ['ParticlePrediction', 'GaussianPrediction', 'GridPrediction']
+__all__ = ['ParticlePrediction', 'GaussianPrediction', 'GridPrediction', 'geometric_median', 'POINT_KINDS',
+           'MEDIAN_ITERATIONS']
+
+POINT_KINDS = ("mean", "median")
+"""Point forecasts of a particle set: the weighted mean (minimises the expected *squared* distance)
+or the weighted geometric median (minimises the expected distance, the quantity ADE/FDE average)."""
+
+MEDIAN_ITERATIONS = 30
+"""Weiszfeld iterations of :func:`geometric_median` (each one batched over every set)."""
+
+
+def geometric_median(xy: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = MEDIAN_ITERATIONS,
+                     eps: float = 1e-9) -> torch.Tensor:
+    """The weighted geometric (spatial) median of point sets, by Weiszfeld's iteration.
+
+    ``argmin_m sum_i w_i ||x_i - m||``: the point that minimises the expected Euclidean distance to
+    a draw of the set, so the point forecast of a predictive distribution that minimises its expected
+    ADE/FDE (the mean minimises the expected squared distance instead).
+
+    Args:
+        xy: ``(..., M, 2)`` points (m), any leading batch shape.
+        weights: ``(..., M)`` non-negative weights (normalised here); ``None``: equal weights.
+        iterations: Weiszfeld steps from the weighted mean (each lowers the objective).
+        eps: distances (m) below this count as ``eps`` (a point on a sample stays finite).
+
+    Returns:
+        ``(..., 2)`` medians (m). Computed about the first point of each set, so translating every
+        point by ``d`` moves the median by ``d``; rotating them rotates it.
+    """
+    if xy.dim() < 2 or xy.shape[-1] != 2:
+        raise ValueError(f"xy must be (..., M, 2), got {tuple(xy.shape)}")
+    if xy.shape[-2] == 0:
+        raise ValueError("geometric_median needs at least one point per set")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be a non-negative int, got {iterations!r}")
+    if weights is None:
+        w = torch.full(xy.shape[:-1], 1.0 / xy.shape[-2], dtype=xy.dtype, device=xy.device)
+    else:
+        if weights.shape != xy.shape[:-1]:
+            raise ValueError(f"weights must be {tuple(xy.shape[:-1])}, got {tuple(weights.shape)}")
+        if bool((weights < 0).any()) or not bool(torch.isfinite(weights).all()):
+            raise ValueError("weights must be finite and non-negative")
+        w = weights.to(xy.dtype)
+        w = w / w.sum(-1, keepdim=True).clamp(min=torch.finfo(xy.dtype).tiny)
+    ref = xy[..., :1, :]
+    d = xy - ref  # (..., M, 2) about a point of the set
+    m = (w[..., None] * d).sum(-2, keepdim=True)  # (..., 1, 2) the mean to start from
+    for _ in range(iterations):  # Weiszfeld: a weighted mean with weights w_i / ||x_i - m||
+        r = w / torch.linalg.vector_norm(d - m, dim=-1).clamp(min=eps)  # (..., M)
+        m = (r[..., None] * d).sum(-2, keepdim=True) / r.sum(-1, keepdim=True)[..., None]
+    return (ref + m)[..., 0, :]
+
 
 
 @dataclass
@@ -64,6 +115,18 @@ class ParticlePrediction:
         ref = self._reference()[:, :2]
         return ref + (self.weights()[..., None] * (self.xy - ref[:, None])).sum(1)
 
+    def median_xy(self, iterations: int = MEDIAN_ITERATIONS) -> torch.Tensor:
+        """``(B, 2)`` weighted geometric median position (m), see :func:`geometric_median`."""
+        return geometric_median(self.xy, self.weights(), iterations)
+
+    def point_xy(self, kind: str = "mean") -> torch.Tensor:
+        """``(B, 2)`` the point forecast (m) of ``kind`` in :data:`POINT_KINDS`."""
+        if kind == "mean":
+            return self.mean_xy()
+        if kind == "median":
+            return self.median_xy()
+        raise ValueError(f"point kind must be one of {POINT_KINDS}, got {kind!r}")
+
     def cov_xy(self) -> torch.Tensor:
         """``(B, 2, 2)`` weighted covariance of the position (m^2)."""
         w = self.weights()
@@ -88,6 +151,12 @@ class GaussianPrediction:
     state_mean: torch.Tensor | None = None
 
     def mean_xy(self) -> torch.Tensor:
+        return self.mean
+
+    def point_xy(self, kind: str = "mean") -> torch.Tensor:
+        """``(B, 2)`` the point forecast (m): a Gaussian's geometric median is its mean."""
+        if kind not in POINT_KINDS:
+            raise ValueError(f"point kind must be one of {POINT_KINDS}, got {kind!r}")
         return self.mean
 
 

@@ -47,6 +47,7 @@ from ..data import common_step, pad_tracks, split_tracks_by_time
 from ..inference.controls import control_log_likelihood
 from ..inference.filter import FilterConfig
 from ..inference.human_model import FORECAST_STARTS, ForecastConfig, HumanModel
+from ..inference.predictions import POINT_KINDS
 from ..inference.proposals import ProposalConfig
 from ..inference.rng import TrajectoryRNG
 from ..model.habit import HabitPrior, HabitSettings
@@ -81,6 +82,14 @@ class FitModelConfig:
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions.
+        points: candidate point forecasts (``ForecastConfig.point``), chosen last by the validation
+            ADE over the whole predicted path.
+        coverage_band: ``(low, high)``: the spread (and the habit and beta grid of step 6) is chosen
+            by the validation forecast NLL among candidates whose 90 % regions cover within the band
+            at every horizon; a candidate nearer the band beats one farther out, ties go to the NLL.
+            ``None``: by the NLL alone.
+        coverage_tolerance: the misses of the band are compared in bins of this width (a miss
+            under one bin counts as none: the validation coverage is itself an estimate).
         spread_particles: forecast particles while choosing the spread.
         spread_every: forecast at every ``spread_every``-th state of whole validation tracks
             (``episode = None``).
@@ -110,6 +119,9 @@ class FitModelConfig:
     tail_fractions: tuple[float, ...] = (0.0, 0.05)
     tail_scale: float = 4.0
     starts: tuple[str, ...] = ("tracker", "last_step")
+    points: tuple[str, ...] = ("mean", "median")
+    coverage_band: tuple[float, float] | None = (0.85, 0.95)
+    coverage_tolerance: float = 0.005
     spread_particles: int = 200
     spread_every: int = 5
     horizons: tuple[float, ...] | None = None
@@ -131,6 +143,14 @@ class FitModelConfig:
                 raise ValueError(f"{name} needs at least one candidate")
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
+        if len(self.points) == 0 or any(x not in POINT_KINDS for x in self.points):
+            raise ValueError(f"points must be a non-empty selection of {POINT_KINDS}, got {self.points}")
+        if self.coverage_band is not None:
+            lo, hi = self.coverage_band
+            if not 0.0 <= lo < hi <= 1.0:
+                raise ValueError(f"coverage_band must be (low, high) with 0 <= low < high <= 1, got {self.coverage_band}")
+        if not (self.coverage_tolerance > 0 and math.isfinite(self.coverage_tolerance)):
+            raise ValueError(f"coverage_tolerance must be finite and > 0, got {self.coverage_tolerance}")
 
 
 def thesis_model(table: TTRTable | None = None, h: float = 0.2) -> HumanModel:
@@ -296,8 +316,25 @@ def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode:
     nll = [v for v in r["nll"].values() if v is not None]
     cov = [v for v in r["coverage90"].values() if v is not None]
     ade = [v for v in r["ade"].values() if v is not None]
+    band = cfg.coverage_band
+    miss = 0.0 if band is None or not cov else max(max(0.0, band[0] - c, c - band[1]) for c in cov)
     return {"nll": sum(nll) / len(nll), "coverage90": dict(r["coverage90"]), "coverage_mean": sum(cov) / len(cov),
-            "ade_last": ade[-1] if ade else None}
+            "coverage_miss": miss, "ade_last": ade[-1] if ade else None}
+
+
+def _forecast_key(sc: dict, cfg: FitModelConfig) -> tuple:
+    """The order of forecast scores (lower is better): the miss of the coverage band at the worst
+    horizon in bins of ``cfg.coverage_tolerance`` (a miss under one bin counts as none), then the
+    validation NLL."""
+    miss = sc.get("coverage_miss", 0.0) if cfg.coverage_band is not None else 0.0
+    b = int(miss / cfg.coverage_tolerance)
+    return (b, sc["nll"])
+
+
+def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
+    """Whether the forecast scores ``new`` beat ``old`` in :func:`_forecast_key`'s order."""
+    kn, ko = _forecast_key(new, cfg), _forecast_key(old, cfg)
+    return kn[0] < ko[0] or (kn[0] == ko[0] and kn[1] < ko[1] - 1e-6)
 
 
 # -- the fit ---------------------------------------------------------------------------------------
@@ -476,13 +513,15 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     model = build(state, prior)
 
     # 5. the forecast's start and spread, by the validation forecast NLL
-    spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0]}
+    spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0],
+              "point": cfg.points[0]}
 
     def with_spread(sp, base=None) -> HumanModel:
         base = model if base is None else base
         fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
                             control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
-                            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"])
+                            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"],
+                            point=sp["point"])
         return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
@@ -501,12 +540,12 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                     continue
                 s2 = _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
                 tried.append({"value": _jsonable(cand), **_jsonable(s2)})
-                if s2["nll"] < sc["nll"] - 1e-6:
+                if _forecast_better(s2, sc, cfg):
                     spread, sc = sp, s2
             record["steps"].append({"part": label + tag, "candidates": tried, "chosen": _jsonable(spread),
                                     **_jsonable(sc)})
             say(f"[fit-model] {label}{tag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
-                f"{sc['coverage_mean']:.3f}")
+                f"{sc['coverage_mean']:.3f} (miss of the band {sc['coverage_miss']:.3f})")
         return spread, sc
 
     spread, sc = tune_spread(spread, sc)
@@ -524,7 +563,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
         s2 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
         tried.append({"habit": _jsonable(asdict(hfit[1])), "betas": _jsonable(st["betas"]), **_jsonable(s2)})
-        if s2["nll"] < sc["nll"] - 1e-6:
+        if _forecast_better(s2, sc, cfg):
             model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None)
     if best_kind is not None:
         (best_h, best_hs), state, prior = best_kind
@@ -534,6 +573,18 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         f"NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f}")
     if best_kind is not None:  # the spread once more for the model chosen
         spread, sc = tune_spread(spread, sc, " (again)")
+
+    # 7. the point forecast, by the validation ADE over the whole predicted path (the spread,
+    # and so every other score, does not depend on it)
+    tried = []
+    for cand in cfg.points:
+        sp = dict(spread, point=cand)
+        s2 = sc if sp == spread else _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
+        tried.append({"value": cand, **_jsonable(s2)})
+        if sp != spread and s2["ade_last"] is not None and sc["ade_last"] is not None and s2["ade_last"] < sc["ade_last"] - 1e-6:
+            spread, sc = sp, s2
+    record["steps"].append({"part": "point forecast", "candidates": tried, "chosen": spread["point"]})
+    say(f"[fit-model] point forecast: {spread['point']} -> validation ADE {sc['ade_last']:.3f} m")
     final = with_spread(spread)
     final.forecast = replace(final.forecast, n_particles=ForecastConfig().n_particles)
     record["chosen"] = {"model": _jsonable(state), "prior": _jsonable(prior), "habit": _jsonable(asdict(best_hs)),
@@ -552,10 +603,11 @@ def _short(state: dict, key: str) -> str:
 
 
 # -- ablations -------------------------------------------------------------------------------------
-ABLATIONS = ("habit", "goals", "proposals", "grids", "spread")
+ABLATIONS = ("habit", "goals", "proposals", "grids", "spread", "point")
 """The parts of a fitted model that :func:`ablations` switches off one at a time (the issue's 1-5:
 the habit prior; the goal family and preferred speed; the motion proposals; the fitted beta/gamma
-grids, priors and walk settings; the fitted forecast spread)."""
+grids, priors and walk settings; the fitted forecast spread; and the fitted point forecast,
+the particles' geometric median where it was chosen)."""
 
 
 def ablations(model: HumanModel, thesis: HumanModel) -> dict:
@@ -564,7 +616,7 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     Nothing is refitted: each variant is ``model`` with one part replaced by the thesis's (the
     uniform habit prior; the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
     beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start spread,
-    no jitter and no tail), so a table of them shows what each part buys on the same runs.
+    no jitter and no tail; the particles' mean as the point forecast), so a table of them shows what each part buys on the same runs.
     """
     pol = model.policy
     out = {"fit": model}
@@ -588,5 +640,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
                                                                         control_jitter=(0.0, 0.0), tail_fraction=0.0,
                                                                         tail_scale=1.0, start="tracker"),
                                              name="no calibrated spread")
+    # the point forecast: the particles' mean (the thesis's)
+    out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),
+                                            name="mean point forecast")
     out["thesis"] = thesis
     return out

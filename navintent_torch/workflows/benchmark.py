@@ -203,7 +203,8 @@ QUICK_MAX_WINDOWS = 60
 """``--quick``: windows per scene (evenly spread)."""
 
 POINT_FORECAST = {"cv": "the constant-velocity line (velocity from the last two observed positions)",
-                  "pf": "the mean of the particles at each step"}
+                  "pf": "the mean of the particles at each step, or their geometric median where the model's "
+                        "forecast.point is 'median' (recorded per scene under scenes.<scene>.model.forecast)"}
 
 
 def check_output(out, overwrite: bool) -> Path:
@@ -277,7 +278,7 @@ def _variants(methods, model, table, h: float, progress: bool) -> dict:
         ab = ablations(model, thesis)
         names = {"pf-no-habit": "no habit prior", "pf-no-goal-family": "no pass-through goals / preferred speed",
                  "pf-no-proposals": "no motion proposals", "pf-no-grids": "no fitted grids / priors / walk",
-                 "pf-no-spread": "no calibrated spread"}
+                 "pf-no-spread": "no calibrated spread", "pf-mean-point": "mean point forecast"}
         out.update({m: ab[k] for m, k in names.items()})
     return {m: out[m] for m in wanted}
 

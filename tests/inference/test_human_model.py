@@ -90,3 +90,15 @@ def test_last_step_start_is_the_tracker_start_from_those_states(small_policy):
                                                                   state_std=sd)[1].states)
     with pytest.raises(ValueError, match="recent_xy"):
         last.predict(s[:, 3], bel, 4, generator=3)
+
+
+def test_point_forecast_setting(small_policy):
+    with pytest.raises(ValueError, match="point must be one of"):
+        ForecastConfig(point="mode")
+    people = make_dataset(2, seed=1, policy=small_policy, progress=False)
+    s = people.states
+    m = HumanModel(small_policy, FilterConfig(n_goals=6), ForecastConfig(n_particles=40, point="median"))
+    bel = m.init(s[:, 0], TrajectoryRNG.from_seed(1, 2))
+    pred = m.predict(s[:, 2], bel, 3, generator=TrajectoryRNG.from_seed(2, 2))[3]
+    assert torch.equal(m.point_xy(pred), pred.median_xy())
+    assert torch.equal(HumanModel(small_policy, m.config, ForecastConfig()).point_xy(pred), pred.mean_xy())

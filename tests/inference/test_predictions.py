@@ -63,3 +63,75 @@ def test_grid_mean_is_renormalized_and_translation_invariant():
     p = log_p.exp()
     assert torch.allclose(a[:, 0], (p.sum(2) * x).sum(1), atol=1e-12)
     assert not math.isnan(float(a.sum()))
+
+
+# -- the geometric median point forecast ----------------------------------------------------------
+def _brute_median(xy, w, n=401, half=3.0):
+    """The minimiser of sum_i w_i ||x_i - m|| over a fine grid around the mean (an independent reference)."""
+    c = (w[:, None] * xy).sum(0)
+    g = torch.linspace(-half, half, n, dtype=torch.float64)
+    mx, my = torch.meshgrid(c[0] + g, c[1] + g, indexing="ij")
+    m = torch.stack([mx, my], -1).reshape(-1, 2)
+    obj = ((m[:, None, :] - xy[None]).norm(dim=-1) * w[None]).sum(-1)
+    return m[obj.argmin()]
+
+
+def test_geometric_median_matches_a_grid_search_and_beats_the_mean_in_distance():
+    from navintent_torch.inference.predictions import geometric_median
+    g = torch.Generator().manual_seed(3)
+    xy = torch.randn(40, 2, generator=g, dtype=torch.float64)
+    xy[:5] += torch.tensor([6.0, 0.0], dtype=torch.float64)  # a lump of outliers: the mean is pulled, the median much less
+    w = torch.rand(40, generator=g, dtype=torch.float64) + 0.1
+    w = w / w.sum()
+    med = geometric_median(xy, w)
+    ref = _brute_median(xy, w)
+    assert (med - ref).norm() < 2 * 6.0 / 400  # within a grid cell or two
+    obj = lambda m: float(((xy - m).norm(dim=-1) * w).sum())
+    mean = (w[:, None] * xy).sum(0)
+    assert obj(med) <= obj(ref) + 1e-9 and obj(med) < obj(mean) - 1e-3
+
+
+def test_geometric_median_closed_forms():
+    from navintent_torch.inference.predictions import geometric_median
+    # collinear points: the (weighted) median of the coordinate
+    xy = torch.tensor([[0.0, 1.0], [1.0, 1.0], [5.0, 1.0], [20.0, 1.0], [21.0, 1.0]], dtype=torch.float64)
+    assert torch.allclose(geometric_median(xy, iterations=200), torch.tensor([5.0, 1.0], dtype=torch.float64), atol=1e-5)
+    # a symmetric set: its centre; a majority weight on one point: that point
+    sq = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=torch.float64) + 7.0
+    assert torch.allclose(geometric_median(sq), torch.full((2,), 7.0, dtype=torch.float64), atol=1e-12)
+    w = torch.tensor([0.7, 0.1, 0.1, 0.1], dtype=torch.float64)
+    assert torch.allclose(geometric_median(sq, w, iterations=300), sq[0], atol=1e-4)
+
+
+def test_geometric_median_is_equivariant_batched_and_checked():
+    from navintent_torch.inference.predictions import geometric_median
+    g = torch.Generator().manual_seed(5)
+    xy = torch.randn(3, 50, 2, generator=g, dtype=torch.float64)
+    med = geometric_median(xy)
+    one = torch.stack([geometric_median(xy[i]) for i in range(3)])
+    assert torch.equal(med, one)  # a batch gives its members' numbers
+    d = torch.tensor([1e5, -3e5], dtype=torch.float64)
+    assert torch.allclose(geometric_median(xy + d), med + d, atol=1e-7)
+    a = 0.7
+    R = torch.tensor([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]], dtype=torch.float64)
+    assert torch.allclose(geometric_median(xy @ R.T), med @ R.T, atol=1e-9)
+    assert geometric_median(xy.float()).dtype == torch.float32
+    with pytest.raises(ValueError, match="weights must be"):
+        geometric_median(xy, torch.ones(3, 49, dtype=torch.float64))
+    with pytest.raises(ValueError, match="non-negative"):
+        geometric_median(xy, -torch.ones(3, 50, dtype=torch.float64))
+    with pytest.raises(ValueError, match="xy must be"):
+        geometric_median(xy[..., :1])
+
+
+def test_particle_prediction_point_kinds():
+    from navintent_torch.inference.predictions import ParticlePrediction
+    g = torch.Generator().manual_seed(1)
+    st = torch.randn(2, 30, 4, generator=g, dtype=torch.float64)
+    lw = torch.log_softmax(torch.randn(2, 30, generator=g, dtype=torch.float64), -1)
+    p = ParticlePrediction(st, lw)
+    assert torch.equal(p.point_xy("mean"), p.mean_xy())
+    assert torch.equal(p.point_xy("median"), p.median_xy())
+    assert not torch.allclose(p.median_xy(), p.mean_xy())
+    with pytest.raises(ValueError, match="point kind"):
+        p.point_xy("mode")

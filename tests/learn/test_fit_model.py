@@ -99,14 +99,25 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     parts = [s["part"] for s in rec["steps"]]
     for p in ("habit", "goal family", "goal proposals", "beta grid", "start spread", "control jitter"):
         assert p in parts
-    # step 6: every (habit kind, beta grid) pair tried by the forecast NLL, the best one kept
+    # step 6: every (habit kind, beta grid) pair tried by the forecast (coverage band, then NLL), the best kept
     s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
     pairs = {(c["habit"]["kind"], tuple(c["betas"])) for c in s6["candidates"]}
     assert pairs == {(k, b) for k in ("state_free", "markov") for b in ((0.1, 10.0), (0.0, 1.0))}
-    best = min(s6["candidates"], key=lambda c: c["nll"])
+    cfg = tiny_fit[2]
+    key = lambda c: (int(c["coverage_miss"] / cfg.coverage_tolerance), c["nll"])  # noqa: E731
+    for c in s6["candidates"]:  # the recorded miss is the worst horizon's distance from the band
+        lo, hi = cfg.coverage_band
+        assert c["coverage_miss"] == pytest.approx(max(max(0.0, lo - v, v - hi) for v in c["coverage90"].values()))
+    best = min(s6["candidates"], key=key)
     assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
     assert model.policy.habit.settings.kind == s6["chosen"]["habit"]["kind"]
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
+    # step 7: the point forecast with the lower validation ADE over the path, every other score the same
+    s7 = next(s for s in rec["steps"] if s["part"] == "point forecast")
+    assert {c["value"] for c in s7["candidates"]} == {"mean", "median"}
+    assert s7["chosen"] == min(s7["candidates"], key=lambda c: c["ade_last"])["value"] == model.forecast.point
+    a, b = s7["candidates"]
+    assert a["nll"] == b["nll"] and a["coverage90"] == b["coverage90"] and a["ade_last"] != b["ade_last"]
     # every coordinate's chosen value is the best it tried
     for s in rec["steps"]:
         if s["part"] in ("goal proposals", "beta grid") and s["candidates"]:

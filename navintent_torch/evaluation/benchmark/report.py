@@ -126,6 +126,17 @@ def markdown_report(res: dict, command: str | None = None) -> str:
                 ok = "within 5 %" if abs(da) <= 0.05 and abs(df) <= 0.05 else "**off by more than 5 %**"
                 lines.append(f"- {s}: {r['ade']:.3f}/{r['fde']:.3f} vs {pub['ade']:.2f}/{pub['fde']:.2f} "
                              f"({da:+.1%} / {df:+.1%}): {ok}")
+    fitted = [(s, res["scenes"][s].get("model")) for s in scenes]
+    fitted = [(s, m) for s, m in fitted if isinstance(m, dict) and ((m.get("info") or {}).get("fit") or {}).get("chosen")]
+    if fitted:
+        lines += ["", "What `pf`'s model chose, per scene (fitted on the other scenes only):", ""]
+        for s, m in fitted:
+            ch = m["info"]["fit"]["chosen"]
+            hb, md, sp = ch.get("habit") or {}, ch.get("model") or {}, ch.get("spread") or {}
+            lines.append(f"- {s}: habit {hb.get('kind')} (speed bins {hb.get('speed_edges')}), goals {md.get('target')} "
+                         f"at v_max {md.get('v_max')}, betas {md.get('betas')}, start {sp.get('start')}, noise x"
+                         f"{sp.get('noise')}, jitter {sp.get('jitter')}, tail {sp.get('tail')}, point "
+                         f"{(m.get('forecast') or {}).get('point', 'mean')}")
     t = res["timing"]
     lines += ["", f"Time: {res['seconds']:.0f} s in all, scoring {t['scoring_wall_s']:.0f} s for {t['windows']} windows "
               f"({_f(t['windows_per_s'], 1)} windows/s), {res['executor'].get('executor')} with "

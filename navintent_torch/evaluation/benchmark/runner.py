@@ -47,6 +47,7 @@ from ...baselines.cv import CVBaseline
 from ...data.eth_ucy import ETH_UCY_DEFAULTS
 from ...data.smoothing import TrackSettings, tracks_from_samples
 from ...inference.rng import TrajectoryRNG
+from ...inference.predictions import geometric_median
 from ..sample_metrics import best_of_n, kde_hdr_coverage, kde_nll
 from .protocol import BenchmarkProtocol, Windows
 
@@ -57,7 +58,8 @@ METHODS = ("pf", "cv")
 """The base methods; further particle-forecast variants are named ``pf-<variant>`` (see
 :data:`PF_VARIANTS`) and need their model in :attr:`SceneContext.models`."""
 
-PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread")
+PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
+               "pf-mean-point")
 """Variants of ``pf``: the thesis's model beside the chosen one, and the fitted model with one part
 switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
 
@@ -287,7 +289,8 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
         timings: optional dict to which ``front_end``, ``filter`` and ``forecast`` seconds are added.
 
     Returns:
-        ``(point (C, K, 2), samples (C, S, K, 2))`` in the model's dtype (m); point = particle mean.
+        ``(point (C, K, 2), samples (C, S, K, 2))`` in the model's dtype (m); point: the particles'
+        mean, or their geometric median where the model's ``forecast.point`` is ``"median"``.
     """
     timings = {} if timings is None else timings
     t0 = time.perf_counter()
@@ -310,7 +313,9 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
     t3 = time.perf_counter()
     for key, dt in (("front_end", t1 - t0), ("filter", t2 - t1), ("forecast", t3 - t2)):
         timings[key] = timings.get(key, 0.0) + dt
-    return samples.mean(1), samples
+    fc = getattr(model, "forecast", None)
+    point = samples.mean(1) if fc is None or fc.point == "mean" else geometric_median(samples.transpose(1, 2))
+    return point, samples
 
 
 # -- a chunk ----------------------------------------------------------------------------------

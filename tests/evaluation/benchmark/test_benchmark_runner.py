@@ -145,3 +145,27 @@ def test_cv_row_matches_the_published_constant_velocity_figures():
         ours, pub = res["scenes"][scene]["methods"]["cv"], PUBLISHED["cv_linear"]["scenes"][scene]
         assert abs(ours["ade"] / pub["ade"] - 1) <= 0.05 and abs(ours["fde"] / pub["fde"] - 1) <= 0.05, scene
     assert res["scenes"]["hotel"]["n_windows"] == 1197 and not res["scenes"]["hotel"]["subsampled"]
+
+
+def test_median_point_forecast_is_the_samples_geometric_median(small_table):
+    """A model whose forecast.point is 'median' scores the geometric median of its own samples; the
+    samples, and so every density score, are those of the mean-point model."""
+    from dataclasses import replace
+
+    from navintent_torch.evaluation.benchmark.runner import pf_forecast
+    from navintent_torch.inference.predictions import geometric_median
+    mean_m = HumanModel.thesis(small_table, h=0.4)
+    med_m = HumanModel(mean_m.policy, mean_m.config, replace(mean_m.forecast, point="median"), name="median")
+    xy = _walks(5)
+    seeds = torch.arange(5) + 7
+    st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
+    p_mean, s_mean = pf_forecast(xy[:, :8], seeds, mean_m, P, st)
+    p_med, s_med = pf_forecast(xy[:, :8], seeds, med_m, P, st)
+    assert torch.equal(s_mean, s_med) and torch.equal(p_mean, s_mean.mean(1))
+    ref = torch.stack([torch.stack([geometric_median(s_med[i, :, k]) for k in range(P.n_pred)]) for i in range(5)])
+    assert torch.allclose(p_med, ref, atol=1e-12, rtol=0) and not torch.allclose(p_med, p_mean)
+    train = _windows(_walks(40, seed=2))
+    a = score_chunk(xy, seeds, SceneContext("t", P, st, ("pf",), fit_cv_spread(train, P), mean_m))["methods"]["pf"]
+    b = score_chunk(xy, seeds, SceneContext("t", P, st, ("pf",), fit_cv_spread(train, P), med_m))["methods"]["pf"]
+    assert torch.equal(torch.as_tensor(a["kde_nll"]), torch.as_tensor(b["kde_nll"]))
+    assert not torch.equal(torch.as_tensor(a["ade"]), torch.as_tensor(b["ade"]))
