@@ -21,11 +21,15 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
 5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or the
    last two measured positions where the data give them), the factor on the tracker's start
    uncertainty, a Gaussian jitter of the sampled controls and a small heavy-tailed share of the
-   particles, by the particle forecast's NLL of the validation truth over the horizons (coverage
-   is reported beside it);
-6. **the habit's kind and the beta grid once more**, by the same forecast NLL: each kind's best
-   prior of 1. and each beta grid (the one-step likelihood of the tracker's noisy controls
-   favours a Markov prior and a large beta, which forecast worse over many steps).
+   particles, one at a time, by the particle forecast on the validation truth: the candidate whose
+   90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at the worst horizon,
+   then the lower NLL over the horizons;
+6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
+   prior of 1. and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
+   tracker's noisy controls favours a Markov prior and a large beta, which forecast worse over
+   many steps);
+7. **the point forecast**: the particles' mean or their geometric median, by the validation ADE
+   over the whole predicted path.
 
 The validation split is the last ``val_fraction`` of each training recording (or the given
 validation tracks); nothing of the data a model is scored on is used. Every choice and its
@@ -528,7 +532,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     record["steps"].append({"part": "spread start", "spread": _jsonable(spread), **_jsonable(sc)})
     starts = cfg.starts if val_p.measured is not None else ("tracker",)
 
-    def tune_spread(spread, sc, tag=""):
+    def tune_spread(spread, sc, tag="", base=None, log=True):
         for label, key, cands in (("forecast start", "start", starts), ("start spread", "noise", cfg.noise_scales),
                                   ("control jitter", "jitter", cfg.control_jitters),
                                   ("heavy tail", "tail", cfg.tail_fractions)):
@@ -538,10 +542,12 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                 if sp == spread:
                     tried.append({"value": _jsonable(cand), **_jsonable(sc)})
                     continue
-                s2 = _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
+                s2 = _forecast_score(with_spread(sp, base), val_p, cfg, cfg.episode, cfg.seed)
                 tried.append({"value": _jsonable(cand), **_jsonable(s2)})
                 if _forecast_better(s2, sc, cfg):
                     spread, sc = sp, s2
+            if not log:
+                continue
             record["steps"].append({"part": label + tag, "candidates": tried, "chosen": _jsonable(spread),
                                     **_jsonable(sc)})
             say(f"[fit-model] {label}{tag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
@@ -552,8 +558,10 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 6. the habit's kind and the beta grid once more, by the forecast: the one-step likelihood of
     # 1.-3. favours what explains the tracker's noisy controls (a Markov prior, a large beta) over
-    # what forecasts many steps ahead; each kind's best prior and each grid, the rest kept
-    tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), **_jsonable(sc)}]
+    # what forecasts many steps ahead; each kind's best prior and each grid, the rest kept, each
+    # compared with its own spread (tuned as in 5.: a structure is worth its calibrated forecast)
+    tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), "spread": _jsonable(spread),
+              **_jsonable(sc)}]
     cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids
              if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))]
     best_kind = None
@@ -561,18 +569,20 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         hfit = by_kind[kind][:2]
         st = dict(state, betas=tuple(betas))
         alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
-        s2 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
-        tried.append({"habit": _jsonable(asdict(hfit[1])), "betas": _jsonable(st["betas"]), **_jsonable(s2)})
+        s0 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
+        sp2, s2 = tune_spread(spread, s0, base=alt, log=False)
+        tried.append({"habit": _jsonable(asdict(hfit[1])), "betas": _jsonable(st["betas"]), "spread": _jsonable(sp2),
+                      **_jsonable(s2)})
         if _forecast_better(s2, sc, cfg):
-            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None)
+            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2)
     if best_kind is not None:
-        (best_h, best_hs), state, prior = best_kind
+        (best_h, best_hs), state, prior, spread = best_kind
     record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,
-                            "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"])}})
-    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}, betas {tuple(state['betas'])} -> forecast "
-        f"NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f}")
-    if best_kind is not None:  # the spread once more for the model chosen
-        spread, sc = tune_spread(spread, sc, " (again)")
+                            "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]),
+                                       "spread": _jsonable(spread)}})
+    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}, betas {tuple(state['betas'])}, spread "
+        f"{spread} -> forecast NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f} (miss of the band "
+        f"{sc['coverage_miss']:.3f})")
 
     # 7. the point forecast, by the validation ADE over the whole predicted path (the spread,
     # and so every other score, does not depend on it)
