@@ -198,6 +198,8 @@ class OnlinePrediction:
             None without a map grid; the mass off the map is left out.
         x_edges, y_edges: the map grid's cell edges (m), or None.
         pending: ids detected but without a state yet (their first tick has not come).
+        point: ``(P, K, 2)`` the model's point forecast (m): ``mean`` itself, or the particles'
+            geometric median where the model's ``forecast.point`` is ``"median"``.
     """
 
     ids: list
@@ -213,6 +215,7 @@ class OnlinePrediction:
     x_edges: torch.Tensor | None = None
     y_edges: torch.Tensor | None = None
     pending: list | None = None
+    point: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -226,10 +229,10 @@ class OnlinePrediction:
 
     def __getitem__(self, person_id: int) -> dict:
         """One person's forecast: ``{"state" (4,), "particles" (K, M, 4), "log_w" (K, M), "mean" (K, 2),
-        "cov" (K, 2, 2), "occupancy" (K, Hx, Wy) or None}``, keyed by field."""
+        "point" (K, 2), "cov" (K, 2, 2), "occupancy" (K, Hx, Wy) or None}``, keyed by field."""
         i = self.row(person_id)
         return {"state": self.states[i], "particles": self.particles[i], "log_w": self.log_w[i],
-                "mean": self.mean[i], "cov": self.cov[i],
+                "mean": self.mean[i], "point": None if self.point is None else self.point[i], "cov": self.cov[i],
                 "occupancy": None if self.occupancy is None else self.occupancy[i]}
 
 
@@ -668,7 +671,7 @@ class OnlinePredictor:
             return OnlinePrediction([], t0, self.horizons, self.steps, torch.zeros(0, 4, dtype=dt, device=dev),
                                     torch.zeros(0, K, M, 4, dtype=dt, device=dev), torch.zeros(0, K, M, dtype=dt, device=dev),
                                     torch.zeros(0, K, 2, dtype=dt, device=dev), torch.zeros(0, K, 2, 2, dtype=dt, device=dev),
-                                    occ, xe, ye, pending)
+                                    occ, xe, ye, pending, torch.zeros(0, K, 2, dtype=dt, device=dev))
         tr = self._tracker.t
         z = tr["state"][rows].to(dt)
         std = self._state_std(tr["heading_std"][rows])
@@ -680,13 +683,14 @@ class OnlinePredictor:
             log_w = torch.stack([preds[k].log_w for k in self.steps], 1)
             flat = ParticlePrediction(parts.reshape(P * K, M, 4), log_w.reshape(P * K, M))
             mean = flat.mean_xy().reshape(P, K, 2)
+            point = mean if self.model.forecast.point == "mean" else self.model.point_xy(flat).reshape(P, K, 2)
             cov = flat.cov_xy().reshape(P, K, 2, 2)
             occ = None
             if xe is not None:
                 occ = occupancy_grid(flat, xe.to(dt), ye.to(dt), bandwidth=self.config.bandwidth)
                 occ = occ.reshape(P, K, xe.numel() - 1, ye.numel() - 1)
         return OnlinePrediction(self._ids[rows].tolist(), t0, self.horizons, self.steps, z, parts, log_w, mean, cov,
-                                occ, xe, ye, pending)
+                                occ, xe, ye, pending, point)
 
     # -- inspection ---------------------------------------------------------------------------------
     def belief(self, ids=None) -> Belief:

@@ -383,6 +383,16 @@ def test_prediction_container_and_occupancy(model_h02):
     torch.testing.assert_close(fc.occupancy.sum((-1, -2)).double(), inside, atol=1e-5, rtol=0)
     one = fc[fc.ids[0]]
     torch.testing.assert_close(one["mean"], fc.particles[0, :, :, :2].mean(1), atol=1e-5, rtol=0)
+    assert torch.equal(one["point"], one["mean"])  # the thesis's point forecast: the mean
+    from navintent_torch.inference.predictions import geometric_median
+    med = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, point="median"))
+    pm = OnlinePredictor(med, (0.4, 1.0, 2.0), OnlineConfig())
+    for f in _crowd(duration=3.0):
+        pm.observe(*f)
+    fm = pm.predict()
+    torch.testing.assert_close(fm.mean, fc.mean, atol=0, rtol=0)  # the same particles
+    torch.testing.assert_close(fm.point, geometric_median(fm.particles[..., :2]), atol=1e-5, rtol=0)
+    assert not torch.allclose(fm.point, fm.mean)
     assert torch.isfinite(one["cov"]).all() and (torch.linalg.eigvalsh(one["cov"].double()) >= -1e-9).all()
     with pytest.raises(KeyError):
         fc[424242]
