@@ -21,8 +21,9 @@ POINT_KINDS = ("mean", "median")
 """Point forecasts of a particle set: the weighted mean (minimises the expected *squared* distance)
 or the weighted geometric median (minimises the expected distance, the quantity ADE/FDE average)."""
 
-MEDIAN_ITERATIONS = 30
-"""Weiszfeld iterations of :func:`geometric_median` (each one batched over every set)."""
+MEDIAN_ITERATIONS = 12
+"""Weiszfeld iterations of :func:`geometric_median` (each one batched over every set): from the mean,
+12 bring the median of skewed, heavy-tailed 2000-sample clouds up to 5 m wide within about 1 mm."""
 
 
 def geometric_median(xy: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = MEDIAN_ITERATIONS,
@@ -58,13 +59,17 @@ def geometric_median(xy: torch.Tensor, weights: torch.Tensor | None = None, iter
             raise ValueError("weights must be finite and non-negative")
         w = weights.to(xy.dtype)
         w = w / w.sum(-1, keepdim=True).clamp(min=torch.finfo(xy.dtype).tiny)
+    lead, M = xy.shape[:-2], xy.shape[-2]
     ref = xy[..., :1, :]
-    d = xy - ref  # (..., M, 2) about a point of the set
-    m = (w[..., None] * d).sum(-2, keepdim=True)  # (..., 1, 2) the mean to start from
-    for _ in range(iterations):  # Weiszfeld: a weighted mean with weights w_i / ||x_i - m||
-        r = w / torch.linalg.vector_norm(d - m, dim=-1).clamp(min=eps)  # (..., M)
-        m = (r[..., None] * d).sum(-2, keepdim=True) / r.sum(-1, keepdim=True)[..., None]
-    return (ref + m)[..., 0, :]
+    d = (xy - ref).reshape(-1, M, 2)  # (N, M, 2) about a point of each set
+    w = w.reshape(-1, M)
+    x, y = d[..., 0], d[..., 1]
+    m = torch.bmm(w[:, None, :], d)  # (N, 1, 2) the weighted mean to start from
+    for _ in range(iterations):  # Weiszfeld: the weighted mean with weights w_i / ||x_i - m||
+        r = torch.hypot(x - m[..., 0], y - m[..., 1]).clamp_(min=eps)  # (N, M)
+        r = torch.div(w, r)
+        m = torch.bmm(r[:, None, :], d) / r.sum(-1)[:, None, None]
+    return ref[..., 0, :] + m[:, 0].reshape(*lead, 2)
 
 
 
