@@ -16,7 +16,7 @@ uncertainty. Every extension of the model is compared against it.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 
@@ -26,9 +26,12 @@ from .filter import FilterConfig, IntentFilter
 from .predict import predict_pf
 from .predictions import POINT_KINDS
 
-__all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "last_step_states"]
+__all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "HABIT_STARTS", "last_step_states"]
 
 FORECAST_STARTS = ("tracker", "last_step")
+
+HABIT_STARTS = ("tracker", "marginal")
+"""The habit prior's context at the forecast's first step (:attr:`ForecastConfig.habit_start`)."""
 
 
 def last_step_states(states: torch.Tensor, recent_xy: torch.Tensor, dt: float) -> torch.Tensor:
@@ -78,6 +81,12 @@ class ForecastConfig:
             length; the tracker's heading where the two coincide), the constant-velocity estimate,
             which does not lag a turn or a change of pace as a smoothing tracker does; the caller
             passes the two positions as ``recent_xy`` (:func:`last_step_states`).
+        habit_start: the context of a Markov habit prior at the forecast's first step:
+            ``"tracker"``: the belief's last control (the tracker's estimate of the person's turn
+            rate and acceleration); ``"marginal"``: none, the habit's "no previous control" row
+            (its marginal over transitions), so a noisy control estimate is not carried into the
+            forecast; from the second step each particle's own last control. No effect on a
+            state-free habit or without one.
         point: the point forecast of the particles (:data:`~navintent_torch.inference.predictions.POINT_KINDS`):
             ``"mean"`` (the thesis) or ``"median"``, the geometric median, which minimises the
             expected distance that ADE/FDE average (:meth:`HumanModel.point_xy`).
@@ -91,8 +100,11 @@ class ForecastConfig:
     tail_scale: float = 1.0
     start: str = "tracker"
     point: str = "mean"
+    habit_start: str = "tracker"
 
     def __post_init__(self):
+        if self.habit_start not in HABIT_STARTS:
+            raise ValueError(f"habit_start must be one of {HABIT_STARTS}, got {self.habit_start!r}")
         if self.point not in POINT_KINDS:
             raise ValueError(f"point must be one of {POINT_KINDS}, got {self.point!r}")
         if self.start not in FORECAST_STARTS:
@@ -204,6 +216,8 @@ class HumanModel(torch.nn.Module):
                                  "(ForecastConfig.start='last_step'): pass recent_xy (B, 2, 2), or use a copy "
                                  "with start='tracker'")
             states = last_step_states(states, recent_xy, self.h if recent_dt is None else float(recent_dt))
+        if fc.habit_start == "marginal":  # the habit's first context: no previous control
+            belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
         sd = None
         if state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale

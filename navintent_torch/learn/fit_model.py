@@ -21,7 +21,8 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
 5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or the
    last two measured positions where the data give them), the factor on the tracker's start
    uncertainty, a Gaussian jitter of the sampled controls and a small heavy-tailed share of the
-   particles, one at a time, by the particle forecast on the validation truth: the candidate whose
+   particles (and, for a Markov habit, its context at the first step), one at a time, by the
+   particle forecast on the validation truth: the candidate whose
    90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at the worst horizon,
    then the lower NLL over the horizons;
 6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
@@ -50,7 +51,7 @@ import torch
 from ..data import common_step, pad_tracks, split_tracks_by_time
 from ..inference.controls import control_log_likelihood
 from ..inference.filter import FilterConfig
-from ..inference.human_model import FORECAST_STARTS, ForecastConfig, HumanModel
+from ..inference.human_model import FORECAST_STARTS, HABIT_STARTS, ForecastConfig, HumanModel
 from ..inference.predictions import POINT_KINDS
 from ..inference.proposals import ProposalConfig
 from ..inference.rng import TrajectoryRNG
@@ -86,6 +87,8 @@ class FitModelConfig:
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions.
+        habit_starts: a Markov habit's context at the forecast's first step
+            (``ForecastConfig.habit_start``), tuned with the spread.
         points: candidate point forecasts (``ForecastConfig.point``), chosen last by the validation
             ADE over the whole predicted path.
         coverage_band: ``(low, high)``: the spread (and the habit and beta grid of step 6) is chosen
@@ -123,6 +126,7 @@ class FitModelConfig:
     tail_fractions: tuple[float, ...] = (0.0, 0.05)
     tail_scale: float = 4.0
     starts: tuple[str, ...] = ("tracker", "last_step")
+    habit_starts: tuple[str, ...] = ("tracker", "marginal")
     points: tuple[str, ...] = ("mean", "median")
     coverage_band: tuple[float, float] | None = (0.85, 0.95)
     coverage_tolerance: float = 0.005
@@ -147,6 +151,8 @@ class FitModelConfig:
                 raise ValueError(f"{name} needs at least one candidate")
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
+        if len(self.habit_starts) == 0 or any(x not in HABIT_STARTS for x in self.habit_starts):
+            raise ValueError(f"habit_starts must be a non-empty selection of {HABIT_STARTS}, got {self.habit_starts}")
         if len(self.points) == 0 or any(x not in POINT_KINDS for x in self.points):
             raise ValueError(f"points must be a non-empty selection of {POINT_KINDS}, got {self.points}")
         if self.coverage_band is not None:
@@ -518,14 +524,14 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 5. the forecast's start and spread, by the validation forecast NLL
     spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0],
-              "point": cfg.points[0]}
+              "habit_start": cfg.habit_starts[0], "point": cfg.points[0]}
 
     def with_spread(sp, base=None) -> HumanModel:
         base = model if base is None else base
         fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
                             control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
                             tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"],
-                            point=sp["point"])
+                            point=sp["point"], habit_start=sp["habit_start"])
         return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
@@ -533,9 +539,15 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     starts = cfg.starts if val_p.measured is not None else ("tracker",)
 
     def tune_spread(spread, sc, tag="", base=None, log=True):
-        for label, key, cands in (("forecast start", "start", starts), ("start spread", "noise", cfg.noise_scales),
+        hab = (model if base is None else base).policy.habit
+        markov = hab is not None and hab.settings.kind == "markov"
+        for label, key, cands in (("forecast start", "start", starts),
+                                  ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
+                                  ("start spread", "noise", cfg.noise_scales),
                                   ("control jitter", "jitter", cfg.control_jitters),
                                   ("heavy tail", "tail", cfg.tail_fractions)):
+            if not cands:
+                continue
             tried = []
             for cand in cands:
                 sp = dict(spread, **{key: cand})

@@ -102,3 +102,32 @@ def test_point_forecast_setting(small_policy):
     pred = m.predict(s[:, 2], bel, 3, generator=TrajectoryRNG.from_seed(2, 2))[3]
     assert torch.equal(m.point_xy(pred), pred.median_xy())
     assert torch.equal(HumanModel(small_policy, m.config, ForecastConfig()).point_xy(pred), pred.mean_xy())
+
+
+def test_habit_start_marginal_is_the_no_context_row(small_q):
+    """habit_start='marginal' forecasts as if the belief had no last control (the habit's "no
+    previous control" row at the first step); 'tracker' uses the belief's; both checked."""
+    from navintent_torch.inference.human_model import HABIT_STARTS
+    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.policy import BoltzmannPolicy
+    assert HABIT_STARTS == ("tracker", "marginal")
+    with pytest.raises(ValueError, match="habit_start"):
+        ForecastConfig(habit_start="last")
+    s = HabitSettings("markov")
+    g = torch.Generator().manual_seed(2)
+    counts = torch.rand(1, 36, 35, generator=g, dtype=torch.float64) ** 8 * 50  # peaked transitions
+    pol = BoltzmannPolicy(small_q, habit=HabitPrior.from_counts(counts.float(), small_q.controls, s))
+    people = make_dataset(3, seed=4, policy=BoltzmannPolicy(small_q), progress=False)
+    st = people.states
+    fc = ForecastConfig(n_particles=30)
+    tr = HumanModel(pol, FilterConfig(n_goals=6), fc)
+    mg = HumanModel(pol, FilterConfig(n_goals=6), replace(fc, habit_start="marginal"))
+    bel = tr.init(st[:, 0], TrajectoryRNG.from_seed(1, 3))
+    bel = tr.update(bel, st[:, 0], people.controls[:, 0], generator=TrajectoryRNG.from_seed(2, 3))
+    assert bool(torch.isfinite(bel.last_control).all())
+    nan_bel = replace(bel, last_control=torch.full_like(bel.last_control, float("nan")))
+    a = mg.predict(st[:, 1], bel, 3, generator=TrajectoryRNG.from_seed(5, 3))
+    b = tr.predict(st[:, 1], nan_bel, 3, generator=TrajectoryRNG.from_seed(5, 3))
+    c = tr.predict(st[:, 1], bel, 3, generator=TrajectoryRNG.from_seed(5, 3))
+    assert torch.equal(a[3].states, b[3].states) and not torch.equal(a[3].states, c[3].states)
+    assert bool(torch.isfinite(bel.last_control).all())  # the caller's belief is left alone
