@@ -637,8 +637,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
 
     Nothing is refitted: each variant is ``model`` with one part replaced by the thesis's (the
     uniform habit prior; the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
-    beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start spread,
-    no jitter and no tail; the particles' mean as the point forecast), so a table of them shows what each part buys on the same runs.
+    beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start and start
+    spread, no jitter, no tail, the habit's first context from the tracker; the particles' mean as the point forecast), so a table of them shows what each part buys on the same runs.
     """
     pol = model.policy
     out = {"fit": model}
@@ -660,7 +660,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     # 5. the tracker's own start and spread
     out["no calibrated spread"] = HumanModel(pol, model.config, replace(model.forecast, state_noise_scale=1.0,
                                                                         control_jitter=(0.0, 0.0), tail_fraction=0.0,
-                                                                        tail_scale=1.0, start="tracker"),
+                                                                        tail_scale=1.0, start="tracker",
+                                                                        habit_start="tracker"),
                                              name="no calibrated spread")
     # the point forecast: the particles' mean (the thesis's)
     out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),

@@ -221,3 +221,31 @@ def test_config_refuses_an_unknown_start():
         FitModelConfig(starts=("kalman",))
     with pytest.raises(ValueError, match="starts"):
         FitModelConfig(starts=())
+
+
+def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
+    from dataclasses import replace as _r
+
+    from navintent_torch.inference.human_model import HumanModel
+    from navintent_torch.learn.fit_model import ablations
+    model, _, _ = tiny_fit
+    fit = HumanModel(model.policy, model.config, _r(model.forecast, point="median", tail_fraction=0.05, tail_scale=4.0,
+                                                    habit_start="marginal"), name="fit")
+    thesis = HumanModel.thesis(small_table)
+    ab = ablations(fit, thesis)
+    assert list(ab) == ["fit", "no habit prior", "no pass-through goals / preferred speed", "no motion proposals",
+                        "no fitted grids / priors / walk", "no calibrated spread", "mean point forecast", "thesis"]
+    assert ab["no habit prior"].policy.habit is None and ab["no habit prior"].config == fit.config
+    assert ab["no pass-through goals / preferred speed"].policy.q.table is thesis.policy.q.table
+    assert ab["no motion proposals"].config.proposals == thesis.config.proposals
+    g = ab["no fitted grids / priors / walk"].config
+    assert (g.betas, g.gammas, g.walk_sigma, g.zeta_threshold) == (thesis.config.betas, thesis.config.gammas,
+                                                                   thesis.config.walk_sigma, thesis.config.zeta_threshold)
+    sp = ab["no calibrated spread"].forecast
+    assert (sp.state_noise_scale, sp.control_jitter, sp.tail_fraction, sp.start, sp.habit_start) == \
+        (1.0, (0.0, 0.0), 0.0, "tracker", "tracker") and sp.point == "median"
+    pt = ab["mean point forecast"].forecast
+    assert pt.point == "mean" and _r(pt, point="median") == fit.forecast
+    for k, m in ab.items():  # every other part is the fitted model's
+        if k not in ("thesis", "no habit prior", "no pass-through goals / preferred speed"):
+            assert m.policy is fit.policy
