@@ -464,15 +464,14 @@ def _mean_state(pred):
 
 def _score(a, preds, truth, t, valid_at, hsteps, config, gen, point: str = "mean"):
     """Add one scored step's errors to the accumulators ``a`` of one method (``point``: the point
-    forecast, see :data:`~navintent_torch.inference.predictions.POINT_KINDS`; grids use their mean)."""
+    forecast of every prediction, see :data:`~navintent_torch.inference.predictions.POINT_KINDS`)."""
     errs = {}
     for k, pred in preds.items():
         ok = valid_at[k]
         true_xy = truth[:, t + k, :2] if t + k < truth.shape[1] else None
         if true_xy is None:
             continue
-        xy = pred.point_xy(point) if hasattr(pred, "point_xy") else pred.mean_xy()
-        errs[k] = ((xy - true_xy).norm(dim=-1), ok)
+        errs[k] = ((pred.point_xy(point) - true_xy).norm(dim=-1), ok)
     for H, k in hsteps.items():
         if k not in preds:
             continue

@@ -72,6 +72,10 @@ def geometric_median(xy: torch.Tensor, weights: torch.Tensor | None = None, iter
     return ref[..., 0, :] + m[:, 0].reshape(*lead, 2)
 
 
+def _check_point_kind(kind: str) -> None:
+    if kind not in POINT_KINDS:
+        raise ValueError(f"point kind must be one of {POINT_KINDS}, got {kind!r}")
+
 
 @dataclass
 class ParticlePrediction:
@@ -126,11 +130,8 @@ class ParticlePrediction:
 
     def point_xy(self, kind: str = "mean") -> torch.Tensor:
         """``(B, 2)`` the point forecast (m) of ``kind`` in :data:`POINT_KINDS`."""
-        if kind == "mean":
-            return self.mean_xy()
-        if kind == "median":
-            return self.median_xy()
-        raise ValueError(f"point kind must be one of {POINT_KINDS}, got {kind!r}")
+        _check_point_kind(kind)
+        return self.mean_xy() if kind == "mean" else self.median_xy()
 
     def cov_xy(self) -> torch.Tensor:
         """``(B, 2, 2)`` weighted covariance of the position (m^2)."""
@@ -160,8 +161,7 @@ class GaussianPrediction:
 
     def point_xy(self, kind: str = "mean") -> torch.Tensor:
         """``(B, 2)`` the point forecast (m): a Gaussian's geometric median is its mean."""
-        if kind not in POINT_KINDS:
-            raise ValueError(f"point kind must be one of {POINT_KINDS}, got {kind!r}")
+        _check_point_kind(kind)
         return self.mean
 
 
@@ -192,3 +192,14 @@ class GridPrediction:
         mx = self.x[0] + (p.sum(2) * (self.x - self.x[0])).sum(1)
         my = self.y[0] + (p.sum(1) * (self.y - self.y[0])).sum(1)
         return torch.stack([mx, my], -1)
+
+    def point_xy(self, kind: str = "mean") -> torch.Tensor:
+        """``(B, 2)`` the point forecast (m): the mean, or the geometric median of the cell centres
+        weighted by their probabilities (:func:`geometric_median`)."""
+        _check_point_kind(kind)
+        if kind == "mean":
+            return self.mean_xy()
+        B, H, W = self.log_p.shape
+        cx, cy = torch.meshgrid(self.x, self.y, indexing="ij")  # (H, W) like log_p's cells
+        centres = torch.stack([cx, cy], -1).reshape(1, H * W, 2).expand(B, H * W, 2)
+        return geometric_median(centres, torch.softmax(self.log_p.reshape(B, -1), -1))

@@ -336,9 +336,7 @@ def _forecast_key(sc: dict, cfg: FitModelConfig) -> tuple:
     """The order of forecast scores (lower is better): the miss of the coverage band at the worst
     horizon in bins of ``cfg.coverage_tolerance`` (a miss under one bin counts as none), then the
     validation NLL."""
-    miss = sc.get("coverage_miss", 0.0) if cfg.coverage_band is not None else 0.0
-    b = int(miss / cfg.coverage_tolerance)
-    return (b, sc["nll"])
+    return (int(sc["coverage_miss"] / cfg.coverage_tolerance), sc["nll"])
 
 
 def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
@@ -541,6 +539,8 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     def tune_spread(spread, sc, tag="", base=None, log=True):
         hab = (model if base is None else base).policy.habit
         markov = hab is not None and hab.settings.kind == "markov"
+        if not markov:  # no effect without a Markov habit: recorded as the default, not a leftover
+            spread = dict(spread, habit_start=HABIT_STARTS[0])
         for label, key, cands in (("forecast start", "start", starts),
                                   ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
                                   ("start spread", "noise", cfg.noise_scales),
@@ -598,12 +598,14 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 7. the point forecast, by the validation ADE over the whole predicted path (the spread,
     # and so every other score, does not depend on it)
-    tried = []
+    tried = [{"value": spread["point"], **_jsonable(sc)}]
     for cand in cfg.points:
+        if cand == spread["point"]:
+            continue
         sp = dict(spread, point=cand)
-        s2 = sc if sp == spread else _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
+        s2 = _forecast_score(with_spread(sp), val_p, cfg, cfg.episode, cfg.seed)
         tried.append({"value": cand, **_jsonable(s2)})
-        if sp != spread and s2["ade_last"] is not None and sc["ade_last"] is not None and s2["ade_last"] < sc["ade_last"] - 1e-6:
+        if None not in (s2["ade_last"], sc["ade_last"]) and s2["ade_last"] < sc["ade_last"] - 1e-6:
             spread, sc = sp, s2
     record["steps"].append({"part": "point forecast", "candidates": tried, "chosen": spread["point"]})
     say(f"[fit-model] point forecast: {spread['point']} -> validation ADE {sc['ade_last']:.3f} m")
@@ -638,7 +640,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     Nothing is refitted: each variant is ``model`` with one part replaced by the thesis's (the
     uniform habit prior; the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
     beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start and start
-    spread, no jitter, no tail, the habit's first context from the tracker; the particles' mean as the point forecast), so a table of them shows what each part buys on the same runs.
+    spread, no jitter, no tail, the habit's first context from the tracker; the particles' mean as
+    the point forecast), so a table of them shows what each part buys on the same runs.
     """
     pol = model.policy
     out = {"fit": model}

@@ -246,14 +246,13 @@ def _finite_mean(x):
 
 
 def aggregate(merged: dict, best_of: int) -> dict:
-    """Per-method means of the per-window scores (``kde_nll`` over the windows with a finite value)."""
+    """Per-method means of the per-window scores (``kde_nll`` and ``nll_final`` over the windows with
+    a finite value)."""
     out = {}
     for m, s in merged.items():
-        nll = s["kde_nll"]
-        ok = np.isfinite(nll)
         out[m] = {"ade": float(s["ade"].mean()), "fde": float(s["fde"].mean()),
                   f"ade_best{best_of}": float(s["ade_best"].mean()), f"fde_best{best_of}": float(s["fde_best"].mean()),
-                  "kde_nll": float(nll[ok].mean()) if ok.any() else None,
+                  "kde_nll": _finite_mean(s["kde_nll"]),
                   "nll_final": _finite_mean(s["nll_final"]),
                   "coverage90": float(s["coverage90"].mean()),
                   "kde_singular": int(s["kde_singular"].sum()),

@@ -135,3 +135,27 @@ def test_particle_prediction_point_kinds():
     assert not torch.allclose(p.median_xy(), p.mean_xy())
     with pytest.raises(ValueError, match="point kind"):
         p.point_xy("mode")
+
+
+def test_grid_point_forecasts():
+    """A grid's median is the probability-weighted geometric median of its cell centres; all its
+    mass on one cell puts both points there."""
+    from navintent_torch.inference.predictions import geometric_median
+    x = torch.linspace(-2.0, 3.0, 11, dtype=torch.float64)
+    y = torch.linspace(1.0, 4.0, 7, dtype=torch.float64)
+    g = torch.Generator().manual_seed(4)
+    logits = torch.randn(2, 11, 7, generator=g, dtype=torch.float64) * 3
+    grid = GridPrediction(torch.log_softmax(logits.reshape(2, -1), -1).reshape(2, 11, 7), x, y)
+    assert torch.equal(grid.point_xy("mean"), grid.mean_xy())
+    cells = torch.tensor([[float(a), float(b)] for a in x for b in y], dtype=torch.float64)  # x-major, as log_p
+    p = torch.softmax(logits.reshape(2, -1), -1)
+    ref = torch.stack([geometric_median(cells, p[i]) for i in range(2)])
+    assert torch.allclose(grid.point_xy("median"), ref, atol=1e-12)
+    assert not torch.allclose(grid.point_xy("median"), grid.mean_xy(), atol=1e-3)
+    one = torch.full((1, 11, 7), -1e9, dtype=torch.float64)
+    one[0, 3, 5] = 0.0
+    peak = GridPrediction(one, x, y)
+    expect = torch.stack([x[3], y[5]])[None]
+    assert torch.allclose(peak.point_xy("median"), expect, atol=1e-6) and torch.allclose(peak.mean_xy(), expect)
+    with pytest.raises(ValueError, match="point kind"):
+        peak.point_xy("mode")

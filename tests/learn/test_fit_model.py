@@ -109,6 +109,10 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         lo, hi = cfg.coverage_band
         assert c["coverage_miss"] == pytest.approx(max(max(0.0, lo - v, v - hi) for v in c["coverage90"].values()))
     best = min(s6["candidates"], key=key)
+    for c in s6["candidates"][1:]:  # each pair's own spread; the habit's first context only where it acts
+        assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point"}
+        if c["habit"]["kind"] == "state_free":
+            assert c["spread"]["habit_start"] == "tracker"
     assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
     assert model.policy.habit.settings.kind == s6["chosen"]["habit"]["kind"]
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])

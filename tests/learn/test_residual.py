@@ -313,26 +313,13 @@ def test_control_data_rejects_bad_input():
         ControlData(s, c, m, torch.zeros(2, 3))
 
 
-def _tracks(batch, recording="sim"):
-    from navintent_torch.data import Track
-    out = []
-    for b in range(len(batch)):
-        T = int(batch.lengths[b]) + 1
-        out.append(Track(states=batch.states[b, :T], controls=batch.controls[b, :T - 1],
-                         times=batch.h * torch.arange(T, dtype=torch.float64), h=batch.h,
-                         heading_reliable=torch.ones(T, dtype=torch.bool),
-                         heading_std=torch.zeros(T, dtype=torch.float64),
-                         name=f"sim{b}", source="synthetic", recording=recording))
-    return out
-
-
 def test_filter_belief_windows_match_the_online_likelihood(q64, base64):
     """Per-step hypotheses from the base filter: their likelihood under the base policy is the
     filter's own online predictive likelihood, and the fit's epoch-0 loss is that number."""
     gen = torch.Generator().manual_seed(8)
     starts, goals = random_scenarios(3, gen, region=5.0, min_goal_distance=2.0, dtype=torch.float64)
     batch = simulate(ResidualPolicy(q64, LeftTurnBonus(0.3)), starts, goals, 10.0, 0.99, t_max=2.4, generator=9)
-    tracks = _tracks(batch)
+    tracks = batch.to_tracks("sim", heading_std=0.0)
     cfg = FilterConfig(n_goals=10)
     w = filter_windows(base64, tracks, window=5, config=cfg, seed=3)
     assert w.per_step and w.goals.dim() == 4 and w.log_w.shape[2:] == (10, 2, 2)

@@ -14,7 +14,6 @@ import torch
 
 from navintent_torch import HumanModel, TrajectoryRNG
 from navintent_torch.data.synthetic import random_scenarios, simulate
-from navintent_torch.data.tracks import Track
 from navintent_torch.inference.filter import FilterConfig
 from navintent_torch.inference.human_model import ForecastConfig
 from navintent_torch.inference.proposals import ProposalConfig
@@ -75,18 +74,6 @@ def people(base):
     return simulate(base.policy, starts, goals, 1.0, 0.99, t_max=2.4, generator=6)
 
 
-def _tracks(batch, recording="sim"):
-    out = []
-    for b in range(batch.states.shape[0]):
-        T = int(batch.lengths[b]) + 1
-        out.append(Track(states=batch.states[b, :T], controls=batch.controls[b, :T - 1],
-                         times=batch.h * torch.arange(T, dtype=torch.float64), h=batch.h,
-                         heading_reliable=torch.ones(T, dtype=torch.bool),
-                         heading_std=torch.zeros(T, dtype=torch.float64),
-                         name=f"sim{b}", source="synthetic", recording=recording))
-    return out
-
-
 def _random_mlp(seed: int, scale: float = 0.5) -> ResidualMLP:
     m = ResidualMLP(hidden=(8,), seed=seed, dtype=torch.float64)
     g = torch.Generator().manual_seed(seed + 1000)
@@ -133,7 +120,7 @@ def test_fit_objective_on_a_base_is_its_filter_likelihood(base, people):
     """The per-step objective of windows of the base filter's belief (short windows, so the habit's
     previous control crosses window boundaries) is the base filter's own online likelihood, and so
     are the fit's epoch-0 losses."""
-    tracks = _tracks(people)
+    tracks = people.to_tracks("sim", heading_std=0.0)
     cfg = base.config
     w = filter_windows(base.policy, tracks, window=4, config=cfg, seed=3)
     assert w.prev_controls is not None and bool(torch.isnan(w.prev_controls[:, 0]).sum() == len(tracks) * 2)

@@ -15,7 +15,6 @@ import copy
 import io
 import math
 from dataclasses import fields, replace
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -313,8 +313,7 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
     t3 = time.perf_counter()
     for key, dt in (("front_end", t1 - t0), ("filter", t2 - t1), ("forecast", t3 - t2)):
         timings[key] = timings.get(key, 0.0) + dt
-    fc = getattr(model, "forecast", None)
-    point = samples.mean(1) if fc is None or fc.point == "mean" else geometric_median(samples.transpose(1, 2))
+    point = samples.mean(1) if model.forecast.point == "mean" else geometric_median(samples.transpose(1, 2))
     return point, samples
 
 
