@@ -79,6 +79,9 @@ class FitModelConfig:
         observed: states the filter sees before a forecast when ``episode`` is set (8 on ETH/UCY).
         max_pieces: at most this many fitting and validation pieces (a seeded subsample).
         habit_kinds, habit_speed_edges, pseudo_counts: the habit prior's candidates.
+        habit_persistences: a Markov habit's persistence candidates (``HabitSettings.persistence``):
+            step 1 counts the plain chain (1); each other value is one more habit of step 6, chosen
+            by its forecast like the kinds.
         targets, v_maxes: TTR goal families (``"pose"``, ``"position"``) and preferred top speeds (m/s).
         motion_fractions: shares of goal particles proposed from the motion.
         beta_grids, gamma_grids: candidate hypothesis grids.
@@ -113,6 +116,7 @@ class FitModelConfig:
     habit_kinds: tuple[str, ...] = ("state_free", "markov")
     habit_speed_edges: tuple[tuple[float, ...], ...] = ((), (0.4, 0.9, 1.4))
     pseudo_counts: tuple[float, ...] = (0.5, 5.0)
+    habit_persistences: tuple[float, ...] = (1.0, 0.75, 0.5)
     targets: tuple[str, ...] = ("pose", "position")
     v_maxes: tuple[float, ...] = (2.2, 1.6)
     motion_fractions: tuple[float, ...] = (0.0, 0.5, 0.9)
@@ -151,6 +155,9 @@ class FitModelConfig:
                 raise ValueError(f"{name} needs at least one candidate")
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
+        if len(self.habit_persistences) == 0 or any(isinstance(x, bool) or not 0.0 <= x <= 1.0
+                                                    for x in self.habit_persistences):
+            raise ValueError(f"habit_persistences must be a non-empty selection of [0, 1], got {self.habit_persistences}")
         if len(self.habit_starts) == 0 or any(x not in HABIT_STARTS for x in self.habit_starts):
             raise ValueError(f"habit_starts must be a non-empty selection of {HABIT_STARTS}, got {self.habit_starts}")
         if len(self.points) == 0 or any(x not in POINT_KINDS for x in self.points):
@@ -570,8 +577,16 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 6. the habit's kind and the beta grid once more, by the forecast: the one-step likelihood of
     # 1.-3. favours what explains the tracker's noisy controls (a Markov prior, a large beta) over
-    # what forecasts many steps ahead; each kind's best prior and each grid, the rest kept, each
-    # compared with its own spread (tuned as in 5.: a structure is worth its calibrated forecast)
+    # what forecasts many steps ahead; each kind's best prior (a Markov one also at each other
+    # persistence) and each grid, the rest kept, each compared with its own spread (tuned as in 5.:
+    # a structure is worth its calibrated forecast)
+    if "markov" in by_kind:
+        mhs = by_kind["markov"][1]
+        for lam in cfg.habit_persistences:
+            if lam != mhs.persistence:
+                hs_l = replace(mhs, persistence=float(lam))
+                by_kind[f"markov {lam:g}"] = (fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls,
+                                                        hs_l), hs_l, None)
     tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), "spread": _jsonable(spread),
               **_jsonable(sc)}]
     cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids

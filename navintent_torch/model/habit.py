@@ -17,6 +17,12 @@ Contexts ``c`` (:class:`HabitSettings`):
   transition). A continuous previous control (real data) is represented by its four bilinear
   grid corners (:func:`~navintent_torch.model.control_grid.interpolation_weights`) and its row is
   the mixture ``sum_k w_k p0(u | c_k)``, a proper distribution;
+* ``persistence`` (Markov only): ``lambda`` in ``[0, 1]``, the share of a row that follows the
+  previous control: ``lambda p0(u | u_prev) + (1 - lambda) p0(u | none)`` (the "no previous control"
+  row of the same speed bin, which is the state-free prior's estimate): a person keeps turning
+  with probability ``lambda`` and otherwise picks a control as anyone does. ``1`` is the plain
+  first-order chain, ``0`` forecasts exactly as the state-free prior (a fitted model chooses it by
+  its forecast: a chain counted on smoothed tracks carries a turn on longer than people do);
 * ``speed_edges``: optionally, the current speed's bin (m/s) as a further context (the rows are
   per (speed bin, previous control)).
 
@@ -51,12 +57,16 @@ class HabitSettings:
         speed_edges: increasing speed bin edges (m/s); ``()`` for no speed context.
         pseudo_count: Dirichlet pseudo-count added to every cell before normalizing (> 0).
         floor: least probability of a control relative to its row's most likely one, in (0, 1).
+        persistence: ``lambda`` in ``[0, 1]`` (``kind="markov"`` only; see the module docstring):
+            each previous-control row is ``lambda`` times its own estimate plus ``1 - lambda``
+            times the "no previous control" row, before the floor. ``1`` is the plain chain.
     """
 
     kind: str = "markov"
     speed_edges: tuple[float, ...] = ()
     pseudo_count: float = 1.0
     floor: float = 1e-4
+    persistence: float = 1.0
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -68,6 +78,11 @@ class HabitSettings:
             raise ValueError(f"pseudo_count must be positive and finite, got {self.pseudo_count}")
         if not 0 < self.floor < 1:
             raise ValueError(f"floor must lie in (0, 1), got {self.floor}")
+        if isinstance(self.persistence, bool) or not 0.0 <= self.persistence <= 1.0:
+            raise ValueError(f"persistence must lie in [0, 1], got {self.persistence!r}")
+        if self.kind != "markov" and self.persistence != 1.0:
+            raise ValueError(f"persistence applies to a markov habit only (kind {self.kind!r} has no previous "
+                             f"control to persist), got {self.persistence}")
 
     @property
     def n_speed_bins(self) -> int:
@@ -113,11 +128,16 @@ class HabitPrior(torch.nn.Module):
     @classmethod
     def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitSettings) -> "HabitPrior":
         """The prior from transition counts ``(S, C, U)`` (non-negative; fractional counts of
-        interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, floored."""
+        interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, each
+        previous-control row mixed with its speed bin's "no previous control" row by
+        ``settings.persistence``, floored."""
         if not bool(torch.isfinite(counts).all()) or bool((counts < 0).any()):
             raise ValueError("counts must be finite and non-negative")
         c = counts.double() + settings.pseudo_count
         p = c / c.sum(-1, keepdim=True)
+        lam = settings.persistence
+        if settings.kind == "markov" and lam != 1.0:
+            p = torch.cat([lam * p[:, :-1] + (1.0 - lam) * p[:, -1:], p[:, -1:]], 1)
         p = torch.maximum(p, settings.floor * p.amax(-1, keepdim=True))
         p = p / p.sum(-1, keepdim=True)
         return cls(p.log().to(counts.dtype if counts.is_floating_point() else torch.float64), controls, settings)
@@ -206,4 +226,4 @@ class HabitPrior(torch.nn.Module):
 
     def extra_repr(self) -> str:
         s = self.settings
-        return f"kind={s.kind!r}, speed_edges={s.speed_edges}, U={self.num_controls}"
+        return f"kind={s.kind!r}, speed_edges={s.speed_edges}, persistence={s.persistence:g}, U={self.num_controls}"

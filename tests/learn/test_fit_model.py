@@ -84,8 +84,9 @@ def tiny_fit(small_table, small_policy):
     tracks = people.to_tracks("synthetic-train")
     cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0, 0.6),
                          beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
-                         pseudo_counts=(1.0,), noise_scales=(1.0, 3.0), control_jitters=((0.0, 0.0), (0.3, 0.2)),
-                         tail_fractions=(0.0,), em_iterations=1, spread_particles=40, max_pieces=40, horizons=(0.6, 1.2))
+                         pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), noise_scales=(1.0, 3.0),
+                         control_jitters=((0.0, 0.0), (0.3, 0.2)), tail_fractions=(0.0,), em_iterations=1,
+                         spread_particles=40, max_pieces=40, horizons=(0.6, 1.2))
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     return model, tracks, cfg
 
@@ -99,10 +100,12 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     parts = [s["part"] for s in rec["steps"]]
     for p in ("habit", "goal family", "goal proposals", "beta grid", "start spread", "control jitter"):
         assert p in parts
-    # step 6: every (habit kind, beta grid) pair tried by the forecast (coverage band, then NLL), the best kept
+    # step 6: every (habit kind and persistence, beta grid) pair tried by the forecast (coverage band,
+    # then NLL), the best kept
     s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
-    pairs = {(c["habit"]["kind"], tuple(c["betas"])) for c in s6["candidates"]}
-    assert pairs == {(k, b) for k in ("state_free", "markov") for b in ((0.1, 10.0), (0.0, 1.0))}
+    pairs = [(c["habit"]["kind"], c["habit"]["persistence"], tuple(c["betas"])) for c in s6["candidates"]]
+    assert len(pairs) == len(set(pairs)) and set(pairs) == {
+        (k, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for b in ((0.1, 10.0), (0.0, 1.0))}
     cfg = tiny_fit[2]
     key = lambda c: (int(c["coverage_miss"] / cfg.coverage_tolerance), c["nll"])  # noqa: E731
     for c in s6["candidates"]:  # the recorded miss is the worst horizon's distance from the band
@@ -114,7 +117,8 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         if c["habit"]["kind"] == "state_free":
             assert c["spread"]["habit_start"] == "tracker"
     assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
-    assert model.policy.habit.settings.kind == s6["chosen"]["habit"]["kind"]
+    assert model.policy.habit.settings == HabitSettings(**{k: tuple(v) if isinstance(v, list) else v
+                                                         for k, v in s6["chosen"]["habit"].items()})
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
     # step 7: the point forecast with the lower validation ADE over the path, every other score the same
     s7 = next(s for s in rec["steps"] if s["part"] == "point forecast")

@@ -57,10 +57,31 @@ def test_from_counts_normalized_and_floored(small_q):
 
 
 @pytest.mark.parametrize("kw", [dict(kind="other"), dict(speed_edges=(1.0, 0.5)), dict(pseudo_count=0.0),
-                                dict(floor=0.0), dict(floor=1.0), dict(speed_edges=(float("nan"),))])
+                                dict(floor=0.0), dict(floor=1.0), dict(speed_edges=(float("nan"),)),
+                                dict(persistence=1.5), dict(persistence=-0.1), dict(persistence=float("nan")),
+                                dict(persistence=True), dict(kind="state_free", persistence=0.5)])
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
         HabitSettings(**kw)
+
+
+@pytest.mark.parametrize("lam", [0.0, 0.3, 1.0])
+def test_persistence_mixes_each_row_with_the_marginal(small_q, lam):
+    # closed form: row c = lam * (its own normalized counts) + (1 - lam) * (the no-context row), per speed bin
+    s = HabitSettings("markov", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12, persistence=lam)
+    counts = _peaked_counts(35, s, seed=3)
+    p = HabitPrior.from_counts(counts, small_q.controls.double(), s).log_table.exp()
+    own = (counts + 0.5) / (counts + 0.5).sum(-1, keepdim=True)
+    want = lam * own + (1 - lam) * own[:, -1:]
+    want[:, -1] = own[:, -1]
+    assert_close(p, want, atol=1e-12)
+    if lam == 0.0:  # every context forecasts as the state-free prior counted on the same controls
+        free = HabitSettings("state_free", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12)
+        pf = HabitPrior.from_counts(counts[:, -1:], small_q.controls.double(), free)
+        hp = HabitPrior.from_counts(counts, small_q.controls.double(), s)
+        speeds = torch.tensor([0.2, 0.9, 1.5], dtype=torch.float64)
+        prev = torch.tensor([[0.5, -1.0], [float("nan"), 0.0], [-1.2, 0.3]], dtype=torch.float64)
+        assert_close(hp.log_prior(speeds, prev), pf.log_prior(speeds), atol=1e-12)
 
 
 def test_table_checks(small_q):

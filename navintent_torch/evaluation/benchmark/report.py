@@ -133,7 +133,8 @@ def markdown_report(res: dict, command: str | None = None) -> str:
         for s, m in fitted:
             ch = m["info"]["fit"]["chosen"]
             hb, md, sp = ch.get("habit") or {}, ch.get("model") or {}, ch.get("spread") or {}
-            lines.append(f"- {s}: habit {hb.get('kind')} (speed bins {hb.get('speed_edges')}), goals {md.get('target')} "
+            lines.append(f"- {s}: habit {hb.get('kind')} (speed bins {hb.get('speed_edges')}"
+                         f"{', persistence %g' % hb['persistence'] if hb.get('kind') == 'markov' and 'persistence' in hb else ''}), goals {md.get('target')} "
                          f"at v_max {md.get('v_max')}, betas {md.get('betas')}, start {sp.get('start')}, noise x"
                          f"{sp.get('noise')}, jitter {sp.get('jitter')}, tail {sp.get('tail')}, point "
                          f"{(m.get('forecast') or {}).get('point', 'mean')}")
