@@ -607,7 +607,8 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,
                             "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]),
                                        "spread": _jsonable(spread)}})
-    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}, betas {tuple(state['betas'])}, spread "
+    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}"
+        f"{f' (persistence {best_hs.persistence:g})' if best_hs.kind == 'markov' else ''}, betas {tuple(state['betas'])}, spread "
         f"{spread} -> forecast NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f} (miss of the band "
         f"{sc['coverage_miss']:.3f})")
 
