@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     cv = o[:, -1:] + (o[:, -1] - o[:, -2])[:, None] * torch.arange(1, proto.n_pred + 1)[None, :, None]
     err = (cv - truth).norm(dim=-1)
     out["cv"] = {"ade": float(err.mean()), "fde": float(err[:, -1].mean())}
-    pol = BoltzmannPolicy(q, habit=HabitPrior(hp.log_table.float(), q.controls.float(), hs))
+    pol = BoltzmannPolicy(q, habit=HabitPrior(hp.chain_log_table.float(), q.controls.float(), hs))
     for betas in ((0.1, 10.0), (0.0, 1.0)):
         m = HumanModel(pol, FilterConfig(betas=betas), ForecastConfig(start="last_step"))
         point, _ = pf_forecast(o.float(), w.seeds, m, proto, BenchmarkSettings(n_samples=300))

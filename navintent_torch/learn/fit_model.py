@@ -469,7 +469,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     def build(st, prior=None, habit_fit=None) -> HumanModel:
         tab = _table_for(st["target"], st["v_max"], cfg, tables, progress)
         hp, hs = (best_h, best_hs) if habit_fit is None else habit_fit
-        habit = HabitPrior(hp.log_table.to(tab.values.dtype), controls.to(tab.values.dtype), hs)
+        habit = HabitPrior(hp.chain_log_table.to(tab.values.dtype), controls.to(tab.values.dtype), hs)
         pol = BoltzmannPolicy(QFunction(tab, h=h), habit=habit)
         bp, gp = (None, None) if prior is None else prior
         fc = FilterConfig(betas=tuple(st["betas"]), gammas=tuple(st["gammas"]), beta_prior=bp, gamma_prior=gp,
@@ -643,9 +643,10 @@ def _short(state: dict, key: str) -> str:
 
 
 # -- ablations -------------------------------------------------------------------------------------
-ABLATIONS = ("habit", "goals", "proposals", "grids", "spread", "point")
+ABLATIONS = ("habit", "persistence", "goals", "proposals", "grids", "spread", "point")
 """The parts of a fitted model that :func:`ablations` switches off one at a time (the issue's 1-5:
-the habit prior; the goal family and preferred speed; the motion proposals; the fitted beta/gamma
+the habit prior, and a Markov habit's persistence alone; the goal family and preferred speed; the
+motion proposals; the fitted beta/gamma
 grids, priors and walk settings; the fitted forecast spread; and the fitted point forecast,
 the particles' geometric median where it was chosen)."""
 
@@ -654,7 +655,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     """``{"fit": model, "no <part>": model with that part set back to the thesis's, ..., "thesis": thesis}``.
 
     Nothing is refitted: each variant is ``model`` with one part replaced by the thesis's (the
-    uniform habit prior; the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
+    uniform habit prior; a Markov habit's plain chain, persistence 1 (the fitted model itself where
+    its habit is one already or is not Markov); the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
     beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start and start
     spread, no jitter, no tail, the habit's first context from the tracker; the particles' mean as
     the point forecast), so a table of them shows what each part buys on the same runs.
@@ -664,6 +666,10 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     tcfg = thesis.config
     # 1. habit prior off
     out["no habit prior"] = HumanModel(BoltzmannPolicy(pol.q, habit=None), model.config, model.forecast, name="no habit prior")
+    chain = None if pol.habit is None else pol.habit.plain_chain()
+    out["no habit persistence"] = (model if chain is pol.habit else
+                                   HumanModel(BoltzmannPolicy(pol.q, habit=chain), model.config, model.forecast,
+                                              name="no habit persistence"))
     # 2. the thesis's goal family and top speed
     q_thesis = QFunction(thesis.policy.q.table, pol.q.controls, h=pol.q.h)
     out["no pass-through goals / preferred speed"] = HumanModel(BoltzmannPolicy(q_thesis, habit=pol.habit), model.config,

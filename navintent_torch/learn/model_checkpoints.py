@@ -82,7 +82,8 @@ def save_human_model(path: str | os.PathLike, model: HumanModel) -> Path:
     table = pol.q.table
     habit = None
     if pol.habit is not None:
-        habit = {"settings": _config_dict(pol.habit.settings), "log_table": pol.habit.log_table.detach().cpu().double()}
+        habit = {"settings": _config_dict(pol.habit.settings),  # the chain: the prior mixes it by its persistence
+                 "log_table": pol.habit.chain_log_table.detach().cpu().double()}
     payload = {
         "format": MODEL_FORMAT, "version": MODEL_VERSION, "name": model.name,
         "table": {"key": table.settings.key(), "settings": table.settings.to_dict()},

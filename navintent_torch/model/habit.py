@@ -37,7 +37,7 @@ control (``A = 0``) always keeps at least the floor. It is estimated from traini
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -98,7 +98,9 @@ class HabitPrior(torch.nn.Module):
 
     Args:
         log_table: ``(S, C, U)`` log-probabilities (rows normalized over ``U``), ``S =
-            settings.n_speed_bins``, ``C = settings.n_contexts(U)``.
+            settings.n_speed_bins``, ``C = settings.n_contexts(U)``: for a Markov prior the plain
+            chain's (persistence 1); the prior's own rows mix it with ``settings.persistence``
+            (kept as ``chain_log_table``, the prior used everywhere as ``log_table``).
         controls: ``(U, 2)`` the control set (omega-major product grid, rad/s and m/s^2).
         settings: the :class:`HabitSettings`.
     """
@@ -118,6 +120,12 @@ class HabitPrior(torch.nn.Module):
             raise ValueError(f"the rows of log_table must be normalized (largest |log sum| {float(norm.abs().max()):.3g})")
         omegas, accels = control_grid(controls)
         self.settings = settings
+        self.register_buffer("chain_log_table", log_table.clone())
+        lam = settings.persistence
+        if settings.kind == "markov" and lam != 1.0:
+            p = log_table.double().exp()
+            p = torch.cat([lam * p[:, :-1] + (1.0 - lam) * p[:, -1:], p[:, -1:]], 1)
+            log_table = (p / p.sum(-1, keepdim=True)).log().to(log_table.dtype)
         self.register_buffer("log_table", log_table.clone())
         self.register_buffer("controls", controls.clone())
         self.register_buffer("omegas", omegas.clone())
@@ -128,16 +136,13 @@ class HabitPrior(torch.nn.Module):
     @classmethod
     def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitSettings) -> "HabitPrior":
         """The prior from transition counts ``(S, C, U)`` (non-negative; fractional counts of
-        interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, each
-        previous-control row mixed with its speed bin's "no previous control" row by
-        ``settings.persistence``, floored."""
+        interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, floored,
+        then (a Markov prior) each previous-control row mixed with its speed bin's "no previous
+        control" row by ``settings.persistence`` (a mixture of floored rows keeps the floor)."""
         if not bool(torch.isfinite(counts).all()) or bool((counts < 0).any()):
             raise ValueError("counts must be finite and non-negative")
         c = counts.double() + settings.pseudo_count
         p = c / c.sum(-1, keepdim=True)
-        lam = settings.persistence
-        if settings.kind == "markov" and lam != 1.0:
-            p = torch.cat([lam * p[:, :-1] + (1.0 - lam) * p[:, -1:], p[:, -1:]], 1)
         p = torch.maximum(p, settings.floor * p.amax(-1, keepdim=True))
         p = p / p.sum(-1, keepdim=True)
         return cls(p.log().to(counts.dtype if counts.is_floating_point() else torch.float64), controls, settings)
@@ -148,6 +153,13 @@ class HabitPrior(torch.nn.Module):
         U = controls.shape[0]
         shape = (settings.n_speed_bins, settings.n_contexts(U), U)
         return cls(torch.full(shape, -math.log(U), dtype=controls.dtype), controls, settings)
+
+    def plain_chain(self) -> "HabitPrior":
+        """This prior at persistence 1 (the first-order chain it was mixed from; itself where it is
+        already one or not Markov): the ablation of the persistence."""
+        if self.settings.kind != "markov" or self.settings.persistence == 1.0:
+            return self
+        return HabitPrior(self.chain_log_table, self.controls, replace(self.settings, persistence=1.0))
 
     # -- contexts ----------------------------------------------------------------------------
     @property

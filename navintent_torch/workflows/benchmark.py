@@ -275,7 +275,8 @@ def _variants(methods, model, table, h: float, progress: bool) -> dict:
             raise ValueError("the ablation methods need the pf model")
         from ..learn.fit_model import ablations
         ab = ablations(model, thesis)
-        names = {"pf-no-habit": "no habit prior", "pf-no-goal-family": "no pass-through goals / preferred speed",
+        names = {"pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
+                 "pf-no-goal-family": "no pass-through goals / preferred speed",
                  "pf-no-proposals": "no motion proposals", "pf-no-grids": "no fitted grids / priors / walk",
                  "pf-no-spread": "no calibrated spread", "pf-mean-point": "mean point forecast"}
         out.update({m: ab[k] for m, k in names.items()})

@@ -18,7 +18,8 @@ from navintent_torch.learn.fit_model import (
     save_human_model,
 )
 from navintent_torch.learn.habit import fit_habit, habit_log_likelihood, transition_counts
-from navintent_torch.model.habit import HabitSettings
+from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.testing import assert_close
 from navintent_torch.utils.checkpoints import CheckpointError
 
@@ -160,6 +161,17 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     last = HumanModel(model.policy, model.config, replace(model.forecast, start="last_step"), name="fit")
     back = load_human_model(save_human_model(tmp_path / "last.pt", last), table=small_table)
     assert back.forecast.start == "last_step" and back.forecast == last.forecast
+    # a persistent Markov habit travels as its chain and its persistence: the same prior back
+    lam = HabitSettings("markov", persistence=0.4)
+    counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5
+    hp = HabitPrior.from_counts(counts, model.policy.q.controls.double(), lam)
+    pm = HumanModel(BoltzmannPolicy(model.policy.q, habit=HabitPrior(hp.chain_log_table.to(model.policy.q.controls),
+                                                                     model.policy.q.controls, lam)), model.config,
+                    model.forecast, name="fit")
+    back = load_human_model(save_human_model(tmp_path / "lam.pt", pm), table=small_table)
+    assert back.policy.habit.settings == lam
+    assert_close(back.policy.habit.log_table.double(), hp.log_table, atol=1e-6)
+    assert_close(back.policy.habit.chain_log_table.double(), hp.chain_log_table, atol=1e-6)
 
 
 def test_checkpoint_refuses_changes(tiny_fit, small_table, tmp_path):
@@ -241,7 +253,8 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
                                                     habit_start="marginal"), name="fit")
     thesis = HumanModel.thesis(small_table)
     ab = ablations(fit, thesis)
-    assert list(ab) == ["fit", "no habit prior", "no pass-through goals / preferred speed", "no motion proposals",
+    assert list(ab) == ["fit", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed",
+                        "no motion proposals",
                         "no fitted grids / priors / walk", "no calibrated spread", "mean point forecast", "thesis"]
     assert ab["no habit prior"].policy.habit is None and ab["no habit prior"].config == fit.config
     assert ab["no pass-through goals / preferred speed"].policy.q.table is thesis.policy.q.table
@@ -254,6 +267,24 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
         (1.0, (0.0, 0.0), 0.0, "tracker", "tracker") and sp.point == "median"
     pt = ab["mean point forecast"].forecast
     assert pt.point == "mean" and _r(pt, point="median") == fit.forecast
+    hab = fit.policy.habit
+    if hab.settings.kind == "markov" and hab.settings.persistence < 1.0:
+        ch = ab["no habit persistence"].policy.habit
+        assert ch.settings == _r(hab.settings, persistence=1.0) and not torch.equal(ch.log_table, hab.log_table)
+        assert_close(ch.log_table, hab.chain_log_table, atol=0)
+    else:
+        assert ab["no habit persistence"] is fit
+    # with a persistent Markov habit: its plain chain, the rest kept
+    lam = _r(hab.settings, kind="markov", speed_edges=(), persistence=0.5)
+    counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 5
+    mk = HabitPrior.from_counts(counts, hab.controls.double(), lam)
+    fitp = HumanModel(BoltzmannPolicy(fit.policy.q, habit=HabitPrior(mk.chain_log_table.to(hab.log_table), hab.controls, lam)),
+                      fit.config, fit.forecast)
+    chain = ablations(fitp, thesis)["no habit persistence"]
+    assert chain.policy.habit.settings.persistence == 1.0 and chain.policy.q is fitp.policy.q
+    want = HabitPrior.from_counts(counts, hab.controls.double(), _r(lam, persistence=1.0)).log_table
+    assert_close(chain.policy.habit.log_table.double(), want, atol=1e-6)
+    assert (chain.config, chain.forecast) == (fitp.config, fitp.forecast)
     for k, m in ab.items():  # every other part is the fitted model's
-        if k not in ("thesis", "no habit prior", "no pass-through goals / preferred speed"):
+        if k not in ("thesis", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed"):
             assert m.policy is fit.policy

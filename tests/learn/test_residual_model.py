@@ -153,7 +153,7 @@ def test_fingerprint_survives_a_save_and_float32(base, small_table, tmp_path):
     back = load_human_model(path, table=base.policy.q.table)
     assert model_fingerprint(back) == model_fingerprint(base)
     f32 = HumanModel(BoltzmannPolicy(QFunction(small_table), habit=HabitPrior(
-        base.policy.habit.log_table.float(), small_table_controls(small_table), base.policy.habit.settings)),
+        base.policy.habit.chain_log_table.float(), small_table_controls(small_table), base.policy.habit.settings)),
         base.config, base.forecast)
     assert model_fingerprint(f32) == model_fingerprint(base)
     # every part the residual is fitted with changes it; the forecast does not

@@ -75,10 +75,21 @@ def test_persistence_mixes_each_row_with_the_marginal(small_q, lam):
     want = lam * own + (1 - lam) * own[:, -1:]
     want[:, -1] = own[:, -1]
     assert_close(p, want, atol=1e-12)
+    hp = HabitPrior.from_counts(counts, small_q.controls.double(), s)
+    # the chain it was mixed from, and the prior at persistence 1 from it
+    assert_close(hp.chain_log_table.exp(), own, atol=1e-12)
+    chain = hp.plain_chain()
+    assert chain.settings.persistence == 1.0 and (chain is hp) == (lam == 1.0)
+    assert_close(chain.log_table.exp(), own, atol=1e-12)
+    # the floor survives the mixture: no control below floor x its row's largest
+    s2 = HabitSettings("markov", pseudo_count=1e-9, floor=1e-3, persistence=lam)
+    c2 = torch.zeros(1, 36, 35, dtype=torch.float64)
+    c2[0, torch.arange(36), torch.arange(36) % 35] = 1e6
+    p2 = HabitPrior.from_counts(c2, small_q.controls.double(), s2).log_table.exp()
+    assert float((p2 / p2.amax(-1, keepdim=True)).min()) >= 1e-3 * (1 - 1e-9)
     if lam == 0.0:  # every context forecasts as the state-free prior counted on the same controls
         free = HabitSettings("state_free", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12)
         pf = HabitPrior.from_counts(counts[:, -1:], small_q.controls.double(), free)
-        hp = HabitPrior.from_counts(counts, small_q.controls.double(), s)
         speeds = torch.tensor([0.2, 0.9, 1.5], dtype=torch.float64)
         prev = torch.tensor([[0.5, -1.0], [float("nan"), 0.0], [-1.2, 0.3]], dtype=torch.float64)
         assert_close(hp.log_prior(speeds, prev), pf.log_prior(speeds), atol=1e-12)

@@ -43,3 +43,18 @@ def test_benchmark_refuses_fit_before_any_work(monkeypatch, tmp_path):
     from navintent_torch.workflows.benchmark import run_benchmark
     with pytest.raises(ModelUnavailable):
         run_benchmark(tmp_path / "no-data-needed", None, ["hotel"], ["pf"], "fit", progress=False)
+
+
+def test_every_pf_variant_has_its_model(small_table):
+    """Each ``pf-`` variant of the benchmark maps to the ablation of that name (or the thesis)."""
+    from navintent_torch.evaluation.benchmark.runner import PF_VARIANTS
+    from navintent_torch.inference.human_model import HumanModel
+    from navintent_torch.learn.fit_model import ablations
+    fit = scene_model("thesis", table=small_table, h=0.4)
+    got = models._variants(list(PF_VARIANTS), fit, small_table, 0.4, False)
+    assert list(got) == list(PF_VARIANTS) and all(isinstance(m, HumanModel) for m in got.values())
+    ab = ablations(fit, got["pf-thesis"])
+    names = {m.name for m in ab.values()}
+    for v, m in got.items():  # the variant's model is the ablation's (a part already off: the fit itself)
+        assert m.name in names | {"thesis"}, v
+    assert got["pf-no-persistence"] is fit  # the thesis's uniform prior has no persistence to switch off

@@ -58,7 +58,7 @@ METHODS = ("pf", "cv")
 """The base methods; further particle-forecast variants are named ``pf-<variant>`` (see
 :data:`PF_VARIANTS`) and need their model in :attr:`SceneContext.models`."""
 
-PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
+PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-persistence", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
                "pf-mean-point")
 """Variants of ``pf``: the thesis's model beside the chosen one, and the fitted model with one part
 switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
