@@ -198,6 +198,20 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation("residual-windows-restart-the-habit", P + "learn/windows.py",
              "        wp[i, :L - 1] = last[b, s0:e - 1]\n", "",
              ("tests/learn/test_residual_model.py",), None, "the habit's previous control is lost at window starts"),
+    # -- the habit's persistence ---------------------------------------------------------------------
+    Mutation("persistence-mixes-the-wrong-way", P + "model/habit.py",
+             "p = torch.cat([lam * p[:, :-1] + (1.0 - lam) * p[:, -1:], p[:, -1:]], 1)",
+             "p = torch.cat([(1.0 - lam) * p[:, :-1] + lam * p[:, -1:], p[:, -1:]], 1)",
+             ("tests/model/test_habit.py",), None, "persistence lambda weighs the marginal instead of the chain"),
+    Mutation("checkpoint-saves-the-mixed-habit", P + "learn/model_checkpoints.py",
+             '"log_table": pol.habit.chain_log_table.detach().cpu().double()}',
+             '"log_table": pol.habit.log_table.detach().cpu().double()}',
+             ("tests/learn/test_fit_model.py::test_checkpoint_round_trip",), None,
+             "a saved persistent habit is mixed twice when loaded"),
+    Mutation("fit-skips-the-persistence", P + "learn/fit_model.py",
+             "            if lam != mhs.persistence:\n", "            if False:\n",
+             ("tests/learn/test_fit_model.py::test_fit_never_worse_than_its_start",), None,
+             "step 6 never tries another persistence"),
 )
 
 
