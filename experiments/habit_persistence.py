@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -71,7 +72,7 @@ def main(argv=None) -> int:
         hp = fit_habit(hab.states, hab.controls, _observed_mask(hab), model.policy.q.controls, mk)
         m = HumanModel(BoltzmannPolicy(model.policy.q, habit=hp), model.config, replace(model.forecast), name="lambda")
         out["rows"][f"markov persistence {lam:g}"] = score(*pf_forecast(obs, w.seeds, m, proto, settings))
-        print(f"[habit_persistence] {args.fold} lambda {lam:g}: {out['rows'][f'markov persistence {lam:g}']}", flush=True)
+        print(f"[habit_persistence] {args.fold} lambda {lam:g} done", file=sys.stderr, flush=True)
     print(json.dumps(out, indent=2))
     return 0
 
