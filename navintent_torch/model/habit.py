@@ -22,7 +22,7 @@ Contexts ``c`` (:class:`HabitSettings`):
   row of the same speed bin, which is the state-free prior's estimate): a person keeps turning
   with probability ``lambda`` and otherwise picks a control as anyone does. ``1`` is the plain
   first-order chain, ``0`` forecasts exactly as the state-free prior (a fitted model chooses it by
-  its forecast: a chain counted on smoothed tracks carries a turn on longer than people do);
+  its forecast, :mod:`navintent_torch.learn.fit_model`);
 * ``speed_edges``: optionally, the current speed's bin (m/s) as a further context (the rows are
   per (speed bin, previous control)).
 
@@ -59,7 +59,7 @@ class HabitSettings:
         floor: least probability of a control relative to its row's most likely one, in (0, 1).
         persistence: ``lambda`` in ``[0, 1]`` (``kind="markov"`` only; see the module docstring):
             each previous-control row is ``lambda`` times its own estimate plus ``1 - lambda``
-            times the "no previous control" row, before the floor. ``1`` is the plain chain.
+            times the "no previous control" row, after the floor. ``1`` is the plain chain.
     """
 
     kind: str = "markov"
