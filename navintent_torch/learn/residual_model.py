@@ -66,7 +66,12 @@ def _parts(model: HumanModel) -> dict:
     pol = _base_policy(model)
     habit = None
     if pol.habit is not None:
-        habit = {"settings": _jsonable(asdict(pol.habit.settings)), "log_table": _f32(pol.habit.log_table)}
+        # the chain and the settings (the mixed table is a function of them, and rounds differently
+        # in float32); a persistence of 1 is left out, so fingerprints from before it stay valid
+        hs = asdict(pol.habit.settings)
+        if hs.get("persistence") == 1.0:
+            del hs["persistence"]
+        habit = {"settings": _jsonable(hs), "log_table": _f32(pol.habit.chain_log_table)}
     return {"table_key": pol.q.table.settings.key(), "h": float(pol.q.h), "controls": _f32(pol.controls),
             "habit": habit, "filter": _jsonable(asdict(model.config))}
 

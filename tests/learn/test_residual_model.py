@@ -162,6 +162,32 @@ def test_fingerprint_survives_a_save_and_float32(base, small_table, tmp_path):
     assert model_fingerprint(HumanModel(BoltzmannPolicy(base.policy.q, _habit(base.policy.controls, 2)),
                                         base.config, base.forecast)) != model_fingerprint(base)
     assert model_fingerprint(HumanModel(base.policy, base.config, ForecastConfig())) == model_fingerprint(base)
+    # a persistent Markov habit: the same fingerprint in float32, another than the plain chain's
+    hab = base.policy.habit
+    lam = replace(hab.settings, persistence=0.5)
+
+    def with_habit(table, dtype, settings):
+        h = HabitPrior(hab.chain_log_table.to(dtype), small_table_controls(small_table).to(dtype), settings)
+        return HumanModel(BoltzmannPolicy(QFunction(table), habit=h), base.config, base.forecast)
+    p64 = with_habit(base.policy.q.table, torch.float64, lam)
+    assert model_fingerprint(with_habit(small_table, torch.float32, lam)) == model_fingerprint(p64)
+    assert model_fingerprint(p64) != model_fingerprint(base)
+    # a persistence of 1 is not hashed: fingerprints written before the persistence stay valid
+    old = {"kind": "navintent-residual-base", **residual_parts_without_persistence(base)}
+    assert payload_checksum(old) == model_fingerprint(base)
+
+
+def residual_parts_without_persistence(model):
+    """The fingerprinted parts as they were before ``HabitSettings.persistence`` existed."""
+    from dataclasses import asdict
+
+    from navintent_torch.learn.model_checkpoints import _jsonable
+    from navintent_torch.learn.residual_model import _f32
+    pol = model.policy
+    hs = {k: v for k, v in asdict(pol.habit.settings).items() if k != "persistence"}
+    return {"table_key": pol.q.table.settings.key(), "h": float(pol.q.h), "controls": _f32(pol.controls),
+            "habit": {"settings": _jsonable(hs), "log_table": _f32(pol.habit.log_table)},
+            "filter": _jsonable(asdict(model.config))}
 
 
 def small_table_controls(table):

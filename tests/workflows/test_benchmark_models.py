@@ -46,15 +46,32 @@ def test_benchmark_refuses_fit_before_any_work(monkeypatch, tmp_path):
 
 
 def test_every_pf_variant_has_its_model(small_table):
-    """Each ``pf-`` variant of the benchmark maps to the ablation of that name (or the thesis)."""
+    """Each ``pf-`` variant of the benchmark is the ablation of its own name (or the thesis), with a
+    fitted-like model whose every part can be switched off (a persistent Markov habit included)."""
+    import torch
+
     from navintent_torch.evaluation.benchmark.runner import PF_VARIANTS
-    from navintent_torch.inference.human_model import HumanModel
+    from navintent_torch.inference.filter import FilterConfig
+    from navintent_torch.inference.human_model import ForecastConfig, HumanModel
     from navintent_torch.learn.fit_model import ablations
-    fit = scene_model("thesis", table=small_table, h=0.4)
+    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.policy import BoltzmannPolicy
+    thesis = scene_model("thesis", table=small_table, h=0.4)
+    q = thesis.policy.q
+    hs = HabitSettings("markov", persistence=0.5)
+    counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 5
+    habit = HabitPrior.from_counts(counts, q.controls.double(), hs)
+    habit = HabitPrior(habit.chain_log_table.to(q.controls), q.controls, hs)
+    fit = HumanModel(BoltzmannPolicy(q, habit=habit), FilterConfig(betas=(0.0, 1.0)),
+                     ForecastConfig(point="median", state_noise_scale=0.5), name="fit")
     got = models._variants(list(PF_VARIANTS), fit, small_table, 0.4, False)
-    assert list(got) == list(PF_VARIANTS) and all(isinstance(m, HumanModel) for m in got.values())
-    ab = ablations(fit, got["pf-thesis"])
-    names = {m.name for m in ab.values()}
-    for v, m in got.items():  # the variant's model is the ablation's (a part already off: the fit itself)
-        assert m.name in names | {"thesis"}, v
-    assert got["pf-no-persistence"] is fit  # the thesis's uniform prior has no persistence to switch off
+    assert list(got) == list(PF_VARIANTS)
+    want = {"pf-thesis": "thesis", "pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
+            "pf-no-goal-family": "no goal family", "pf-no-proposals": "no motion proposals",
+            "pf-no-grids": "no fitted grids", "pf-no-spread": "no calibrated spread",
+            "pf-mean-point": "mean point forecast"}
+    assert {v: m.name for v, m in got.items()} == want
+    assert got["pf-no-persistence"].policy.habit.settings.persistence == 1.0
+    assert got["pf-no-habit"].policy.habit is None and got["pf-mean-point"].forecast.point == "mean"
+    # a part already off gives the fitted model itself (the thesis's uniform prior has no persistence)
+    assert models._variants(["pf-no-persistence"], thesis, small_table, 0.4, False)["pf-no-persistence"] is thesis
