@@ -21,8 +21,6 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-import torch
-
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -32,29 +30,27 @@ def main(argv=None) -> int:
     ap.add_argument("--persistences", default="0,0.25,0.5,0.75,1")
     args = ap.parse_args(argv)
 
-    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
-    from navintent_torch.evaluation.benchmark.runner import (BenchmarkSettings, _scores, cv_forecast, fit_cv_spread,
-                                                              pf_forecast)
+    from fold_validation import fold_validation
+
+    from navintent_torch.evaluation.benchmark.protocol import make_windows
+    from navintent_torch.evaluation.benchmark.runner import (
+        BenchmarkSettings,
+        _scores,
+        cv_forecast,
+        fit_cv_spread,
+        pf_forecast,
+    )
     from navintent_torch.inference.human_model import HumanModel
     from navintent_torch.learn.fit_model import _observed_mask
     from navintent_torch.learn.habit import fit_habit
     from navintent_torch.model.habit import HabitSettings
     from navintent_torch.model.policy import BoltzmannPolicy
-    from navintent_torch.workflows.benchmark import benchmark_habit_data, scene_model
-    from navintent_torch.workflows.fit_model import QUICK_FIT
+    from navintent_torch.workflows.benchmark import benchmark_habit_data
 
     lams = [float(x) for x in args.persistences.split(",")]
-    plans, _ = plan_scenes(args.data, [args.fold])
-    if not plans:
-        raise SystemExit(f"scene {args.fold} not found in {args.data}")
-    plan, proto = plans[0], BenchmarkProtocol()
-    train = [p for p in plan.train_files if p.parent.name == "train"]
-    val = [p for p in plan.train_files if p.parent.name == "val"]
-    w = make_windows(val, "val", proto, 0)
-    w = w.index(torch.linspace(0, len(w) - 1, min(args.windows, len(w))).long())
-    model = scene_model("fit", plan, h=proto.annotation_step, progress=False, fit_overrides=QUICK_FIT)
+    f = fold_validation(args.data, args.fold, args.windows)
+    proto, train, w, model, obs, truth = f.protocol, f.train, f.windows, f.model, f.obs, f.truth
     settings = BenchmarkSettings(n_samples=1000)
-    obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()
 
     def score(point, samples):
         s = _scores(point, samples, truth, w.seeds, settings)

@@ -33,25 +33,22 @@ def main(argv=None) -> int:
     ap.add_argument("--windows", type=int, default=1500)
     args = ap.parse_args(argv)
 
-    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
-    from navintent_torch.evaluation.benchmark.runner import (PF_SALT, BenchmarkSettings, cv_forecast, fit_cv_spread,
-                                                              observe_windows)
+    from fold_validation import fold_validation
+
+    from navintent_torch.evaluation.benchmark.protocol import make_windows
+    from navintent_torch.evaluation.benchmark.runner import (
+        PF_SALT,
+        BenchmarkSettings,
+        cv_forecast,
+        fit_cv_spread,
+        observe_windows,
+    )
     from navintent_torch.inference.predictions import geometric_median
     from navintent_torch.inference.rng import TrajectoryRNG
-    from navintent_torch.workflows.benchmark import scene_model
-    from navintent_torch.workflows.fit_model import QUICK_FIT
 
-    plans, _ = plan_scenes(args.data, [args.fold])
-    if not plans:
-        raise SystemExit(f"scene {args.fold} not found in {args.data}")
-    plan, proto = plans[0], BenchmarkProtocol()
-    train = [p for p in plan.train_files if p.parent.name == "train"]
-    val = [p for p in plan.train_files if p.parent.name == "val"]
-    w = make_windows(val, "val", proto, 0)
-    w = w.index(torch.linspace(0, len(w) - 1, min(args.windows, len(w))).long())
-    model = scene_model("fit", plan, h=proto.annotation_step, progress=False, fit_overrides=QUICK_FIT)
+    f = fold_validation(args.data, args.fold, args.windows)
+    proto, train, w, model, obs, truth = f.protocol, f.train, f.windows, f.model, f.obs, f.truth
     S = BenchmarkSettings(n_samples=1000)
-    obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()
     step = obs[:, -1] - obs[:, -2]
     speed = torch.linalg.vector_norm(step, dim=-1) / proto.annotation_step
     along = step / torch.linalg.vector_norm(step, dim=-1, keepdim=True).clamp(min=1e-9)

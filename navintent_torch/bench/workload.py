@@ -429,7 +429,7 @@ def _memory_child(spec_path: str) -> dict:
         hb = spec["habit"]
         habit = HabitPrior(hb["log_table"], hb["controls"], HabitSettings(
             kind=hb["kind"], speed_edges=tuple(hb["speed_edges"]), pseudo_count=float(hb["pseudo_count"]),
-            floor=float(hb["floor"])))
+            floor=float(hb["floor"]), persistence=float(hb["persistence"])))
     cfg = FilterConfig(n_goals=int(spec["n_goals"]), betas=tuple(spec["betas"]), gammas=tuple(spec["gammas"]))
     filt = IntentFilter(BoltzmannPolicy(q, habit=habit), cfg)
     states, controls, mask = spec["states"], spec["controls"], spec["mask"]
@@ -450,7 +450,8 @@ def _memory_case(w: _Workload, B: int, threads: int) -> dict:
         table_path = Path(tmp) / "table.pt"
         w.table.save(table_path)
         hp = getattr(w.policy, "habit", None)
-        habit = {} if hp is None else {"log_table": hp.log_table.clone(), "controls": hp.controls.clone(),
+        habit = {} if hp is None else {"log_table": hp.chain_log_table.clone(), "controls": hp.controls.clone(),
+                                       "persistence": float(hp.settings.persistence),
                                        "kind": hp.settings.kind, "speed_edges": list(hp.settings.speed_edges),
                                        "pseudo_count": float(hp.settings.pseudo_count), "floor": float(hp.settings.floor)}
         spec = {"table": str(table_path), "states": states.clone(), "controls": controls.clone(),

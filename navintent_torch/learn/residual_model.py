@@ -10,7 +10,9 @@ its checkpoint records which one (:func:`base_model_record`) and loading refuses
 Identity of a base model (:func:`model_fingerprint`): the SHA-256
 (:func:`~navintent_torch.utils.checkpoints.payload_checksum`) of the parts the residual was
 fitted with: the TTR table's settings key, the step ``h``, the control set, the habit prior
-(settings and log table) and the filter's settings. Tensors are rounded to float32 before
+(its settings, without a persistence of 1 so that records from before the persistence still
+match, and its unmixed chain table, of which the prior's table is a function) and the filter's
+settings. Tensors are rounded to float32 before
 hashing, so a model and its saved-and-loaded copy (the habit table is saved in float64 and
 loaded in the table's dtype) have the same fingerprint whether the model runs in float32 or
 float64. The forecast settings are *not* part of it: the residual does not depend on them, and

@@ -236,6 +236,12 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
     assert m.info["fit"]["n_habit_pieces"] == [hab_f.n, hab_v.n]
 
 
+@pytest.mark.parametrize("bad", [(), (1.5,), (-0.1,), (True,), (float("nan"),)])
+def test_config_refuses_bad_persistences(bad):
+    with pytest.raises(ValueError, match="habit_persistences"):
+        FitModelConfig(habit_persistences=bad)
+
+
 def test_config_refuses_an_unknown_start():
     with pytest.raises(ValueError, match="starts"):
         FitModelConfig(starts=("kalman",))
