@@ -53,7 +53,6 @@ def test_every_pf_variant_has_its_model(small_table):
     from navintent_torch.evaluation.benchmark.runner import PF_VARIANTS
     from navintent_torch.inference.filter import FilterConfig
     from navintent_torch.inference.human_model import ForecastConfig, HumanModel
-    from navintent_torch.learn.fit_model import ablations
     from navintent_torch.model.habit import HabitPrior, HabitSettings
     from navintent_torch.model.policy import BoltzmannPolicy
     thesis = scene_model("thesis", table=small_table, h=0.4)
