@@ -87,6 +87,11 @@ class ForecastConfig:
             (its marginal over transitions), so a noisy control estimate is not carried into the
             forecast; from the second step each particle's own last control. No effect on a
             state-free habit or without one.
+        cell_jitter: move each sampled grid control by a triangular offset of one grid spacing
+            (:func:`~navintent_torch.inference.predict.predict_pf`'s ``cell_jitter``): the
+            continuous controls of the habit's interpolated likelihood; meant for a habit fitted
+            by EM on that likelihood (``fit_habit(..., em_iterations > 0)``), which sharpens
+            toward grid controls.
         point: the point forecast of the particles (:data:`~navintent_torch.inference.predictions.POINT_KINDS`):
             ``"mean"`` (the thesis) or ``"median"``, the geometric median, which minimises the
             expected distance that ADE/FDE average (:meth:`HumanModel.point_xy`).
@@ -101,8 +106,11 @@ class ForecastConfig:
     start: str = "tracker"
     point: str = "mean"
     habit_start: str = "tracker"
+    cell_jitter: bool = False
 
     def __post_init__(self):
+        if not isinstance(self.cell_jitter, bool):
+            raise ValueError(f"cell_jitter must be a bool, got {self.cell_jitter!r}")
         if self.habit_start not in HABIT_STARTS:
             raise ValueError(f"habit_start must be one of {HABIT_STARTS}, got {self.habit_start!r}")
         if self.point not in POINT_KINDS:
@@ -223,7 +231,8 @@ class HumanModel(torch.nn.Module):
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale
         return predict_pf(self.policy, states, belief, k_steps, n_particles=n_particles or fc.n_particles,
                           generator=generator, return_all_steps=return_all_steps, state_std=sd,
-                          control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale)
+                          control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
+                          cell_jitter=fc.cell_jitter)
 
     def point_xy(self, prediction) -> torch.Tensor:
         """``(B, 2)`` the point forecast (m) of one of :meth:`predict`'s predictions, as

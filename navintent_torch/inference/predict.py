@@ -43,6 +43,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from ..kernels.build import fused_enabled
+from ..model.control_grid import grid_spacing
 from ..model.dynamics import V_MAX, _step, check_states, step, wrap_angle
 from ..model.policy import check_policy
 from ..model.value import from_goal_frame, to_goal_frame
@@ -180,7 +181,7 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
                n_particles: int = 200, generator: torch.Generator | int | None = None,
                return_all_steps: bool = True, progress: bool = False, state_std: torch.Tensor | None = None,
                control_jitter: tuple[float, float] | None = None, tail_fraction: float = 0.0,
-               tail_scale: float = 1.0):
+               tail_scale: float = 1.0, cell_jitter: bool = False):
     """Particle forecast of the states ``k`` steps ahead.
 
     Each of ``M = n_particles`` particles per trajectory draws a joint
@@ -201,7 +202,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     trajectory) the same draws come from trajectory ``b``'s own stream instead, so a
     trajectory's particles do not depend on the others in the batch nor on its position in it
     (draw calls in the same order: the uniforms, the start-state normals where ``state_std`` is
-    given, the control jitter's normals where ``control_jitter`` is given).
+    given, the control jitter's normals where ``control_jitter`` is given, the cell jitter's
+    uniforms where ``cell_jitter`` is on).
 
     Args:
         policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy`.
@@ -224,6 +226,13 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             the sampled grid control. The normals are drawn after all others.
         tail_fraction: share in ``[0, 1)`` of the particles (the first ``round(tail_fraction M)``)
             whose start noise is ``tail_scale`` times ``state_std``: a heavy-tailed start spread.
+        cell_jitter: move each sampled grid control by a triangular offset of half-width one grid
+            spacing per axis (``spacing * (U1 - U2)``, the grid must be evenly spaced): the
+            continuous control density whose bilinear interpolation is the likelihood the filter
+            scores observed controls with (a mixture of the grid's hat functions, weighted by the
+            policy's probabilities; an edge control's hat reaches half a spacing past the bound).
+            Added to ``control_jitter`` where both are given; the habit's context stays the grid
+            control. The uniforms are drawn after all others.
 
     Returns:
         A dict ``{k: ParticlePrediction}`` (``states (B, M, 4)``, ``log_w (B, M)``
@@ -301,6 +310,11 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         jn = (gen.randn((K, M, 2), dtype=dtype, device=device) if per_trajectory
               else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device))
         jit = (jn * torch.tensor(control_jitter, dtype=dtype, device=device)).unbind(1)  # K of (B, M, 2)
+    if cell_jitter:
+        cn = (gen.rand((K, M, 4), dtype=dtype, device=device) if per_trajectory
+              else torch.rand((B, K, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device))
+        cj = ((cn[..., 0::2] - cn[..., 1::2]) * grid_spacing(controls)).unbind(1)  # K of (B, M, 2)
+        jit = cj if jit is None else tuple(a + b for a, b in zip(jit, cj))
     habit = getattr(policy, "habit", None)
     u = None
     fused = pf_step_table(policy, z) if (local and fused_enabled()) else None

@@ -87,6 +87,13 @@ class FitModelConfig:
         beta_grids, gamma_grids: candidate hypothesis grids.
         walks: candidate ``(walk_sigma, zeta_threshold)`` pairs.
         em_iterations: EM steps for the (beta, gamma) prior.
+        habit_em_iterations: candidates (step 1, by the same held-out likelihood) for the EM
+            iterations of the habit's counts (:func:`~navintent_torch.learn.habit.fit_habit`); 0 (the
+            default, alone) shares each control among its grid corners by the bilinear weights. More
+            iterations raise the likelihood of the smoothed validation controls by about 0.2 nats
+            but forecast worse (README, "What did not help"), so they are not searched by default.
+        cell_jitters: candidates for ``ForecastConfig.cell_jitter`` (tuned with the spread, step 5);
+            by default only off (the same README section).
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions.
@@ -117,6 +124,7 @@ class FitModelConfig:
     habit_speed_edges: tuple[tuple[float, ...], ...] = ((), (0.4, 0.9, 1.4))
     pseudo_counts: tuple[float, ...] = (0.5, 5.0)
     habit_persistences: tuple[float, ...] = (1.0, 0.75, 0.5)
+    habit_em_iterations: tuple[int, ...] = (0,)
     targets: tuple[str, ...] = ("pose", "position")
     v_maxes: tuple[float, ...] = (2.2, 1.6)
     motion_fractions: tuple[float, ...] = (0.0, 0.5, 0.9)
@@ -127,6 +135,7 @@ class FitModelConfig:
     em_iterations: int = 5
     noise_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
     control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.25, 0.15), (0.5, 0.3))
+    cell_jitters: tuple[bool, ...] = (False,)
     tail_fractions: tuple[float, ...] = (0.0, 0.05)
     tail_scale: float = 4.0
     starts: tuple[str, ...] = ("tracker", "last_step")
@@ -158,6 +167,11 @@ class FitModelConfig:
         if len(self.habit_persistences) == 0 or any(isinstance(x, bool) or not 0.0 <= x <= 1.0
                                                     for x in self.habit_persistences):
             raise ValueError(f"habit_persistences must be a non-empty selection of [0, 1], got {self.habit_persistences}")
+        if len(self.habit_em_iterations) == 0 or any(isinstance(x, bool) or not isinstance(x, int) or x < 0
+                                                     for x in self.habit_em_iterations):
+            raise ValueError(f"habit_em_iterations must be whole numbers >= 0, got {self.habit_em_iterations}")
+        if len(self.cell_jitters) == 0 or any(not isinstance(x, bool) for x in self.cell_jitters):
+            raise ValueError(f"cell_jitters must be a non-empty selection of (False, True), got {self.cell_jitters}")
         if len(self.habit_starts) == 0 or any(x not in HABIT_STARTS for x in self.habit_starts):
             raise ValueError(f"habit_starts must be a non-empty selection of {HABIT_STARTS}, got {self.habit_starts}")
         if len(self.points) == 0 or any(x not in POINT_KINDS for x in self.points):
@@ -444,23 +458,25 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     # 1. the habit prior, by held-out likelihood under p0 alone (on the habit's own pieces)
     hab_f, hab_v = habit_pieces
     record["n_habit_pieces"] = [hab_f.n, hab_v.n]
-    best_h, best_hs, best_ll = None, None, -math.inf
+    best_h, best_hs, best_ll, best_em = None, None, -math.inf, 0
     by_kind: dict = {}  # the best habit of each kind, for the forecast's own check below
     scores = []
     for kind in cfg.habit_kinds:
         for edges in cfg.habit_speed_edges:
             for pc in cfg.pseudo_counts:
-                hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc)
-                hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs)
-                ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
-                scores.append({"habit": _jsonable(asdict(hs)), "val_ll": ll})
-                if ll > by_kind.get(kind, (None, None, -math.inf))[2]:
-                    by_kind[kind] = (hp, hs, ll)
-                if ll > best_ll:
-                    best_h, best_hs, best_ll = hp, hs, ll
-    record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs))})
+                for em in cfg.habit_em_iterations:
+                    hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc)
+                    hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs, em_iterations=em)
+                    ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
+                    scores.append({"habit": _jsonable(asdict(hs)), "em_iterations": em, "val_ll": ll})
+                    if ll > by_kind.get(kind, (None, None, -math.inf))[2]:
+                        by_kind[kind] = (hp, hs, ll, em)
+                    if ll > best_ll:
+                        best_h, best_hs, best_ll, best_em = hp, hs, ll, em
+    record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs)),
+                            "em_iterations": best_em})
     say(f"[fit-model] habit prior: {best_hs.kind}, speed bins {best_hs.speed_edges}, pseudo-count "
-        f"{best_hs.pseudo_count:g}: {best_ll:.4f} nats per validation control under p0 alone")
+        f"{best_hs.pseudo_count:g}, {best_em} EM iterations: {best_ll:.4f} nats per validation control under p0 alone")
 
     # 2-3. coordinate ascent on the online filter's validation likelihood
     state = {"target": "pose", "v_max": 2.2, "motion": cfg.motion_fractions[0], "betas": cfg.beta_grids[0],
@@ -529,14 +545,14 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
 
     # 5. the forecast's start and spread, by the validation forecast NLL
     spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0],
-              "habit_start": cfg.habit_starts[0], "point": cfg.points[0]}
+              "habit_start": cfg.habit_starts[0], "point": cfg.points[0], "cell": cfg.cell_jitters[0]}
 
     def with_spread(sp, base=None) -> HumanModel:
         base = model if base is None else base
         fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
                             control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
                             tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"],
-                            point=sp["point"], habit_start=sp["habit_start"])
+                            point=sp["point"], habit_start=sp["habit_start"], cell_jitter=bool(sp["cell"]))
         return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
@@ -551,6 +567,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         for label, key, cands in (("forecast start", "start", starts),
                                   ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
                                   ("start spread", "noise", cfg.noise_scales),
+                                  ("cell jitter", "cell", cfg.cell_jitters),
                                   ("control jitter", "jitter", cfg.control_jitters),
                                   ("heavy tail", "tail", cfg.tail_fractions)):
             if not cands:
@@ -581,29 +598,30 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     # persistence) and each grid, the rest kept, each compared with its own spread (tuned as in 5.:
     # a structure is worth its calibrated forecast)
     if "markov" in by_kind:
-        mhs = by_kind["markov"][1]
+        mhs, mem = by_kind["markov"][1], by_kind["markov"][3]
         for lam in cfg.habit_persistences:
             if lam != mhs.persistence:
                 hs_l = replace(mhs, persistence=float(lam))
                 by_kind[f"markov {lam:g}"] = (fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls,
-                                                        hs_l), hs_l, None)
-    tried = [{"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]), "spread": _jsonable(spread),
+                                                        hs_l, em_iterations=mem), hs_l, None, mem)
+    tried = [{"habit": _jsonable(asdict(best_hs)), "em_iterations": best_em, "betas": _jsonable(state["betas"]),
+              "spread": _jsonable(spread),
               **_jsonable(sc)}]
     cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids
              if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))]
     best_kind = None
     for kind, betas in cands:  # every pair: one coordinate at a time misses a better pair
-        hfit = by_kind[kind][:2]
+        hfit, em_k = by_kind[kind][:2], by_kind[kind][3]
         st = dict(state, betas=tuple(betas))
         alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
         s0 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
         sp2, s2 = tune_spread(spread, s0, base=alt, log=False)
-        tried.append({"habit": _jsonable(asdict(hfit[1])), "betas": _jsonable(st["betas"]), "spread": _jsonable(sp2),
-                      **_jsonable(s2)})
+        tried.append({"habit": _jsonable(asdict(hfit[1])), "em_iterations": em_k, "betas": _jsonable(st["betas"]),
+                      "spread": _jsonable(sp2), **_jsonable(s2)})
         if _forecast_better(s2, sc, cfg):
-            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2)
+            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2, em_k)
     if best_kind is not None:
-        (best_h, best_hs), state, prior, spread = best_kind
+        (best_h, best_hs), state, prior, spread, best_em = best_kind
     record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,
                             "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]),
                                        "spread": _jsonable(spread)}})
@@ -628,7 +646,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     final = with_spread(spread)
     final.forecast = replace(final.forecast, n_particles=ForecastConfig().n_particles)
     record["chosen"] = {"model": _jsonable(state), "prior": _jsonable(prior), "habit": _jsonable(asdict(best_hs)),
-                        "spread": _jsonable(spread)}
+                        "habit_em_iterations": best_em, "spread": _jsonable(spread)}
     record["validation"] = {"control_ll": cur, "forecast": _jsonable(sc)}
     record["seconds"] = time.perf_counter() - t_start
     final.info = {"fit": record}

@@ -11,11 +11,14 @@ by which :mod:`navintent_torch.learn.fit_model` chooses the conditioning and the
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from ..inference.controls import control_log_likelihood
 from ..model.control_grid import control_grid, interpolation_weights
 from ..model.habit import HabitPrior, HabitSettings
+from ..utils.validation import check_int
 
 __all__ = ["transition_counts", "fit_habit", "habit_log_likelihood"]
 
@@ -30,7 +33,8 @@ def _valid_controls(states: torch.Tensor, controls: torch.Tensor, mask: torch.Te
 
 
 def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
-                      control_set: torch.Tensor, settings: HabitSettings, tolerance: float = 1e-3) -> torch.Tensor:
+                      control_set: torch.Tensor, settings: HabitSettings, tolerance: float = 1e-3,
+                      log_table: torch.Tensor | None = None) -> torch.Tensor:
     """``(S, C, U)`` fractional transition counts of the controls of padded tracks.
 
     Args:
@@ -41,6 +45,12 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
         control_set: ``(U, 2)`` the product control grid.
         settings: the :class:`~navintent_torch.model.habit.HabitSettings` (conditioning).
         tolerance: see :func:`~navintent_torch.model.control_grid.interpolation_weights`.
+        log_table: optional ``(S, C, U)`` log-probabilities of a current estimate (a prior's
+            ``chain_log_table``): each control's (or transition's) unit count is then shared among
+            its corners (corner pairs) in proportion to ``weight x probability`` under it, the
+            expected counts of an EM step for the interpolated likelihood the filter uses
+            (:func:`~navintent_torch.inference.controls.control_log_likelihood`); ``None``: in
+            proportion to the weights alone (the first step from a uniform estimate).
 
     Returns:
         float64 counts: row ``(s, c)`` for speed bin ``s`` and previous control ``c`` (``c = U``,
@@ -61,25 +71,52 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
     sbin = (torch.bucketize(speeds.contiguous(), edges, right=True) if edges.numel()
             else torch.zeros(speeds.shape, dtype=torch.int64))
     none_row = C - 1
+    if log_table is not None:
+        if tuple(log_table.shape) != (S, C, U):
+            raise ValueError(f"log_table must be {(S, C, U)} for {settings}, got {tuple(log_table.shape)}")
+        lt = log_table.detach().double().reshape(-1)
     # the marginal ("no previous control") row
     flat = (sbin[..., None] * C + none_row) * U + idx
-    counts.index_put_((flat.reshape(-1),), w.reshape(-1), accumulate=True)
+    wm = w if log_table is None else _responsibilities(w, lt[flat])
+    counts.index_put_((flat.reshape(-1),), wm.reshape(-1), accumulate=True)
     if settings.kind == "markov":
         prev_ok = ok[:, :-1] & ok[:, 1:]  # both the previous and this control observed
         pi, pw = idx[:, :-1], w[:, :-1] * prev_ok[..., None]  # previous control's corners
         ci, cw = idx[:, 1:], w[:, 1:] * prev_ok[..., None]
         sb = sbin[:, 1:]
         flat = ((sb[..., None, None] * C + pi[..., :, None]) * U + ci[..., None, :])  # (B, T-2, 4, 4)
-        counts.index_put_((flat.reshape(-1),), (pw[..., :, None] * cw[..., None, :]).reshape(-1), accumulate=True)
+        pair = pw[..., :, None] * cw[..., None, :]
+        if log_table is not None:
+            n = pair.shape[:-2]
+            pair = _responsibilities(pair.reshape(*n, 16), lt[flat].reshape(*n, 16)).reshape(pair.shape)
+        counts.index_put_((flat.reshape(-1),), pair.reshape(-1), accumulate=True)
     return counts.reshape(S, C, U)
 
 
+def _responsibilities(w: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
+    """``w * p`` renormalized to the total of ``w`` over the last dimension (zero rows stay zero)."""
+    lw = torch.where(w > 0, w.log(), torch.full_like(w, -math.inf))
+    r = torch.softmax(lw + logp, -1)
+    return torch.where(w.sum(-1, keepdim=True) > 0, r * w.sum(-1, keepdim=True), torch.zeros_like(w))
+
+
 def fit_habit(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None, control_set: torch.Tensor,
-              settings: HabitSettings) -> HabitPrior:
+              settings: HabitSettings, em_iterations: int = 0) -> HabitPrior:
     """The :class:`~navintent_torch.model.habit.HabitPrior` of ``settings`` estimated from the
-    controls of padded tracks (arguments as :func:`transition_counts`), in ``control_set``'s dtype."""
+    controls of padded tracks (arguments as :func:`transition_counts`), in ``control_set``'s dtype.
+
+    ``em_iterations = 0`` shares each control among its grid corners by the bilinear weights (one
+    EM step from a uniform prior); each further iteration re-shares it by weight times the current
+    chain's probability (an EM step of the MAP estimate, the pseudo-count the Dirichlet prior):
+    the likelihood the filter scores observed controls with never falls, and the prior sharpens
+    toward the grid controls the data sit between (module docstring)."""
+    check_int(em_iterations, "em_iterations", minimum=0)
     counts = transition_counts(states, controls, mask, control_set, settings)
-    return HabitPrior.from_counts(counts.to(control_set.dtype), control_set, settings)
+    hp = HabitPrior.from_counts(counts.to(control_set.dtype), control_set, settings)
+    for _ in range(em_iterations):
+        counts = transition_counts(states, controls, mask, control_set, settings, log_table=hp.chain_log_table)
+        hp = HabitPrior.from_counts(counts.to(control_set.dtype), control_set, settings)
+    return hp
 
 
 def habit_log_likelihood(habit: HabitPrior, states: torch.Tensor, controls: torch.Tensor,

@@ -13,7 +13,7 @@ import torch
 
 from .dynamics import check_states, product_axes
 
-__all__ = ["control_grid", "interpolation_weights"]
+__all__ = ["control_grid", "grid_spacing", "interpolation_weights"]
 
 
 # -- continuous controls ---------------------------------------------------------
@@ -36,6 +36,26 @@ def control_grid(controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         raise ValueError("the policy's controls are not an omega-major product grid of increasing values; "
                          "continuous controls cannot be interpolated (pass control indices instead)")
     return axes
+
+
+def grid_spacing(controls: torch.Tensor, rtol: float = 1e-6) -> torch.Tensor:
+    """``(2,)`` the spacing ``(d_omega [rad/s], d_a [m/s^2])`` of an evenly spaced product grid
+    (0 on an axis with one value), in ``controls``' dtype and device.
+
+    Raises:
+        ValueError: the set is not a product grid, or an axis is not evenly spaced.
+    """
+    out = []
+    for name, ax in zip(("turn rate", "acceleration"), control_grid(controls)):
+        d = ax[1:] - ax[:-1]
+        if d.numel() == 0:
+            out.append(ax.new_zeros(()))
+            continue
+        if bool(((d - d[0]).abs() > rtol * d[0].abs().clamp_min(1e-12)).any()):
+            raise ValueError(f"the {name} axis of the control grid is not evenly spaced ({ax.tolist()}): a cell "
+                             "jitter needs one spacing per axis")
+        out.append(d[0])
+    return torch.stack(out)
 
 
 def _axis_weights(x: torch.Tensor, nodes: torch.Tensor):

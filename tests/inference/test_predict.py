@@ -605,3 +605,49 @@ def test_a_float32_belief_works_with_float64_states(small_policy, cast):
     with pytest.raises(ValueError) as err:
         predict_bf(small_policy, z64, near, 1)
     assert "probability 1.0003" in str(err.value)
+
+
+def _peaked_habit_policy(q, u: int = 17):
+    """A state-free habit with all but 1e-8 of its mass on control ``u`` (omega = a = 0 for 17)."""
+    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    lp = torch.full((1, 1, U), -30.0, dtype=torch.float64)
+    lp[0, 0, u] = 0.0
+    lp = lp - torch.logsumexp(lp, -1, keepdim=True)
+    return BoltzmannPolicy(q, habit=HabitPrior(lp.to(q.controls.dtype), q.controls, HabitSettings("state_free")))
+
+
+def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):
+    """beta = 0 and a habit on one control: the one-step turn rate and acceleration are that control
+    plus independent triangular offsets of half-width one spacing (0.5 rad/s, 0.5 m/s^2): variance
+    spacing^2 / 6, three quarters within half a spacing."""
+    from navintent_torch.model.control_grid import grid_spacing
+    pol = _peaked_habit_policy(policy.q)
+    assert_close(grid_spacing(pol.controls), torch.tensor([0.5, 0.5]), atol=1e-7)
+    belief = make_belief(1, 2, betas=(0.0,), gammas=(0.9,), dtype=torch.float64)
+    z = torch.tensor([[0.0, 0.0, 0.0, 1.0]], dtype=torch.float64)
+    M, h = 40000, pol.q.h
+    one = predict_pf(pol, z, belief, 1, n_particles=M, generator=2, cell_jitter=True, return_all_steps=False)
+    w = (one.states[0, :, 2] - z[0, 2]) / h
+    a = (one.states[0, :, 3] - z[0, 3]) / h
+    for x in (w, a):
+        assert float(x.abs().max()) <= 0.5 + 1e-9
+        assert float(x.mean()) == pytest.approx(0.0, abs=0.005)
+        assert float(x.var()) == pytest.approx(0.25 / 6, abs=0.0015)
+        assert float((x.abs() < 0.25).double().mean()) == pytest.approx(0.75, abs=0.01)
+    assert abs(float(torch.corrcoef(torch.stack([w, a]))[0, 1])) < 0.02
+    # with a Gaussian jitter beside it the variances add; off, the grid control exactly
+    both = predict_pf(pol, z, belief, 1, n_particles=M, generator=2, cell_jitter=True, control_jitter=(0.2, 0.1),
+                      return_all_steps=False)
+    wb = (both.states[0, :, 2] - z[0, 2]) / h
+    assert float(wb.var()) == pytest.approx(0.25 / 6 + 0.04, abs=0.002)
+    off = predict_pf(pol, z, belief, 1, n_particles=M, generator=2, return_all_steps=False)
+    assert float(((off.states[0, :, 2] - z[0, 2]) / h).abs().max()) < 1e-9
+
+
+def test_cell_jitter_needs_an_evenly_spaced_grid():
+    from navintent_torch.model.control_grid import grid_spacing
+    ok = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor([-0.5, 0.5]))
+    assert_close(grid_spacing(ok), torch.tensor([1.0, 1.0]), atol=0)
+    bad = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 2.0]), torch.tensor([-0.5, 0.5]))
+    with pytest.raises(ValueError, match="turn rate axis .* not evenly spaced"):
+        grid_spacing(bad)

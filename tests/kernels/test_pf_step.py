@@ -28,7 +28,7 @@ def setup(small_q):
 
 
 @pytest.mark.parametrize("habit", [False, True])
-@pytest.mark.parametrize("jitter", [None, (0.2, 0.1)])
+@pytest.mark.parametrize("jitter", [None, (0.2, 0.1), "cell"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fused_matches_tensor_path(small_q, setup, monkeypatch, habit, jitter, dtype):
     q = copy.deepcopy(small_q).to(dtype)
@@ -42,9 +42,10 @@ def test_fused_matches_tensor_path(small_q, setup, monkeypatch, habit, jitter, d
     for k in range(3):
         b = flt.update(b, s[:, k], c[:, k], generator=0)
     z, sd = s[:, 3], torch.full((6, 4), 0.05, dtype=dtype)
-    fused = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, control_jitter=jitter)
+    kw = dict(cell_jitter=True) if jitter == "cell" else dict(control_jitter=jitter)
+    fused = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, **kw)
     monkeypatch.setenv("NAVINTENT_FUSED", "0")
-    ref = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, control_jitter=jitter)
+    ref = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, **kw)
     for k in (1, 4, 8):
         d = (fused[k].states - ref[k].states).abs().amax(-1)
         # the same draws; a draw within round-off of a CDF step may pick the neighbouring control

@@ -79,6 +79,55 @@ def test_habit_log_likelihood_by_hand(small_q):
     assert habit_log_likelihood(hp2, s, c, m) > got
 
 
+def test_em_step_by_hand(small_q):
+    """One EM step shares a control (a transition) among its corners (corner pairs) by weight x probability."""
+    ctrl = small_q.controls.double()
+    s, c, m = _track_batch([0, 3], ctrl)
+    c[0, 0] = 0.5 * (ctrl[0] + ctrl[1])  # halfway between controls 0 and 1
+    settings = HabitSettings("markov")
+    p = torch.full((1, 36, 35), 1e-3, dtype=torch.float64)
+    p[0, 35, 0], p[0, 35, 1] = 0.8, 0.2  # the marginal row: 0 four times as likely as 1
+    p[0, 0, 3], p[0, 1, 3] = 0.3, 0.9  # after 1 the next control 3 is three times as likely as after 0
+    counts = transition_counts(s, c, m, ctrl, settings, log_table=p.log())
+    assert_close(counts[0, 35, :2], torch.tensor([0.8, 0.2], dtype=torch.float64), atol=1e-12)
+    assert float(counts[0, 35, 3]) == pytest.approx(1.0)  # an exact grid control keeps its unit count
+    assert_close(counts[0, :2, 3], torch.tensor([0.25, 0.75], dtype=torch.float64), atol=1e-12)
+    assert float(counts.sum()) == pytest.approx(3.0)  # 2 controls + 1 transition, whatever the table
+    with pytest.raises(ValueError, match="log_table must be"):
+        transition_counts(s, c, m, ctrl, settings, log_table=p[:, :35].log())
+
+
+def test_em_from_a_uniform_table_is_the_weight_count(small_q):
+    ctrl = small_q.controls.double()
+    g = torch.Generator().manual_seed(4)
+    s = torch.zeros(3, 9, 4, dtype=torch.float64)
+    s[..., 3] = torch.rand(3, 9, generator=g, dtype=torch.float64) * 2
+    c = torch.stack([(torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 3,
+                     (torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 2], -1)
+    for st in (HabitSettings("markov", speed_edges=(1.0,)), HabitSettings("state_free")):
+        flat = torch.full((st.n_speed_bins, st.n_contexts(35), 35), -math.log(35), dtype=torch.float64)
+        assert_close(transition_counts(s, c, None, ctrl, st, log_table=flat), transition_counts(s, c, None, ctrl, st),
+                     atol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["state_free", "markov"])
+def test_em_never_lowers_the_likelihood(small_q, kind):
+    """EM on the interpolated likelihood: each iteration's training likelihood at least the last one's
+    (a vanishing pseudo-count and floor, so the MAP step is the ML step)."""
+    ctrl = small_q.controls.double()
+    g = torch.Generator().manual_seed(5)
+    s = torch.zeros(6, 15, 4, dtype=torch.float64)
+    s[..., 3] = 1.0
+    c = torch.stack([torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1.5, 1.5),
+                     torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1, 1)], -1)
+    st = HabitSettings(kind, pseudo_count=1e-9, floor=1e-12)
+    lls = [habit_log_likelihood(fit_habit(s, c, None, ctrl, st, em_iterations=k), s, c) for k in range(6)]
+    assert all(b >= a - 1e-9 for a, b in zip(lls, lls[1:])), lls
+    assert lls[-1] > lls[0] + 0.05  # continuous controls between grid nodes: EM sharpens toward the nodes
+    with pytest.raises(ValueError, match="em_iterations"):
+        fit_habit(s, c, None, ctrl, st, em_iterations=-1)
+
+
 @pytest.fixture(scope="module")
 def tiny_fit(small_table, small_policy):
     people = make_dataset(16, seed=3, policy=small_policy, progress=False)
@@ -87,7 +136,8 @@ def tiny_fit(small_table, small_policy):
                          beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
                          pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), noise_scales=(1.0, 3.0),
                          control_jitters=((0.0, 0.0), (0.3, 0.2)), tail_fractions=(0.0,), em_iterations=1,
-                         spread_particles=40, max_pieces=40, horizons=(0.6, 1.2))
+                         spread_particles=40, max_pieces=40, horizons=(0.6, 1.2), habit_em_iterations=(0, 2),
+                         cell_jitters=(False, True))
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     return model, tracks, cfg
 
@@ -99,8 +149,15 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     start = next(s for s in rec["steps"] if s["part"] == "start")["val_ll"]
     assert rec["validation"]["control_ll"] >= start - 1e-9
     parts = [s["part"] for s in rec["steps"]]
-    for p in ("habit", "goal family", "goal proposals", "beta grid", "start spread", "control jitter"):
+    for p in ("habit", "goal family", "goal proposals", "beta grid", "start spread", "cell jitter", "control jitter"):
         assert p in parts
+    # step 1: every habit candidate at every EM count, the chosen one the best held-out likelihood
+    s1 = next(s for s in rec["steps"] if s["part"] == "habit")
+    assert {c["em_iterations"] for c in s1["candidates"]} == {0, 2}
+    top = max(s1["candidates"], key=lambda c: c["val_ll"])
+    assert (top["em_iterations"], top["habit"]) == (s1["em_iterations"], s1["chosen"])
+    cell = next(s for s in rec["steps"] if s["part"] == "cell jitter")
+    assert {c["value"] for c in cell["candidates"]} == {False, True}
     # step 6: every (habit kind and persistence, beta grid) pair tried by the forecast (coverage band,
     # then NLL), the best kept
     s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
@@ -114,13 +171,16 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         assert c["coverage_miss"] == pytest.approx(max(max(0.0, lo - v, v - hi) for v in c["coverage90"].values()))
     best = min(s6["candidates"], key=key)
     for c in s6["candidates"][1:]:  # each pair's own spread; the habit's first context only where it acts
-        assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point"}
+        assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point", "cell"}
         if c["habit"]["kind"] == "state_free":
             assert c["spread"]["habit_start"] == "tracker"
     assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
     assert model.policy.habit.settings == HabitSettings(**{k: tuple(v) if isinstance(v, list) else v
                                                          for k, v in s6["chosen"]["habit"].items()})
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
+    chosen6 = min(s6["candidates"], key=key)
+    assert rec["chosen"]["habit_em_iterations"] == chosen6["em_iterations"]
+    assert model.forecast.cell_jitter == rec["chosen"]["spread"]["cell"]
     # step 7: the point forecast with the lower validation ADE over the path, every other score the same
     s7 = next(s for s in rec["steps"] if s["part"] == "point forecast")
     assert {c["value"] for c in s7["candidates"]} == {"mean", "median"}
@@ -240,6 +300,13 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
 def test_config_refuses_bad_persistences(bad):
     with pytest.raises(ValueError, match="habit_persistences"):
         FitModelConfig(habit_persistences=bad)
+
+
+@pytest.mark.parametrize("kw", [dict(habit_em_iterations=()), dict(habit_em_iterations=(-1,)),
+                                dict(habit_em_iterations=(1.5,)), dict(cell_jitters=()), dict(cell_jitters=(1,))])
+def test_config_refuses_bad_habit_em_and_cell_candidates(kw):
+    with pytest.raises(ValueError, match="habit_em_iterations|cell_jitters"):
+        FitModelConfig(**kw)
 
 
 def test_config_refuses_an_unknown_start():

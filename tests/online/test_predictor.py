@@ -31,13 +31,13 @@ from navintent_torch.utils.paths import default_data_dir
 def _model(small_table, h=0.2, M=24, dtype=torch.float64, extended=False):
     """The thesis model with fewer goal particles (and forecast particles): the tests are about the
     streaming layer, not the sizes. ``extended``: with motion proposals (they use the tracker's
-    heading uncertainty), control jitter and a heavy-tailed start (more random draws)."""
+    heading uncertainty), control and cell jitter and a heavy-tailed start (more random draws)."""
     base = HumanModel.thesis(small_table, h=h)
     cfg = replace(base.config, n_goals=12)
     fc = ForecastConfig(n_particles=M)
     if extended:
         cfg = replace(cfg, proposals=ProposalConfig(motion_fraction=0.5))
-        fc = ForecastConfig(n_particles=M, control_jitter=(0.2, 0.1), tail_fraction=0.1, tail_scale=3.0)
+        fc = ForecastConfig(n_particles=M, control_jitter=(0.2, 0.1), tail_fraction=0.1, tail_scale=3.0, cell_jitter=True)
     m = HumanModel(base.policy, cfg, fc, name="test")
     return copy.deepcopy(m).to(dtype)
 
