@@ -230,7 +230,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             spacing per axis (``spacing * (U1 - U2)``, the grid must be evenly spaced): the
             continuous control density whose bilinear interpolation is the likelihood the filter
             scores observed controls with (a mixture of the grid's hat functions, weighted by the
-            policy's probabilities; an edge control's hat reaches half a spacing past the bound).
+            policy's probabilities). An edge control's offset reaches a full spacing past the grid's
+            bound, where the likelihood, which clips observed controls to the bounds, has half a hat.
             Added to ``control_jitter`` where both are given; the habit's context stays the grid
             control. The uniforms are drawn after all others.
 
@@ -252,6 +253,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             raise ValueError(f"control_jitter must be two finite values >= 0, got {control_jitter}")
         if control_jitter == (0.0, 0.0):
             control_jitter = None
+    if not isinstance(cell_jitter, bool):
+        raise ValueError(f"cell_jitter must be a bool, got {cell_jitter!r}")
     if not (0.0 <= tail_fraction < 1.0) or not (tail_scale > 0 and math.isfinite(tail_scale)):
         raise ValueError(f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, {tail_scale}")
     gen = _make_generator(generator)

@@ -108,6 +108,8 @@ class FitModelConfig:
         coverage_tolerance: the misses of the band are compared in bins of this width (a miss
             under one bin counts as none: the validation coverage is itself an estimate).
         spread_particles: forecast particles while choosing the spread.
+        spread_passes: at most this many passes of the spread's coordinate ascent (step 5 and each
+            candidate of step 6), fewer where a pass changes nothing (1: one pass, as before).
         spread_every: forecast at every ``spread_every``-th state of whole validation tracks
             (``episode = None``).
         horizons: forecast horizons (s) of the spread criterion (``None``: one step, a quarter, half
@@ -133,10 +135,10 @@ class FitModelConfig:
     walks: tuple[tuple[tuple[float, float, float], float], ...] = (((0.2, 0.2, 0.1), 0.8),
                                                                    ((0.05, 0.05, 0.05), math.inf))
     em_iterations: int = 5
-    noise_scales: tuple[float, ...] = (0.5, 1.0, 2.0)
+    noise_scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
     control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.25, 0.15), (0.5, 0.3))
     cell_jitters: tuple[bool, ...] = (False,)
-    tail_fractions: tuple[float, ...] = (0.0, 0.05)
+    tail_fractions: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
     tail_scale: float = 4.0
     starts: tuple[str, ...] = ("tracker", "last_step")
     habit_starts: tuple[str, ...] = ("tracker", "marginal")
@@ -144,6 +146,7 @@ class FitModelConfig:
     coverage_band: tuple[float, float] | None = (0.85, 0.95)
     coverage_tolerance: float = 0.005
     spread_particles: int = 200
+    spread_passes: int = 3
     spread_every: int = 5
     horizons: tuple[float, ...] | None = None
     preset: str = "default"
@@ -167,6 +170,8 @@ class FitModelConfig:
         if len(self.habit_persistences) == 0 or any(isinstance(x, bool) or not 0.0 <= x <= 1.0
                                                     for x in self.habit_persistences):
             raise ValueError(f"habit_persistences must be a non-empty selection of [0, 1], got {self.habit_persistences}")
+        if isinstance(self.spread_passes, bool) or not isinstance(self.spread_passes, int) or self.spread_passes < 1:
+            raise ValueError(f"spread_passes must be a whole number >= 1, got {self.spread_passes!r}")
         if len(self.habit_em_iterations) == 0 or any(isinstance(x, bool) or not isinstance(x, int) or x < 0
                                                      for x in self.habit_em_iterations):
             raise ValueError(f"habit_em_iterations must be whole numbers >= 0, got {self.habit_em_iterations}")
@@ -564,30 +569,40 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         markov = hab is not None and hab.settings.kind == "markov"
         if not markov:  # no effect without a Markov habit: recorded as the default, not a leftover
             spread = dict(spread, habit_start=HABIT_STARTS[0])
-        for label, key, cands in (("forecast start", "start", starts),
-                                  ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
-                                  ("start spread", "noise", cfg.noise_scales),
-                                  ("cell jitter", "cell", cfg.cell_jitters),
-                                  ("control jitter", "jitter", cfg.control_jitters),
-                                  ("heavy tail", "tail", cfg.tail_fractions)):
-            if not cands:
-                continue
-            tried = []
-            for cand in cands:
-                sp = dict(spread, **{key: cand})
-                if sp == spread:
-                    tried.append({"value": _jsonable(cand), **_jsonable(sc)})
+        coords = (("forecast start", "start", starts),
+                  ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
+                  ("start spread", "noise", cfg.noise_scales),
+                  ("cell jitter", "cell", cfg.cell_jitters),
+                  ("control jitter", "jitter", cfg.control_jitters),
+                  ("heavy tail", "tail", cfg.tail_fractions))
+        scored = {}  # candidates already scored (a later pass re-visits them)
+        for n_pass in range(cfg.spread_passes):  # coordinate ascent until a pass changes nothing
+            at_start = dict(spread)
+            for label, key, cands in coords:
+                if not cands:
                     continue
-                s2 = _forecast_score(with_spread(sp, base), val_p, cfg, cfg.episode, cfg.seed)
-                tried.append({"value": _jsonable(cand), **_jsonable(s2)})
-                if _forecast_better(s2, sc, cfg):
-                    spread, sc = sp, s2
-            if not log:
-                continue
-            record["steps"].append({"part": label + tag, "candidates": tried, "chosen": _jsonable(spread),
-                                    **_jsonable(sc)})
-            say(f"[fit-model] {label}{tag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
-                f"{sc['coverage_mean']:.3f} (miss of the band {sc['coverage_miss']:.3f})")
+                tried = []
+                for cand in cands:
+                    sp = dict(spread, **{key: cand})
+                    if sp == spread:
+                        tried.append({"value": _jsonable(cand), **_jsonable(sc)})
+                        continue
+                    skey = repr(sorted(sp.items()))
+                    if skey not in scored:
+                        scored[skey] = _forecast_score(with_spread(sp, base), val_p, cfg, cfg.episode, cfg.seed)
+                    s2 = scored[skey]
+                    tried.append({"value": _jsonable(cand), **_jsonable(s2)})
+                    if _forecast_better(s2, sc, cfg):
+                        spread, sc = sp, s2
+                if not log:
+                    continue
+                ptag = f" (pass {n_pass + 1})" if n_pass else ""
+                record["steps"].append({"part": label + tag + ptag, "candidates": tried, "chosen": _jsonable(spread),
+                                        **_jsonable(sc)})
+                say(f"[fit-model] {label}{tag}{ptag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
+                    f"{sc['coverage_mean']:.3f} (miss of the band {sc['coverage_miss']:.3f})")
+            if spread == at_start:
+                break
         return spread, sc
 
     spread, sc = tune_spread(spread, sc)
@@ -704,7 +719,7 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     out["no calibrated spread"] = HumanModel(pol, model.config, replace(model.forecast, state_noise_scale=1.0,
                                                                         control_jitter=(0.0, 0.0), tail_fraction=0.0,
                                                                         tail_scale=1.0, start="tracker",
-                                                                        habit_start="tracker"),
+                                                                        habit_start="tracker", cell_jitter=False),
                                              name="no calibrated spread")
     # the point forecast: the particles' mean (the thesis's)
     out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),

@@ -74,7 +74,11 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
     if log_table is not None:
         if tuple(log_table.shape) != (S, C, U):
             raise ValueError(f"log_table must be {(S, C, U)} for {settings}, got {tuple(log_table.shape)}")
-        lt = log_table.detach().double().reshape(-1)
+        lt = log_table.detach().double()
+        if not bool(torch.isfinite(lt).all()) or bool((torch.logsumexp(lt, -1).abs() > 1e-6).any()):
+            raise ValueError("log_table must hold finite log-probabilities with rows normalized over the controls "
+                             "(a prior's chain_log_table)")
+        lt = lt.to(w.device).reshape(-1)
     # the marginal ("no previous control") row
     flat = (sbin[..., None] * C + none_row) * U + idx
     wm = w if log_table is None else _responsibilities(w, lt[flat])
@@ -107,9 +111,11 @@ def fit_habit(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor |
 
     ``em_iterations = 0`` shares each control among its grid corners by the bilinear weights (one
     EM step from a uniform prior); each further iteration re-shares it by weight times the current
-    chain's probability (an EM step of the MAP estimate, the pseudo-count the Dirichlet prior):
-    the likelihood the filter scores observed controls with never falls, and the prior sharpens
-    toward the grid controls the data sit between (module docstring)."""
+    chain's probability (an EM step for the interpolated likelihood the filter scores observed
+    controls with; the pseudo-count acts as a Dirichlet prior and the floor as a clip, so the
+    plain likelihood rises at every step only as both vanish, at persistence 1, and the "no
+    previous control" row is re-estimated on every control though the likelihood uses it at a
+    track's first one). The prior sharpens toward the grid controls the data sit between."""
     check_int(em_iterations, "em_iterations", minimum=0)
     counts = transition_counts(states, controls, mask, control_set, settings)
     hp = HabitPrior.from_counts(counts.to(control_set.dtype), control_set, settings)

@@ -38,23 +38,24 @@ def control_grid(controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return axes
 
 
-def grid_spacing(controls: torch.Tensor, rtol: float = 1e-6) -> torch.Tensor:
+def grid_spacing(controls: torch.Tensor, rtol: float = 1e-4) -> torch.Tensor:
     """``(2,)`` the spacing ``(d_omega [rad/s], d_a [m/s^2])`` of an evenly spaced product grid
-    (0 on an axis with one value), in ``controls``' dtype and device.
+    (0 on an axis with one value), in ``controls``' dtype and device; "evenly" within ``rtol`` of
+    the first spacing, checked in float64 (a float32 copy of an even grid passes).
 
     Raises:
         ValueError: the set is not a product grid, or an axis is not evenly spaced.
     """
     out = []
     for name, ax in zip(("turn rate", "acceleration"), control_grid(controls)):
-        d = ax[1:] - ax[:-1]
+        d = (ax[1:] - ax[:-1]).double()
         if d.numel() == 0:
             out.append(ax.new_zeros(()))
             continue
         if bool(((d - d[0]).abs() > rtol * d[0].abs().clamp_min(1e-12)).any()):
             raise ValueError(f"the {name} axis of the control grid is not evenly spaced ({ax.tolist()}): a cell "
                              "jitter needs one spacing per axis")
-        out.append(d[0])
+        out.append(d.mean().to(ax.dtype))
     return torch.stack(out)
 
 

@@ -646,8 +646,10 @@ def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):
 
 def test_cell_jitter_needs_an_evenly_spaced_grid():
     from navintent_torch.model.control_grid import grid_spacing
-    ok = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor([-0.5, 0.5]))
-    assert_close(grid_spacing(ok), torch.tensor([1.0, 1.0]), atol=0)
+    ok = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor([-0.5, 0.0, 0.5]))
+    assert_close(grid_spacing(ok), torch.tensor([1.0, 0.5]), atol=0)  # (omega, a), in that order
+    fine = torch.cartesian_prod(torch.linspace(-1.5, 1.5, 31, dtype=torch.float64), torch.tensor([0.0, 0.3], dtype=torch.float64))
+    assert_close(grid_spacing(fine.float()), torch.tensor([0.1, 0.3]), atol=1e-6)  # float32 round-off is even
     bad = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 2.0]), torch.tensor([-0.5, 0.5]))
     with pytest.raises(ValueError, match="turn rate axis .* not evenly spaced"):
         grid_spacing(bad)

@@ -85,16 +85,58 @@ def test_em_step_by_hand(small_q):
     s, c, m = _track_batch([0, 3], ctrl)
     c[0, 0] = 0.5 * (ctrl[0] + ctrl[1])  # halfway between controls 0 and 1
     settings = HabitSettings("markov")
-    p = torch.full((1, 36, 35), 1e-3, dtype=torch.float64)
-    p[0, 35, 0], p[0, 35, 1] = 0.8, 0.2  # the marginal row: 0 four times as likely as 1
+    p = torch.full((1, 36, 35), 1 / 35, dtype=torch.float64)
+    p[0, 35] = 0.05 / 33
+    p[0, 35, 0], p[0, 35, 1] = 0.8, 0.15  # the marginal row: 0 much likelier than 1
+    p[0, 0], p[0, 1] = 0.7 / 34, 0.1 / 34
     p[0, 0, 3], p[0, 1, 3] = 0.3, 0.9  # after 1 the next control 3 is three times as likely as after 0
     counts = transition_counts(s, c, m, ctrl, settings, log_table=p.log())
-    assert_close(counts[0, 35, :2], torch.tensor([0.8, 0.2], dtype=torch.float64), atol=1e-12)
+    assert_close(counts[0, 35, :2], torch.tensor([0.8, 0.15], dtype=torch.float64) / 0.95, atol=1e-12)
     assert float(counts[0, 35, 3]) == pytest.approx(1.0)  # an exact grid control keeps its unit count
     assert_close(counts[0, :2, 3], torch.tensor([0.25, 0.75], dtype=torch.float64), atol=1e-12)
     assert float(counts.sum()) == pytest.approx(3.0)  # 2 controls + 1 transition, whatever the table
     with pytest.raises(ValueError, match="log_table must be"):
         transition_counts(s, c, m, ctrl, settings, log_table=p[:, :35].log())
+
+
+def test_em_step_against_a_loop_over_every_control(small_q):
+    """Speed bins, a masked gap and a padded end: the EM step's counts equal an explicit loop over each
+    control (4 corners weighted by w p(corner | none)) and each transition (16 corner pairs weighted by
+    w_prev w_cur p(cur | prev, speed bin))."""
+    from navintent_torch.model.control_grid import control_grid, interpolation_weights
+    ctrl = small_q.controls.double()
+    omegas, accels = control_grid(ctrl)
+    g = torch.Generator().manual_seed(11)
+    B, T = 2, 9
+    s = torch.zeros(B, T, 4, dtype=torch.float64)
+    s[..., 3] = torch.rand(B, T, generator=g, dtype=torch.float64) * 2
+    c = torch.stack([(torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 3,
+                     (torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 2], -1)
+    m = torch.ones(B, T, dtype=torch.bool)
+    m[0, 4] = False  # a gap: controls 3 and 4 of track 0 do not count
+    m[1, 7:] = False  # padding
+    st = HabitSettings("markov", speed_edges=(0.7, 1.4))
+    lt = torch.log_softmax(torch.randn(3, 36, 35, generator=g, dtype=torch.float64) * 2, -1)
+    got = transition_counts(s, c, m, ctrl, st, log_table=lt)
+    expect = torch.zeros(3, 36, 35, dtype=torch.float64)
+    for b in range(B):
+        ok = [bool(m[b, t] and m[b, t + 1]) for t in range(T - 1)]
+        for t in range(T - 1):
+            if not ok[t]:
+                continue
+            sb = int((s[b, t, 3] >= 0.7).long() + (s[b, t, 3] >= 1.4).long())
+            idx, w = interpolation_weights(c[b, t], omegas, accels)
+            r = w * lt[sb, 35, idx].exp()
+            expect[sb, 35].index_put_((idx,), r / r.sum(), accumulate=True)
+            if t > 0 and ok[t - 1]:
+                pi, pw = interpolation_weights(c[b, t - 1], omegas, accels)
+                pair = pw[:, None] * w[None, :] * lt[sb][pi[:, None], idx[None, :]].exp()
+                pair = pair / pair.sum()
+                for i in range(4):
+                    expect[sb, pi[i]].index_put_((idx,), pair[i], accumulate=True)
+    assert_close(got, expect, atol=1e-12)
+    with pytest.raises(ValueError, match="normalized"):
+        transition_counts(s, c, m, ctrl, st, log_table=lt.exp())  # probabilities, not their logs
 
 
 def test_em_from_a_uniform_table_is_the_weight_count(small_q):

@@ -136,7 +136,9 @@ def markdown_report(res: dict, command: str | None = None) -> str:
             lines.append(f"- {s}: habit {hb.get('kind')} (speed bins {hb.get('speed_edges')}"
                          f"{', persistence %g' % hb['persistence'] if hb.get('kind') == 'markov' and 'persistence' in hb else ''}), goals {md.get('target')} "
                          f"at v_max {md.get('v_max')}, betas {md.get('betas')}, start {sp.get('start')}, noise x"
-                         f"{sp.get('noise')}, jitter {sp.get('jitter')}, tail {sp.get('tail')}, point "
+                         f"{sp.get('noise')}, jitter {sp.get('jitter')}, tail {sp.get('tail')}"
+                         f"{', cell jitter' if sp.get('cell') else ''}"
+                         f"{', habit EM x%d' % ch['habit_em_iterations'] if ch.get('habit_em_iterations') else ''}, point "
                          f"{(m.get('forecast') or {}).get('point', 'mean')}")
     t = res["timing"]
     lines += ["", f"Time: {res['seconds']:.0f} s in all, scoring {t['scoring_wall_s']:.0f} s for {t['windows']} windows "
