@@ -6,8 +6,8 @@
 For the leave-one-scene-out fold of ``--fold`` (its *test* scene is never read), on the other
 scenes' files only: the benchmark's quick fit (``scene_model("fit", plan, fit_overrides=QUICK_FIT)``,
 what ``navintent benchmark --model fit --quick-fit`` fits), and the same fit with the habit counted
-by ``--em`` EM iterations on the interpolated likelihood (``habit_em_iterations=(EM,)``) and the
-cell jitter among the spread's candidates (``cell_jitters=(False, True)``). Per fit: the habit's
+by ``--em`` EM iterations on the interpolated likelihood (``habit_em_iterations=(EM,)``), with the
+cell jitter among the spread's candidates (``cell_jitters=(False, True)``), and with both. Per fit: the habit's
 held-out log-likelihood of the smoothed ``val/`` controls under ``p0`` alone (nats per control),
 the filter's one-step likelihood of the causal ``val/`` pieces' controls, and the fit's own
 validation forecast scores (forecast NLL over the horizons, coverage90 per horizon, ADE over the
@@ -40,8 +40,10 @@ def main(argv=None) -> int:
     if not plans:
         raise SystemExit(f"scene {args.fold} not found in {args.data}")
     out = {"fold": args.fold, "fits": {}}
-    variants = {"quick fit": {}, f"habit EM x{args.em} + cell jitter candidate":
-                dict(habit_em_iterations=(args.em,), cell_jitters=(False, True))}
+    variants = {"quick fit": {}, f"habit EM x{args.em}": dict(habit_em_iterations=(args.em,)),
+                "cell jitter candidate": dict(cell_jitters=(False, True)),
+                f"habit EM x{args.em} + cell jitter candidate": dict(habit_em_iterations=(args.em,),
+                                                                    cell_jitters=(False, True))}
     for name, extra in variants.items():
         model = scene_model("fit", plans[0], h=0.4, progress=False, fit_overrides=dict(QUICK_FIT, **extra))
         rec = model.info["fit"]

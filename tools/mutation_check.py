@@ -212,6 +212,18 @@ MUTATIONS: tuple[Mutation, ...] = (
              "            if lam != mhs.persistence:\n", "            if False:\n",
              ("tests/learn/test_fit_model.py::test_fit_never_worse_than_its_start",), None,
              "step 6 never tries another persistence"),
+    # -- the habit's EM, the cell jitter, the spread's passes ------------------------------------------
+    Mutation("habit-em-ignores-the-table", P + "learn/habit.py",
+             "    wm = w if log_table is None else _responsibilities(w, lt[flat])\n", "    wm = w\n",
+             ("tests/learn/test_fit_model.py",), None, "an EM step shares a control by the weights alone"),
+    Mutation("cell-jitter-is-uniform", P + "inference/predict.py",
+             "cj = ((cn[..., 0::2] - cn[..., 1::2]) * grid_spacing(controls))",
+             "cj = ((cn[..., 0::2] - 0.5) * grid_spacing(controls))",
+             ("tests/inference/test_predict.py",), None, "the cell jitter is a uniform offset instead of the hat"),
+    Mutation("spread-search-stops-after-one-pass", P + "learn/fit_model.py",
+             "            if spread == at_start:\n                break\n", "            break\n",
+             ("tests/learn/test_fit_model.py::test_the_spread_search_runs_until_a_pass_changes_nothing",), None,
+             "the spread's coordinate ascent stops after one pass"),
 )
 
 

@@ -235,6 +235,26 @@ def test_fit_never_worse_than_its_start(tiny_fit):
             assert s["val_ll"] >= max(c["val_ll"] for c in s["candidates"]) - 1e-9
 
 
+def test_the_spread_search_runs_until_a_pass_changes_nothing(tiny_fit):
+    """Step 5's coordinate ascent: a pass that changed the spread is followed by another (up to
+    spread_passes), so the last pass recorded changed nothing unless the passes ran out."""
+    model, _, cfg = tiny_fit
+    coords = ("forecast start", "habit's first context", "start spread", "cell jitter", "control jitter", "heavy tail")
+    passes: dict = {}
+    for st in model.info["fit"]["steps"]:
+        for c in coords:
+            if st["part"] == c or st["part"].startswith(c + " (pass "):
+                k = 1 if st["part"] == c else int(st["part"].rsplit(" ", 1)[1].rstrip(")"))
+                passes.setdefault(k, []).append(st["chosen"])
+    assert passes and sorted(passes) == list(range(1, len(passes) + 1))
+    first = next(s["spread"] for s in model.info["fit"]["steps"] if s["part"] == "spread start")
+    starts = [first] + [passes[k][-1] for k in sorted(passes)[:-1]]
+    changed = [passes[k][-1] != starts[i] for i, k in enumerate(sorted(passes))]
+    assert changed[:-1] == [True] * (len(passes) - 1)  # every pass but the last changed something
+    assert not changed[-1] or len(passes) == cfg.spread_passes
+    assert any(changed)  # the search moved from its start here (else the test shows nothing)
+
+
 def test_model_likelihood_counts_controls(tiny_fit, small_policy):
     model, tracks, _ = tiny_fit
     from navintent_torch.data import pad_tracks
