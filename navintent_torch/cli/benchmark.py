@@ -32,7 +32,7 @@ def _command_line(args) -> str:
             parts += ["--" + opt.replace("_", "-"), str(v)]
     if args.seed:
         parts += ["--seed", str(args.seed)]
-    parts += [f"--{f.replace('_', '-')}" for f in ("quick", "quick_fit") if getattr(args, f)]
+    parts += [f"--{f.replace('_', '-')}" for f in ("quick", "quick_fit", "fit_balance") if getattr(args, f)]
     return " ".join(shlex.quote(p) for p in parts)
 
 
@@ -61,6 +61,9 @@ def add_benchmark(sub) -> None:
     p.add_argument("--chunk-size", default=None, help="windows per chunk (default 128)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick-fit", action="store_true", help="with --model fit: the smaller search of fit-model --quick")
+    p.add_argument("--fit-balance", action="store_true",
+                   help="with --model fit: draw each fit's windows and tracks evenly from the training places "
+                        "(eth, hotel, univ, zara) instead of in proportion to their numbers")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier benchmark.json in --out")
     p.add_argument("--quiet", action="store_true")
 
@@ -87,7 +90,8 @@ def add_benchmark(sub) -> None:
                                 workers=_ints(args.workers, "--workers"), scheduler=args.scheduler, quick=args.quick,
                                 settings=settings, max_windows=_ints(args.max_windows, "--max-windows"),
                                 progress=not args.quiet, overwrite=args.overwrite, command=command,
-                                fit_overrides=_quick_fit() if args.quick_fit else None)
+                                fit_overrides=_quick_fit() if args.quick_fit else None,
+                                fit_balance=args.fit_balance)
         except (ModelUnavailable, DaskUnavailable) as exc:
             print(f"navintent benchmark: error: {exc}", file=sys.stderr)
             return 2

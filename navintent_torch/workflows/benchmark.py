@@ -48,7 +48,7 @@ from ..evaluation.benchmark.runner import (
 )
 from ..evaluation.benchmark.sharding import DaskExecutor, InProcessExecutor, require_dask
 
-__all__ = ["run_benchmark", "benchmark_habit_data", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
+__all__ = ["run_benchmark", "benchmark_habit_data", "PLACES", "place_of", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
            "MODEL_SPECS", "ModelUnavailable", "check_model_spec", "scene_model", "model_is_per_scene"]
 
 MODEL_SPECS = ("fit", "thesis")
@@ -96,19 +96,67 @@ def model_is_per_scene(spec: str) -> bool:
     return spec == "fit"
 
 
-def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol()):
+PLACES: dict[str, tuple[str, ...]] = {"eth": ("biwi_eth",), "hotel": ("biwi_hotel",),
+                                      "univ": ("students001", "students003", "uni_examples"),
+                                      "zara": ("crowds_zara01", "crowds_zara02", "crowds_zara03")}
+"""The recording places of the ETH/UCY files (stems; a file ``<stem>_train.txt`` / ``<stem>_val.txt``
+is of its stem's place): what ``balance=True`` draws evenly from."""
+
+
+def place_of(file_name: str) -> str:
+    """The place (:data:`PLACES`) of an ETH/UCY file name; its own stem for a file of no known place."""
+    stem = Path(file_name).stem
+    for suffix in ("_train", "_val"):
+        if stem.endswith(suffix):
+            stem = stem[: -len(suffix)]
+    return next((place for place, stems in PLACES.items() if stem in stems), stem)
+
+
+def _even_quotas(sizes: list[int], total: int) -> list[int]:
+    """How many of each group to take for at most ``total`` in all, as evenly as the sizes allow
+    (a group smaller than its share gives the rest to the others)."""
+    quota, left = [0] * len(sizes), total
+    order = sorted(range(len(sizes)), key=lambda i: sizes[i])
+    for k, i in enumerate(order):
+        quota[i] = min(sizes[i], left // (len(sizes) - k))
+        left -= quota[i]
+    return quota
+
+
+def _place_subsample(groups: list[str], n_max: int, seed: int, balance: bool) -> torch.Tensor:
+    """Sorted indices of at most ``n_max`` items with group labels ``groups``: a seeded uniform
+    subsample, or (``balance``) as even a share of each group as its size allows."""
+    n = len(groups)
+    g = torch.Generator().manual_seed(int(seed))
+    if n <= n_max and not balance:
+        return torch.arange(n)
+    if not balance:
+        return torch.randperm(n, generator=g)[:n_max].sort().values
+    labels = sorted(set(groups))
+    members = [[i for i, x in enumerate(groups) if x == lab] for lab in labels]  # set-up only
+    quota = _even_quotas([len(m) for m in members], min(n_max, n))
+    keep = []
+    for m, q in zip(members, quota):
+        perm = torch.randperm(len(m), generator=g)[:q]
+        keep += [m[int(i)] for i in perm]
+    return torch.tensor(sorted(keep), dtype=torch.int64)
+
+
+def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(),
+                       balance: bool = False):
     """:class:`~navintent_torch.learn.fit_model.FitData` of training files cut and estimated exactly as
     the scored windows are: every window of the protocol (a seeded subsample of at most
-    ``max_windows``), the front end over its observed positions only, the raw future positions as
-    the truth (``n_obs`` observed states)."""
+    ``max_windows``; with ``balance``, as even a share of each place's windows as their numbers
+    allow, :data:`PLACES`, instead of a share in proportion to them), the front end over its
+    observed positions only, the raw future positions as the truth (``n_obs`` observed states)."""
     from ..evaluation.benchmark.runner import observe_windows
     from ..learn.fit_model import FitData
     w = make_windows(files, "fit", protocol, seed)
     if len(w) == 0:
         raise ValueError(f"no window of the protocol in {[p.name for p in files]}")
-    if len(w) > max_windows:
-        g = torch.Generator().manual_seed(int(seed))
-        w = w.index(torch.randperm(len(w), generator=g)[:max_windows].sort().values)
+    if len(w) > max_windows or balance:
+        places = [place_of(w.files[int(i)]) for i in w.file_index]
+        w = w.index(_place_subsample(places, max_windows, seed, balance))
     n_obs, L = protocol.n_obs, protocol.window_len
     states, controls, hstd = observe_windows(w.observed, protocol)
     C = len(w)
@@ -132,22 +180,28 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
                    w.names(), n_obs=n_obs, measured=measured.float())
 
 
-def benchmark_habit_data(files, max_tracks: int, seed: int):
+def benchmark_habit_data(files, max_tracks: int, seed: int, balance: bool = False):
     """:class:`~navintent_torch.learn.fit_model.FitData` of the smoothed whole tracks of training files
     (the loader's ``causal=False`` estimate): what the habit prior is fitted on (see
-    :func:`~navintent_torch.learn.fit_model.fit_human_model`'s ``habit_fit``)."""
+    :func:`~navintent_torch.learn.fit_model.fit_human_model`'s ``habit_fit``); at most
+    ``max_tracks`` (with ``balance``, as even a share of each place's tracks as they allow)."""
     from ..data import load_dataset
     from ..learn.fit_model import fit_data
-    tracks = []
+    tracks, places = [], []
     for path in files:
-        tracks.extend(load_dataset("eth-ucy", str(path), causal=False).tracks)
+        got = load_dataset("eth-ucy", str(path), causal=False).tracks
+        tracks.extend(got)
+        places += [place_of(Path(path).name)] * len(got)
     if not tracks:
         raise ValueError(f"no track in {[p.name for p in files]}")
+    if balance:
+        keep = _place_subsample(places, max_tracks, seed, True).tolist()
+        tracks = [tracks[i] for i in keep]
     return fit_data(tracks, tracks, None, max_tracks, seed)
 
 
 def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0, progress: bool = True,
-                fit_windows: int = 800, fit_overrides: dict | None = None):
+                fit_windows: int = 800, fit_overrides: dict | None = None, balance: bool = False):
     """The :class:`~navintent_torch.inference.human_model.HumanModel` for one scene.
 
     Args:
@@ -160,6 +214,8 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
         fit_windows: with ``fit``: at most this many fitting and validation windows.
         fit_overrides: with ``fit``: :class:`~navintent_torch.learn.fit_model.FitModelConfig` fields
             (a smaller search, say).
+        balance: with ``fit``: draw the fitting, validation and habit data evenly from the training
+            places (:data:`PLACES`) instead of in proportion to their windows (tracks).
 
     Returns:
         The model (its ``info`` records what it was fitted on).
@@ -178,16 +234,17 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
         if not val:
             raise ValueError(f"--model fit for {plan.scene}: no val/ files of the other scenes to validate on")
         cfg = mod.FitModelConfig(**{**dict(episode=20, observed=8, seed=seed, max_pieces=fit_windows), **(fit_overrides or {})})
-        fit_d = benchmark_fit_data(train, cfg.max_pieces, seed)
-        val_d = benchmark_fit_data(val, cfg.max_pieces, seed + 1)
-        hab_f = benchmark_habit_data(train, 10 * cfg.max_pieces, seed)
-        hab_v = benchmark_habit_data(val, 10 * cfg.max_pieces, seed + 1)
+        fit_d = benchmark_fit_data(train, cfg.max_pieces, seed, balance=balance)
+        val_d = benchmark_fit_data(val, cfg.max_pieces, seed + 1, balance=balance)
+        hab_f = benchmark_habit_data(train, 10 * cfg.max_pieces, seed, balance=balance)
+        hab_v = benchmark_habit_data(val, 10 * cfg.max_pieces, seed + 1, balance=balance)
         model = mod.fit_human_model([], table=table, config=cfg, progress=progress, fit=fit_d, val=val_d, h=h,
                                     log=print if progress else None, habit_fit=hab_f, habit_val=hab_v)
         info = dict(getattr(model, "info", {}) or {})
         info.setdefault("benchmark_fit", {"scene_held_out": plan.scene,
                                           "train_files": [f"train/{p.name}" for p in train],
-                                          "val_files": [f"val/{p.name}" for p in val]})
+                                          "val_files": [f"val/{p.name}" for p in val],
+                                          "balanced_by_place": bool(balance)})
         model.info = info
     else:
         model = mod.load_human_model(spec, table=table)
@@ -287,7 +344,8 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
                   scheduler: str | None = None, quick: bool = False, settings: BenchmarkSettings | None = None,
                   protocol: BenchmarkProtocol = BenchmarkProtocol(), max_windows: int | None = None,
                   progress: bool = True, overwrite: bool = False, table=None, chunk_fn=score_chunk,
-                  figures: bool = True, command: str | None = None, fit_overrides: dict | None = None) -> dict:
+                  figures: bool = True, command: str | None = None, fit_overrides: dict | None = None,
+                  fit_balance: bool = False) -> dict:
     """Run the standard ETH/UCY benchmark (see :mod:`navintent_torch.evaluation.benchmark`).
 
     Args:
@@ -312,6 +370,8 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         command: the command line, recorded in the results and the report.
         fit_overrides: with ``model="fit"``: :class:`~navintent_torch.learn.fit_model.FitModelConfig`
             fields (e.g. the smaller search of ``fit-model --quick``).
+        fit_balance: with ``model="fit"``: draw each fit's windows and tracks evenly from the
+            training places (:func:`scene_model`'s ``balance``).
 
     Returns:
         The results dict (``protocol``, ``scenes``, ``average``, ``seconds``, ``timing``, ``machine``, ...).
@@ -365,7 +425,7 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         mdl = shared_model
         if any(is_pf(m) for m in methods if m != "pf-thesis") and mdl is None:
             mdl = scene_model(model, plan, table=table, h=protocol.annotation_step, seed=settings.seed,
-                              progress=progress, fit_overrides=fit_overrides)
+                              progress=progress, fit_overrides=fit_overrides, balance=fit_balance)
         variants = _variants(methods, mdl, table, protocol.annotation_step, progress)
         t_fit += time.perf_counter() - tf
         contexts[plan.scene] = SceneContext(plan.scene, protocol, settings, methods, cv, mdl, variants)

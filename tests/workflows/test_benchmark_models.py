@@ -74,3 +74,56 @@ def test_every_pf_variant_has_its_model(small_table):
     assert got["pf-no-habit"].policy.habit is None and got["pf-mean-point"].forecast.point == "mean"
     # a part already off gives the fitted model itself (the thesis's uniform prior has no persistence)
     assert models._variants(["pf-no-persistence"], thesis, small_table, 0.4, False)["pf-no-persistence"] is thesis
+
+
+# -- drawing the fit's data evenly from the training places (--fit-balance) ------------------------
+def test_place_of_the_eth_ucy_files():
+    from navintent_torch.workflows.benchmark import place_of
+    assert [place_of(n) for n in ("biwi_eth_train.txt", "biwi_hotel_val.txt", "students003_val.txt",
+                                  "uni_examples_train.txt", "crowds_zara03_train.txt", "crowds_zara01.txt")] == \
+        ["eth", "hotel", "univ", "univ", "zara", "zara"]
+    assert place_of("somewhere_else_train.txt") == "somewhere_else"  # no known place: its own
+
+
+@pytest.mark.parametrize("sizes,total,expect", [([10, 1000, 50, 3000], 150, [10, 47, 46, 47]),
+                                                ([10, 20], 100, [10, 20]), ([7, 7, 7], 9, [3, 3, 3]),
+                                                ([5, 100], 0, [0, 0])])
+def test_even_quotas(sizes, total, expect):
+    from navintent_torch.workflows.benchmark import _even_quotas
+    q = _even_quotas(sizes, total)
+    assert q == expect and sum(q) == min(total, sum(sizes)) and all(a <= b for a, b in zip(q, sizes))
+
+
+def test_place_subsample_balances_and_keeps_the_old_draw_without():
+    import torch
+    from navintent_torch.workflows.benchmark import _place_subsample
+    groups = ["univ"] * 300 + ["eth"] * 12 + ["zara"] * 60
+    idx = _place_subsample(groups, 60, 3, True)
+    got = [groups[i] for i in idx.tolist()]
+    assert {g: got.count(g) for g in set(got)} == {"eth": 12, "univ": 24, "zara": 24}
+    assert idx.tolist() == sorted(set(idx.tolist())) and torch.equal(idx, _place_subsample(groups, 60, 3, True))
+    # without balancing: the uniform seeded draw the benchmark always made (so old fits are unchanged)
+    g = torch.Generator().manual_seed(3)
+    assert torch.equal(_place_subsample(groups, 60, 3, False), torch.randperm(len(groups), generator=g)[:60].sort().values)
+    assert torch.equal(_place_subsample(groups, 1000, 3, False), torch.arange(len(groups)))
+
+
+def _eth_ucy_file(path, n_peds: int, frames: int = 24):
+    """A file of ``n_peds`` straight walkers, ``frames`` annotations each (0.4 s apart, frame step 10)."""
+    rows = []
+    for p in range(n_peds):
+        for k in range(frames):
+            rows.append(f"{10.0 * k}\t{float(p + 1)}\t{0.5 * k:.3f}\t{float(p):.3f}")
+    path.write_text("\n".join(rows) + "\n")
+
+
+def test_benchmark_fit_data_draws_evenly_from_the_places(tmp_path):
+    from navintent_torch.workflows.benchmark import benchmark_fit_data, place_of
+    few, many = tmp_path / "biwi_eth_train.txt", tmp_path / "students001_train.txt"
+    _eth_ucy_file(few, 1)
+    _eth_ucy_file(many, 6)
+    plain = benchmark_fit_data([few, many], 10, seed=0)
+    even = benchmark_fit_data([few, many], 10, seed=0, balance=True)
+    count = lambda d: {p: sum(place_of(n.split(":")[0]) == p for n in d.names) for p in ("eth", "univ")}  # noqa: E731
+    assert count(even) == {"eth": 5, "univ": 5}
+    assert plain.n == 10 and count(plain)["eth"] < 5  # in proportion: one walker of seven
