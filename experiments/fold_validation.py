@@ -8,8 +8,31 @@ and takes evenly spread windows of their ``val/`` files.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
+
+DEFAULT_DATA = str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy")
+
+
+def fold_arguments(ap, windows: int | None = None) -> None:
+    """Add the fold experiments' common options to the parser ``ap``: ``--data`` (the ETH/UCY
+    folder), ``--fold`` (the held-out scene) and, where ``windows`` is given, ``--windows`` with
+    that default."""
+    ap.add_argument("--data", default=DEFAULT_DATA, help="the ETH/UCY folder")
+    ap.add_argument("--fold", default="hotel", help="the held-out scene whose fold's training scenes are used")
+    if windows is not None:
+        ap.add_argument("--windows", type=int, default=windows)
+
+
+def fold_plan(data: str, fold: str):
+    """The :class:`~navintent_torch.evaluation.benchmark.protocol.ScenePlan` of the held-out scene
+    ``fold`` in the ETH/UCY folder ``data`` (exits with a message where it is absent)."""
+    from navintent_torch.evaluation.benchmark.protocol import plan_scenes
+    plans, _ = plan_scenes(data, [fold])
+    if not plans:
+        raise SystemExit(f"scene {fold} not found in {data}")
+    return plans[0]
 
 
 @dataclass
@@ -37,16 +60,13 @@ class Fold:
 def fold_validation(data: str, fold: str, n_windows: int) -> Fold:
     """The fold of the held-out scene ``fold`` (eth, hotel, univ, zara1, ...) in the ETH/UCY folder
     ``data``: at most ``n_windows`` evenly spread validation windows and the quick fit."""
-    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
+    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows
     from navintent_torch.workflows.benchmark import scene_model
     from navintent_torch.workflows.fit_model import QUICK_FIT
 
     if n_windows < 1:
         raise SystemExit(f"--windows must be at least 1, got {n_windows}")
-    plans, _ = plan_scenes(data, [fold])
-    if not plans:
-        raise SystemExit(f"scene {fold} not found in {data}")
-    plan, proto = plans[0], BenchmarkProtocol()
+    plan, proto = fold_plan(data, fold), BenchmarkProtocol()
     train = [p for p in plan.train_files if p.parent.name == "train"]
     val = [p for p in plan.train_files if p.parent.name == "val"]
     w = make_windows(val, "val", proto, 0)

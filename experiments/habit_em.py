@@ -20,32 +20,31 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
 
 def main(argv=None) -> int:
+    from fold_validation import fold_arguments
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"))
-    ap.add_argument("--fold", default="hotel", help="the held-out scene whose fold's training scenes are used")
+    fold_arguments(ap)
     ap.add_argument("--em", type=int, default=10, help="EM iterations of the habit's counts in the second fit")
     args = ap.parse_args(argv)
     if args.em < 1:
         raise SystemExit(f"--em must be at least 1, got {args.em}")
 
-    from navintent_torch.evaluation.benchmark.protocol import plan_scenes
+    from fold_validation import fold_plan
+
     from navintent_torch.workflows.benchmark import scene_model
     from navintent_torch.workflows.fit_model import QUICK_FIT
 
-    plans, _ = plan_scenes(args.data, [args.fold])
-    if not plans:
-        raise SystemExit(f"scene {args.fold} not found in {args.data}")
+    plan = fold_plan(args.data, args.fold)
     out = {"fold": args.fold, "fits": {}}
     variants = {"quick fit": {}, f"habit EM x{args.em}": dict(habit_em_iterations=(args.em,)),
                 "cell jitter candidate": dict(cell_jitters=(False, True)),
                 f"habit EM x{args.em} + cell jitter candidate": dict(habit_em_iterations=(args.em,),
                                                                     cell_jitters=(False, True))}
     for name, extra in variants.items():
-        model = scene_model("fit", plans[0], h=0.4, progress=False, fit_overrides=dict(QUICK_FIT, **extra))
+        model = scene_model("fit", plan, h=0.4, progress=False, fit_overrides=dict(QUICK_FIT, **extra))
         rec = model.info["fit"]
         habit = next(s for s in rec["steps"] if s["part"] == "habit")
         out["fits"][name] = {"habit_val_ll": max(c["val_ll"] for c in habit["candidates"]),

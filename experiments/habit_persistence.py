@@ -19,14 +19,13 @@ import argparse
 import json
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 
 def main(argv=None) -> int:
+    from fold_validation import fold_arguments
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"))
-    ap.add_argument("--fold", default="hotel", help="the held-out scene whose fold's training scenes are used")
-    ap.add_argument("--windows", type=int, default=600)
+    fold_arguments(ap, windows=600)
     ap.add_argument("--persistences", default="0,0.25,0.5,0.75,1")
     args = ap.parse_args(argv)
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
 import torch
 
@@ -69,24 +68,24 @@ def _sequential(log_prior, ll):
 
 
 def main(argv=None) -> int:
+    from fold_validation import fold_arguments
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"))
-    ap.add_argument("--fold", default="hotel", help="the held-out scene whose fold's training scenes are used")
+    fold_arguments(ap)
     ap.add_argument("--tracks", type=int, default=8000, help="at most this many training (and validation) tracks")
     args = ap.parse_args(argv)
 
-    from navintent_torch.evaluation.benchmark.protocol import plan_scenes
+    from fold_validation import fold_plan
+
     from navintent_torch.learn.habit import fit_habit
     from navintent_torch.model.habit import HabitSettings
     from navintent_torch.model.ttr import load_or_build
     from navintent_torch.model.value import QFunction
     from navintent_torch.workflows.benchmark import benchmark_habit_data
 
-    plans, _ = plan_scenes(args.data, [args.fold])
-    if not plans:
-        raise SystemExit(f"scene {args.fold} not found in {args.data}")
-    train = [p for p in plans[0].train_files if p.parent.name == "train"]
-    val = [p for p in plans[0].train_files if p.parent.name == "val"]
+    plan = fold_plan(args.data, args.fold)
+    train = [p for p in plan.train_files if p.parent.name == "train"]
+    val = [p for p in plan.train_files if p.parent.name == "val"]
     hf, hv = benchmark_habit_data(train, args.tracks, 0), benchmark_habit_data(val, args.tracks, 1)
     controls = QFunction(load_or_build(progress=False), h=0.4).controls.double()
     habit = fit_habit(hf.states.double(), hf.controls.double(), hf.mask, controls, HabitSettings("markov"))

@@ -20,16 +20,15 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
 
 import torch
 
 
 def main(argv=None) -> int:
+    from fold_validation import fold_arguments
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"))
-    ap.add_argument("--fold", default="hotel", help="the held-out scene whose fold's training scenes are used")
-    ap.add_argument("--windows", type=int, default=1500)
+    fold_arguments(ap, windows=1500)
     args = ap.parse_args(argv)
 
     from fold_validation import fold_validation

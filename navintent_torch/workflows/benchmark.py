@@ -155,7 +155,8 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
     if len(w) == 0:
         raise ValueError(f"no window of the protocol in {[p.name for p in files]}")
     if len(w) > max_windows or balance:
-        places = [place_of(w.files[int(i)]) for i in w.file_index]
+        file_places = [place_of(f) for f in w.files]
+        places = [file_places[i] for i in w.file_index.tolist()]
         w = w.index(_place_subsample(places, max_windows, seed, balance))
     n_obs, L = protocol.n_obs, protocol.window_len
     states, controls, hstd = observe_windows(w.observed, protocol)
