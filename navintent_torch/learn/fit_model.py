@@ -64,7 +64,7 @@ from .habit import fit_habit, habit_log_likelihood
 # the checkpoints' home is .model_checkpoints; re-exported here (same names from the same places)
 from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, load_human_model, save_human_model
 
-__all__ = ["FitModelConfig", "FitData", "fit_data", "fit_human_model", "ablations", "ABLATIONS", "model_control_log_likelihood", "save_human_model",
+__all__ = ["FitModelConfig", "FitData", "fit_data", "fit_human_model", "ablations", "ABLATIONS", "model_control_log_likelihood", "save_human_model", "coverage_bin",
            "load_human_model", "MODEL_FORMAT", "MODEL_VERSION", "thesis_model"]
 
 
@@ -95,6 +95,10 @@ class FitModelConfig:
         cell_jitters: candidates for ``ForecastConfig.cell_jitter`` (tuned with the spread, step 5);
             by default only off (the same README section).
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
+            ``control_jitters`` is by default only ``(0, 0)``: chosen on a fit's own validation
+            windows, a jitter (0.3 rad/s, 0.2 m/s^2) raised ADE and NLL on a training place the fit
+            had not seen in every one of six nested checks (README, "Choosing with a place held
+            out"); pass more candidates to search it.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions.
         habit_starts: a Markov habit's context at the forecast's first step
@@ -105,8 +109,14 @@ class FitModelConfig:
             by the validation forecast NLL among candidates whose 90 % regions cover within the band
             at every horizon; a candidate nearer the band beats one farther out, ties go to the NLL.
             ``None``: by the NLL alone.
-        coverage_tolerance: the misses of the band are compared in bins of this width (a miss
-            under one bin counts as none: the validation coverage is itself an estimate).
+        coverage_tolerance: the misses of the band are compared in bins at least this wide (a
+            miss under one bin counts as none: the validation coverage is itself an estimate).
+        coverage_se_factor: and at least this many standard errors of a 90 % coverage estimated
+            from the ``n`` validation predictions scored at a horizon, ``sqrt(0.9 * 0.1 / n)``
+            (0.024 for 150 windows, 0.011 for 800): a difference the validation set cannot tell
+            apart does not override the NLL. 0 gives the fixed ``coverage_tolerance`` bins alone
+            (before this version), under which a 0.7 % coverage difference at one horizon chose a
+            model 0.3 nats worse in NLL and 0.2 m in ADE (README, "Choosing with a place held out").
         spread_particles: forecast particles while choosing the spread.
         spread_passes: at most this many passes of the spread's coordinate ascent (step 5 and each
             candidate of step 6), fewer where a pass changes nothing (1: one pass, as before).
@@ -136,7 +146,7 @@ class FitModelConfig:
                                                                    ((0.05, 0.05, 0.05), math.inf))
     em_iterations: int = 5
     noise_scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
-    control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0), (0.25, 0.15), (0.5, 0.3))
+    control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
     cell_jitters: tuple[bool, ...] = (False,)
     tail_fractions: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
     tail_scale: float = 4.0
@@ -145,6 +155,7 @@ class FitModelConfig:
     points: tuple[str, ...] = ("mean", "median")
     coverage_band: tuple[float, float] | None = (0.85, 0.95)
     coverage_tolerance: float = 0.005
+    coverage_se_factor: float = 1.0
     spread_particles: int = 200
     spread_passes: int = 3
     spread_every: int = 5
@@ -187,6 +198,9 @@ class FitModelConfig:
                 raise ValueError(f"coverage_band must be (low, high) with 0 <= low < high <= 1, got {self.coverage_band}")
         if not (self.coverage_tolerance > 0 and math.isfinite(self.coverage_tolerance)):
             raise ValueError(f"coverage_tolerance must be finite and > 0, got {self.coverage_tolerance}")
+        if isinstance(self.coverage_se_factor, bool) or not (
+                isinstance(self.coverage_se_factor, (int, float)) and 0 <= self.coverage_se_factor < math.inf):
+            raise ValueError(f"coverage_se_factor must be a finite number >= 0, got {self.coverage_se_factor!r}")
 
 
 def thesis_model(table: TTRTable | None = None, h: float = 0.2) -> HumanModel:
@@ -354,15 +368,25 @@ def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode:
     ade = [v for v in r["ade"].values() if v is not None]
     band = cfg.coverage_band
     miss = 0.0 if band is None or not cov else max(max(0.0, band[0] - c, c - band[1]) for c in cov)
+    n = min((k for H, k in r["n"].items() if r["coverage90"].get(H) is not None), default=0)
     return {"nll": sum(nll) / len(nll), "coverage90": dict(r["coverage90"]), "coverage_mean": sum(cov) / len(cov),
-            "coverage_miss": miss, "ade_last": ade[-1] if ade else None}
+            "coverage_miss": miss, "ade_last": ade[-1] if ade else None, "n": n}
+
+
+def coverage_bin(n: int, cfg: FitModelConfig) -> float:
+    """The width of the bins in which :func:`_forecast_key` compares misses of the coverage band:
+    the larger of ``cfg.coverage_tolerance`` and ``cfg.coverage_se_factor`` standard errors of a
+    90 % coverage estimated from ``n`` predictions, ``sqrt(0.9 * 0.1 / n)`` (``n < 1``: the
+    tolerance alone)."""
+    se = math.sqrt(0.9 * 0.1 / n) if n >= 1 else 0.0
+    return max(cfg.coverage_tolerance, cfg.coverage_se_factor * se)
 
 
 def _forecast_key(sc: dict, cfg: FitModelConfig) -> tuple:
     """The order of forecast scores (lower is better): the miss of the coverage band at the worst
-    horizon in bins of ``cfg.coverage_tolerance`` (a miss under one bin counts as none), then the
+    horizon in bins of :func:`coverage_bin` (a miss under one bin counts as none), then the
     validation NLL."""
-    return (int(sc["coverage_miss"] / cfg.coverage_tolerance), sc["nll"])
+    return (int(sc["coverage_miss"] / coverage_bin(sc.get("n", 0), cfg)), sc["nll"])
 
 
 def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:

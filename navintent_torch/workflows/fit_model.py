@@ -26,7 +26,7 @@ __all__ = ["fit_model_command", "training_tracks", "QUICK_FIT"]
 
 QUICK_FIT = dict(habit_speed_edges=((),), pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), targets=("pose", "position"), v_maxes=(2.2,),
                  motion_fractions=(0.0, 0.7), beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),),
-                 em_iterations=2, noise_scales=(0.25, 0.5, 1.0, 2.0), control_jitters=((0.0, 0.0), (0.3, 0.2)),
+                 em_iterations=2, noise_scales=(0.25, 0.5, 1.0, 2.0), control_jitters=((0.0, 0.0),),
                  tail_fractions=(0.0, 0.05, 0.1, 0.2), max_pieces=150, spread_particles=100)
 """A smaller search for ``--quick`` (minutes instead of tens of minutes)."""
 

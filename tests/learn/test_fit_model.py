@@ -12,6 +12,8 @@ from navintent_torch import HumanModel, TrajectoryRNG, predict_pf
 from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.learn.fit_model import (
     FitModelConfig,
+    _forecast_better,
+    coverage_bin,
     fit_human_model,
     load_human_model,
     model_control_log_likelihood,
@@ -207,7 +209,7 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     assert len(pairs) == len(set(pairs)) and set(pairs) == {
         (k, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for b in ((0.1, 10.0), (0.0, 1.0))}
     cfg = tiny_fit[2]
-    key = lambda c: (int(c["coverage_miss"] / cfg.coverage_tolerance), c["nll"])  # noqa: E731
+    key = lambda c: (int(c["coverage_miss"] / coverage_bin(c["n"], cfg)), c["nll"])  # noqa: E731
     for c in s6["candidates"]:  # the recorded miss is the worst horizon's distance from the band
         lo, hi = cfg.coverage_band
         assert c["coverage_miss"] == pytest.approx(max(max(0.0, lo - v, v - hi) for v in c["coverage90"].values()))
@@ -369,6 +371,34 @@ def test_config_refuses_bad_persistences(bad):
 def test_config_refuses_bad_habit_em_and_cell_candidates(kw):
     with pytest.raises(ValueError, match="habit_em_iterations|cell_jitters"):
         FitModelConfig(**kw)
+
+
+def test_coverage_bin_is_the_larger_of_the_tolerance_and_the_standard_error():
+    cfg = FitModelConfig()
+    assert coverage_bin(150, cfg) == pytest.approx(math.sqrt(0.09 / 150))  # 0.0245
+    assert coverage_bin(800, cfg) == pytest.approx(0.3 / math.sqrt(800))
+    assert coverage_bin(10**7, cfg) == cfg.coverage_tolerance  # the SE under the tolerance
+    assert coverage_bin(0, cfg) == cfg.coverage_tolerance
+    assert coverage_bin(150, FitModelConfig(coverage_se_factor=2.0)) == pytest.approx(2 * math.sqrt(0.09 / 150))
+    assert coverage_bin(150, FitModelConfig(coverage_se_factor=0.0)) == cfg.coverage_tolerance
+
+
+def test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll():
+    # the case that made the bins: a 0.7 % worse miss at one horizon and an NLL 0.3 nats better
+    near = {"coverage_miss": 0.003, "nll": 0.022, "n": 150}
+    better_nll = {"coverage_miss": 0.010, "nll": -0.29, "n": 150}
+    assert _forecast_better(better_nll, near, FitModelConfig())
+    assert not _forecast_better(better_nll, near, FitModelConfig(coverage_se_factor=0.0))  # fixed 0.005 bins
+    # a miss beyond a standard error still comes first, whatever the NLL
+    far = {"coverage_miss": 0.060, "nll": -5.0, "n": 150}
+    assert not _forecast_better(far, near, FitModelConfig())
+    assert _forecast_better(near, far, FitModelConfig())
+
+
+@pytest.mark.parametrize("bad", [-0.1, float("inf"), float("nan"), True, "1"])
+def test_config_refuses_a_bad_coverage_se_factor(bad):
+    with pytest.raises(ValueError, match="coverage_se_factor"):
+        FitModelConfig(coverage_se_factor=bad)
 
 
 def test_config_refuses_an_unknown_start():
