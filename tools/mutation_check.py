@@ -224,6 +224,12 @@ MUTATIONS: tuple[Mutation, ...] = (
              "            if spread == at_start:\n                break\n", "            break\n",
              ("tests/learn/test_fit_model.py::test_the_spread_search_runs_until_a_pass_changes_nothing",), None,
              "the spread's coordinate ascent stops after one pass"),
+    Mutation("coverage-bin-ignores-the-standard-error", P + "learn/fit_model.py",
+             "    return max(cfg.coverage_tolerance, cfg.coverage_se_factor * se)\n",
+             "    return cfg.coverage_tolerance\n",
+             ("tests/learn/test_fit_model.py::test_coverage_bin_is_the_larger_of_the_tolerance_and_the_standard_error",
+              "tests/learn/test_fit_model.py::test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll"),
+             None, "the coverage band's misses are compared in the fixed tolerance's bins, not the standard error's"),
 )
 
 

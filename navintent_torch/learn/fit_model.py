@@ -95,10 +95,10 @@ class FitModelConfig:
         cell_jitters: candidates for ``ForecastConfig.cell_jitter`` (tuned with the spread, step 5);
             by default only off (the same README section).
         noise_scales, control_jitters, tail_fractions, tail_scale: the forecast's spread candidates.
-            ``control_jitters`` is by default only ``(0, 0)``: chosen on a fit's own validation
-            windows, a jitter (0.3 rad/s, 0.2 m/s^2) raised ADE and NLL on a training place the fit
-            had not seen in every one of six nested checks (README, "Choosing with a place held
-            out"); pass more candidates to search it.
+            ``control_jitters`` is by default only ``(0, 0)``: where a fit chose a jitter (0.3 rad/s,
+            0.2 m/s^2) on its own validation windows, the same fit without it forecast a training
+            place it had not seen better in ADE, FDE and NLL in 6 of 7 cases (README, "Choosing with
+            a place held out"); pass more candidates to search it.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions.
         habit_starts: a Markov habit's context at the forecast's first step
