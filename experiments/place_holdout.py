@@ -1,5 +1,6 @@
-"""Should a fit draw its data evenly from the training places (``--fit-balance``)? A nested check
-that reads no scored scene (README, "Choosing --fit-balance without the test scenes").
+"""A fit's choices checked on a training place it has not seen: a nested check inside one
+leave-one-scene-out fold that reads none of the fold's scored files (README, "Choosing with a place
+held out").
 
     python experiments/place_holdout.py --fold hotel [--windows 600] [--arms pf,balanced]
         [--fit-overrides JSON] [--out FILE]
@@ -7,8 +8,8 @@ that reads no scored scene (README, "Choosing --fit-balance without the test sce
 For the leave-one-scene-out fold of ``--fold`` (its *test* scene is never read), each training
 place ``q`` (eth, hotel, univ, zara: :data:`~navintent_torch.workflows.benchmark.PLACES`) in turn
 plays the unseen scene: the benchmark's quick model is fitted on the fold's other training places'
-``train/`` and ``val/`` files, once as the benchmark does by default and once with ``balance``,
-and both forecast ``--windows`` evenly spread windows of ``q``'s ``val/`` files (the benchmark's
+``train/`` and ``val/`` files, by each of ``--arms`` (as the benchmark does by default, and with
+``balance``), and each forecasts ``--windows`` evenly spread windows of ``q``'s ``val/`` files (the benchmark's
 seeds, samples and scores). Constant velocity, its spread fitted on the same training windows,
 is scored beside them. Per inner place and on the average over the inner places: ADE, FDE, NLL
 at 4.8 s and coverage90 of each, and the PF's ADE/FDE with a polar median for its point (the
@@ -18,7 +19,12 @@ median).
 ``--arms`` picks the fits (``pf``: the default draw, ``balanced``: ``balance``);
 ``--fit-overrides`` a JSON object of
 :class:`~navintent_torch.learn.fit_model.FitModelConfig` fields laid over the quick search (to
-check a candidate change of the search, say ``'{"control_jitters": [[0, 0], [0.3, 0.2]]}'``).
+check a candidate change of the search, say ``'{"control_jitters": [[0, 0], [0.3, 0.2]]}'``; the
+previous version's search is ``'{"coverage_se_factor": 0, "control_jitters": [[0, 0], [0.3, 0.2]]}'``).
+A training place whose removal leaves fewer than two places is skipped and listed under
+``skipped``. The ``val/`` files of the ETH/UCY release are parts of their scenes' whole files, so
+a place held out here is part of *another* fold's test scene: a choice made on the pooled result
+of every fold has seen those windows (README says which choices were made so).
 
 Prints JSON (and writes it to ``--out`` where given; an existing file is refused).
 """
@@ -43,8 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=None, help="also write the JSON here (must not exist)")
     args = ap.parse_args(argv)
     arms = [a.strip() for a in args.arms.split(",") if a.strip()]
-    if not arms or any(a not in ARMS for a in arms):
-        raise SystemExit(f"--arms must name some of {sorted(ARMS)}, got {args.arms!r}")
+    if not arms or any(a not in ARMS for a in arms) or len(set(arms)) != len(arms):
+        raise SystemExit(f"--arms must name some of {sorted(ARMS)}, each once, got {args.arms!r}")
     try:
         overrides = json.loads(args.fit_overrides)
     except json.JSONDecodeError as e:
@@ -56,6 +62,16 @@ def main(argv=None) -> int:
         raise SystemExit(f"--windows must be at least 1, got {args.windows}")
     if args.out and Path(args.out).exists():
         raise SystemExit(f"{args.out} exists; not overwritten")
+    if args.out and not Path(args.out).resolve().parent.is_dir():
+        raise SystemExit(f"the folder of {args.out} does not exist")
+
+    from navintent_torch.learn.fit_model import FitModelConfig
+    from navintent_torch.workflows.fit_model import QUICK_FIT
+    fit_overrides = {**QUICK_FIT, **overrides}
+    try:  # the fields scene_model lays the overrides over, checked before any work
+        FitModelConfig(**{**dict(episode=20, observed=8, seed=0, max_pieces=800), **fit_overrides})
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"--fit-overrides: {e}") from None
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, ScenePlan, make_windows
     from navintent_torch.evaluation.benchmark.runner import (
@@ -66,18 +82,17 @@ def main(argv=None) -> int:
         pf_forecast,
     )
     from navintent_torch.workflows.benchmark import place_of, scene_model
-    from navintent_torch.workflows.fit_model import QUICK_FIT
 
     plan, proto, S = fold_plan(args.data, args.fold), BenchmarkProtocol(), BenchmarkSettings()
     places = sorted({place_of(p.name) for p in plan.train_files})
-    fit_overrides = {**QUICK_FIT, **overrides}
     out = {"fold": args.fold, "training places": places, "windows per place": args.windows, "arms": arms,
-           "fit overrides": overrides, "inner": {}}
+           "fit overrides": overrides, "inner": {}, "skipped": {}}
     t0 = time.perf_counter()
     for q in places:
         rest = tuple(p for p in plan.train_files if place_of(p.name) != q)
         if len({place_of(p.name) for p in rest}) < 2:
-            continue  # balancing one place is the plain fit
+            out["skipped"][q] = "fewer than two training places without it"
+            continue
         scored = [p for p in plan.train_files if place_of(p.name) == q and p.parent.name == "val"]
         w = make_windows(scored, "val", proto, 0)
         w = w.index(torch.linspace(0, len(w) - 1, min(args.windows, len(w))).long())

@@ -230,6 +230,11 @@ MUTATIONS: tuple[Mutation, ...] = (
              ("tests/learn/test_fit_model.py::test_coverage_bin_is_the_larger_of_the_tolerance_and_the_standard_error",
               "tests/learn/test_fit_model.py::test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll"),
              None, "the coverage band's misses are compared in the fixed tolerance's bins, not the standard error's"),
+    Mutation("forecast-score-counts-no-windows", P + "learn/fit_model.py",
+             '    n = min((k for H, k in r["n"].items() if r["coverage90"].get(H) is not None), default=0)\n',
+             "    n = 0\n",
+             ("tests/learn/test_fit_model.py::test_the_forecast_score_counts_its_validation_windows",), None,
+             "the validation forecast's count of predictions (the standard error's n) is lost"),
 )
 
 

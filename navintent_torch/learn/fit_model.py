@@ -20,11 +20,12 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
 
 5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or the
    last two measured positions where the data give them), the factor on the tracker's start
-   uncertainty, a Gaussian jitter of the sampled controls and a small heavy-tailed share of the
-   particles (and, for a Markov habit, its context at the first step), one at a time, by the
-   particle forecast on the validation truth: the candidate whose
-   90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at the worst horizon,
-   then the lower NLL over the horizons;
+   uncertainty, a small heavy-tailed share of the particles (and, for a Markov habit, its context
+   at the first step; a Gaussian jitter of the sampled controls only where ``control_jitters``
+   offers one, not by default), one at a time, by the particle forecast on the validation truth:
+   the candidate whose 90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at
+   the worst horizon, the misses compared in bins of one standard error of the validation coverage
+   (:func:`coverage_bin`), then the lower NLL over the horizons;
 6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
    prior of 1. and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
    tracker's noisy controls favours a Markov prior and a large beta, which forecast worse over
@@ -117,6 +118,10 @@ class FitModelConfig:
             apart does not override the NLL. 0 gives the fixed ``coverage_tolerance`` bins alone
             (before this version), under which a 0.7 % coverage difference at one horizon chose a
             model 0.3 nats worse in NLL and 0.2 m in ADE (README, "Choosing with a place held out").
+            With ``episode`` set the predictions are disjoint windows and ``n`` their number; with
+            ``episode = None`` they are every ``spread_every``-th state of whole tracks, which are
+            correlated, so the standard error is understated there (SFU-Store-Nav's quick fit: 26
+            predictions at 4.8 s along one validation track, bins of 0.059).
         spread_particles: forecast particles while choosing the spread.
         spread_passes: at most this many passes of the spread's coordinate ascent (step 5 and each
             candidate of step 6), fewer where a pass changes nothing (1: one pass, as before).
@@ -382,16 +387,17 @@ def coverage_bin(n: int, cfg: FitModelConfig) -> float:
     return max(cfg.coverage_tolerance, cfg.coverage_se_factor * se)
 
 
-def _forecast_key(sc: dict, cfg: FitModelConfig) -> tuple:
+def _forecast_key(sc: dict, cfg: FitModelConfig, width: float) -> tuple:
     """The order of forecast scores (lower is better): the miss of the coverage band at the worst
-    horizon in bins of :func:`coverage_bin` (a miss under one bin counts as none), then the
-    validation NLL."""
-    return (int(sc["coverage_miss"] / coverage_bin(sc.get("n", 0), cfg)), sc["nll"])
+    horizon in bins of ``width`` (a miss under one bin counts as none), then the validation NLL."""
+    return (int(sc["coverage_miss"] / width), sc["nll"])
 
 
 def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
-    """Whether the forecast scores ``new`` beat ``old`` in :func:`_forecast_key`'s order."""
-    kn, ko = _forecast_key(new, cfg), _forecast_key(old, cfg)
+    """Whether the forecast scores ``new`` beat ``old`` in :func:`_forecast_key`'s order, both in
+    the bins of :func:`coverage_bin` for the fewer validation predictions of the two (``n``)."""
+    width = coverage_bin(min(new["n"], old["n"]), cfg)
+    kn, ko = _forecast_key(new, cfg, width), _forecast_key(old, cfg, width)
     return kn[0] < ko[0] or (kn[0] == ko[0] and kn[1] < ko[1] - 1e-6)
 
 

@@ -13,7 +13,9 @@ from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.learn.fit_model import (
     FitModelConfig,
     _forecast_better,
+    _forecast_score,
     coverage_bin,
+    fit_data,
     fit_human_model,
     load_human_model,
     model_control_log_likelihood,
@@ -381,6 +383,17 @@ def test_coverage_bin_is_the_larger_of_the_tolerance_and_the_standard_error():
     assert coverage_bin(0, cfg) == cfg.coverage_tolerance
     assert coverage_bin(150, FitModelConfig(coverage_se_factor=2.0)) == pytest.approx(2 * math.sqrt(0.09 / 150))
     assert coverage_bin(150, FitModelConfig(coverage_se_factor=0.0)) == cfg.coverage_tolerance
+
+
+def test_the_forecast_score_counts_its_validation_windows(tiny_fit):
+    # pieces of 12 states, each one window of the 8 + 4 protocol: n is their number, the count
+    # that coverage_bin's standard error is taken over
+    model, tracks, _ = tiny_fit
+    p = fit_data(tracks[:6], tracks[:6], episode=12, max_pieces=9, seed=1)
+    cfg = FitModelConfig(observed=8, horizons=(0.4, 0.8), spread_particles=20)
+    sc = _forecast_score(model, p, cfg, 12, 0)
+    assert p.n == 9 and sc["n"] == 9
+    assert set(sc["coverage90"]) == {"0.4", "0.8"}
 
 
 def test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll():
