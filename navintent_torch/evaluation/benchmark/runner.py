@@ -31,7 +31,8 @@ same kernel density; and the point forecast's error at every step.
 
 Random streams: window ``w`` with seed ``s_w`` (:func:`~.protocol.window_seeds`) draws the
 filter's and the forecast's numbers from ``TrajectoryRNG(s_w ^ PF_SALT)``, the CV samples from
-``s_w ^ CV_SALT`` and the coverage draws from ``s_w ^ COVERAGE_SALT``.
+``s_w ^ CV_SALT``, the coverage draws from ``s_w ^ COVERAGE_SALT`` and the order of the PF's
+samples (:func:`shuffle_samples`) from ``s_w ^ ORDER_SALT``.
 """
 
 from __future__ import annotations
@@ -52,7 +53,8 @@ from ..sample_metrics import best_of_n, kde_hdr_coverage, kde_nll
 from .protocol import BenchmarkProtocol, Windows
 
 __all__ = ["METHODS", "PF_VARIANTS", "is_pf", "BenchmarkSettings", "SceneContext", "score_chunk", "fit_cv_spread", "cv_forecast",
-           "pf_forecast", "observe_windows", "PF_SALT", "CV_SALT", "COVERAGE_SALT", "SCORE_KEYS"]
+           "pf_forecast", "observe_windows", "PF_SALT", "CV_SALT", "COVERAGE_SALT", "ORDER_SALT", "SCORE_KEYS",
+           "shuffle_samples"]
 
 METHODS = ("pf", "cv")
 """The base methods; further particle-forecast variants are named ``pf-<variant>`` (see
@@ -72,6 +74,8 @@ def is_pf(method: str) -> bool:
 PF_SALT = 0x5046
 CV_SALT = 0x4356
 COVERAGE_SALT = 0x434F56
+ORDER_SALT = 0x4F5244
+"""The stream of the shuffle that makes each window's PF samples exchangeable (:func:`pf_forecast`)."""
 
 SCORE_KEYS = ("ade", "fde", "ade_best", "fde_best", "kde_nll", "coverage90")
 """Per-window scores of every method (plus ``step_err (C, n_pred)`` and ``kde_singular``)."""
@@ -276,6 +280,29 @@ def observe_windows(obs: torch.Tensor, protocol: BenchmarkProtocol = BenchmarkPr
     return states, controls, hstd
 
 
+def shuffle_samples(samples: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
+    """Each window's sample paths in a random order of its own (``TrajectoryRNG(seeds ^ ORDER_SALT)``).
+
+    The scores take the first samples as a random draw of them (best-of-N's first ``best_of``, the
+    coverage region's ``coverage_draws`` threshold draws), but a particle forecast's samples come
+    out of resampling in ancestor order, so its first samples are the offspring of a few particles:
+    unshuffled, the PF's coverage90 at 4.8 s read 0.94 where its whole sample set gave 0.91 (README).
+    Whole paths move, so every step keeps its joint draw.
+
+    Args:
+        samples: ``(C, S, K, 2)`` sampled paths (m).
+        seeds: ``(C,)`` int64 window seeds.
+
+    Returns:
+        ``(C, S, K, 2)``: for each window the same paths, permuted.
+    """
+    C, S = samples.shape[:2]
+    if tuple(seeds.shape) != (C,):
+        raise ValueError(f"seeds must be ({C},), got {tuple(seeds.shape)}")
+    order = torch.argsort(TrajectoryRNG(seeds ^ ORDER_SALT).rand((S,), dtype=torch.float64), dim=-1)  # (C, S)
+    return samples.gather(1, order.to(samples.device)[:, :, None, None].expand_as(samples))
+
+
 def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: BenchmarkProtocol,
                 settings: BenchmarkSettings, timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """The human model's particle forecast of each window.
@@ -290,7 +317,8 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
 
     Returns:
         ``(point (C, K, 2), samples (C, S, K, 2))`` in the model's dtype (m); point: the particles'
-        mean, or their geometric median where the model's ``forecast.point`` is ``"median"``.
+        mean, or their geometric median where the model's ``forecast.point`` is ``"median"``;
+        samples: each window's paths in a random order (:func:`shuffle_samples`).
     """
     timings = {} if timings is None else timings
     t0 = time.perf_counter()
@@ -310,6 +338,7 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
                           recent_xy=obs[:, -2:].to(dtype), recent_dt=protocol.annotation_step,
                           n_particles=settings.n_samples)
     samples = torch.stack([preds[k].states[..., :2] for k in range(1, protocol.n_pred + 1)], 2)  # (C, S, K, 2)
+    samples = shuffle_samples(samples, seeds)
     t3 = time.perf_counter()
     for key, dt in (("front_end", t1 - t0), ("filter", t2 - t1), ("forecast", t3 - t2)):
         timings[key] = timings.get(key, 0.0) + dt

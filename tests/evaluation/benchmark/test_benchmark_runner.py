@@ -169,3 +169,36 @@ def test_median_point_forecast_is_the_samples_geometric_median(small_table):
     b = score_chunk(xy, seeds, SceneContext("t", P, st, ("pf",), fit_cv_spread(train, P), med_m))["methods"]["pf"]
     assert torch.equal(torch.as_tensor(a["kde_nll"]), torch.as_tensor(b["kde_nll"]))
     assert not torch.equal(torch.as_tensor(a["ade"]), torch.as_tensor(b["ade"]))
+
+
+def test_shuffle_samples_permutes_each_windows_paths_on_its_own_stream():
+    from navintent_torch.evaluation.benchmark.runner import shuffle_samples
+    C, S, K = 4, 500, 3
+    idx = torch.arange(S, dtype=torch.float64)
+    x = torch.stack([idx[None, :, None].expand(C, S, K) + 1000 * torch.arange(C)[:, None, None],
+                     -idx[None, :, None].expand(C, S, K)], -1)  # (C, S, K, 2): path s of window c
+    seeds = torch.tensor([3, 9, 27, 81])
+    y = shuffle_samples(x, seeds)
+    for c in range(C):  # whole paths, a permutation of them
+        assert torch.equal(y[c].sort(0).values, x[c].sort(0).values)
+        assert torch.equal(y[c, :, :, 0] - 1000 * c, (-y[c, :, :, 1]))
+        assert bool((y[c, :, 0:1, 0] == y[c, :, :, 0]).all())
+    first = y[:, :64, 0, 0] - 1000 * torch.arange(C)[:, None]  # the first 64: spread over every ancestor
+    assert (first.mean(1) - (S - 1) / 2).abs().max() < 0.15 * S
+    assert not torch.equal(y[0, :, 0, 1], y[1, :, 0, 1])  # each window its own order
+    for c in range(C):  # a window's order does not depend on the others in its chunk
+        assert torch.equal(shuffle_samples(x[c:c + 1], seeds[c:c + 1])[0], y[c])
+    with pytest.raises(ValueError, match="seeds"):
+        shuffle_samples(x, seeds[:2])
+
+
+def test_pf_forecast_returns_its_samples_shuffled(small_table, monkeypatch):
+    from navintent_torch.evaluation.benchmark import runner
+    model = HumanModel.thesis(small_table, h=0.4)
+    xy, seeds = _walks(3), torch.arange(3) + 11
+    st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
+    shuffle = runner.shuffle_samples
+    _, shuffled = runner.pf_forecast(xy[:, :8], seeds, model, P, st)
+    monkeypatch.setattr(runner, "shuffle_samples", lambda s, _seeds: s)
+    _, raw = runner.pf_forecast(xy[:, :8], seeds, model, P, st)
+    assert torch.equal(shuffled, shuffle(raw, seeds)) and not torch.equal(shuffled, raw)
