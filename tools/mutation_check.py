@@ -235,6 +235,10 @@ MUTATIONS: tuple[Mutation, ...] = (
              "    n = 0\n",
              ("tests/learn/test_fit_model.py::test_the_forecast_score_counts_its_validation_windows",), None,
              "the validation forecast's count of predictions (the standard error's n) is lost"),
+    Mutation("pf-samples-in-ancestor-order", P + "evaluation/benchmark/runner.py",
+             "    samples = shuffle_samples(samples, seeds)\n", "",
+             ("tests/evaluation/benchmark/test_benchmark_runner.py::test_pf_forecast_returns_its_samples_shuffled",),
+             None, "the benchmark scores the PF's samples in the order resampling left them"),
 )
 
 
