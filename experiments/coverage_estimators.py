@@ -32,14 +32,14 @@ def main(argv=None) -> int:
     if args.windows < 1:
         raise SystemExit(f"--windows must be at least 1, got {args.windows}")
 
-    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows
+    from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol
     import torch
 
     from navintent_torch.evaluation.benchmark.runner import BenchmarkSettings, _scores, pf_forecast
     from navintent_torch.evaluation.metrics import coverage
     from navintent_torch.inference.predictions import ParticlePrediction
     from navintent_torch.learn.fit_model import FitModelConfig, _forecast_score
-    from navintent_torch.workflows.benchmark import _place_subsample, benchmark_fit_data, place_of, scene_model
+    from navintent_torch.workflows.benchmark import benchmark_fit_data, benchmark_fit_windows, scene_model
     from navintent_torch.workflows.fit_model import QUICK_FIT
 
     plan, proto = fold_plan(args.data, args.fold), BenchmarkProtocol()
@@ -48,11 +48,7 @@ def main(argv=None) -> int:
     cfg = FitModelConfig(**{**dict(episode=20, observed=8, seed=0, max_pieces=800), **QUICK_FIT, "max_pieces": args.windows})
     val_d = benchmark_fit_data(val, cfg.max_pieces, cfg.seed + 1)  # scene_model's validation draw, resized
     fit_score = _forecast_score(model, val_d, cfg, cfg.episode, cfg.seed)
-    w = make_windows(val, "fit", proto, cfg.seed + 1)  # the same windows, as benchmark_fit_data takes them
-    if len(w) > cfg.max_pieces:
-        file_places = [place_of(f) for f in w.files]
-        w = w.index(_place_subsample([file_places[i] for i in w.file_index.tolist()], cfg.max_pieces,
-                                     cfg.seed + 1, False))
+    w = benchmark_fit_windows(val, cfg.max_pieces, cfg.seed + 1, proto)  # the windows val_d is made of
     if w.names() != list(val_d.names):
         raise SystemExit("the benchmark's windows are not the fit's validation windows")
     obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()

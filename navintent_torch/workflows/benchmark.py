@@ -48,7 +48,7 @@ from ..evaluation.benchmark.runner import (
 )
 from ..evaluation.benchmark.sharding import DaskExecutor, InProcessExecutor, require_dask
 
-__all__ = ["run_benchmark", "benchmark_habit_data", "PLACES", "place_of", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
+__all__ = ["run_benchmark", "benchmark_habit_data", "benchmark_fit_windows", "PLACES", "place_of", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
            "MODEL_SPECS", "ModelUnavailable", "check_model_spec", "scene_model", "model_is_per_scene"]
 
 MODEL_SPECS = ("fit", "thesis")
@@ -142,6 +142,23 @@ def _place_subsample(groups: list[str], n_max: int, seed: int, balance: bool) ->
     return torch.tensor(sorted(keep), dtype=torch.int64)
 
 
+def benchmark_fit_windows(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(),
+                          balance: bool = False):
+    """The :class:`~navintent_torch.evaluation.benchmark.protocol.Windows` that
+    :func:`benchmark_fit_data` makes its pieces of: every window of the protocol in ``files`` (m,
+    ``(C, window_len, 2)``), a seeded subsample of at most ``max_windows`` (with ``balance``, as even
+    a share of each place's windows as their numbers allow). Raises ``ValueError`` where ``files``
+    hold no window."""
+    w = make_windows(files, "fit", protocol, seed)
+    if len(w) == 0:
+        raise ValueError(f"no window of the protocol in {[p.name for p in files]}")
+    if len(w) > max_windows or balance:
+        file_places = [place_of(f) for f in w.files]
+        places = [file_places[i] for i in w.file_index.tolist()]
+        w = w.index(_place_subsample(places, max_windows, seed, balance))
+    return w
+
+
 def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(),
                        balance: bool = False):
     """:class:`~navintent_torch.learn.fit_model.FitData` of training files cut and estimated exactly as
@@ -151,13 +168,7 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
     observed positions only, the raw future positions as the truth (``n_obs`` observed states)."""
     from ..evaluation.benchmark.runner import observe_windows
     from ..learn.fit_model import FitData
-    w = make_windows(files, "fit", protocol, seed)
-    if len(w) == 0:
-        raise ValueError(f"no window of the protocol in {[p.name for p in files]}")
-    if len(w) > max_windows or balance:
-        file_places = [place_of(f) for f in w.files]
-        places = [file_places[i] for i in w.file_index.tolist()]
-        w = w.index(_place_subsample(places, max_windows, seed, balance))
+    w = benchmark_fit_windows(files, max_windows, seed, protocol, balance)
     n_obs, L = protocol.n_obs, protocol.window_len
     states, controls, hstd = observe_windows(w.observed, protocol)
     C = len(w)

@@ -25,7 +25,8 @@ Methods (each sees the ``n_obs = 8`` observed raw positions of a window only):
 
 Scores per window and method (:mod:`navintent_torch.evaluation.sample_metrics`): ADE/FDE of the
 point forecast; best-of-``best_of`` ADE/FDE over the first ``best_of`` samples (the samples are
-independent draws, so the first 20 of the 2000 are 20 draws); Trajectron++'s KDE-NLL over all
+independent draws, the PF's shuffled by :func:`shuffle_samples`, so the first 20 of the 2000 are
+a random 20); Trajectron++'s KDE-NLL over all
 ``n_samples``; whether the true final position lies in the 90 % highest-density region of the
 same kernel density; and the point forecast's error at every step.
 
