@@ -40,6 +40,7 @@ import torch
 from ..baselines import WACA, CVBaseline
 from ..inference.filter import FilterConfig
 from ..inference.human_model import ForecastConfig, HumanModel
+from ..inference.noise_bank import DEFAULT_NOISE_BANK
 from ..inference.predict import BF_MAX_STEPS, occupancy_grid, predict_bf
 from ..inference.predictions import GaussianPrediction, GridPrediction, ParticlePrediction
 from ..utils.validation import check_int
@@ -74,7 +75,8 @@ class EvalData:
             in its results (``"hygiene"``).
         measured: optional ``(B, T, 2)`` measured positions (m), causal like ``states``: what a
             model whose forecast starts from the last two measurements
-            (``ForecastConfig.start == "last_step"``) starts from; such a model needs them.
+            (``ForecastConfig.start == "last_step"``) or the noise bank over the latest ones
+            (``"noise_bank"``) starts from; such a model needs them.
     """
 
     states: torch.Tensor
@@ -171,13 +173,17 @@ def literature_windows(data: EvalData, n_obs: int = 8, n_pred: int = 12, stride:
 
 
 def _recent_xy(d: EvalData, model, active: torch.Tensor, t: int):
-    """``(A, 2, 2)`` measured positions at ``t - 1, t`` for a model starting from them, else ``None``."""
+    """``(A, n, 2)`` the measured positions up to ``t`` a model's forecast starts from, else ``None``:
+    the two at ``t - 1, t`` for ``ForecastConfig.start == "last_step"`` (at ``t = 0`` the first one
+    twice), the last ``window`` (fewer near a track's start) for ``"noise_bank"``."""
     fc = getattr(model, "forecast", None)
-    if fc is None or fc.start != "last_step":
+    if fc is None or fc.start not in ("last_step", "noise_bank"):
         return None
     if d.measured is None:
-        raise ValueError(f"the model {getattr(model, 'name', '')!r} starts its forecast from the last two measured "
-                         f"positions, and the {d.dataset!r} data gives none (EvalData.measured)")
+        raise ValueError(f"the model {getattr(model, 'name', '')!r} starts its forecast from the latest measured "
+                         f"positions (start {fc.start!r}), and the {d.dataset!r} data gives none (EvalData.measured)")
+    if fc.start == "noise_bank":
+        return d.measured[active, max(t + 1 - DEFAULT_NOISE_BANK.window, 0): t + 1]
     return d.measured[active, max(t - 1, 0): t + 1] if t > 0 else d.measured[active, 0:1].expand(-1, 2, -1)
 
 

@@ -23,12 +23,14 @@ import torch
 from ..model.dynamics import DEFAULT_H
 from .belief import Belief
 from .filter import FilterConfig, IntentFilter
-from .predict import predict_pf
+from .noise_bank import DEFAULT_NOISE_BANK, noise_bank_posterior
+from .predict import _make_generator, predict_pf
 from .predictions import POINT_KINDS
 
 __all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "HABIT_STARTS", "last_step_states"]
 
-FORECAST_STARTS = ("tracker", "last_step")
+FORECAST_STARTS = ("tracker", "last_step", "noise_bank")
+"""Where a forecast may start (:attr:`ForecastConfig.start`)."""
 
 HABIT_STARTS = ("tracker", "marginal")
 """The habit prior's context at the forecast's first step (:attr:`ForecastConfig.habit_start`)."""
@@ -81,6 +83,14 @@ class ForecastConfig:
             length; the tracker's heading where the two coincide), the constant-velocity estimate,
             which does not lag a turn or a change of pace as a smoothing tracker does; the caller
             passes the two positions as ``recent_xy`` (:func:`last_step_states`).
+            ``"noise_bank"``: each particle from the noise bank's mixture over the last measured
+            positions (:mod:`~navintent_torch.inference.noise_bank`, its
+            :data:`~navintent_torch.inference.noise_bank.DEFAULT_NOISE_BANK`): a constant-velocity
+            Kalman filter under a grid of acceleration and position noises, weighed per person
+            by how well each explains the positions, so smooth tracks start from their last
+            step and jittery ones from a smoothed velocity; its position and velocity spread
+            (times ``state_noise_scale``, and ``tail_scale`` for the tail) replaces
+            ``state_std``; the caller passes the positions as ``recent_xy``.
         habit_start: the context of a Markov habit prior at the forecast's first step:
             ``"tracker"``: the belief's last control (the tracker's estimate of the person's turn
             rate and acceleration); ``"marginal"``: none, the habit's "no previous control" row
@@ -210,29 +220,45 @@ class HumanModel(torch.nn.Module):
         """Particle forecast ``k`` steps of ``h`` s ahead of ``states (B, 4)``.
 
         ``state_std (B, 4)`` (m, m, rad, m/s) is the tracker's uncertainty, used (times
-        ``forecast.state_noise_scale``) when ``forecast.state_noise`` is on. With
-        ``forecast.start == "last_step"``, ``recent_xy (B, 2, 2)`` (m), the last two measured
-        positions ``recent_dt`` s apart (default ``h``), replace the start (see
-        :func:`last_step_states`); a model with that start refuses a call without them. Returns
+        ``forecast.state_noise_scale``) when ``forecast.state_noise`` is on. ``recent_xy (B, n, 2)``
+        (m) are the latest measured positions, oldest first, ``recent_dt`` s apart (default ``h``):
+        with ``forecast.start == "last_step"`` the last two replace the start (see
+        :func:`last_step_states`); with ``"noise_bank"`` the particles start from the noise bank
+        over them (its last ``window``; ``n = 1`` gives the bank's prior velocity); a model with
+        either start refuses a call without them. Returns
         :func:`~navintent_torch.inference.predict.predict_pf`'s dict ``{k: ParticlePrediction}``
         (``states (B, M, 4)``).
         """
         fc = self.forecast
-        if fc.start == "last_step":
+        dt = self.h if recent_dt is None else float(recent_dt)
+        if fc.start in ("last_step", "noise_bank"):
             if recent_xy is None:
-                raise ValueError("this model's forecast starts from the last two measured positions "
-                                 "(ForecastConfig.start='last_step'): pass recent_xy (B, 2, 2), or use a copy "
-                                 "with start='tracker'")
-            states = last_step_states(states, recent_xy, self.h if recent_dt is None else float(recent_dt))
+                raise ValueError(f"this model's forecast starts from the latest measured positions "
+                                 f"(ForecastConfig.start={fc.start!r}): pass recent_xy (B, n, 2), or use a copy "
+                                 f"with start='tracker'")
+            if recent_xy.dim() != 3 or recent_xy.shape[0] != states.shape[0] or recent_xy.shape[2] != 2 \
+                    or recent_xy.shape[1] < (2 if fc.start == "last_step" else 1):
+                raise ValueError(f"recent_xy must be ({states.shape[0]}, n, 2), n >= "
+                                 f"{2 if fc.start == 'last_step' else 1}: the latest measured positions of each "
+                                 f"person, got {tuple(recent_xy.shape)}")
+        if fc.start == "last_step":
+            states = last_step_states(states, recent_xy[:, -2:], dt)
         if fc.habit_start == "marginal":  # the habit's first context: no previous control
             belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
-        sd = None
-        if state_std is not None and fc.state_noise:
+        M = n_particles or fc.n_particles
+        sd, starts = None, None
+        if fc.start == "noise_bank":
+            generator = _make_generator(generator)  # one stream for the start draws and the forecast
+            bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
+            starts = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
+                                        tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
+                                        dtype=states.dtype)
+        elif state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale
-        return predict_pf(self.policy, states, belief, k_steps, n_particles=n_particles or fc.n_particles,
+        return predict_pf(self.policy, states, belief, k_steps, n_particles=M,
                           generator=generator, return_all_steps=return_all_steps, state_std=sd,
                           control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                          cell_jitter=fc.cell_jitter)
+                          cell_jitter=fc.cell_jitter, start_particles=starts)
 
     def point_xy(self, prediction) -> torch.Tensor:
         """``(B, 2)`` the point forecast (m) of one of :meth:`predict`'s predictions, as

@@ -181,7 +181,7 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
                n_particles: int = 200, generator: torch.Generator | int | None = None,
                return_all_steps: bool = True, progress: bool = False, state_std: torch.Tensor | None = None,
                control_jitter: tuple[float, float] | None = None, tail_fraction: float = 0.0,
-               tail_scale: float = 1.0, cell_jitter: bool = False):
+               tail_scale: float = 1.0, cell_jitter: bool = False, start_particles: torch.Tensor | None = None):
     """Particle forecast of the states ``k`` steps ahead.
 
     Each of ``M = n_particles`` particles per trajectory draws a joint
@@ -234,6 +234,10 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             bound, where the likelihood, which clips observed controls to the bounds, has half a hat.
             Added to ``control_jitter`` where both are given; the habit's context stays the grid
             control. The uniforms are drawn after all others.
+        start_particles: optional ``(B, M, 4)`` start state of every particle (m, m, rad, m/s),
+            instead of ``states`` for all of them (e.g. drawn from the noise bank,
+            :meth:`~navintent_torch.inference.noise_bank.NoiseBankEstimate.sample_states`);
+            ``state_std`` must then be ``None`` (the spread is in the draws).
 
     Returns:
         A dict ``{k: ParticlePrediction}`` (``states (B, M, 4)``, ``log_w (B, M)``
@@ -287,6 +291,13 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
 
     log_w = torch.full((B, M), -math.log(M), dtype=dtype, device=device)
     z = states[:, None, :].expand(B, M, 4)
+    if start_particles is not None:
+        if state_std is not None:
+            raise ValueError("give state_std or start_particles, not both (the particles' start spread is in their draws)")
+        if tuple(start_particles.shape) != (B, M, 4) or not bool(torch.isfinite(start_particles).all()):
+            raise ValueError(f"start_particles must be a finite ({B}, {M}, 4) tensor, got {tuple(start_particles.shape)}")
+        sp = start_particles.to(device=device, dtype=dtype)
+        z = torch.stack([sp[..., 0], sp[..., 1], wrap_angle(sp[..., 2]), sp[..., 3].clamp(0.0, V_MAX)], -1)
     if state_std is not None:
         if state_std.shape != (B, 4) or not torch.isfinite(state_std).all() or (state_std < 0).any():
             raise ValueError(f"state_std must be a finite, non-negative ({B}, 4) tensor, got {tuple(state_std.shape)}")

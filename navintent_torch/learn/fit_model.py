@@ -24,8 +24,8 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
    at the first step; a Gaussian jitter of the sampled controls only where ``control_jitters``
    offers one, not by default), one at a time, by the particle forecast on the validation truth:
    the candidate whose 90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at
-   the worst horizon, the misses compared in bins of one standard error of the validation coverage
-   (:func:`coverage_bin`), then the lower NLL over the horizons;
+   the worst horizon, where the misses differ by more than one standard error of the validation
+   coverage (:func:`coverage_bin`), else the lower NLL over the horizons (:func:`_forecast_better`);
 6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
    prior of 1. and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
    tracker's noisy controls favours a Markov prior and a large beta, which forecast worse over
@@ -110,18 +110,19 @@ class FitModelConfig:
             by the validation forecast NLL among candidates whose 90 % regions cover within the band
             at every horizon; a candidate nearer the band beats one farther out, ties go to the NLL.
             ``None``: by the NLL alone.
-        coverage_tolerance: the misses of the band are compared in bins at least this wide (a
-            miss under one bin counts as none: the validation coverage is itself an estimate).
-        coverage_se_factor: and at least this many standard errors of a 90 % coverage estimated
-            from the ``n`` validation predictions scored at a horizon, ``sqrt(0.9 * 0.1 / n)``
-            (0.024 for 150 windows, 0.011 for 800): a difference the validation set cannot tell
-            apart does not override the NLL. 0 gives the fixed ``coverage_tolerance`` bins alone
-            (before this version), under which a 0.7 % coverage difference at one horizon chose a
-            model 0.3 nats worse in NLL and 0.2 m in ADE (README, "Choosing with a place held out").
+        coverage_tolerance: misses of the band closer than this are a tie, left to the NLL (the
+            validation coverage is itself an estimate).
+        coverage_se_factor: and closer than this many standard errors of a 90 % coverage
+            estimated from the ``n`` validation predictions scored at a horizon,
+            ``sqrt(0.9 * 0.1 / n)`` (0.024 for 150 windows, 0.011 for 800): a difference the
+            validation set cannot tell apart does not override the NLL (:func:`coverage_bin`,
+            :func:`_forecast_better`). 0 gives the fixed ``coverage_tolerance`` alone, under which
+            a 0.7 % coverage difference at one horizon chose a model 0.3 nats worse in NLL and
+            0.2 m in ADE (README, "Choosing with a place held out").
             With ``episode`` set the predictions are disjoint windows and ``n`` their number; with
             ``episode = None`` they are every ``spread_every``-th state of whole tracks, which are
             correlated, so the standard error is understated there (SFU-Store-Nav's quick fit: 26
-            predictions at 4.8 s along one validation track, bins of 0.059).
+            predictions at 4.8 s along one validation track, a tolerance of 0.059).
         spread_particles: forecast particles while choosing the spread.
         spread_passes: at most this many passes of the spread's coordinate ascent (step 5 and each
             candidate of step 6), fewer where a pass changes nothing (1: one pass, as before).
@@ -379,26 +380,28 @@ def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode:
 
 
 def coverage_bin(n: int, cfg: FitModelConfig) -> float:
-    """The width of the bins in which :func:`_forecast_key` compares misses of the coverage band:
-    the larger of ``cfg.coverage_tolerance`` and ``cfg.coverage_se_factor`` standard errors of a
-    90 % coverage estimated from ``n`` predictions, ``sqrt(0.9 * 0.1 / n)`` (``n < 1``: the
-    tolerance alone)."""
+    """The coverage tolerance of :func:`_forecast_better`: the larger of ``cfg.coverage_tolerance``
+    and ``cfg.coverage_se_factor`` standard errors of a 90 % coverage estimated from ``n``
+    predictions, ``sqrt(0.9 * 0.1 / n)`` (``n < 1``: the tolerance alone). Two misses of the band
+    closer than this are a difference the validation set cannot tell apart."""
     se = math.sqrt(0.9 * 0.1 / n) if n >= 1 else 0.0
     return max(cfg.coverage_tolerance, cfg.coverage_se_factor * se)
 
 
-def _forecast_key(sc: dict, cfg: FitModelConfig, width: float) -> tuple:
-    """The order of forecast scores (lower is better): the miss of the coverage band at the worst
-    horizon in bins of ``width`` (a miss under one bin counts as none), then the validation NLL."""
-    return (int(sc["coverage_miss"] / width), sc["nll"])
-
-
 def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
-    """Whether the forecast scores ``new`` beat ``old`` in :func:`_forecast_key`'s order, both in
-    the bins of :func:`coverage_bin` for the fewer validation predictions of the two (``n``)."""
+    """Whether the forecast scores ``new`` beat ``old``: a miss of the coverage band (worst horizon)
+    smaller by more than :func:`coverage_bin`'s tolerance (for the fewer validation predictions of
+    the two, ``n``) wins, a larger one by more loses, and between the two the lower validation NLL
+    wins. (Until this version the misses were compared in fixed bins of that width, so that two
+    misses half a standard error apart could fall into different bins and decide against a much
+    better NLL: README, "The human model".)"""
     width = coverage_bin(min(new["n"], old["n"]), cfg)
-    kn, ko = _forecast_key(new, cfg, width), _forecast_key(old, cfg, width)
-    return kn[0] < ko[0] or (kn[0] == ko[0] and kn[1] < ko[1] - 1e-6)
+    d = new["coverage_miss"] - old["coverage_miss"]
+    if d < -width:
+        return True
+    if d > width:
+        return False
+    return new["nll"] < old["nll"] - 1e-6
 
 
 # -- the fit ---------------------------------------------------------------------------------------
@@ -706,12 +709,12 @@ def _short(state: dict, key: str) -> str:
 
 
 # -- ablations -------------------------------------------------------------------------------------
-ABLATIONS = ("habit", "persistence", "goals", "proposals", "grids", "spread", "point")
+ABLATIONS = ("habit", "persistence", "goals", "proposals", "grids", "spread", "bank", "point")
 """The parts of a fitted model that :func:`ablations` switches off one at a time (the issue's 1-5:
 the habit prior, and a Markov habit's persistence alone; the goal family and preferred speed; the
 motion proposals; the fitted beta/gamma
-grids, priors and walk settings; the fitted forecast spread; and the fitted point forecast,
-the particles' geometric median where it was chosen)."""
+grids, priors and walk settings; the fitted forecast spread; the noise bank's start alone, where it
+was chosen; and the fitted point forecast, the particles' geometric median where it was chosen)."""
 
 
 def ablations(model: HumanModel, thesis: HumanModel) -> dict:
@@ -721,8 +724,10 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     uniform habit prior; a Markov habit's plain chain, persistence 1 (the fitted model itself where
     its habit is one already or is not Markov); the at-rest goal pose table at ``v_max = 2.2``; rings only; the thesis's
     beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start and start
-    spread, no jitter, no tail, the habit's first context from the tracker; the particles' mean as
-    the point forecast), so a table of them shows what each part buys on the same runs.
+    spread, no jitter, no tail, the habit's first context from the tracker; the last-step start
+    instead of the noise bank's, the rest of the spread kept (the fitted model itself where its start
+    is not the bank's); the particles' mean as the point forecast), so a table of them shows what
+    each part buys on the same runs.
     """
     pol = model.policy
     out = {"fit": model}
@@ -751,6 +756,9 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
                                                                         tail_scale=1.0, start="tracker",
                                                                         habit_start="tracker", cell_jitter=False),
                                              name="no calibrated spread")
+    # the noise bank's start alone: the last step's instead, the rest of the spread kept
+    out["no noise bank"] = (HumanModel(pol, model.config, replace(model.forecast, start="last_step"), name="no noise bank")
+                            if model.forecast.start == "noise_bank" else model)
     # the point forecast: the particles' mean (the thesis's)
     out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),
                                             name="mean point forecast")

@@ -257,9 +257,9 @@ class OnlinePredictor:
     Args:
         model: the :class:`~navintent_torch.inference.human_model.HumanModel`; its step ``model.h``
             is the predictor's tick. Forecasts start from the streaming tracker's states: a model
-            whose ``forecast.start`` is ``"last_step"`` (fitted on data with raw positions at the
-            model's step) runs here with ``start="tracker"`` (detections arrive at irregular
-            times, not on the model's step); ``self.model`` is that copy.
+            whose ``forecast.start`` is ``"last_step"`` or ``"noise_bank"`` (fitted on data with raw
+            positions at the model's step) runs here with ``start="tracker"`` (detections arrive at
+            irregular times, not on the model's step); ``self.model`` is that copy.
         horizons: forecast horizons (s), each a whole number of model steps (e.g. ``(1.2, 2.4)``
             for ``h = 0.4``).
         config: :class:`OnlineConfig`.

@@ -272,8 +272,18 @@ QUICK_MAX_WINDOWS = 60
 """``--quick``: windows per scene (evenly spread)."""
 
 POINT_FORECAST = {"cv": "the constant-velocity line (velocity from the last two observed positions)",
+                  "cv-bank": "the constant-velocity line from the noise bank's position and velocity over the observed "
+                             "positions (navintent_torch.inference.noise_bank)",
                   "pf": "the mean of the particles at each step, or their geometric median where the model's "
                         "forecast.point is 'median' (recorded per scene under scenes.<scene>.model.forecast)"}
+
+
+def _spread_record(cv) -> dict | None:
+    """A fitted CV spread's per-horizon standard deviations (m) for ``benchmark.json``."""
+    if cv is None:
+        return None
+    return {"horizons_s": list(cv.horizons_s), "std_along": [math.sqrt(v) for v in cv.var_par],
+            "std_across": [math.sqrt(v) for v in cv.var_perp]}
 
 
 def check_output(out, overwrite: bool) -> Path:
@@ -347,7 +357,8 @@ def _variants(methods, model, table, h: float, progress: bool) -> dict:
         names = {"pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
                  "pf-no-goal-family": "no pass-through goals / preferred speed",
                  "pf-no-proposals": "no motion proposals", "pf-no-grids": "no fitted grids / priors / walk",
-                 "pf-no-spread": "no calibrated spread", "pf-mean-point": "mean point forecast"}
+                 "pf-no-spread": "no calibrated spread", "pf-no-bank": "no noise bank",
+                 "pf-mean-point": "mean point forecast"}
         out.update({m: ab[k] for m, k in names.items()})
     return {m: out[m] for m in wanted}
 
@@ -430,23 +441,25 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         if idx is not None:
             win = win.index(idx)
         tf = time.perf_counter()
-        cv = None
+        cv = cv_bank = None
         train = make_windows(plan.train_files, f"{plan.scene}-train", protocol, settings.seed)
         if "cv" in methods:
             cv = fit_cv_spread(train, protocol)
+        if "cv-bank" in methods:
+            cv_bank = fit_cv_spread(train, protocol, velocity="noise_bank")
         mdl = shared_model
         if any(is_pf(m) for m in methods if m != "pf-thesis") and mdl is None:
             mdl = scene_model(model, plan, table=table, h=protocol.annotation_step, seed=settings.seed,
                               progress=progress, fit_overrides=fit_overrides, balance=fit_balance)
         variants = _variants(methods, mdl, table, protocol.annotation_step, progress)
         t_fit += time.perf_counter() - tf
-        contexts[plan.scene] = SceneContext(plan.scene, protocol, settings, methods, cv, mdl, variants)
+        contexts[plan.scene] = SceneContext(plan.scene, protocol, settings, methods, cv, mdl, variants, cv_bank)
         first = len(tasks)
         for c0 in range(0, len(win), settings.chunk_size):
             sl = slice(c0, min(len(win), c0 + settings.chunk_size))
             tasks.append((plan.scene, win.xy[sl].clone(), win.seeds[sl].clone()))
         info[plan.scene] = {"plan": plan, "windows": win, "n_all": n_all, "tasks": (first, len(tasks)),
-                            "train_windows": len(train), "cv": cv, "model": mdl}
+                            "train_windows": len(train), "cv": cv, "cv_bank": cv_bank, "model": mdl}
     t_setup = time.perf_counter() - t0
 
     # scoring
@@ -488,9 +501,8 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
             "train_files": [f"{p.parent.name}/{p.name}" for p in plan.train_files],
             "missing_train_files": list(plan.missing_train), "train_windows": i["train_windows"],
             "methods": aggregate(merged, settings.best_of),
-            "cv_spread": None if i["cv"] is None else {"horizons_s": list(i["cv"].horizons_s),
-                                                       "std_along": [math.sqrt(v) for v in i["cv"].var_par],
-                                                       "std_across": [math.sqrt(v) for v in i["cv"].var_perp]},
+            "cv_spread": _spread_record(i["cv"]),
+            "cv_bank_spread": _spread_record(i["cv_bank"]),
             "model": None if i["model"] is None else i["model"].describe(),
         }
     keys = ["ade", "fde", f"ade_best{settings.best_of}", f"fde_best{settings.best_of}", "kde_nll", "nll_final",

@@ -154,3 +154,29 @@ def test_a_last_step_model_needs_and_uses_the_measured_positions(small_policy):
     assert r["fde"]["1"] < 0.5 < 2.5 < r_tracker["fde"]["1"]
     w = literature_windows(d2, 8, 12, stride=5)
     assert torch.equal(w.measured[2], d2.measured[0, 10:30])
+    # the noise bank's start reads the same measurements (its last window of them): right too
+    bank = HumanModel(model.policy, model.config, replace(model.forecast, start="noise_bank"))
+    with pytest.raises(ValueError, match="measured"):
+        evaluate(d, bank, cfg, progress=False)
+    r_bank = evaluate(d2, bank, cfg, progress=False)["methods"]["pf"]
+    assert r_bank["fde"]["1"] < 0.5
+
+
+def test_recent_xy_windows():
+    from navintent_torch import ForecastConfig, HumanModel
+    from navintent_torch.evaluation.harness import _recent_xy
+    from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
+    d = straight_tracks(B=3, T=20)
+    d = EvalData(d.states, d.controls, d.truth, d.mask, d.h, d.names, "lines", measured=d.truth[..., :2].clone())
+    active = torch.tensor([0, 2])
+
+    class _M:  # only the forecast settings are read
+        def __init__(self, start):
+            self.forecast = ForecastConfig(start=start)
+    n = DEFAULT_NOISE_BANK.window
+    assert _recent_xy(d, _M("tracker"), active, 5) is None
+    assert torch.equal(_recent_xy(d, _M("last_step"), active, 5), d.measured[active, 4:6])
+    assert torch.equal(_recent_xy(d, _M("last_step"), active, 0), d.measured[active, :1].expand(-1, 2, -1))
+    assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 12), d.measured[active, 13 - n:13])
+    assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 2), d.measured[active, :3])  # fewer at the start
+    assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 0), d.measured[active, :1])

@@ -211,11 +211,15 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     assert len(pairs) == len(set(pairs)) and set(pairs) == {
         (k, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for b in ((0.1, 10.0), (0.0, 1.0))}
     cfg = tiny_fit[2]
-    key = lambda c: (int(c["coverage_miss"] / coverage_bin(c["n"], cfg)), c["nll"])  # noqa: E731
     for c in s6["candidates"]:  # the recorded miss is the worst horizon's distance from the band
         lo, hi = cfg.coverage_band
         assert c["coverage_miss"] == pytest.approx(max(max(0.0, lo - v, v - hi) for v in c["coverage90"].values()))
-    best = min(s6["candidates"], key=key)
+    best = s6["candidates"][0]  # the candidates in order, each kept where it beats the best so far
+    for c in s6["candidates"][1:]:
+        w = coverage_bin(min(c["n"], best["n"]), cfg)
+        d = c["coverage_miss"] - best["coverage_miss"]
+        if d < -w or (abs(d) <= w and c["nll"] < best["nll"] - 1e-6):
+            best = c
     for c in s6["candidates"][1:]:  # each pair's own spread; the habit's first context only where it acts
         assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point", "cell"}
         if c["habit"]["kind"] == "state_free":
@@ -224,8 +228,7 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     assert model.policy.habit.settings == HabitSettings(**{k: tuple(v) if isinstance(v, list) else v
                                                          for k, v in s6["chosen"]["habit"].items()})
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
-    chosen6 = min(s6["candidates"], key=key)
-    assert rec["chosen"]["habit_em_iterations"] == chosen6["em_iterations"]
+    assert rec["chosen"]["habit_em_iterations"] == best["em_iterations"]
     assert model.forecast.cell_jitter == rec["chosen"]["spread"]["cell"]
     # step 7: the point forecast with the lower validation ADE over the path, every other score the same
     s7 = next(s for s in rec["steps"] if s["part"] == "point forecast")
@@ -406,6 +409,18 @@ def test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll():
     far = {"coverage_miss": 0.060, "nll": -5.0, "n": 150}
     assert not _forecast_better(far, near, FitModelConfig())
     assert _forecast_better(near, far, FitModelConfig())
+    # the difference counts, not which side of a bin edge each miss falls: 0.0233 and 0.0367 are
+    # half a standard error (0.0245) apart (the case that replaced the bins), 0.001 and 0.024 one
+    a = {"coverage_miss": 0.0233, "nll": -0.19, "n": 150}
+    b = {"coverage_miss": 0.0367, "nll": -0.56, "n": 150}
+    assert _forecast_better(b, a, FitModelConfig()) and not _forecast_better(a, b, FitModelConfig())
+    c = {"coverage_miss": 0.0010, "nll": 0.5, "n": 150}
+    d = {"coverage_miss": 0.0240, "nll": 0.1, "n": 150}
+    assert _forecast_better(d, c, FitModelConfig()) and not _forecast_better(c, d, FitModelConfig())
+    # the tolerance is the fewer predictions' standard error
+    e = {"coverage_miss": 0.0233, "nll": -0.19, "n": 5000}
+    assert _forecast_better(b, e, FitModelConfig())
+    assert not _forecast_better(dict(b, n=5000), e, FitModelConfig())
 
 
 @pytest.mark.parametrize("bad", [-0.1, float("inf"), float("nan"), True, "1"])
@@ -433,7 +448,8 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
     ab = ablations(fit, thesis)
     assert list(ab) == ["fit", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed",
                         "no motion proposals",
-                        "no fitted grids / priors / walk", "no calibrated spread", "mean point forecast", "thesis"]
+                        "no fitted grids / priors / walk", "no calibrated spread", "no noise bank", "mean point forecast",
+                        "thesis"]
     assert ab["no habit prior"].policy.habit is None and ab["no habit prior"].config == fit.config
     assert ab["no pass-through goals / preferred speed"].policy.q.table is thesis.policy.q.table
     assert ab["no motion proposals"].config.proposals == thesis.config.proposals
@@ -445,6 +461,10 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
         (1.0, (0.0, 0.0), 0.0, "tracker", "tracker") and sp.point == "median"
     pt = ab["mean point forecast"].forecast
     assert pt.point == "mean" and _r(pt, point="median") == fit.forecast
+    assert ab["no noise bank"] is fit  # its start is not the bank's
+    banked = HumanModel(fit.policy, fit.config, _r(fit.forecast, start="noise_bank"), name="fit")
+    nb = ablations(banked, thesis)["no noise bank"]
+    assert nb.forecast == _r(banked.forecast, start="last_step") and nb.policy is banked.policy
     hab = fit.policy.habit
     if hab.settings.kind == "markov" and hab.settings.persistence < 1.0:
         ch = ab["no habit persistence"].policy.habit

@@ -15,6 +15,12 @@ Methods (each sees the ``n_obs = 8`` observed raw positions of a window only):
   scenes' train/val files (:func:`fit_cv_spread`); a sample is the line plus one standard normal
   pair scaled by every step's standard deviations (so each step's marginal is the fitted
   Gaussian and a sample is a straight line, as from a velocity error).
+* ``cv-bank``: the same, but the line starts at the noise bank's position and velocity over the 8
+  observed positions (:mod:`~navintent_torch.inference.noise_bank`: a constant-velocity Kalman
+  filter whose position and acceleration noise are inferred per window), its spread fitted the
+  same way around its own line; not a published baseline: it shows what the bank alone buys,
+  and what a forecast starting from it (``ForecastConfig.start = "noise_bank"``) owes the rest of
+  the model.
 * ``pf``: the human model's particle forecast. The package's causal Kalman front end
   (:func:`~navintent_torch.data.smoothing.tracks_from_samples` with ``causal=True``, the ETH/UCY
   loader's settings) runs over the 8 observed positions only and gives 8 states and 7 controls;
@@ -48,6 +54,7 @@ import torch
 from ...baselines.cv import CVBaseline
 from ...data.eth_ucy import ETH_UCY_DEFAULTS
 from ...data.smoothing import TrackSettings, tracks_from_samples
+from ...inference.noise_bank import noise_bank_posterior
 from ...inference.rng import TrajectoryRNG
 from ...inference.predictions import geometric_median
 from ..sample_metrics import best_of_n, kde_hdr_coverage, kde_nll
@@ -57,12 +64,12 @@ __all__ = ["METHODS", "PF_VARIANTS", "is_pf", "BenchmarkSettings", "SceneContext
            "pf_forecast", "observe_windows", "PF_SALT", "CV_SALT", "COVERAGE_SALT", "ORDER_SALT", "SCORE_KEYS",
            "shuffle_samples"]
 
-METHODS = ("pf", "cv")
+METHODS = ("pf", "cv", "cv-bank")
 """The base methods; further particle-forecast variants are named ``pf-<variant>`` (see
 :data:`PF_VARIANTS`) and need their model in :attr:`SceneContext.models`."""
 
 PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-persistence", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
-               "pf-mean-point")
+               "pf-no-bank", "pf-mean-point")
 """Variants of ``pf``: the thesis's model beside the chosen one, and the fitted model with one part
 switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
 
@@ -140,6 +147,7 @@ class SceneContext:
         methods: the methods to score (a subset of :data:`METHODS`).
         cv: the fitted CV spread (a :class:`~navintent_torch.baselines.cv.CVBaseline` whose
             per-horizon variances are used), needed for ``cv``.
+        cv_bank: the same for ``cv-bank`` (fitted around the noise bank's line), needed for it.
         model: the :class:`~navintent_torch.inference.human_model.HumanModel`, needed for ``pf``.
         models: the models of the ``pf-`` variants, by method name.
     """
@@ -151,6 +159,7 @@ class SceneContext:
     cv: CVBaseline | None = None
     model: object | None = None
     models: dict | None = None
+    cv_bank: CVBaseline | None = None
 
     def model_of(self, method: str):
         """The human model of a ``pf`` method."""
@@ -163,6 +172,8 @@ class SceneContext:
                              f"{', '.join(METHODS + PF_VARIANTS)}")
         if "cv" in self.methods and self.cv is None:
             raise ValueError("method cv needs a fitted CV spread (SceneContext.cv)")
+        if "cv-bank" in self.methods and self.cv_bank is None:
+            raise ValueError("method cv-bank needs a fitted spread around its line (SceneContext.cv_bank)")
         for m in self.methods:
             if not is_pf(m):
                 continue
@@ -189,11 +200,36 @@ def _cv_line(obs: torch.Tensor, n_pred: int, step: float):
     return mean, c, s, v
 
 
-def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtocol(), min_std: float = 0.05) -> CVBaseline:
+def _bank_line(obs: torch.Tensor, n_pred: int, step: float):
+    """As :func:`_cv_line`, from the noise bank's mixture position and velocity over ``obs``."""
+    p, v = noise_bank_posterior(obs, step).mean_state()
+    p, v = p.to(obs.dtype), v.to(obs.dtype)
+    t = step * torch.arange(1, n_pred + 1, dtype=obs.dtype, device=obs.device)
+    mean = p[:, None, :] + t[None, :, None] * v[:, None, :]
+    speed = torch.linalg.vector_norm(v, dim=-1)
+    moving = speed > 0
+    c = torch.where(moving, v[:, 0] / speed.clamp_min(1e-300), torch.ones_like(speed))
+    s = torch.where(moving, v[:, 1] / speed.clamp_min(1e-300), torch.zeros_like(speed))
+    return mean, c, s, v
+
+
+_LINES = {"last_step": _cv_line, "noise_bank": _bank_line}
+"""The lines of :func:`fit_cv_spread` and :func:`cv_forecast` (``cv`` and ``cv-bank``)."""
+
+
+def _line_of(velocity: str):
+    if velocity not in _LINES:
+        raise ValueError(f"velocity must be one of {tuple(_LINES)}, got {velocity!r}")
+    return _LINES[velocity]
+
+
+def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtocol(), min_std: float = 0.05,
+                  velocity: str = "last_step") -> CVBaseline:
     """The CV forecast's error spread, fitted on training windows.
 
     For every training window and horizon ``k`` the error ``e = p_(n_obs+k) - x_k`` of the CV line
-    is split along (``e_par``) and across (``e_perp``) the last observed velocity; the
+    (``velocity``: ``"last_step"``, the standard line; ``"noise_bank"``, ``cv-bank``'s) is split
+    along (``e_par``) and across (``e_perp``) the line's velocity; the
     maximum-likelihood variances of a zero-mean Gaussian are ``mean(e_par^2)`` and
     ``mean(e_perp^2)`` per horizon (a window that did not move has heading 0).
 
@@ -209,7 +245,7 @@ def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtoco
     if len(train) < 2:
         raise ValueError(f"fit_cv_spread needs at least 2 training windows, got {len(train)}")
     step = protocol.annotation_step
-    mean, c, s, _ = _cv_line(train.observed, protocol.n_pred, step)
+    mean, c, s, _ = _line_of(velocity)(train.observed, protocol.n_pred, step)
     e = train.future - mean  # (W, K, 2)
     e_par = e[..., 0] * c[:, None] + e[..., 1] * s[:, None]
     e_perp = -e[..., 0] * s[:, None] + e[..., 1] * c[:, None]
@@ -223,21 +259,22 @@ def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtoco
 
 
 def cv_forecast(obs: torch.Tensor, seeds: torch.Tensor, cv: CVBaseline, protocol: BenchmarkProtocol,
-                n_samples: int) -> tuple[torch.Tensor, torch.Tensor]:
+                n_samples: int, velocity: str = "last_step") -> tuple[torch.Tensor, torch.Tensor]:
     """The CV point forecast and samples.
 
     Args:
         obs: ``(C, n_obs, 2)`` observed positions (m).
         seeds: ``(C,)`` int64 window seeds.
-        cv: the fitted spread (:func:`fit_cv_spread`).
+        cv: the fitted spread (:func:`fit_cv_spread` with the same ``velocity``).
         protocol: the window protocol.
         n_samples: samples per window.
+        velocity: the line, as :func:`fit_cv_spread`'s (``"noise_bank"``: ``cv-bank``).
 
     Returns:
         ``(point (C, K, 2), samples (C, S, K, 2))`` float64 (m).
     """
     step = protocol.annotation_step
-    mean, c, s, _ = _cv_line(obs.double(), protocol.n_pred, step)
+    mean, c, s, _ = _line_of(velocity)(obs.double(), protocol.n_pred, step)
     sd = torch.tensor([cv.variances(step * k) for k in range(1, protocol.n_pred + 1)], dtype=torch.float64).sqrt()
     z = TrajectoryRNG(seeds ^ CV_SALT).randn((n_samples, 2), dtype=torch.float64)  # (C, S, 2)
     a = z[..., 0, None] * sd[None, None, :, 0]  # (C, S, K) along the velocity
@@ -336,7 +373,7 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
         belief = model.update(belief, states[:, k], controls[:, k], generator=rng, state_std=std[:, k])
     t2 = time.perf_counter()
     preds = model.predict(states[:, -1], belief, protocol.n_pred, generator=rng, state_std=std[:, -1],
-                          recent_xy=obs[:, -2:].to(dtype), recent_dt=protocol.annotation_step,
+                          recent_xy=obs.to(dtype), recent_dt=protocol.annotation_step,
                           n_particles=settings.n_samples)
     samples = torch.stack([preds[k].states[..., :2] for k in range(1, protocol.n_pred + 1)], 2)  # (C, S, K, 2)
     samples = shuffle_samples(samples, seeds)
@@ -387,9 +424,11 @@ def score_chunk(xy: torch.Tensor, seeds: torch.Tensor, context: SceneContext) ->
     with torch.no_grad():
         for m in context.methods:
             t0 = time.perf_counter()
-            if m == "cv":
-                point, samples = cv_forecast(obs, seeds, context.cv, p, context.settings.n_samples)
-                seconds["cv"] = seconds.get("cv", 0.0) + time.perf_counter() - t0
+            if m in ("cv", "cv-bank"):
+                bank = m == "cv-bank"
+                point, samples = cv_forecast(obs, seeds, context.cv_bank if bank else context.cv, p,
+                                             context.settings.n_samples, "noise_bank" if bank else "last_step")
+                seconds[m] = seconds.get(m, 0.0) + time.perf_counter() - t0
             else:
                 point, samples = pf_forecast(obs, seeds, context.model_of(m), p, context.settings, seconds)
             t1 = time.perf_counter()

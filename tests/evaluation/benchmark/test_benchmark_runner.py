@@ -88,6 +88,26 @@ def test_cv_forecast_line_and_sample_spread():
     assert torch.equal(s2[0], samples[2]) and torch.equal(s2[1], samples[0])
 
 
+def test_cv_bank_line_is_the_bank_mean_and_its_spread_is_fitted_around_it():
+    from navintent_torch.inference.noise_bank import noise_bank_posterior
+    xy = _walks(3)
+    train = _windows(_walks(50, seed=1))
+    cvb = fit_cv_spread(train, P, velocity="noise_bank")
+    point, samples = cv_forecast(xy[:, :8], torch.tensor([1, 2, 3]), cvb, P, 20000, velocity="noise_bank")
+    p, v = noise_bank_posterior(xy[:, :8], 0.4).mean_state()
+    torch.testing.assert_close(point[:, 4], p + 5 * 0.4 * v)
+    # the spread is fitted around the bank's line: not the standard line's
+    cv = fit_cv_spread(train, P)
+    assert cvb.var_par != pytest.approx(cv.var_par, rel=1e-3)
+    # on noise-free straight lines the bank finds the velocity: the line is exact
+    t = 0.4 * torch.arange(20, dtype=torch.float64)
+    lines = torch.stack([torch.stack([1.3 * t + 1.0, -0.5 * t], -1), torch.stack([0.2 * t, 0.9 * t - 3.0], -1)])
+    pt, _ = cv_forecast(lines[:, :8], torch.tensor([1, 2]), cvb, P, 10, velocity="noise_bank")
+    torch.testing.assert_close(pt, lines[:, 8:], atol=2e-3, rtol=0)
+    with pytest.raises(ValueError, match="velocity"):
+        fit_cv_spread(train, P, velocity="kalman")
+
+
 def test_front_end_is_the_causal_loader_on_the_observed_positions(tmp_path):
     xy = _walks(2)
     rows = [f"{10 * k}\t{p + 1}\t{xy[p, k, 0].item()!r}\t{xy[p, k, 1].item()!r}" for p in range(2) for k in range(8)]
@@ -110,12 +130,13 @@ def test_chunk_scores_do_not_depend_on_the_chunk(small_table):
     xy = _walks(6)
     train = _windows(_walks(40, seed=2))
     st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
-    ctx = SceneContext("t", P, st, ("pf", "cv"), fit_cv_spread(train, P), model)
+    ctx = SceneContext("t", P, st, ("pf", "cv", "cv-bank"), fit_cv_spread(train, P), model,
+                       cv_bank=fit_cv_spread(train, P, velocity="noise_bank"))
     seeds = torch.tensor([11, 12, 13, 14, 15, 16])
     whole = score_chunk(xy, seeds, ctx)
     parts = [score_chunk(xy[i:j], seeds[i:j], ctx) for i, j in ((0, 1), (1, 4), (4, 6))]
     rev = score_chunk(xy.flip(0), seeds.flip(0), ctx)
-    for m in ("pf", "cv"):
+    for m in ("pf", "cv", "cv-bank"):
         for k, v in whole["methods"][m].items():
             joined = torch.cat([torch.as_tensor(p["methods"][m][k]) for p in parts])
             assert torch.equal(torch.as_tensor(v), joined), (m, k)
@@ -133,6 +154,8 @@ def test_context_checks(small_table):
         SceneContext("t", P, st, ("pf",), None, HumanModel.thesis(small_table, h=0.2))
     with pytest.raises(ValueError, match="unknown"):
         SceneContext("t", P, st, ("waca",))
+    with pytest.raises(ValueError, match="cv-bank"):
+        SceneContext("t", P, st, ("cv-bank",), fit_cv_spread(_windows(_walks(10)), P))
     with pytest.raises(ValueError, match="best_of"):
         BenchmarkSettings(n_samples=10, best_of=20)
 

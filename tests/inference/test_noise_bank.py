@@ -1,0 +1,245 @@
+"""The noise bank: each hypothesis's filter against the joint Gaussian of the positions (an
+independent reference), invariances, the posterior's choice, the start draws' moments, the
+forecast start of a HumanModel and bad input."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+import torch
+
+from navintent_torch import FilterConfig, ForecastConfig, HumanModel, TrajectoryRNG
+from navintent_torch.data.synthetic import make_dataset
+from navintent_torch.inference.noise_bank import (
+    DEFAULT_NOISE_BANK,
+    NoiseBankSettings,
+    noise_bank_posterior,
+)
+from navintent_torch.testing import assert_close
+
+
+def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float):
+    """One axis, by the joint Gaussian: ``(log N(z_1..n-1 | z_0), mean (p, v) at n-1, cov)`` of
+    the model x_k = F x_{k-1} + w_k, z_k = p_k + e_k, x_0 ~ N((z_0, 0), diag(sr^2, v0^2))."""
+    n = z.shape[0]
+    F = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=torch.float64)
+    Q = sa ** 2 * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]], dtype=torch.float64)
+    P0 = torch.diag(torch.tensor([sr ** 2, v0 ** 2], dtype=torch.float64))
+    # the stacked states X = (x_0, ..., x_{n-1}) as a linear map of (x_0, w_1, ..., w_{n-1})
+    A = torch.zeros(2 * n, 2 * n, dtype=torch.float64)
+    for k in range(n):
+        for j in range(k + 1):
+            A[2 * k:2 * k + 2, 2 * j:2 * j + 2] = torch.linalg.matrix_power(F, k - j)
+    S_src = torch.block_diag(P0, *([Q] * (n - 1)))
+    cov_X = A @ S_src @ A.T
+    mean_X = (A @ torch.cat([torch.tensor([float(z[0]), 0.0], dtype=torch.float64), torch.zeros(2 * (n - 1),
+                                                                                              dtype=torch.float64)]))
+    Hp = torch.zeros(n - 1, 2 * n, dtype=torch.float64)
+    for k in range(1, n):
+        Hp[k - 1, 2 * k] = 1.0
+    cov_z = Hp @ cov_X @ Hp.T + sr ** 2 * torch.eye(n - 1, dtype=torch.float64)
+    mean_z = Hp @ mean_X
+    ll = torch.distributions.MultivariateNormal(mean_z, cov_z).log_prob(z[1:])
+    last = slice(2 * (n - 1), 2 * n)
+    cross = cov_X[last] @ Hp.T  # (2, n-1)
+    gain = torch.linalg.solve(cov_z, cross.T).T
+    mean = mean_X[last] + gain @ (z[1:] - mean_z)
+    cov = cov_X[last, last] - gain @ cross.T
+    return ll, mean, cov
+
+
+def test_each_hypothesis_is_the_joint_gaussian():
+    g = torch.Generator().manual_seed(0)
+    t = torch.arange(8, dtype=torch.float64) * 0.4
+    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t ** 2], -1) + 0.03 * torch.randn(8, 2, generator=g,
+                                                                                          dtype=torch.float64)
+    s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
+    est = noise_bank_posterior(xy[None], 0.4, s)
+    sa, sr = s.grid()
+    for j in range(s.n_hypotheses):
+        ll = 0.0
+        for a in range(2):
+            lla, mean, cov = _joint_reference(xy[:, a], 0.4, float(sa[j]), float(sr[j]), 1.2)
+            ll += lla
+            assert_close(est.mean[0, j, a], mean, atol=1e-9, rtol=1e-9)
+            assert_close(est.cov[0, j], cov, atol=1e-10, rtol=1e-8)
+        assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
+    post = torch.softmax(est.log_evidence[0], -1)  # uniform prior
+    assert_close(est.log_post[0].exp(), post, atol=1e-12, rtol=0)
+
+
+def test_prior_enters_the_posterior():
+    xy = torch.randn(3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+    lp = (0.0, -1.0, -2.0, math.log(0.5))
+    s = NoiseBankSettings(accel_stds=(0.2, 2.0), meas_stds=(0.01, 0.1), log_prior=lp)
+    est = noise_bank_posterior(xy, 0.4, s)
+    ref = torch.log_softmax(est.log_evidence + torch.tensor(lp, dtype=torch.float64), -1)
+    assert_close(est.log_post, ref, atol=1e-9, rtol=1e-12)
+
+
+def test_smooth_tracks_pick_small_noise_and_jittery_ones_large():
+    g = torch.Generator().manual_seed(2)
+    t = torch.arange(8, dtype=torch.float64) * 0.4
+    line = torch.stack([1.2 * t, 0.3 * t], -1)
+    smooth = line + 0.002 * torch.randn(8, 2, generator=g, dtype=torch.float64)
+    jitter = line + 0.1 * torch.randn(8, 2, generator=g, dtype=torch.float64)
+    est = noise_bank_posterior(torch.stack([smooth, jitter]), 0.4)
+    _, sr = DEFAULT_NOISE_BANK.grid()
+    r = (est.log_post.exp() * sr).sum(-1)
+    assert float(r[0]) < 0.01 < 0.05 < float(r[1])
+    _, v = est.mean_state()
+    assert_close(v[0], torch.tensor([1.2, 0.3], dtype=torch.float64), atol=0.02, rtol=0)
+    # the jittery track's velocity is smoothed: closer to the truth than its last step
+    last = (jitter[-1] - jitter[-2]) / 0.4
+    truth = torch.tensor([1.2, 0.3], dtype=torch.float64)
+    assert float((v[1] - truth).norm()) < float((last - truth).norm())
+
+
+def test_translation_and_rotation_invariance():
+    xy = torch.randn(4, 8, 2, generator=torch.Generator().manual_seed(3), dtype=torch.float64).cumsum(1) * 0.3
+    c, s_ = math.cos(0.7), math.sin(0.7)
+    R = torch.tensor([[c, -s_], [s_, c]], dtype=torch.float64)
+    shift = torch.tensor([5.0, -3.0], dtype=torch.float64)
+    a = noise_bank_posterior(xy, 0.4)
+    b = noise_bank_posterior(xy @ R.T + shift, 0.4)
+    assert_close(a.log_post, b.log_post, atol=1e-8, rtol=0)
+    pa, va = a.mean_state()
+    pb, vb = b.mean_state()
+    assert_close(pb, pa @ R.T + shift, atol=1e-9, rtol=0)
+    assert_close(vb, va @ R.T, atol=1e-9, rtol=0)
+
+
+def test_window_and_a_single_position():
+    xy = torch.randn(2, 12, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    a = noise_bank_posterior(xy, 0.4)
+    b = noise_bank_posterior(xy[:, -DEFAULT_NOISE_BANK.window:], 0.4)
+    assert_close(a.log_post, b.log_post, atol=1e-13, rtol=0)
+    one = noise_bank_posterior(xy[:, -1:], 0.4)
+    assert_close(one.log_post, DEFAULT_NOISE_BANK.prior()[None].expand(2, -1), atol=0, rtol=0)
+    p, v = one.mean_state()
+    assert_close(p, xy[:, -1], atol=1e-12, rtol=0)
+    assert_close(v, torch.zeros(2, 2, dtype=torch.float64), atol=0, rtol=0)
+
+
+def test_sample_states_moments_and_batch():
+    t = torch.arange(8, dtype=torch.float64) * 0.4
+    g = torch.Generator().manual_seed(5)
+    xy = torch.stack([torch.stack([0.9 * t, 0.5 * t], -1) + 0.05 * torch.randn(8, 2, generator=g, dtype=torch.float64),
+                      torch.stack([-0.3 * t, 0.0 * t], -1) + 0.01 * torch.randn(8, 2, generator=g,
+                                                                               dtype=torch.float64)])
+    est = noise_bank_posterior(xy, 0.4)
+    n = 40000
+    z = est.sample_states(n, TrajectoryRNG.from_seed(9, 2))
+    assert z.shape == (2, n, 4) and bool((z[..., 3] >= 0).all())
+    vel = torch.stack([z[..., 3] * torch.cos(z[..., 2]), z[..., 3] * torch.sin(z[..., 2])], -1)
+    p, v = est.mean_state()
+    w = est.log_post.exp()
+    # mixture covariance of (p_x, v_x): sum_j w_j (cov_j + m_j m_j^T) - m m^T
+    mx = est.mean[:, :, 0]  # (B, H, 2)
+    second = (w[..., None, None] * (est.cov + mx[..., :, None] * mx[..., None, :])).sum(1)
+    m = torch.stack([p[:, 0], v[:, 0]], -1)
+    cov_ref = second - m[:, :, None] * m[:, None, :]
+    emp = torch.stack([z[..., 0], vel[..., 0]], -1)
+    emp_cov = torch.einsum("bni,bnj->bij", emp - emp.mean(1, keepdim=True), emp - emp.mean(1, keepdim=True)) / n
+    for b in range(2):
+        sd = cov_ref[b].diagonal().sqrt()
+        assert_close(emp.mean(1)[b], m[b], atol=float(5 * sd.max() / math.sqrt(n)), rtol=0)
+        assert_close(emp_cov[b].diagonal().sqrt(), sd, atol=0, rtol=0.03)
+    # a batch gives the same draws as its members one at a time
+    ref = noise_bank_posterior(xy[1:], 0.4).sample_states(50, TrajectoryRNG.from_seed(9, 2).index([1]))
+    assert_close(est.sample_states(50, TrajectoryRNG.from_seed(9, 2))[1:], ref, atol=0, rtol=0)
+
+
+def test_sample_scale_and_tail():
+    xy = torch.randn(1, 8, 2, generator=torch.Generator().manual_seed(6), dtype=torch.float64).cumsum(1) * 0.2
+    est = noise_bank_posterior(xy, 0.4)
+    z0 = est.sample_states(500, TrajectoryRNG.from_seed(1, 1), scale=0.0)
+    # scale 0: every draw at its hypothesis's mean position
+    means = est.mean[0, :, :, 0]  # (H, 2)
+    d = (z0[0, :, None, :2] - means[None]).norm(dim=-1).min(-1).values
+    assert float(d.max()) < 1e-12
+    a = est.sample_states(4000, TrajectoryRNG.from_seed(1, 1), tail_fraction=0.25, tail_scale=4.0)
+    b = est.sample_states(4000, TrajectoryRNG.from_seed(1, 1))
+    pa, _ = est.mean_state()
+    spread = lambda z: (z[0, :, :2] - pa[0]).norm(dim=-1)
+    assert float(spread(a)[:1000].mean()) > 2.0 * float(spread(b)[:1000].mean())
+    assert_close(a[:, 1000:], b[:, 1000:], atol=0, rtol=0)
+
+
+@pytest.mark.parametrize("kw", [dict(accel_stds=()), dict(meas_stds=(0.1, -1.0)), dict(velocity_std=0.0),
+                                dict(window=1), dict(window=True), dict(log_prior=(0.0,)),
+                                dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(-math.inf,)),
+                                dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(math.nan,))])
+def test_settings_reject(kw):
+    with pytest.raises(ValueError):
+        NoiseBankSettings(**kw)
+
+
+def test_bad_input():
+    xy = torch.zeros(2, 8, 2)
+    with pytest.raises(ValueError, match="positions"):
+        noise_bank_posterior(torch.zeros(2, 8, 3), 0.4)
+    with pytest.raises(ValueError, match="positions"):
+        noise_bank_posterior(torch.zeros(2, 0, 2), 0.4)
+    with pytest.raises(ValueError, match="non-finite"):
+        noise_bank_posterior(torch.full_like(xy, math.nan), 0.4)
+    with pytest.raises(ValueError, match="dt"):
+        noise_bank_posterior(xy, 0.0)
+    est = noise_bank_posterior(xy, 0.4)
+    for kw in (dict(n=0), dict(n=5, scale=-1.0), dict(n=5, tail_fraction=1.0)):
+        with pytest.raises(ValueError):
+            est.sample_states(**kw)
+
+
+def test_noise_bank_forecast_start(small_policy):
+    """A model with start='noise_bank' starts its particles from the bank's draws, on the stream it
+    is given, then forecasts as predict_pf does from those particles; a batch gives the same numbers
+    as its members; it refuses a call without the positions; the states passed are not used."""
+    people = make_dataset(3, seed=5, policy=small_policy, progress=False)
+    s = people.states
+    fc = ForecastConfig(n_particles=25, start="noise_bank", state_noise_scale=0.5, tail_fraction=0.2, tail_scale=3.0)
+    model = HumanModel(small_policy, FilterConfig(n_goals=8), fc)
+    bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 3))
+    xy = s[:, :4, :2] + 0.01 * torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(0))
+    sd = torch.full((3, 4), 0.1)
+    p = model.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy,
+                      recent_dt=0.2)
+    g = TrajectoryRNG.from_seed(3, 3)
+    starts = noise_bank_posterior(xy, 0.2).sample_states(25, g, scale=0.5, tail_fraction=0.2, tail_scale=3.0,
+                                                         dtype=s.dtype)
+    from navintent_torch import predict_pf
+    ref = predict_pf(small_policy, s[:, 3], bel, 4, n_particles=25, generator=g, start_particles=starts)
+    for k in (1, 4):
+        assert_close(p[k].states, ref[k].states, atol=0, rtol=0)
+    other = model.predict(s[:, 3] + 1.0, bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
+    assert_close(other[4].states, p[4].states, atol=0, rtol=0)
+    one = model.predict(s[1:2, 3], bel.index(torch.tensor([1])), 4, generator=TrajectoryRNG.from_seed(3, 3).index([1]),
+                        recent_xy=xy[1:2], recent_dt=0.2)
+    assert_close(one[4].states, p[4].states[1:2], atol=0, rtol=0)
+    with pytest.raises(ValueError, match="recent_xy"):
+        model.predict(s[:, 3], bel, 4, generator=3)
+    with pytest.raises(ValueError, match="recent_xy"):
+        model.predict(s[:, 3], bel, 4, generator=3, recent_xy=xy[:2])
+    no_noise = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, state_noise=False))
+    q = no_noise.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
+    assert torch.isfinite(q[1].states).all()
+
+
+def test_predict_pf_start_particles_checks(small_policy):
+    people = make_dataset(2, seed=1, policy=small_policy, progress=False)
+    s = people.states
+    model = HumanModel(small_policy, FilterConfig(n_goals=8), ForecastConfig(n_particles=10))
+    bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 2))
+    from navintent_torch import predict_pf
+    sp = s[:, 2, None, :].expand(2, 10, 4).clone()
+    with pytest.raises(ValueError, match="not both"):
+        predict_pf(small_policy, s[:, 2], bel, 2, n_particles=10, state_std=torch.full((2, 4), 0.1), start_particles=sp)
+    with pytest.raises(ValueError, match="start_particles"):
+        predict_pf(small_policy, s[:, 2], bel, 2, n_particles=10, start_particles=sp[:, :5])
+    # particles all at the states: the forecast of states without spread
+    a = predict_pf(small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2),
+                   start_particles=sp)
+    b = predict_pf(small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2))
+    assert_close(a[3].states, b[3].states, atol=0, rtol=0)
