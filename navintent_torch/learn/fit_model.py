@@ -101,7 +101,8 @@ class FitModelConfig:
             place it had not seen better in ADE, FDE and NLL in 6 of 7 cases (README, "Choosing with
             a place held out"); pass more candidates to search it.
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
-            give the measured positions.
+            give the measured positions; the noise bank's start (``"noise_bank"``) is among them
+            by default since the nested check of README's "The noise bank".
         habit_starts: a Markov habit's context at the forecast's first step
             (``ForecastConfig.habit_start``), tuned with the spread.
         points: candidate point forecasts (``ForecastConfig.point``), chosen last by the validation
@@ -156,7 +157,7 @@ class FitModelConfig:
     cell_jitters: tuple[bool, ...] = (False,)
     tail_fractions: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
     tail_scale: float = 4.0
-    starts: tuple[str, ...] = ("tracker", "last_step")
+    starts: tuple[str, ...] = ("tracker", "last_step", "noise_bank")
     habit_starts: tuple[str, ...] = ("tracker", "marginal")
     points: tuple[str, ...] = ("mean", "median")
     coverage_band: tuple[float, float] | None = (0.85, 0.95)
