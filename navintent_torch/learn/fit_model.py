@@ -18,8 +18,9 @@
 one-step predictive log-likelihood, :func:`model_control_log_likelihood`: empirical Bayes, one
 coordinate at a time, each choice kept only if it raises the validation likelihood);
 
-5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or the
-   last two measured positions where the data give them), the factor on the tracker's start
+5. **the forecast's start and spread**: where the particles start (the tracker's estimate, or,
+   where the data give the measured positions, the last two of them or the noise bank over the
+   last eight, :mod:`~navintent_torch.inference.noise_bank`), the factor on the tracker's start
    uncertainty, a small heavy-tailed share of the particles (and, for a Markov habit, its context
    at the first step; a Gaussian jitter of the sampled controls only where ``control_jitters``
    offers one, not by default), one at a time, by the particle forecast on the validation truth:
