@@ -224,13 +224,16 @@ class HumanModel(torch.nn.Module):
         (m) are the latest measured positions, oldest first, ``recent_dt`` s apart (default ``h``):
         with ``forecast.start == "last_step"`` the last two replace the start (see
         :func:`last_step_states`); with ``"noise_bank"`` the particles start from the noise bank
-        over them (its last ``window``; ``n = 1`` gives the bank's prior velocity); a model with
-        either start refuses a call without them. Returns
+        over them (its last ``window``; a person at rest keeps the tracker's heading where a draw
+        has no velocity; with one position, no velocity yet, from the tracker's state as with
+        ``"tracker"``); a model with either start refuses a call without them. Random streams:
+        with a :class:`~navintent_torch.inference.rng.TrajectoryRNG` a batch gives its members'
+        numbers one at a time; with a ``torch.Generator`` not (each draw is one call for the whole
+        batch). Returns
         :func:`~navintent_torch.inference.predict.predict_pf`'s dict ``{k: ParticlePrediction}``
         (``states (B, M, 4)``).
         """
         fc = self.forecast
-        dt = self.h if recent_dt is None else float(recent_dt)
         if fc.start in ("last_step", "noise_bank"):
             if recent_xy is None:
                 raise ValueError(f"this model's forecast starts from the latest measured positions "
@@ -241,18 +244,21 @@ class HumanModel(torch.nn.Module):
                 raise ValueError(f"recent_xy must be ({states.shape[0]}, n, 2), n >= "
                                  f"{2 if fc.start == 'last_step' else 1}: the latest measured positions of each "
                                  f"person, got {tuple(recent_xy.shape)}")
+        dt = None
+        if fc.start != "tracker":
+            dt = self.h if recent_dt is None else float(recent_dt)
         if fc.start == "last_step":
             states = last_step_states(states, recent_xy[:, -2:], dt)
         if fc.habit_start == "marginal":  # the habit's first context: no previous control
             belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
         M = n_particles or fc.n_particles
         sd, starts = None, None
-        if fc.start == "noise_bank":
+        if fc.start == "noise_bank" and recent_xy.shape[1] >= 2:  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
             bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
             starts = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
                                         tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                                        dtype=states.dtype)
+                                        dtype=states.dtype, heading=states[:, 2])
         elif state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale
         return predict_pf(self.policy, states, belief, k_steps, n_particles=M,

@@ -101,7 +101,9 @@ class NoiseBankSettings:
 DEFAULT_NOISE_BANK = NoiseBankSettings()
 """The bank a model with ``ForecastConfig.start = "noise_bank"`` uses: 6 x 6 hypotheses from
 nearly constant velocity (0.05) to 4 m/s^2 per sqrt(s), and from 3 mm to 20 cm of position noise,
-uniform prior, the last 8 positions (the ETH/UCY observation)."""
+uniform prior, the last 8 positions (the ETH/UCY observation). It is not stored with a model (a
+model saved with ``start = "noise_bank"`` uses this default when loaded), so a change of it here is
+a change of every such model."""
 
 
 @dataclass
@@ -129,14 +131,17 @@ class NoiseBankEstimate:
         return m[..., 0], m[..., 1]
 
     def sample_states(self, n: int, generator=None, scale: float = 1.0, tail_fraction: float = 0.0,
-                      tail_scale: float = 1.0, v_max: float = V_MAX, dtype=None) -> torch.Tensor:
+                      tail_scale: float = 1.0, v_max: float = V_MAX, dtype=None,
+                      heading: torch.Tensor | None = None) -> torch.Tensor:
         """``(B, n, 4)`` start states (x [m], y [m], theta [rad], v [m/s]) drawn from the mixture.
 
         Each draw picks a hypothesis by its posterior (one uniform, inverse CDF), then position and
         velocity from its Gaussian with the standard deviations times ``scale`` (``0``: its mean);
         the first ``round(tail_fraction n)`` draws use ``tail_scale`` times that (a heavy-tailed
         start, as :func:`~navintent_torch.inference.predict.predict_pf`'s). Heading and speed are
-        the velocity's direction and length, the speed clipped to ``[0, v_max]``.
+        the velocity's direction and length, the speed clipped to ``[0, v_max]``; a draw with no
+        velocity at all (``scale = 0`` for a person at rest) takes ``heading (B,)`` (rad) where
+        given, else 0.
 
         Randomness: ``(B, n)`` uniforms, then ``(B, n, 4)`` normals, from ``generator`` (a
         :class:`~navintent_torch.inference.rng.TrajectoryRNG`, a ``torch.Generator`` or ``None``).
@@ -156,8 +161,8 @@ class NoiseBankEstimate:
         cdf = self.log_post.double().exp().cumsum(-1)
         j = torch.searchsorted(cdf / cdf[:, -1:], u.contiguous(), right=True).clamp_(max=H - 1)  # (B, n)
         mean = self.mean.double().gather(1, j[..., None, None].expand(B, n, 2, 2))  # (B, n, axis, (p, v))
-        cov = self.cov.double().gather(1, j[..., None, None].expand(B, n, 2, 2))  # (B, n, 2, 2)
-        L = torch.linalg.cholesky(cov + 1e-15 * torch.eye(2, dtype=torch.float64, device=device))
+        L_h = torch.linalg.cholesky(self.cov.double() + 1e-15 * torch.eye(2, dtype=torch.float64, device=device))
+        L = L_h.gather(1, j[..., None, None].expand(B, n, 2, 2))  # (B, n, 2, 2): each draw's hypothesis's factor
         k = int(round(tail_fraction * n))
         if k and tail_scale != 1.0:
             eps[:, :k] *= tail_scale
@@ -165,8 +170,13 @@ class NoiseBankEstimate:
         # per axis a: (p, v)_a = mean_a + L e_a, with e_a = (e[..., 0, a], e[..., 1, a])
         pv = mean + torch.einsum("bnij,bnja->bnai", L, e)  # (B, n, axis, (p, v))
         vx, vy = pv[..., 0, 1], pv[..., 1, 1]
-        speed = torch.sqrt(vx * vx + vy * vy).clamp(0.0, v_max)
-        out = torch.stack([pv[..., 0, 0], pv[..., 1, 0], torch.atan2(vy, vx), speed], -1)
+        length = torch.sqrt(vx * vx + vy * vy)
+        theta = torch.atan2(vy, vx)
+        if heading is not None:
+            if tuple(heading.shape) != (B,):
+                raise ValueError(f"heading must be ({B},), got {tuple(heading.shape)}")
+            theta = torch.where(length > 1e-12, theta, heading.to(device=device, dtype=torch.float64)[:, None])
+        out = torch.stack([pv[..., 0, 0], pv[..., 1, 0], theta, length.clamp(0.0, v_max)], -1)
         return out.to(dtype)
 
 
@@ -177,7 +187,9 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
     Args:
         positions: ``(B, n, 2)`` measured positions (m), oldest first, ``dt`` s apart, ``n >= 1``;
             only the last ``settings.window`` are used. With one position the estimate is the
-            prior (velocity 0 with ``velocity_std``, the hypotheses' prior).
+            prior (velocity 0 with ``velocity_std``, the hypotheses' prior): a forecast does not
+            start from that (:meth:`~navintent_torch.inference.human_model.HumanModel.predict`
+            starts from the tracker's state with fewer than two positions).
         dt: seconds between consecutive positions (> 0).
         settings: the :class:`NoiseBankSettings`.
 

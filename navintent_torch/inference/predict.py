@@ -196,7 +196,9 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     ``b``-th consecutive block of the generator's stream, so with a CPU
     generator, predicting ``B`` trajectories at once gives the same particles
     as predicting them one at a time in order with the same generator (and the
-    same ``M`` and ``K``). The uniforms are drawn on the generator's device
+    same ``M`` and ``K``) where the uniforms are the only draw (with a start spread,
+    jitter or ``start_particles`` drawn from the same generator, only a
+    ``TrajectoryRNG`` keeps that). The uniforms are drawn on the generator's device
     (``states``' device when ``generator`` is ``None``: the global RNG). With a
     :class:`~navintent_torch.inference.rng.TrajectoryRNG` (one counter-based stream per
     trajectory) the same draws come from trajectory ``b``'s own stream instead, so a

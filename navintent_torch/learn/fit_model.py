@@ -110,7 +110,8 @@ class FitModelConfig:
             ADE over the whole predicted path.
         coverage_band: ``(low, high)``: the spread (and the habit and beta grid of step 6) is chosen
             by the validation forecast NLL among candidates whose 90 % regions cover within the band
-            at every horizon; a candidate nearer the band beats one farther out, ties go to the NLL.
+            at every horizon; a candidate nearer the band by more than the tolerance below beats one
+            farther out, closer ones go to the NLL (:func:`_forecast_better`, not a ranking).
             ``None``: by the NLL alone.
         coverage_tolerance: misses of the band closer than this are a tie, left to the NLL (the
             validation coverage is itself an estimate).
@@ -393,10 +394,16 @@ def coverage_bin(n: int, cfg: FitModelConfig) -> float:
 def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
     """Whether the forecast scores ``new`` beat ``old``: a miss of the coverage band (worst horizon)
     smaller by more than :func:`coverage_bin`'s tolerance (for the fewer validation predictions of
-    the two, ``n``) wins, a larger one by more loses, and between the two the lower validation NLL
-    wins. (Until this version the misses were compared in fixed bins of that width, so that two
-    misses half a standard error apart could fall into different bins and decide against a much
-    better NLL: README, "The human model".)"""
+    the two, ``n``) wins, a larger one by more loses, and where they differ by no more than it the
+    lower validation NLL wins. (Until this version the misses were compared in fixed bins of that
+    width, so that two misses half a standard error apart could fall into different bins and decide
+    against a much better NLL: README, "The noise bank".)
+
+    The rule is not transitive (misses 0, 0.02 and 0.04 with falling NLLs: each beats the one
+    before, the first beats the last), and the searches keep a candidate that beats the best so
+    far, so a search may drift by more than one tolerance from the smallest miss it saw and
+    depends on the order of its candidates; anchoring each comparison to the smallest miss seen
+    is the fix we have not yet measured (README)."""
     width = coverage_bin(min(new["n"], old["n"]), cfg)
     d = new["coverage_miss"] - old["coverage_miss"]
     if d < -width:

@@ -225,6 +225,23 @@ def test_noise_bank_forecast_start(small_policy):
     no_noise = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, state_noise=False))
     q = no_noise.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
     assert torch.isfinite(q[1].states).all()
+    # one position (no velocity yet): the tracker's start, with its spread
+    tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
+    a = model.predict(s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy[:, -1:],
+                      recent_dt=0.2)
+    b = tracker.predict(s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd)
+    assert_close(a[3].states, b[3].states, atol=0, rtol=0)
+
+
+def test_a_draw_without_velocity_keeps_the_given_heading():
+    still = torch.zeros(2, 8, 2, dtype=torch.float64) + torch.tensor([1.0, 2.0], dtype=torch.float64)
+    est = noise_bank_posterior(still, 0.4)
+    z = est.sample_states(5, TrajectoryRNG.from_seed(0, 2), scale=0.0, heading=torch.tensor([0.7, -2.0], dtype=torch.float64))
+    assert_close(z[..., 3], torch.zeros(2, 5, dtype=torch.float64), atol=1e-12, rtol=0)
+    assert_close(z[..., 2], torch.tensor([0.7, -2.0], dtype=torch.float64)[:, None].expand(2, 5), atol=0, rtol=0)
+    assert float(est.sample_states(5, TrajectoryRNG.from_seed(0, 2), scale=0.0)[..., 2].abs().max()) == 0.0
+    with pytest.raises(ValueError, match="heading"):
+        est.sample_states(5, TrajectoryRNG.from_seed(0, 2), heading=torch.zeros(3))
 
 
 def test_predict_pf_start_particles_checks(small_policy):

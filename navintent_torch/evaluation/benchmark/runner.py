@@ -27,7 +27,10 @@ Methods (each sees the ``n_obs = 8`` observed raw positions of a window only):
   the model's filter starts on the first state and is updated with the 7 controls (each with the
   tracker's uncertainty of its state, as the evaluation harness passes it: ``position_std``, the
   front end's heading deviation, ``speed_std``); the forecast of ``n_samples`` particles starts from
-  the last state with that uncertainty. Point forecast: the particles' mean at each step.
+  the last state with that uncertainty, or where the model's ``forecast.start`` says so from the
+  last two observed positions (``"last_step"``) or the noise bank over all 8 (``"noise_bank"``).
+  Point forecast: the particles' mean at each step, or their geometric median
+  (``forecast.point = "median"``).
 
 Scores per window and method (:mod:`navintent_torch.evaluation.sample_metrics`): ADE/FDE of the
 point forecast; best-of-``best_of`` ADE/FDE over the first ``best_of`` samples (the samples are
