@@ -126,6 +126,12 @@ class FitModelConfig:
             ``episode = None`` they are every ``spread_every``-th state of whole tracks, which are
             correlated, so the standard error is understated there (SFU-Store-Nav's quick fit: 26
             predictions at 4.8 s along one validation track, a tolerance of 0.059).
+        coverage_selection: how a search keeps candidates: ``"sequential"`` (default): each
+            candidate in turn replaces the best so far where :func:`_forecast_better` says so (not
+            transitive: the search may drift and depends on the order); ``"anchored"``: each
+            coordinate of step 5, and step 6's pairs, keep the lowest NLL among the candidates
+            (the current one included) whose miss is within the tolerance of the smallest miss
+            among them (:func:`_select_forecast`; opt-in, README "The noise bank").
         spread_particles: forecast particles while choosing the spread.
         spread_passes: at most this many passes of the spread's coordinate ascent (step 5 and each
             candidate of step 6), fewer where a pass changes nothing (1: one pass, as before).
@@ -165,6 +171,7 @@ class FitModelConfig:
     coverage_band: tuple[float, float] | None = (0.85, 0.95)
     coverage_tolerance: float = 0.005
     coverage_se_factor: float = 1.0
+    coverage_selection: str = "sequential"
     spread_particles: int = 200
     spread_passes: int = 3
     spread_every: int = 5
@@ -207,6 +214,8 @@ class FitModelConfig:
                 raise ValueError(f"coverage_band must be (low, high) with 0 <= low < high <= 1, got {self.coverage_band}")
         if not (self.coverage_tolerance > 0 and math.isfinite(self.coverage_tolerance)):
             raise ValueError(f"coverage_tolerance must be finite and > 0, got {self.coverage_tolerance}")
+        if self.coverage_selection not in ("sequential", "anchored"):
+            raise ValueError(f"coverage_selection must be 'sequential' or 'anchored', got {self.coverage_selection!r}")
         if isinstance(self.coverage_se_factor, bool) or not (
                 isinstance(self.coverage_se_factor, (int, float)) and 0 <= self.coverage_se_factor < math.inf):
             raise ValueError(f"coverage_se_factor must be a finite number >= 0, got {self.coverage_se_factor!r}")
@@ -411,6 +420,23 @@ def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
     if d > width:
         return False
     return new["nll"] < old["nll"] - 1e-6
+
+
+def _select_forecast(scores: list, cfg: FitModelConfig) -> int:
+    """The index of the candidate ``coverage_selection = "anchored"`` keeps among forecast
+    ``scores``: the lowest validation NLL among those whose miss of the coverage band is within
+    :func:`coverage_bin`'s tolerance (for the fewest validation predictions among them) of the
+    smallest miss among them; ties go to the earlier. A choice among a set, so it does not depend
+    on the candidates' order nor drift as a chain of pairwise comparisons can."""
+    if not scores:
+        raise ValueError("no candidates to select from")
+    width = coverage_bin(min(sc["n"] for sc in scores), cfg)
+    anchor = min(sc["coverage_miss"] for sc in scores)
+    best = None
+    for i, sc in enumerate(scores):
+        if sc["coverage_miss"] <= anchor + width and (best is None or sc["nll"] < scores[best]["nll"] - 1e-6):
+            best = i
+    return best
 
 
 # -- the fit ---------------------------------------------------------------------------------------
@@ -624,6 +650,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                 if not cands:
                     continue
                 tried = []
+                pool = [(spread, sc)]  # the current spread and each candidate (for "anchored")
                 for cand in cands:
                     sp = dict(spread, **{key: cand})
                     if sp == spread:
@@ -634,8 +661,11 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                         scored[skey] = _forecast_score(with_spread(sp, base), val_p, cfg, cfg.episode, cfg.seed)
                     s2 = scored[skey]
                     tried.append({"value": _jsonable(cand), **_jsonable(s2)})
-                    if _forecast_better(s2, sc, cfg):
+                    pool.append((sp, s2))
+                    if cfg.coverage_selection == "sequential" and _forecast_better(s2, sc, cfg):
                         spread, sc = sp, s2
+                if cfg.coverage_selection == "anchored":
+                    spread, sc = pool[_select_forecast([x[1] for x in pool], cfg)]
                 if not log:
                     continue
                 ptag = f" (pass {n_pass + 1})" if n_pass else ""
@@ -667,6 +697,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids
              if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))]
     best_kind = None
+    pool = [(model, sc, None)]  # the current pair and each other (for "anchored")
     for kind, betas in cands:  # every pair: one coordinate at a time misses a better pair
         hfit, em_k = by_kind[kind][:2], by_kind[kind][3]
         st = dict(state, betas=tuple(betas))
@@ -675,8 +706,12 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         sp2, s2 = tune_spread(spread, s0, base=alt, log=False)
         tried.append({"habit": _jsonable(asdict(hfit[1])), "em_iterations": em_k, "betas": _jsonable(st["betas"]),
                       "spread": _jsonable(sp2), **_jsonable(s2)})
-        if _forecast_better(s2, sc, cfg):
-            model, sc, best_kind = alt, s2, (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2, em_k)
+        kept = (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2, em_k)
+        pool.append((alt, s2, kept))
+        if cfg.coverage_selection == "sequential" and _forecast_better(s2, sc, cfg):
+            model, sc, best_kind = alt, s2, kept
+    if cfg.coverage_selection == "anchored":
+        model, sc, best_kind = pool[_select_forecast([x[1] for x in pool], cfg)]
     if best_kind is not None:
         (best_h, best_hs), state, prior, spread, best_em = best_kind
     record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,

@@ -13,6 +13,7 @@ from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.learn.fit_model import (
     FitModelConfig,
     _forecast_better,
+    _select_forecast,
     _forecast_score,
     coverage_bin,
     fit_data,
@@ -486,3 +487,49 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
     for k, m in ab.items():  # every other part is the fitted model's
         if k not in ("thesis", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed"):
             assert m.policy is fit.policy
+
+
+def test_anchored_selection_keeps_the_lowest_nll_near_the_smallest_miss():
+    cfg = FitModelConfig()
+    a = {"coverage_miss": 0.00, "nll": 3.0, "n": 150}
+    b = {"coverage_miss": 0.02, "nll": 2.0, "n": 150}
+    c = {"coverage_miss": 0.04, "nll": 1.0, "n": 150}
+    # the pairwise rule goes round (b beats a, c beats b, a beats c): a sequential search drifts to c
+    assert _forecast_better(b, a, cfg) and _forecast_better(c, b, cfg) and _forecast_better(a, c, cfg)
+    # anchored at the smallest miss (0) with the tolerance 0.0245: a and b qualify, b has the lower NLL
+    assert _select_forecast([a, b, c], cfg) == 1
+    for order in ([c, b, a], [b, c, a], [c, a, b]):  # the same choice in any order
+        assert order[_select_forecast(order, cfg)] is b
+    # the tolerance is the fewest predictions': with n = 5000 everywhere only a qualifies
+    big = [dict(x, n=5000) for x in (a, b, c)]
+    assert _select_forecast(big, cfg) == 0
+    assert _select_forecast([dict(a, n=5000), b], cfg) == 1
+    with pytest.raises(ValueError, match="no candidates"):
+        _select_forecast([], cfg)
+    with pytest.raises(ValueError, match="coverage_selection"):
+        FitModelConfig(coverage_selection="greedy")
+
+
+def test_an_anchored_fit_chooses_each_coordinate_from_its_candidates(small_table, small_policy):
+    people = make_dataset(10, seed=4, policy=small_policy, progress=False)
+    tracks = people.to_tracks("synthetic-train")
+    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
+                         beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
+                         pseudo_counts=(1.0,), habit_persistences=(1.0,), noise_scales=(0.5, 1.0, 3.0),
+                         tail_fractions=(0.0, 0.1), em_iterations=1, spread_particles=30, max_pieces=24,
+                         horizons=(0.6, 1.2), coverage_selection="anchored", spread_passes=2)
+    model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
+    rec = model.info["fit"]
+    checked = 0
+    for st in rec["steps"]:
+        if st["part"].startswith(("start spread", "heavy tail")) and st.get("candidates"):
+            cands = st["candidates"]
+            i = _select_forecast(cands, cfg)
+            key = "noise" if st["part"].startswith("start spread") else "tail"
+            assert st["chosen"][key] == cands[i]["value"]
+            checked += 1
+    assert checked >= 2
+    s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
+    best = s6["candidates"][_select_forecast(s6["candidates"], cfg)]
+    assert tuple(best["betas"]) == tuple(s6["chosen"]["betas"]) and best["habit"] == s6["chosen"]["habit"]
+    assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
