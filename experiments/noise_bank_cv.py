@@ -27,12 +27,13 @@ SPEED_CLASSES = ((0.0, 0.1, "standing"), (0.1, 0.3, "slow"), (0.3, math.inf, "wa
 
 
 def _bank_line(obs: torch.Tensor, settings, step: float, n_pred: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(line (C, K, 2) m, mean posterior position noise (C,) m)`` of the bank with ``settings``."""
+    from navintent_torch.evaluation.benchmark.runner import _line
     from navintent_torch.inference.noise_bank import noise_bank_posterior
     est = noise_bank_posterior(obs, step, settings)
     p, v = est.mean_state()
-    t = step * torch.arange(1, n_pred + 1, dtype=torch.float64)
     _, sr = settings.grid()
-    return p[:, None] + t[None, :, None] * v[:, None], (est.log_post.exp() * sr).sum(-1)
+    return _line(p, v, n_pred, step)[0], (est.log_post.exp() * sr).sum(-1)
 
 
 def _fitted_prior(obs: torch.Tensor, settings, step: float, iterations: int = 50):
@@ -60,6 +61,7 @@ def main(argv=None) -> int:
         raise SystemExit(f"the folder of {args.out} does not exist")
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows
+    from navintent_torch.evaluation.benchmark.runner import _line
     from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
     from navintent_torch.workflows.benchmark import place_of
 
@@ -75,8 +77,7 @@ def main(argv=None) -> int:
         w = make_windows(files, "val", proto, 0)
         obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()
         v = (obs[:, -1] - obs[:, -2]) / step
-        t = step * torch.arange(1, n_pred + 1, dtype=torch.float64)
-        lines = {"cv": obs[:, -1:] + t[None, :, None] * v[:, None]}
+        lines = {"cv": _line(obs[:, -1], v, n_pred, step)[0]}
         lines["cv-bank"], r_post = _bank_line(obs, DEFAULT_NOISE_BANK, step, n_pred)
         lines["cv-bank, fitted prior"], _ = _bank_line(obs, fitted, step, n_pred)
         speed = v.norm(dim=-1)

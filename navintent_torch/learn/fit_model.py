@@ -411,8 +411,9 @@ def _forecast_better(new: dict, old: dict, cfg: FitModelConfig) -> bool:
     The rule is not transitive (misses 0, 0.02 and 0.04 with falling NLLs: each beats the one
     before, the first beats the last), and the searches keep a candidate that beats the best so
     far, so a search may drift by more than one tolerance from the smallest miss it saw and
-    depends on the order of its candidates; anchoring each comparison to the smallest miss seen
-    is the fix we have not yet measured (README)."""
+    depends on the order of its candidates; ``FitModelConfig.coverage_selection = "anchored"``
+    chooses among each coordinate's candidates by :func:`_select_forecast` instead (measured a tie
+    on the nested check, so not the default: README, "The noise bank")."""
     width = coverage_bin(min(new["n"], old["n"]), cfg)
     d = new["coverage_miss"] - old["coverage_miss"]
     if d < -width:

@@ -191,29 +191,28 @@ class SceneContext:
 
 # -- constant velocity ----------------------------------------------------------------------------
 
-def _cv_line(obs: torch.Tensor, n_pred: int, step: float):
-    """Mean ``(C, K, 2)``, heading cos/sin ``(C,)`` and velocity ``(C, 2)`` of the CV forecast from ``obs (C, n_obs, 2)``."""
-    v = (obs[:, -1] - obs[:, -2]) / step  # (C, 2) m/s
-    t = step * torch.arange(1, n_pred + 1, dtype=obs.dtype, device=obs.device)
-    mean = obs[:, -1, None, :] + t[None, :, None] * v[:, None, :]
-    speed = torch.linalg.vector_norm(v, dim=-1)
-    moving = speed > 0
-    c = torch.where(moving, v[:, 0] / speed.clamp_min(1e-300), torch.ones_like(speed))
-    s = torch.where(moving, v[:, 1] / speed.clamp_min(1e-300), torch.zeros_like(speed))
-    return mean, c, s, v
-
-
-def _bank_line(obs: torch.Tensor, n_pred: int, step: float):
-    """As :func:`_cv_line`, from the noise bank's mixture position and velocity over ``obs``."""
-    p, v = noise_bank_posterior(obs, step).mean_state()
-    p, v = p.to(obs.dtype), v.to(obs.dtype)
-    t = step * torch.arange(1, n_pred + 1, dtype=obs.dtype, device=obs.device)
+def _line(p: torch.Tensor, v: torch.Tensor, n_pred: int, step: float):
+    """Mean ``(C, K, 2)``, heading cos/sin ``(C,)`` and velocity ``(C, 2)`` of the line from positions
+    ``p (C, 2)`` (m) at velocities ``v (C, 2)`` (m/s); a line that does not move has heading 0."""
+    t = step * torch.arange(1, n_pred + 1, dtype=p.dtype, device=p.device)
     mean = p[:, None, :] + t[None, :, None] * v[:, None, :]
     speed = torch.linalg.vector_norm(v, dim=-1)
     moving = speed > 0
     c = torch.where(moving, v[:, 0] / speed.clamp_min(1e-300), torch.ones_like(speed))
     s = torch.where(moving, v[:, 1] / speed.clamp_min(1e-300), torch.zeros_like(speed))
     return mean, c, s, v
+
+
+def _cv_line(obs: torch.Tensor, n_pred: int, step: float):
+    """:func:`_line` of the CV forecast from ``obs (C, n_obs, 2)``: the last position, the velocity
+    of the last two."""
+    return _line(obs[:, -1], (obs[:, -1] - obs[:, -2]) / step, n_pred, step)
+
+
+def _bank_line(obs: torch.Tensor, n_pred: int, step: float):
+    """:func:`_line` from the noise bank's mixture position and velocity over ``obs``."""
+    p, v = noise_bank_posterior(obs, step).mean_state()
+    return _line(p.to(obs.dtype), v.to(obs.dtype), n_pred, step)
 
 
 _LINES = {"last_step": _cv_line, "noise_bank": _bank_line}
