@@ -223,8 +223,12 @@ def test_noise_bank_forecast_start(small_policy):
     with pytest.raises(ValueError, match="recent_xy"):
         model.predict(s[:, 3], bel, 4, generator=3, recent_xy=xy[:2])
     no_noise = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, state_noise=False))
-    q = no_noise.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
-    assert torch.isfinite(q[1].states).all()
+    q = no_noise.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
+    g0 = TrajectoryRNG.from_seed(3, 3)  # without state noise: each particle at its hypothesis's mean
+    st0 = noise_bank_posterior(xy, 0.2).sample_states(25, g0, scale=0.0, dtype=s.dtype, heading=s[:, 3, 2])
+    q_ref = predict_pf(small_policy, s[:, 3], bel, 2, n_particles=25, generator=g0, start_particles=st0)
+    assert_close(q[2].states, q_ref[2].states, atol=0, rtol=0)
+    assert not torch.equal(q[2].states, p[2].states)
     # one position (no velocity yet): the tracker's start, with its spread
     tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
     a = model.predict(s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy[:, -1:],
