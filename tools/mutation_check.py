@@ -274,6 +274,22 @@ MUTATIONS: tuple[Mutation, ...] = (
              '    d = (int(new["coverage_miss"] / width) - int(old["coverage_miss"] / width)) * 2 * width\n',
              ("tests/learn/test_fit_model.py::test_a_coverage_difference_within_the_standard_error_leaves_it_to_the_nll",),
              None, "the fit compares the coverage band's misses in fixed bins (the previous rule), not by their difference"),
+    Mutation("accel-noise-turns-regardless-of-speed", P + "inference/predict.py",
+             "kt = torch.stack([kick[t][..., 0] / z[..., 3].clamp(min=ACCEL_NOISE_MIN_SPEED), kick[t][..., 1]], -1)",
+             "kt = torch.stack([kick[t][..., 0], kick[t][..., 1]], -1)",
+             ("tests/inference/test_predict.py::test_accel_noise_is_a_white_acceleration_kick_of_the_velocity",),
+             None, "the bank's cross-track kick is a turn rate of its own size, not the kick over the particle's speed"),
+    Mutation("bank-noise-of-the-mean-hypothesis", P + "inference/human_model.py",
+             "accel = (fc.bank_accel_scale * bank.accel_std[j]).to(states.dtype)  # (B, M)",
+             "accel = (fc.bank_accel_scale * (bank.log_post.exp() * bank.accel_std).sum(-1, keepdim=True)"
+             ".expand(j.shape)).to(states.dtype)  # (B, M)",
+             ("tests/inference/test_noise_bank.py::test_bank_process_noise_kicks_each_particle_by_its_hypothesis",),
+             None, "every particle takes the posterior mean acceleration noise, not that of the hypothesis it was drawn from"),
+    Mutation("bank-noise-not-searched", P + "learn/fit_model.py",
+             '                if key == "bank" and spread["start"] != "noise_bank":  # no effect: recorded as none',
+             '                if key == "bank":  # no effect: recorded as none',
+             ("tests/learn/test_fit_model.py::test_the_bank_process_noise_is_searched_with_the_banks_start",),
+             None, "the fit never tries the bank's process noise"),
 )
 
 

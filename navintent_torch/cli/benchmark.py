@@ -50,7 +50,7 @@ def add_benchmark(sub) -> None:
                    help="comma-separated scenes; a scene whose file is absent is skipped with a message")
     p.add_argument("--methods", default="pf,cv,cv-bank", help="comma-separated: pf, cv, cv-bank (constant velocity from the noise bank's "
                         "velocity), and pf variants: pf-thesis (the thesis's model beside --model), "
-                        "pf-no-habit, pf-no-persistence, pf-no-goal-family, pf-no-proposals, pf-no-grids, pf-no-spread, pf-no-bank, pf-mean-point (the fitted model "
+                        "pf-no-habit, pf-no-persistence, pf-no-goal-family, pf-no-proposals, pf-no-grids, pf-no-spread, pf-no-bank, pf-no-bank-noise, pf-mean-point (the fitted model "
                         "with one part switched off)")
     p.add_argument("--model", default="fit", help="fit (per scene, on the other scenes), thesis, or a saved model file")
     g = p.add_mutually_exclusive_group()

@@ -105,6 +105,12 @@ class ForecastConfig:
         point: the point forecast of the particles (:data:`~navintent_torch.inference.predictions.POINT_KINDS`):
             ``"mean"`` (the thesis) or ``"median"``, the geometric median, which minimises the
             expected distance that ADE/FDE average (:meth:`HumanModel.point_xy`).
+        bank_accel_scale: with ``start = "noise_bank"``, a factor (>= 0) on the white acceleration
+            noise of the bank hypothesis each particle was drawn from, which then kicks the
+            particle's velocity every step of the forecast (``predict_pf``'s ``accel_noise``): a
+            person whose measured positions wandered off a straight line (a large ``sigma_a``
+            posterior) is forecast with a wider spread, a steady walker with a narrower one. 0
+            (the default): none. No effect with another start or with one position.
     """
 
     n_particles: int = 200
@@ -117,8 +123,12 @@ class ForecastConfig:
     point: str = "mean"
     habit_start: str = "tracker"
     cell_jitter: bool = False
+    bank_accel_scale: float = 0.0
 
     def __post_init__(self):
+        if isinstance(self.bank_accel_scale, bool) or not (float(self.bank_accel_scale) >= 0
+                                                           and math.isfinite(float(self.bank_accel_scale))):
+            raise ValueError(f"bank_accel_scale must be finite and >= 0, got {self.bank_accel_scale!r}")
         if not isinstance(self.cell_jitter, bool):
             raise ValueError(f"cell_jitter must be a bool, got {self.cell_jitter!r}")
         if self.habit_start not in HABIT_STARTS:
@@ -252,19 +262,21 @@ class HumanModel(torch.nn.Module):
         if fc.habit_start == "marginal":  # the habit's first context: no previous control
             belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
         M = n_particles or fc.n_particles
-        sd, starts = None, None
+        sd, starts, accel = None, None, None
         if fc.start == "noise_bank" and recent_xy.shape[1] >= 2:  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
             bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
-            starts = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
-                                        tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                                        dtype=states.dtype, heading=states[:, 2])
+            starts, j = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
+                                           tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
+                                           dtype=states.dtype, heading=states[:, 2], return_hypotheses=True)
+            if fc.bank_accel_scale > 0:
+                accel = (fc.bank_accel_scale * bank.accel_std[j]).to(states.dtype)  # (B, M)
         elif state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale
         return predict_pf(self.policy, states, belief, k_steps, n_particles=M,
                           generator=generator, return_all_steps=return_all_steps, state_std=sd,
                           control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                          cell_jitter=fc.cell_jitter, start_particles=starts)
+                          cell_jitter=fc.cell_jitter, start_particles=starts, accel_noise=accel)
 
     def point_xy(self, prediction) -> torch.Tensor:
         """``(B, 2)`` the point forecast (m) of one of :meth:`predict`'s predictions, as

@@ -117,12 +117,15 @@ class NoiseBankEstimate:
         cov: ``(B, H, 2, 2)`` per hypothesis, the (position, velocity) covariance of one axis (the
             same for both: the axes share the noise and the filter's gain), m^2, m^2/s, m^2/s^2.
         log_evidence: ``(B, H)`` log marginal likelihood of the positions after the first.
+        accel_std: ``(H,)`` each hypothesis's white acceleration ``sigma_a`` (m/s^2 per sqrt(s)), or
+            ``None`` where unknown (an estimate built by hand).
     """
 
     log_post: torch.Tensor
     mean: torch.Tensor
     cov: torch.Tensor
     log_evidence: torch.Tensor
+    accel_std: torch.Tensor | None = None
 
     def mean_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         """``(position (B, 2) [m], velocity (B, 2) [m/s])``: the mixture's means."""
@@ -132,7 +135,7 @@ class NoiseBankEstimate:
 
     def sample_states(self, n: int, generator=None, scale: float = 1.0, tail_fraction: float = 0.0,
                       tail_scale: float = 1.0, v_max: float = V_MAX, dtype=None,
-                      heading: torch.Tensor | None = None) -> torch.Tensor:
+                      heading: torch.Tensor | None = None, return_hypotheses: bool = False):
         """``(B, n, 4)`` start states (x [m], y [m], theta [rad], v [m/s]) drawn from the mixture.
 
         Each draw picks a hypothesis by its posterior (one uniform, inverse CDF), then position and
@@ -141,7 +144,8 @@ class NoiseBankEstimate:
         start, as :func:`~navintent_torch.inference.predict.predict_pf`'s). Heading and speed are
         the velocity's direction and length, the speed clipped to ``[0, v_max]``; a draw with no
         velocity at all (``scale = 0`` for a person at rest) takes ``heading (B,)`` (rad) where
-        given, else 0.
+        given, else 0. With ``return_hypotheses`` also each draw's hypothesis: ``(states, j (B, n)
+        int64)``, an index into the ``H`` hypotheses (``accel_std[j]`` is its acceleration noise).
 
         Randomness: ``(B, n)`` uniforms, then ``(B, n, 4)`` normals, from ``generator`` (a
         :class:`~navintent_torch.inference.rng.TrajectoryRNG`, a ``torch.Generator`` or ``None``).
@@ -176,8 +180,8 @@ class NoiseBankEstimate:
             if tuple(heading.shape) != (B,):
                 raise ValueError(f"heading must be ({B},), got {tuple(heading.shape)}")
             theta = torch.where(length > 1e-12, theta, heading.to(device=device, dtype=torch.float64)[:, None])
-        out = torch.stack([pv[..., 0, 0], pv[..., 1, 0], theta, length.clamp(0.0, v_max)], -1)
-        return out.to(dtype)
+        out = torch.stack([pv[..., 0, 0], pv[..., 1, 0], theta, length.clamp(0.0, v_max)], -1).to(dtype)
+        return (out, j) if return_hypotheses else out
 
 
 def noise_bank_posterior(positions: torch.Tensor, dt: float,
@@ -231,4 +235,5 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
         P = 0.5 * (P + P.transpose(-1, -2))
     log_post = ll + settings.prior(device=dev)[None]
     log_post = log_post - torch.logsumexp(log_post, -1, keepdim=True)
-    return NoiseBankEstimate(log_post=log_post, mean=x, cov=P[None].expand(B, H, 2, 2).clone(), log_evidence=ll)
+    return NoiseBankEstimate(log_post=log_post, mean=x, cov=P[None].expand(B, H, 2, 2).clone(), log_evidence=ll,
+                             accel_std=sa)

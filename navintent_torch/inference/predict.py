@@ -53,8 +53,13 @@ from .fused_step import pf_step, pf_step_table
 from .predictions import ParticlePrediction
 from .rng import TrajectoryRNG
 
-__all__ = ['predict_pf', 'predict_bf', 'occupancy_grid', 'SequencePrediction', 'BF_MAX_STEPS', 'BF_CHUNK_POINTS']
+__all__ = ['predict_pf', 'predict_bf', 'occupancy_grid', 'SequencePrediction', 'BF_MAX_STEPS', 'BF_CHUNK_POINTS',
+           'ACCEL_NOISE_MIN_SPEED']
 
+
+ACCEL_NOISE_MIN_SPEED = 0.3
+"""m/s: the speed below which :func:`predict_pf`'s ``accel_noise`` turns a particle as if at this speed
+(a cross-track kick of a person at rest cannot be a turn rate of its size over zero)."""
 
 BF_MAX_STEPS = 3
 """Largest horizon (steps) :func:`predict_bf` accepts: ``35^4 = 1.5 M`` sequences per trajectory
@@ -181,7 +186,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
                n_particles: int = 200, generator: torch.Generator | int | None = None,
                return_all_steps: bool = True, progress: bool = False, state_std: torch.Tensor | None = None,
                control_jitter: tuple[float, float] | None = None, tail_fraction: float = 0.0,
-               tail_scale: float = 1.0, cell_jitter: bool = False, start_particles: torch.Tensor | None = None):
+               tail_scale: float = 1.0, cell_jitter: bool = False, start_particles: torch.Tensor | None = None,
+               accel_noise: torch.Tensor | None = None):
     """Particle forecast of the states ``k`` steps ahead.
 
     Each of ``M = n_particles`` particles per trajectory draws a joint
@@ -205,7 +211,8 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     trajectory's particles do not depend on the others in the batch nor on its position in it
     (draw calls in the same order: the uniforms, the start-state normals where ``state_std`` is
     given, the control jitter's normals where ``control_jitter`` is given, the cell jitter's
-    uniforms where ``cell_jitter`` is on).
+    uniforms where ``cell_jitter`` is on, the acceleration noise's normals where ``accel_noise``
+    is given).
 
     Args:
         policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy`.
@@ -240,6 +247,15 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             instead of ``states`` for all of them (e.g. drawn from the noise bank,
             :meth:`~navintent_torch.inference.noise_bank.NoiseBankEstimate.sample_states`);
             ``state_std`` must then be ``None`` (the spread is in the draws).
+        accel_noise: optional ``(B, M)`` white acceleration noise of each particle, ``sigma``
+            (m/s^2 per sqrt(s), >= 0; e.g. the noise bank's hypothesis it was drawn from): each
+            step its velocity vector takes a Gaussian kick of ``sigma sqrt(h)`` (m/s) per axis, as
+            the bank's constant-velocity model has it, on top of the sampled control: the
+            acceleration moves by ``sigma / sqrt(h) N(0, 1)`` and the turn rate by
+            ``sigma / (sqrt(h) max(v, ACCEL_NOISE_MIN_SPEED)) N(0, 1)`` (the cross-track kick over
+            the particle's speed ``v``, floored so that a person at rest turns at a finite rate).
+            Added to the jitters above; the habit's context stays the grid control. The
+            ``(K, M, 2)`` normals are drawn after all others.
 
     Returns:
         A dict ``{k: ParticlePrediction}`` (``states (B, M, 4)``, ``log_w (B, M)``
@@ -265,6 +281,11 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         raise ValueError(f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, {tail_scale}")
     gen = _make_generator(generator)
     B, M, K = states.shape[0], int(n_particles), steps[-1]
+    if accel_noise is not None:
+        if tuple(accel_noise.shape) != (B, M) or not bool(torch.isfinite(accel_noise).all()) \
+                or bool((accel_noise < 0).any()):
+            raise ValueError(f"accel_noise must be a finite, non-negative ({B}, {M}) tensor (m/s^2 per sqrt(s)), "
+                             f"got {tuple(accel_noise.shape)}")
     G, Nb, Ng = belief.log_w.shape[1:]
     dtype, device = states.dtype, states.device
     if B == 0:  # an empty batch: empty forecasts
@@ -331,17 +352,25 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
               else torch.rand((B, K, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device))
         cj = ((cn[..., 0::2] - cn[..., 1::2]) * grid_spacing(controls)).unbind(1)  # K of (B, M, 2)
         jit = cj if jit is None else tuple(a + b for a, b in zip(jit, cj))
+    kick = None
+    if accel_noise is not None:
+        an = (gen.randn((K, M, 2), dtype=dtype, device=device) if per_trajectory
+              else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device))
+        kick = (an * (accel_noise.to(device=device, dtype=dtype) / math.sqrt(h))[:, None, :, None]).unbind(1)
     habit = getattr(policy, "habit", None)
     u = None
     fused = pf_step_table(policy, z) if (local and fused_enabled()) else None
     if fused is not None:
         gam64, beta64 = gamma.to(torch.float64), beta[..., 0].to(torch.float64)
     for t in progress_bar(range(K), desc="PF prediction", disable=not progress):
+        jt = None if jit is None else jit[t]
+        if kick is not None:  # (omega, a) of the velocity kick at the particle's present speed
+            kt = torch.stack([kick[t][..., 0] / z[..., 3].clamp(min=ACCEL_NOISE_MIN_SPEED), kick[t][..., 1]], -1)
+            jt = kt if jt is None else jt + kt
         if fused is not None:  # one C++ pass per particle: look-ups, advantages, p0 exp(beta A), draw, step
             rows = (policy.habit_log_prior(z, belief.last_control.to(dtype)[:, None, :].expand(B, M, 2))
                     if (habit is not None and u is None) else None)
-            z, u = pf_step(policy, fused, z.contiguous(), gam64, beta64, draws[t][..., 0],
-                           None if jit is None else jit[t], rows, u)
+            z, u = pf_step(policy, fused, z.contiguous(), gam64, beta64, draws[t][..., 0], jt, rows, u)
             if t + 1 in steps:
                 kept.append(z)
             continue
@@ -353,7 +382,7 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             x.add_(lp0.to(dtype))
         p = x.exp_()  # (B, M, U) unnormalized probabilities
         u = _inverse_cdf(p, draws[t]).squeeze(-1)  # (B, M)
-        z = _step(z, controls[u] if jit is None else controls[u] + jit[t], h)
+        z = _step(z, controls[u] if jt is None else controls[u] + jt, h)
         if t + 1 in steps:
             kept.append(z)
     if kept:

@@ -101,6 +101,10 @@ class FitModelConfig:
             0.2 m/s^2) on its own validation windows, the same fit without it forecast a training
             place it had not seen better in ADE, FDE and NLL in 6 of 7 cases (README, "Choosing with
             a place held out"); pass more candidates to search it.
+        bank_accel_scales: candidates for ``ForecastConfig.bank_accel_scale`` (the noise bank's
+            acceleration noise kicking the forecast's particles), tuned with the spread where the
+            start is the noise bank's; by default only 0 (none): opt-in until measured (README,
+            "The noise bank's process noise").
         starts: where the forecast may start (``ForecastConfig.start``), tried where the data
             give the measured positions; the noise bank's start (``"noise_bank"``) is among them
             by default since the nested check of README's "The noise bank".
@@ -165,6 +169,7 @@ class FitModelConfig:
     cell_jitters: tuple[bool, ...] = (False,)
     tail_fractions: tuple[float, ...] = (0.0, 0.05, 0.1, 0.2)
     tail_scale: float = 4.0
+    bank_accel_scales: tuple[float, ...] = (0.0,)
     starts: tuple[str, ...] = ("tracker", "last_step", "noise_bank")
     habit_starts: tuple[str, ...] = ("tracker", "marginal")
     points: tuple[str, ...] = ("mean", "median")
@@ -192,6 +197,10 @@ class FitModelConfig:
                      "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
+        if len(self.bank_accel_scales) == 0 or any(isinstance(x, bool) or not (float(x) >= 0 and math.isfinite(float(x)))
+                                                   for x in self.bank_accel_scales):
+            raise ValueError(f"bank_accel_scales must be a non-empty tuple of finite values >= 0, got "
+                             f"{self.bank_accel_scales}")
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
         if len(self.habit_persistences) == 0 or any(isinstance(x, bool) or not 0.0 <= x <= 1.0
@@ -618,20 +627,23 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     model = build(state, prior)
 
     # 5. the forecast's start and spread, by the validation forecast NLL
-    spread = {"start": "tracker", "noise": 1.0, "jitter": cfg.control_jitters[0], "tail": cfg.tail_fractions[0],
-              "habit_start": cfg.habit_starts[0], "point": cfg.points[0], "cell": cfg.cell_jitters[0]}
+    starts = cfg.starts if val_p.measured is not None else ("tracker",)
+    # the search starts from the tracker's start where it is a candidate (or no positions are measured)
+    spread = {"start": "tracker" if "tracker" in starts else starts[0], "noise": 1.0, "jitter": cfg.control_jitters[0],
+              "tail": cfg.tail_fractions[0], "habit_start": cfg.habit_starts[0], "point": cfg.points[0],
+              "cell": cfg.cell_jitters[0], "bank": 0.0}
 
     def with_spread(sp, base=None) -> HumanModel:
         base = model if base is None else base
         fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
                             control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
                             tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"],
-                            point=sp["point"], habit_start=sp["habit_start"], cell_jitter=bool(sp["cell"]))
+                            point=sp["point"], habit_start=sp["habit_start"], cell_jitter=bool(sp["cell"]),
+                            bank_accel_scale=float(sp["bank"]) if sp["start"] == "noise_bank" else 0.0)
         return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
     record["steps"].append({"part": "spread start", "spread": _jsonable(spread), **_jsonable(sc)})
-    starts = cfg.starts if val_p.measured is not None else ("tracker",)
 
     def tune_spread(spread, sc, tag="", base=None, log=True):
         hab = (model if base is None else base).policy.habit
@@ -641,6 +653,7 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         coords = (("forecast start", "start", starts),
                   ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
                   ("start spread", "noise", cfg.noise_scales),
+                  ("bank's process noise", "bank", cfg.bank_accel_scales),
                   ("cell jitter", "cell", cfg.cell_jitters),
                   ("control jitter", "jitter", cfg.control_jitters),
                   ("heavy tail", "tail", cfg.tail_fractions))
@@ -648,6 +661,9 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         for n_pass in range(cfg.spread_passes):  # coordinate ascent until a pass changes nothing
             at_start = dict(spread)
             for label, key, cands in coords:
+                if key == "bank" and spread["start"] != "noise_bank":  # no effect: recorded as none
+                    spread = dict(spread, bank=0.0)
+                    continue
                 if not cands:
                     continue
                 tried = []
@@ -754,12 +770,12 @@ def _short(state: dict, key: str) -> str:
 
 
 # -- ablations -------------------------------------------------------------------------------------
-ABLATIONS = ("habit", "persistence", "goals", "proposals", "grids", "spread", "bank", "point")
+ABLATIONS = ("habit", "persistence", "goals", "proposals", "grids", "spread", "bank", "bank noise", "point")
 """The parts of a fitted model that :func:`ablations` switches off one at a time (the issue's 1-5:
 the habit prior, and a Markov habit's persistence alone; the goal family and preferred speed; the
 motion proposals; the fitted beta/gamma
 grids, priors and walk settings; the fitted forecast spread; the noise bank's start alone, where it
-was chosen; and the fitted point forecast, the particles' geometric median where it was chosen)."""
+was chosen; the bank's process noise alone, where it was chosen; and the fitted point forecast, the particles' geometric median where it was chosen)."""
 
 
 def ablations(model: HumanModel, thesis: HumanModel) -> dict:
@@ -771,7 +787,8 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     beta/gamma grids, uniform priors, walk and re-draw settings; the tracker's own start and start
     spread, no jitter, no tail, the habit's first context from the tracker; the last-step start
     instead of the noise bank's, the rest of the spread kept (the fitted model itself where its start
-    is not the bank's); the particles' mean as the point forecast), so a table of them shows what
+    is not the bank's); no process noise from the bank (the fitted model itself where it has none);
+    the particles' mean as the point forecast), so a table of them shows what
     each part buys on the same runs.
     """
     pol = model.policy
@@ -799,11 +816,17 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     out["no calibrated spread"] = HumanModel(pol, model.config, replace(model.forecast, state_noise_scale=1.0,
                                                                         control_jitter=(0.0, 0.0), tail_fraction=0.0,
                                                                         tail_scale=1.0, start="tracker",
-                                                                        habit_start="tracker", cell_jitter=False),
+                                                                        habit_start="tracker", cell_jitter=False,
+                                                                        bank_accel_scale=0.0),
                                              name="no calibrated spread")
     # the noise bank's start alone: the last step's instead, the rest of the spread kept
     out["no noise bank"] = (HumanModel(pol, model.config, replace(model.forecast, start="last_step"), name="no noise bank")
                             if model.forecast.start == "noise_bank" else model)
+    # the bank's process noise alone: none, the rest kept
+    out["no bank process noise"] = (HumanModel(pol, model.config, replace(model.forecast, bank_accel_scale=0.0),
+                                               name="no bank process noise")
+                                    if model.forecast.bank_accel_scale > 0 and model.forecast.start == "noise_bank"
+                                    else model)
     # the point forecast: the particles' mean (the thesis's)
     out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),
                                             name="mean point forecast")

@@ -358,6 +358,7 @@ def _variants(methods, model, table, h: float, progress: bool) -> dict:
                  "pf-no-goal-family": "no pass-through goals / preferred speed",
                  "pf-no-proposals": "no motion proposals", "pf-no-grids": "no fitted grids / priors / walk",
                  "pf-no-spread": "no calibrated spread", "pf-no-bank": "no noise bank",
+                 "pf-no-bank-noise": "no bank process noise",
                  "pf-mean-point": "mean point forecast"}
         out.update({m: ab[k] for m, k in names.items()})
     return {m: out[m] for m in wanted}

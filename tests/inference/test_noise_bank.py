@@ -237,6 +237,49 @@ def test_noise_bank_forecast_start(small_policy):
     assert_close(a[3].states, b[3].states, atol=0, rtol=0)
 
 
+def test_bank_process_noise_kicks_each_particle_by_its_hypothesis(small_policy):
+    """bank_accel_scale: each particle's velocity is kicked by scale * sigma_a of the hypothesis it
+    was drawn from (predict_pf's accel_noise), on the same stream after the start draws; a batch
+    equals its members; no effect with another start, none at scale 0; the fit's record of the
+    hypotheses is the bank's grid."""
+    people = make_dataset(3, seed=5, policy=small_policy, progress=False)
+    s = people.states
+    fc = ForecastConfig(n_particles=25, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.7)
+    model = HumanModel(small_policy, FilterConfig(n_goals=8), fc)
+    bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 3))
+    xy = s[:, :6, :2] + 0.05 * torch.randn(3, 6, 2, generator=torch.Generator().manual_seed(0))
+    xy[0, :, 1] += torch.tensor([0.0, 0.3, -0.3, 0.4, -0.2, 0.5])  # a wandering track: large sigma_a
+    p = model.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
+    g = TrajectoryRNG.from_seed(3, 3)
+    est = noise_bank_posterior(xy, 0.2)
+    assert_close(est.accel_std, torch.tensor(DEFAULT_NOISE_BANK.accel_stds, dtype=torch.float64).repeat_interleave(
+        len(DEFAULT_NOISE_BANK.meas_stds)), atol=0, rtol=0)
+    starts, j = est.sample_states(25, g, scale=0.5, dtype=s.dtype, heading=s[:, 3, 2], return_hypotheses=True)
+    assert j.shape == (3, 25) and j.dtype == torch.int64
+    from navintent_torch import predict_pf
+    ref = predict_pf(small_policy, s[:, 3], bel, 4, n_particles=25, generator=g, start_particles=starts,
+                     accel_noise=(0.7 * est.accel_std[j]).to(s.dtype))
+    for k in (1, 4):
+        assert_close(p[k].states, ref[k].states, atol=0, rtol=0)
+    off = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, bank_accel_scale=0.0))
+    q = off.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
+    assert not torch.equal(q[4].states, p[4].states)
+    assert_close(q[1].states[..., :2], p[1].states[..., :2], atol=0, rtol=0)  # a kick moves a particle from step 2
+    one = model.predict(s[1:2, 3], bel.index(torch.tensor([1])), 4, generator=TrajectoryRNG.from_seed(3, 3).index([1]),
+                        recent_xy=xy[1:2], recent_dt=0.2)
+    assert_close(one[4].states, p[4].states[1:2], atol=0, rtol=0)
+    for start in ("tracker", "last_step"):
+        a = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start=start))
+        b = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start=start, bank_accel_scale=0.0))
+        kw = dict(generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2, state_std=torch.full((3, 4), 0.1))
+        assert_close(a.predict(s[:, 3], bel, 3, **kw)[3].states,
+                     b.predict(s[:, 3], bel, 3, **dict(kw, generator=TrajectoryRNG.from_seed(3, 3)))[3].states,
+                     atol=0, rtol=0)
+    for bad in (-0.1, math.inf, True):
+        with pytest.raises(ValueError, match="bank_accel_scale"):
+            ForecastConfig(bank_accel_scale=bad)
+
+
 def test_a_draw_without_velocity_keeps_the_given_heading():
     still = torch.zeros(2, 8, 2, dtype=torch.float64) + torch.tensor([1.0, 2.0], dtype=torch.float64)
     est = noise_bank_posterior(still, 0.4)

@@ -644,6 +644,59 @@ def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):
     assert float(((off.states[0, :, 2] - z[0, 2]) / h).abs().max()) < 1e-9
 
 
+def test_accel_noise_is_a_white_acceleration_kick_of_the_velocity(policy):
+    """beta = 0 and a habit on omega = a = 0: only the kicks move a particle. One step: the speed
+    changes by sqrt(h) sigma N(0, 1) and the heading by sqrt(h) sigma / v N(0, 1) (the cross-track
+    kick over the speed; at rest over ACCEL_NOISE_MIN_SPEED); K steps: the speed's variance is
+    K h sigma^2 (independent kicks); a particle of sigma 0 goes straight at constant speed."""
+    from navintent_torch.inference.predict import ACCEL_NOISE_MIN_SPEED
+    pol = _peaked_habit_policy(policy.q)
+    belief = make_belief(2, 2, betas=(0.0,), gammas=(0.9,), dtype=torch.float64)
+    z = torch.tensor([[0.0, 0.0, 0.4, 1.2], [1.0, 2.0, -1.0, 0.0]], dtype=torch.float64)
+    M, h, sig = 40000, pol.q.h, 0.15
+    sigma = torch.full((2, M), sig, dtype=torch.float64)
+    sigma[:, : M // 4] = 0.0  # a quarter without noise
+    one = predict_pf(pol, z, belief, 1, n_particles=M, generator=3, accel_noise=sigma, return_all_steps=False)
+    dth = (one.states[:, M // 4:, 2] - z[:, None, 2] + math.pi) % (2 * math.pi) - math.pi
+    dv = one.states[0, M // 4:, 3] - z[0, 3]
+    assert float(dv.std()) == pytest.approx(math.sqrt(h) * sig, rel=0.02)
+    assert float(dth[0].std()) == pytest.approx(math.sqrt(h) * sig / 1.2, rel=0.02)
+    assert float(dth[1].std()) == pytest.approx(math.sqrt(h) * sig / ACCEL_NOISE_MIN_SPEED, rel=0.02)
+    assert float(torch.corrcoef(torch.stack([dv, dth[0]]))[0, 1]) == pytest.approx(0.0, abs=0.02)
+    still = one.states[:, : M // 4]
+    assert float((still[..., 2:] - z[:, None, 2:]).abs().max()) < 1e-12  # sigma 0: the grid control exactly
+    K = 6
+    many = predict_pf(pol, z, belief, K, n_particles=M, generator=3, accel_noise=sigma, return_all_steps=False)
+    vK = many.states[0, M // 4:, 3]
+    assert float(vK.var()) == pytest.approx(K * h * sig ** 2, rel=0.04)
+    assert float(vK.mean()) == pytest.approx(1.2, abs=0.005)
+    straight = many.states[0, : M // 4]
+    assert_close(straight[:, :2], (z[0, :2] + K * h * 1.2 * torch.tensor([math.cos(0.4), math.sin(0.4)],
+                                                                         dtype=torch.float64)).expand(M // 4, 2), atol=1e-9)
+    # zero noise is the forecast without it, draw for draw; bad noise is refused
+    none = predict_pf(pol, z, belief, 3, n_particles=50, generator=1)
+    zero = predict_pf(pol, z, belief, 3, n_particles=50, generator=1, accel_noise=torch.zeros(2, 50, dtype=torch.float64))
+    assert torch.equal(none[3].states, zero[3].states)
+    for bad in (torch.zeros(2, 49), torch.full((2, 50), -0.1), torch.full((2, 50), math.nan)):
+        with pytest.raises(ValueError, match="accel_noise must be"):
+            predict_pf(pol, z, belief, 1, n_particles=50, generator=1, accel_noise=bad.double())
+
+
+def test_accel_noise_batch_equals_its_members(policy):
+    from navintent_torch.inference.rng import TrajectoryRNG
+    belief = make_belief(3, 4, dtype=torch.float64)
+    z = torch.tensor([[0.0, 0.0, 0.4, 1.2], [1.0, 2.0, -1.0, 0.2], [-1.0, 0.5, 2.0, 0.8]], dtype=torch.float64)
+    sig = torch.rand(3, 30, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    seeds = torch.tensor([11, 12, 13])
+    pol = policy
+    full = predict_pf(pol, z, belief, 4, n_particles=30, generator=TrajectoryRNG(seeds), accel_noise=sig,
+                      control_jitter=(0.1, 0.1))
+    for b in range(3):
+        one = predict_pf(pol, z[b:b + 1], belief.index(slice(b, b + 1)), 4, n_particles=30,
+                         generator=TrajectoryRNG(seeds[b:b + 1]), accel_noise=sig[b:b + 1], control_jitter=(0.1, 0.1))
+        assert torch.equal(full[4].states[b], one[4].states[0])
+
+
 def test_cell_jitter_needs_an_evenly_spaced_grid():
     from navintent_torch.model.control_grid import grid_spacing
     ok = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor([-0.5, 0.0, 0.5]))

@@ -28,7 +28,7 @@ def setup(small_q):
 
 
 @pytest.mark.parametrize("habit", [False, True])
-@pytest.mark.parametrize("jitter", [None, (0.2, 0.1), "cell"])
+@pytest.mark.parametrize("jitter", [None, (0.2, 0.1), "cell", "accel"])
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_fused_matches_tensor_path(small_q, setup, monkeypatch, habit, jitter, dtype):
     q = copy.deepcopy(small_q).to(dtype)
@@ -42,7 +42,11 @@ def test_fused_matches_tensor_path(small_q, setup, monkeypatch, habit, jitter, d
     for k in range(3):
         b = flt.update(b, s[:, k], c[:, k], generator=0)
     z, sd = s[:, 3], torch.full((6, 4), 0.05, dtype=dtype)
-    kw = dict(cell_jitter=True) if jitter == "cell" else dict(control_jitter=jitter)
+    if jitter == "accel":  # the noise bank's per-particle velocity kicks (at each particle's own speed)
+        sig = torch.rand(6, 300, generator=torch.Generator().manual_seed(4), dtype=torch.float64).to(dtype) * 0.8
+        kw = dict(accel_noise=sig, control_jitter=(0.1, 0.0))
+    else:
+        kw = dict(cell_jitter=True) if jitter == "cell" else dict(control_jitter=jitter)
     fused = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, **kw)
     monkeypatch.setenv("NAVINTENT_FUSED", "0")
     ref = predict_pf(pol, z, b, 8, n_particles=300, generator=3, state_std=sd, **kw)

@@ -222,7 +222,8 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         if d < -w or (abs(d) <= w and c["nll"] < best["nll"] - 1e-6):
             best = c
     for c in s6["candidates"][1:]:  # each pair's own spread; the habit's first context only where it acts
-        assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point", "cell"}
+        assert set(c["spread"]) == {"start", "noise", "jitter", "tail", "habit_start", "point", "cell", "bank"}
+        assert c["spread"]["bank"] == 0.0  # no measured positions: no bank, so none of its noise
         if c["habit"]["kind"] == "state_free":
             assert c["spread"]["habit_start"] == "tracker"
     assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
@@ -366,6 +367,39 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
     assert m.info["fit"]["n_habit_pieces"] == [hab_f.n, hab_v.n]
 
 
+def test_the_bank_process_noise_is_searched_with_the_banks_start(small_table, small_policy):
+    """With measured positions and the bank's start, step 5 tries each bank_accel_scale (the others
+    kept) and keeps one by the coverage band, then the NLL; the model forecasts with the kept one."""
+    from dataclasses import replace as _r
+
+    from navintent_torch.learn.fit_model import _forecast_better, fit_data
+    a = make_dataset(10, seed=7, policy=small_policy, progress=False).to_tracks("a")
+    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
+                         beta_grids=((0.1, 10.0),), walks=(((0.2, 0.2, 0.1), 0.8),), habit_kinds=("state_free",),
+                         habit_speed_edges=((),), pseudo_counts=(1.0,), noise_scales=(1.0,),
+                         control_jitters=((0.0, 0.0),), tail_fractions=(0.0,), em_iterations=0, spread_particles=30,
+                         max_pieces=20, horizons=(0.6, 1.2), starts=("noise_bank",), bank_accel_scales=(0.0, 3.0),
+                         spread_passes=1, points=("mean",))
+    g = torch.Generator().manual_seed(0)
+
+    def measured(p):
+        return _r(p, measured=p.truth[..., :2] + 0.02 * torch.randn(p.truth.shape[:-1] + (2,), generator=g,
+                                                                      dtype=p.truth.dtype))
+    fit_p, val_p = measured(fit_data(a, a, None, 20, 0)), measured(fit_data(a, a, None, 20, 1))
+    m = fit_human_model([], table=small_table, config=cfg, progress=False, log=None, fit=fit_p, val=val_p, h=0.2)
+    step = next(s for s in m.info["fit"]["steps"] if s["part"] == "bank's process noise")
+    assert [c["value"] for c in step["candidates"]] == [0.0, 3.0]
+    c0, c3 = step["candidates"]
+    assert c0["nll"] != c3["nll"]  # the noise changes the forecast
+    want = 3.0 if _forecast_better(c3, c0, cfg) else 0.0
+    assert step["chosen"]["bank"] == want == m.forecast.bank_accel_scale
+    assert m.forecast.start == "noise_bank"
+    with pytest.raises(ValueError, match="bank_accel_scales"):
+        FitModelConfig(bank_accel_scales=(-1.0,))
+    with pytest.raises(ValueError, match="bank_accel_scales"):
+        FitModelConfig(bank_accel_scales=())
+
+
 @pytest.mark.parametrize("bad", [(), (1.5,), (-0.1,), (True,), (float("nan"),)])
 def test_config_refuses_bad_persistences(bad):
     with pytest.raises(ValueError, match="habit_persistences"):
@@ -449,7 +483,8 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
     ab = ablations(fit, thesis)
     assert list(ab) == ["fit", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed",
                         "no motion proposals",
-                        "no fitted grids / priors / walk", "no calibrated spread", "no noise bank", "mean point forecast",
+                        "no fitted grids / priors / walk", "no calibrated spread", "no noise bank",
+                        "no bank process noise", "mean point forecast",
                         "thesis"]
     assert ab["no habit prior"].policy.habit is None and ab["no habit prior"].config == fit.config
     assert ab["no pass-through goals / preferred speed"].policy.q.table is thesis.policy.q.table
@@ -466,6 +501,12 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
     banked = HumanModel(fit.policy, fit.config, _r(fit.forecast, start="noise_bank"), name="fit")
     nb = ablations(banked, thesis)["no noise bank"]
     assert nb.forecast == _r(banked.forecast, start="last_step") and nb.policy is banked.policy
+    assert ablations(banked, thesis)["no bank process noise"] is banked  # it has none
+    noisy = HumanModel(fit.policy, fit.config, _r(fit.forecast, start="noise_bank", bank_accel_scale=0.5), name="fit")
+    ab2 = ablations(noisy, thesis)
+    assert ab2["no bank process noise"].forecast == _r(noisy.forecast, bank_accel_scale=0.0)
+    assert ab2["no calibrated spread"].forecast.bank_accel_scale == 0.0
+    assert ab2["no noise bank"].forecast.start == "last_step"  # the kicks need the bank's hypotheses: none there
     hab = fit.policy.habit
     if hab.settings.kind == "markov" and hab.settings.persistence < 1.0:
         ch = ab["no habit persistence"].policy.habit

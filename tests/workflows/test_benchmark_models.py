@@ -68,7 +68,7 @@ def test_every_pf_variant_has_its_model(small_table):
     want = {"pf-thesis": "thesis", "pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
             "pf-no-goal-family": "no goal family", "pf-no-proposals": "no motion proposals",
             "pf-no-grids": "no fitted grids", "pf-no-spread": "no calibrated spread",
-            "pf-no-bank": "fit", "pf-mean-point": "mean point forecast"}
+            "pf-no-bank": "fit", "pf-no-bank-noise": "fit", "pf-mean-point": "mean point forecast"}
     assert {v: m.name for v, m in got.items()} == want
     assert got["pf-no-persistence"].policy.habit.settings.persistence == 1.0
     assert got["pf-no-habit"].policy.habit is None and got["pf-mean-point"].forecast.point == "mean"

@@ -72,7 +72,7 @@ METHODS = ("pf", "cv", "cv-bank")
 :data:`PF_VARIANTS`) and need their model in :attr:`SceneContext.models`."""
 
 PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-persistence", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
-               "pf-no-bank", "pf-mean-point")
+               "pf-no-bank", "pf-no-bank-noise", "pf-mean-point")
 """Variants of ``pf``: the thesis's model beside the chosen one, and the fitted model with one part
 switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
 
