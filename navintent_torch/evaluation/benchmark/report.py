@@ -26,7 +26,7 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["PUBLISHED", "write_benchmark", "markdown_report", "plot_benchmark"]
+__all__ = ["PUBLISHED", "write_benchmark", "markdown_report", "plot_benchmark", "method_colours"]
 
 _S = ("eth", "hotel", "univ", "zara1", "zara2")
 
@@ -152,6 +152,15 @@ def markdown_report(res: dict, command: str | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def method_colours(methods) -> dict:
+    """``{method: colour}``: the methods in order on matplotlib's tab10 cycle (tab20 past ten), so
+    that a method has one colour in every benchmark figure of a run."""
+    from matplotlib import colormaps
+    methods = list(methods)
+    cmap = colormaps["tab10" if len(methods) <= 10 else "tab20"]
+    return {m: cmap(i % cmap.N) for i, m in enumerate(methods)}
+
+
 def plot_benchmark(res: dict, out_dir) -> list[str]:
     """Draw ``benchmark_ade_fde.png`` (ours beside the published rows) and
     ``benchmark_step_error.png`` (point-forecast error per step); returns the file names."""
@@ -161,22 +170,25 @@ def plot_benchmark(res: dict, out_dir) -> list[str]:
     out_dir = Path(out_dir)
     scenes = list(res["scenes"])
     b = res["settings"]["best_of"]
+    colours = method_colours(res["methods"])  # one colour per method in both figures
     series = []
     for m in res["methods"]:
         series.append((f"ours {m}", [res["scenes"][s]["methods"][m]["ade"] for s in scenes],
-                       [res["scenes"][s]["methods"][m]["fde"] for s in scenes], "-"))
+                       [res["scenes"][s]["methods"][m]["fde"] for s in scenes], "-", colours[m]))
         series.append((f"ours {m} best-of-{b}", [res["scenes"][s]["methods"][m][f"ade_best{b}"] for s in scenes],
-                       [res["scenes"][s]["methods"][m][f"fde_best{b}"] for s in scenes], "//"))
-    for key in ("cv_linear", "sgan", "tpp_ml", "tpp_best20_fixed"):
+                       [res["scenes"][s]["methods"][m][f"fde_best{b}"] for s in scenes], "//", colours[m]))
+    greys = ("0.35", "0.55", "0.72", "0.88")
+    for key, grey in zip(("cv_linear", "sgan", "tpp_ml", "tpp_best20_fixed"), greys):
         p = PUBLISHED[key]
         series.append((p["label"], [p["scenes"].get(s, {}).get("ade", float("nan")) for s in scenes],
-                       [p["scenes"].get(s, {}).get("fde", float("nan")) for s in scenes], ".."))
+                       [p["scenes"].get(s, {}).get("fde", float("nan")) for s in scenes], "..", grey))
     fig, axes = plt.subplots(1, 2, figsize=(13, 5.2))
     w = 0.8 / len(series)
     for ax, which, title in ((axes[0], 1, "ADE (m)"), (axes[1], 2, "FDE (m)")):
         for j, sr in enumerate(series):
             xs = [i + (j - (len(series) - 1) / 2) * w for i in range(len(scenes))]
-            ax.bar(xs, sr[which], w, label=sr[0], hatch=sr[3] if sr[3] != "-" else None, edgecolor="black", linewidth=0.3)
+            ax.bar(xs, sr[which], w, label=sr[0], hatch=sr[3] if sr[3] != "-" else None, color=sr[4],
+                   edgecolor="black", linewidth=0.3)
         ax.set_xticks(range(len(scenes)))
         ax.set_xticklabels([f"{s}\n({res['scenes'][s]['n_windows']})" for s in scenes])
         ax.set_title(title)
@@ -193,7 +205,7 @@ def plot_benchmark(res: dict, out_dir) -> list[str]:
     for ax, s in zip(axes[0], scenes):
         for m in res["methods"]:
             e = res["scenes"][s]["methods"][m]["step_error"]
-            ax.plot([step * (k + 1) for k in range(len(e))], e, marker="o", ms=3, label=m)
+            ax.plot([step * (k + 1) for k in range(len(e))], e, marker="o", ms=3, label=m, color=colours[m])
         ax.set_title(s)
         ax.set_xlabel("horizon (s)")
         ax.grid(alpha=0.3)
