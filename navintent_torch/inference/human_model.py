@@ -234,9 +234,10 @@ class HumanModel(torch.nn.Module):
         (m) are the latest measured positions, oldest first, ``recent_dt`` s apart (default ``h``):
         with ``forecast.start == "last_step"`` the last two replace the start (see
         :func:`last_step_states`); with ``"noise_bank"`` the particles start from the noise bank
-        over them (its last ``window``; a person at rest keeps the tracker's heading where a draw
-        has no velocity; with one position, no velocity yet, from the tracker's state as with
-        ``"tracker"``); a model with either start refuses a call without them. Random streams:
+        over them (its last ``window``, NaN rows missed measurements; a person at rest keeps the
+        tracker's heading where a draw has no velocity; with fewer than two measured positions, no
+        velocity yet, from the tracker's state as with ``"tracker"``: all the batch or none of it);
+        a model with either start refuses a call without them. Random streams:
         with a :class:`~navintent_torch.inference.rng.TrajectoryRNG` a batch gives its members'
         numbers one at a time; with a ``torch.Generator`` not (each draw is one call for the whole
         batch). Returns
@@ -258,12 +259,22 @@ class HumanModel(torch.nn.Module):
         if fc.start != "tracker":
             dt = self.h if recent_dt is None else float(recent_dt)
         if fc.start == "last_step":
+            if not bool(torch.isfinite(recent_xy[:, -2:]).all()):
+                raise ValueError("the last-step start needs the last two positions of every person measured (finite)")
             states = last_step_states(states, recent_xy[:, -2:], dt)
         if fc.habit_start == "marginal":  # the habit's first context: no previous control
             belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
         M = n_particles or fc.n_particles
         sd, starts, accel = None, None, None
-        if fc.start == "noise_bank" and recent_xy.shape[1] >= 2:  # one position: no velocity, the tracker's start
+        n_seen = None
+        if fc.start == "noise_bank":  # measured positions per person in the bank's window (NaN: missed)
+            win = recent_xy[:, -DEFAULT_NOISE_BANK.window:]
+            n_seen = (~torch.isnan(win).any(-1)).sum(1)
+            if bool((n_seen >= 2).any()) and not bool((n_seen >= 2).all()):
+                raise ValueError(f"the noise bank's start needs two measured positions of every person or of none "
+                                 f"(then the tracker's start); person(s) "
+                                 f"{(n_seen < 2).nonzero().squeeze(1).tolist()} have fewer: forecast them apart")
+        if fc.start == "noise_bank" and bool((n_seen >= 2).all()):  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
             bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
             starts, j = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,

@@ -190,25 +190,38 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
 
     Args:
         positions: ``(B, n, 2)`` measured positions (m), oldest first, ``dt`` s apart, ``n >= 1``;
-            only the last ``settings.window`` are used. With one position the estimate is the
-            prior (velocity 0 with ``velocity_std``, the hypotheses' prior): a forecast does not
-            start from that (:meth:`~navintent_torch.inference.human_model.HumanModel.predict`
-            starts from the tracker's state with fewer than two positions).
+            only the last ``settings.window`` are used. A NaN row (both coordinates) is a missed
+            measurement: the filters predict through it (an unobserved step) and start at each
+            person's first measured position in the window, so leading NaNs are as if the window
+            began later. With one measured position the estimate is the prior (velocity 0 with
+            ``velocity_std``, the hypotheses' prior): a forecast does not start from that
+            (:meth:`~navintent_torch.inference.human_model.HumanModel.predict` starts from the
+            tracker's state with fewer than two positions).
         dt: seconds between consecutive positions (> 0).
         settings: the :class:`NoiseBankSettings`.
 
     Returns:
         A :class:`NoiseBankEstimate` (float64, on ``positions``' device).
+
+    Raises:
+        ValueError: bad shapes or ``dt``, an infinite coordinate, a row with one coordinate NaN,
+            or a person without any measured position in the window.
     """
     if positions.dim() != 3 or positions.shape[-1] != 2 or positions.shape[1] < 1:
         raise ValueError(f"positions must be (B, n >= 1, 2), got {tuple(positions.shape)}")
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
-    if not bool(torch.isfinite(positions).all()):
-        raise ValueError("positions has non-finite values")
     if not isinstance(settings, NoiseBankSettings):
         raise TypeError(f"settings must be a NoiseBankSettings, got {type(settings).__name__}")
     z = positions[:, -settings.window:].double()
+    nan = torch.isnan(z)
+    if bool(torch.isinf(z).any()) or bool((nan[..., 0] != nan[..., 1]).any()):
+        raise ValueError("positions has infinite values or a row with only one coordinate NaN (a missed "
+                         "measurement is NaN in both)")
+    seen = ~nan[..., 0]  # (B, n) measured
+    if not bool(seen.any(1).all()):
+        raise ValueError(f"person(s) {(~seen.any(1)).nonzero().squeeze(1).tolist()} have no measured position in the "
+                         f"window of {z.shape[1]}")
     B, n, _ = z.shape
     dev = z.device
     sa, sr = settings.grid(device=dev)
@@ -217,23 +230,53 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
     F = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=torch.float64, device=dev)
     Q = (sa * sa)[:, None, None] * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]],
                                                 dtype=torch.float64, device=dev)  # (H, 2, 2)
-    # per hypothesis the covariance and gain do not depend on the data: (H, 2, 2), run once
-    P = torch.zeros(H, 2, 2, dtype=torch.float64, device=dev)
-    P[:, 0, 0], P[:, 1, 1] = R, settings.velocity_std ** 2
-    x = torch.zeros(B, H, 2, 2, dtype=torch.float64, device=dev)  # (B, H, axis, (p, v))
-    x[..., 0] = z[:, None, 0, :]
-    ll = torch.zeros(B, H, dtype=torch.float64, device=dev)
-    for k in range(1, n):  # loop over time
-        x = x @ F.T
-        P = F @ P @ F.T + Q
-        S = P[:, 0, 0] + R  # (H,)
-        K = P[:, :, 0] / S[:, None]  # (H, 2)
-        innov = z[:, None, k, :] - x[..., 0]  # (B, H, axis)
-        ll = ll - 0.5 * (innov * innov / S[None, :, None] + torch.log(2 * math.pi * S)[None, :, None]).sum(-1)
-        x = x + innov[..., None] * K[None, :, None, :]
-        P = P - K[:, :, None] * P[:, None, 0, :]
-        P = 0.5 * (P + P.transpose(-1, -2))
+    P0 = torch.zeros(H, 2, 2, dtype=torch.float64, device=dev)
+    P0[:, 0, 0], P0[:, 1, 1] = R, settings.velocity_std ** 2
+    zz = torch.where(nan, torch.zeros_like(z), z)
+    if bool(seen.all()):
+        # every position measured: the covariance and gain do not depend on the person, run once per hypothesis
+        P = P0.clone()
+        x = torch.zeros(B, H, 2, 2, dtype=torch.float64, device=dev)  # (B, H, axis, (p, v))
+        x[..., 0] = zz[:, None, 0, :]
+        ll = torch.zeros(B, H, dtype=torch.float64, device=dev)
+        for k in range(1, n):  # loop over time
+            x = x @ F.T
+            P = F @ P @ F.T + Q
+            S = P[:, 0, 0] + R  # (H,)
+            K = P[:, :, 0] / S[:, None]  # (H, 2)
+            innov = zz[:, None, k, :] - x[..., 0]  # (B, H, axis)
+            ll = ll - 0.5 * (innov * innov / S[None, :, None] + torch.log(2 * math.pi * S)[None, :, None]).sum(-1)
+            x = x + innov[..., None] * K[None, :, None, :]
+            P = P - K[:, :, None] * P[:, None, 0, :]
+            P = 0.5 * (P + P.transpose(-1, -2))
+        P = P[None].expand(B, H, 2, 2).clone()
+    else:
+        # missed measurements: each person's own covariance (B, H, 2, 2); a person starts at their first measurement
+        P = P0[None].expand(B, H, 2, 2).clone()
+        x = torch.zeros(B, H, 2, 2, dtype=torch.float64, device=dev)
+        ll = torch.zeros(B, H, dtype=torch.float64, device=dev)
+        started = torch.zeros(B, dtype=torch.bool, device=dev)
+        for k in range(n):  # loop over time
+            first = seen[:, k] & ~started
+            if bool(first.any()):
+                x = torch.where(first[:, None, None, None], zz[:, None, k, :, None] * torch.tensor(
+                    [1.0, 0.0], dtype=torch.float64, device=dev), x)
+            go = started  # predict (and update where measured) the people already started
+            if bool(go.any()):
+                xp = x @ F.T
+                Pp = F @ P @ F.T + Q
+                upd = go & seen[:, k]
+                S = Pp[..., 0, 0] + R  # (B, H)
+                K = Pp[..., :, 0] / S[..., None]  # (B, H, 2)
+                innov = zz[:, None, k, :] - xp[..., 0]  # (B, H, axis)
+                dll = -0.5 * (innov * innov / S[..., None] + torch.log(2 * math.pi * S)[..., None]).sum(-1)
+                xu = xp + innov[..., None] * K[:, :, None, :]
+                Pu = Pp - K[..., :, None] * Pp[..., None, 0, :]
+                Pu = 0.5 * (Pu + Pu.transpose(-1, -2))
+                x = torch.where(upd[:, None, None, None], xu, torch.where(go[:, None, None, None], xp, x))
+                P = torch.where(upd[:, None, None, None], Pu, torch.where(go[:, None, None, None], Pp, P))
+                ll = ll + torch.where(upd[:, None], dll, torch.zeros_like(dll))
+            started = started | first
     log_post = ll + settings.prior(device=dev)[None]
     log_post = log_post - torch.logsumexp(log_post, -1, keepdim=True)
-    return NoiseBankEstimate(log_post=log_post, mean=x, cov=P[None].expand(B, H, 2, 2).clone(), log_evidence=ll,
-                             accel_std=sa)
+    return NoiseBankEstimate(log_post=log_post, mean=x, cov=P, log_evidence=ll, accel_std=sa)

@@ -77,6 +77,7 @@ import torch
 from ..data.kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
 from ..inference.belief import Belief
 from ..inference.human_model import HumanModel
+from ..inference.noise_bank import DEFAULT_NOISE_BANK
 from ..inference.predict import occupancy_grid
 from ..inference.predictions import ParticlePrediction
 from .rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
@@ -84,8 +85,8 @@ from .tracker import SAME_TIME, StreamingTracker, TrackerSettings
 
 __all__ = ["OnlineConfig", "OnlinePredictor", "OnlinePrediction", "STATE_VERSION"]
 
-STATE_VERSION = 1
-"""Version of :meth:`OnlinePredictor.state_dict`'s layout."""
+STATE_VERSION = 2
+"""Version of :meth:`OnlinePredictor.state_dict`'s layout (2: with the noise bank's positions)."""
 
 _STAT_KEYS = ("frames", "detections", "late_frames", "late_detections", "nan_detections", "empty_frames",
               "clock_jumps", "people_created", "people_dropped", "ids_reused", "ticks", "ticks_skipped_empty",
@@ -256,10 +257,15 @@ class OnlinePredictor:
 
     Args:
         model: the :class:`~navintent_torch.inference.human_model.HumanModel`; its step ``model.h``
-            is the predictor's tick. Forecasts start from the streaming tracker's states: a model
-            whose ``forecast.start`` is ``"last_step"`` or ``"noise_bank"`` (fitted on data with raw
-            positions at the model's step) runs here with ``start="tracker"`` (detections arrive at
-            irregular times, not on the model's step); ``self.model`` is that copy.
+            is the predictor's tick. Forecasts start from the streaming tracker's states, or, for a
+            model whose ``forecast.start`` is ``"noise_bank"``, from the noise bank over each
+            person's positions at the last ``DEFAULT_NOISE_BANK.window`` ticks: at a tick, the
+            person's latest detection the gate accepted since the tick before, moved to the tick's
+            time with the tracker's velocity (the detection itself where it is at the tick, as
+            ETH/UCY's are), a missed measurement where there was none; people with fewer than two
+            such positions start from the tracker, as the harness starts them at a track's first
+            state (:attr:`tracker_model`). A model whose start is ``"last_step"`` runs with
+            ``start="tracker"``; ``self.model`` is that copy.
         horizons: forecast horizons (s), each a whole number of model steps (e.g. ``(1.2, 2.4)``
             for ``h = 0.4``).
         config: :class:`OnlineConfig`.
@@ -286,10 +292,13 @@ class OnlinePredictor:
             raise TypeError(f"config must be an OnlineConfig, got {type(config).__name__}")
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
-        if model.forecast.start != "tracker":
+        if model.forecast.start == "last_step":
             model = HumanModel(model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name,
                                info=model.info)
         self.model = model
+        self.bank = model.forecast.start == "noise_bank"
+        self.tracker_model = model if not self.bank else HumanModel(
+            model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name, info=model.info)
         self.config = config
         self.h = float(model.h)
         self.horizons, self.steps = self._check_horizons(horizons)
@@ -356,8 +365,12 @@ class OnlinePredictor:
         self._fseeds = torch.zeros(capacity, dtype=torch.int64, device=dev)
         self._counters = torch.zeros(capacity, dtype=torch.int64, device=dev)
         self._last_seen = torch.zeros(capacity, dtype=torch.float64, device=dev)
+        # the noise bank's positions at the last ticks (NaN: none measured), and each person's latest
+        # accepted detection since the last tick (t, x, y; NaN: none)
+        self._recent = torch.full((capacity, DEFAULT_NOISE_BANK.window, 2), math.nan, dtype=torch.float64, device=dev)
+        self._det = torch.full((capacity, 3), math.nan, dtype=torch.float64, device=dev)
 
-    _SLOT_FIELDS = ("_ids", "_occupied", "_birth", "_seeds", "_fseeds", "_counters", "_last_seen")
+    _SLOT_FIELDS = ("_ids", "_occupied", "_birth", "_seeds", "_fseeds", "_counters", "_last_seen", "_recent", "_det")
 
     @property
     def capacity(self) -> int:
@@ -474,6 +487,7 @@ class OnlinePredictor:
             return
         out = self._tracker.tick(rows, T)
         first = out["first"]
+        self._bank_tick(rows, T)
         for k in ("omega_clipped", "a_clipped", "v_clipped"):
             self.stats[k] += int(out[k].sum())
         C = self.capacity
@@ -507,6 +521,26 @@ class OnlinePredictor:
             self._belief = self._belief.put(new, b)
         self.last_tick = n
         self._maybe_shrink()
+
+    def _bank_tick(self, rows: torch.Tensor, T: float) -> None:
+        """Append each person's position at tick ``T`` to their bank window: the latest accepted
+        detection since the last tick, moved to ``T`` with the tracker's velocity (itself within
+        1 us of ``T``); NaN where none."""
+        det = self._det[rows]
+        dt = T - det[:, 0]
+        vel = self._tracker.t["kf_x"][rows][:, :, 1]  # (n, 2) the tracker's velocity at T
+        moved = det[:, 1:] + torch.where((dt.abs() < SAME_TIME)[:, None], torch.zeros_like(vel), dt[:, None] * vel)
+        moved = torch.where(torch.isnan(det[:, :1]), torch.full_like(moved, math.nan), moved)
+        self._recent[rows] = torch.cat([self._recent[rows, 1:], moved[:, None]], 1)
+        self._det[rows] = math.nan
+
+    def _record_detections(self, rows: torch.Tensor, t: float, xy: torch.Tensor, flags: dict) -> None:
+        """Keep the detections the gate accepted as the people's latest (for the bank's window)."""
+        ok = ~flags["gated"] if "gated" in flags else torch.ones(rows.numel(), dtype=torch.bool, device=self.device)
+        r = rows[ok]
+        if r.numel():
+            self._det[r] = torch.cat([torch.full((r.numel(), 1), t, dtype=torch.float64, device=self.device),
+                                      xy[ok].to(torch.float64)], 1)
 
     # -- the public loop --------------------------------------------------------------------------
     def observe(self, t, ids, xy, heading=None, xy_std=None) -> None:
@@ -557,7 +591,9 @@ class OnlinePredictor:
             known = match.any(1)
             slots = match.to(torch.int8).argmax(1)
             old = slots[known]
-            self._count_gate(self._tracker.measure(old, t, xy_t[known], std_t[known], head_t[known]))
+            flags = self._tracker.measure(old, t, xy_t[known], std_t[known], head_t[known])
+            self._count_gate(flags)
+            self._record_detections(old, t, xy_t[known], flags)
             newcomers = ~known
             if bool(newcomers.any()):
                 nid = ids_t[newcomers]
@@ -569,7 +605,11 @@ class OnlinePredictor:
                 self._ids[rows] = nid
                 self._occupied[rows] = True
                 self._counters[rows] = 0
-                self._count_gate(self._tracker.start(rows, t, xy_t[newcomers], std_t[newcomers], head_t[newcomers]))
+                self._recent[rows] = math.nan
+                self._det[rows] = math.nan
+                flags = self._tracker.start(rows, t, xy_t[newcomers], std_t[newcomers], head_t[newcomers])
+                self._count_gate(flags)
+                self._record_detections(rows, t, xy_t[newcomers], flags)
                 self.stats["people_created"] += int(nid.numel())
                 old = torch.cat([old, rows])
                 # slots may have moved when the batch grew: find everyone again
@@ -675,12 +715,27 @@ class OnlinePredictor:
         tr = self._tracker.t
         z = tr["state"][rows].to(dt)
         std = self._state_std(tr["heading_std"][rows])
-        rng = SlotRNG(self._fseeds[rows], (tr["steps"][rows] - 1) * FORECAST_COUNTER_STRIDE)
+        counters = (tr["steps"][rows] - 1) * FORECAST_COUNTER_STRIDE
+        bel = self._belief.index(rows)
         with torch.no_grad():
-            preds = self.model.predict(z, self._belief.index(rows), list(self.steps), generator=rng, state_std=std,
-                                       return_all_steps=False)
-            parts = torch.stack([preds[k].states for k in self.steps], 1)  # (P, K, M, 4)
-            log_w = torch.stack([preds[k].log_w for k in self.steps], 1)
+            # the noise bank's start for people with two positions in its window, the tracker's for the others
+            groups = [(torch.ones(P, dtype=torch.bool, device=dev), self.model, None)]
+            if self.bank:
+                recent = self._recent[rows]
+                two = (~torch.isnan(recent).any(-1)).sum(1) >= 2
+                groups = [(two, self.model, recent), (~two, self.tracker_model, None)]
+            parts = torch.zeros(P, K, M, 4, dtype=dt, device=dev)
+            log_w = torch.zeros(P, K, M, dtype=dt, device=dev)
+            for sel, mdl, rec in groups:  # at most two groups, not a loop over people
+                if not bool(sel.any()):
+                    continue
+                idx = sel.nonzero().squeeze(1)
+                preds = mdl.predict(z[idx], bel.index(idx), list(self.steps),
+                                    generator=SlotRNG(self._fseeds[rows][idx], counters[idx]), state_std=std[idx],
+                                    return_all_steps=False, recent_xy=None if rec is None else rec[idx].to(dt),
+                                    recent_dt=self.h)
+                parts[idx] = torch.stack([preds[k].states for k in self.steps], 1)  # (p, K, M, 4)
+                log_w[idx] = torch.stack([preds[k].log_w for k in self.steps], 1)
             flat = ParticlePrediction(parts.reshape(P * K, M, 4), log_w.reshape(P * K, M))
             mean = flat.mean_xy().reshape(P, K, 2)
             point = mean if self.model.forecast.point == "mean" else self.model.point_xy(flat).reshape(P, K, 2)

@@ -22,8 +22,11 @@ from navintent_torch.testing import assert_close
 
 def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float):
     """One axis, by the joint Gaussian: ``(log N(z_1..n-1 | z_0), mean (p, v) at n-1, cov)`` of
-    the model x_k = F x_{k-1} + w_k, z_k = p_k + e_k, x_0 ~ N((z_0, 0), diag(sr^2, v0^2))."""
+    the model x_k = F x_{k-1} + w_k, z_k = p_k + e_k, x_0 ~ N((z_0, 0), diag(sr^2, v0^2)); NaN
+    entries are not measured (leading ones dropped: the model starts at the first measured one)."""
+    z = z[int(torch.isfinite(z).nonzero()[0]):]
     n = z.shape[0]
+    meas = [k for k in range(1, n) if math.isfinite(float(z[k]))]
     F = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=torch.float64)
     Q = sa ** 2 * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]], dtype=torch.float64)
     P0 = torch.diag(torch.tensor([sr ** 2, v0 ** 2], dtype=torch.float64))
@@ -36,16 +39,20 @@ def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float
     cov_X = A @ S_src @ A.T
     mean_X = (A @ torch.cat([torch.tensor([float(z[0]), 0.0], dtype=torch.float64), torch.zeros(2 * (n - 1),
                                                                                               dtype=torch.float64)]))
-    Hp = torch.zeros(n - 1, 2 * n, dtype=torch.float64)
-    for k in range(1, n):
-        Hp[k - 1, 2 * k] = 1.0
-    cov_z = Hp @ cov_X @ Hp.T + sr ** 2 * torch.eye(n - 1, dtype=torch.float64)
-    mean_z = Hp @ mean_X
-    ll = torch.distributions.MultivariateNormal(mean_z, cov_z).log_prob(z[1:])
+    m = len(meas)
     last = slice(2 * (n - 1), 2 * n)
-    cross = cov_X[last] @ Hp.T  # (2, n-1)
+    if m == 0:
+        return torch.tensor(0.0, dtype=torch.float64), mean_X[last], cov_X[last, last]
+    Hp = torch.zeros(m, 2 * n, dtype=torch.float64)
+    for i, k in enumerate(meas):
+        Hp[i, 2 * k] = 1.0
+    cov_z = Hp @ cov_X @ Hp.T + sr ** 2 * torch.eye(m, dtype=torch.float64)
+    mean_z = Hp @ mean_X
+    zm = z[meas]
+    ll = torch.distributions.MultivariateNormal(mean_z, cov_z).log_prob(zm)
+    cross = cov_X[last] @ Hp.T  # (2, m)
     gain = torch.linalg.solve(cov_z, cross.T).T
-    mean = mean_X[last] + gain @ (z[1:] - mean_z)
+    mean = mean_X[last] + gain @ (zm - mean_z)
     cov = cov_X[last, last] - gain @ cross.T
     return ll, mean, cov
 
@@ -68,6 +75,35 @@ def test_each_hypothesis_is_the_joint_gaussian():
         assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
     post = torch.softmax(est.log_evidence[0], -1)  # uniform prior
     assert_close(est.log_post[0].exp(), post, atol=1e-12, rtol=0)
+
+
+def test_missed_measurements_are_predicted_through():
+    """NaN rows: the filters predict through them (the joint Gaussian without those measurements),
+    leading ones as if the window began later; a batch with and without gaps equals its members."""
+    g = torch.Generator().manual_seed(2)
+    t = torch.arange(8, dtype=torch.float64) * 0.4
+    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t ** 2], -1) + 0.03 * torch.randn(8, 2, generator=g,
+                                                                                          dtype=torch.float64)
+    gappy = xy.clone()
+    gappy[[0, 1, 4, 6]] = math.nan  # two leading, two inside
+    s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
+    est = noise_bank_posterior(torch.stack([gappy, xy]), 0.4, s)
+    sa, sr = s.grid()
+    for j in range(s.n_hypotheses):
+        ll = 0.0
+        for a in range(2):
+            lla, mean, cov = _joint_reference(gappy[:, a], 0.4, float(sa[j]), float(sr[j]), 1.2)
+            ll += lla
+            assert_close(est.mean[0, j, a], mean, atol=1e-9, rtol=1e-9)
+            assert_close(est.cov[0, j], cov, atol=1e-10, rtol=1e-8)
+        assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
+    full = noise_bank_posterior(xy[None], 0.4, s)  # the gap-free row as computed alone (shared covariance)
+    for f in ("log_post", "mean", "cov", "log_evidence"):
+        assert_close(getattr(est, f)[1:], getattr(full, f), atol=1e-12, rtol=1e-12)
+    # leading NaNs: the same as the shorter window
+    late = noise_bank_posterior(gappy[None, 2:], 0.4, s)
+    assert_close(est.log_post[:1], late.log_post, atol=1e-12, rtol=0)
+    assert_close(est.mean[:1], late.mean, atol=1e-12, rtol=0)
 
 
 def test_prior_enters_the_posterior():
@@ -183,8 +219,14 @@ def test_bad_input():
         noise_bank_posterior(torch.zeros(2, 8, 3), 0.4)
     with pytest.raises(ValueError, match="positions"):
         noise_bank_posterior(torch.zeros(2, 0, 2), 0.4)
-    with pytest.raises(ValueError, match="non-finite"):
-        noise_bank_posterior(torch.full_like(xy, math.nan), 0.4)
+    with pytest.raises(ValueError, match=r"person\(s\) \[1\] have no measured position"):
+        noise_bank_posterior(torch.stack([xy[0], torch.full_like(xy[0], math.nan)]), 0.4)
+    half = xy.clone()
+    half[0, 3, 1] = math.nan
+    with pytest.raises(ValueError, match="only one coordinate NaN"):
+        noise_bank_posterior(half, 0.4)
+    with pytest.raises(ValueError, match="infinite"):
+        noise_bank_posterior(torch.full_like(xy, math.inf), 0.4)
     with pytest.raises(ValueError, match="dt"):
         noise_bank_posterior(xy, 0.0)
     est = noise_bank_posterior(xy, 0.4)
@@ -307,3 +349,38 @@ def test_predict_pf_start_particles_checks(small_policy):
                    start_particles=sp)
     b = predict_pf(small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2))
     assert_close(a[3].states, b[3].states, atol=0, rtol=0)
+
+
+def test_the_bank_start_with_missed_positions(small_policy):
+    """NaN rows in recent_xy are missed measurements: the start is the bank's over the measured
+    ones; a batch mixing people with two and with fewer measured positions is refused (the online
+    predictor forecasts them apart); the last-step start refuses a missed last position."""
+    people = make_dataset(2, seed=5, policy=small_policy, progress=False)
+    s = people.states
+    fc = ForecastConfig(n_particles=10, start="noise_bank", state_noise_scale=0.5)
+    model = HumanModel(small_policy, FilterConfig(n_goals=8), fc)
+    bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 2))
+    xy = s[:, :5, :2].clone()
+    gappy = xy.clone()
+    gappy[:, 2] = math.nan
+    p = model.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), recent_xy=gappy, recent_dt=0.2)
+    g = TrajectoryRNG.from_seed(3, 2)
+    starts = noise_bank_posterior(gappy, 0.2).sample_states(10, g, scale=0.5, dtype=s.dtype, heading=s[:, 3, 2])
+    from navintent_torch import predict_pf
+    ref = predict_pf(small_policy, s[:, 3], bel, 2, n_particles=10, generator=g, start_particles=starts)
+    assert_close(p[2].states, ref[2].states, atol=0, rtol=0)
+    mixed = xy.clone()
+    mixed[1, :4] = math.nan  # one measured position for person 1
+    with pytest.raises(ValueError, match=r"person\(s\) \[1\] have fewer"):
+        model.predict(s[:, 3], bel, 2, generator=3, recent_xy=mixed, recent_dt=0.2)
+    few = xy.clone()
+    few[:, :4] = math.nan  # nobody has two: the tracker's start, as with one position
+    tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
+    sd = torch.full((2, 4), 0.1)
+    a = model.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd, recent_xy=few,
+                      recent_dt=0.2)
+    b = tracker.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd)
+    assert_close(a[2].states, b[2].states, atol=0, rtol=0)
+    last = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="last_step"))
+    with pytest.raises(ValueError, match="last two positions"):
+        last.predict(s[:, 3], bel, 2, generator=3, recent_xy=gappy[:, :3], recent_dt=0.2)

@@ -68,8 +68,10 @@ def _stream(predictor, frames):
     return seen
 
 
-def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
-    """Beliefs and forecasts of every state of every track against run_filter + model.predict."""
+def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
+    """Beliefs and forecasts of every state of every track against run_filter + model.predict
+    (``raw``: ``{(id, time): xy}`` the detections, for a model starting from the noise bank over the
+    last measured positions, as the harness passes them)."""
     h = model.h
     seeds, births = [], []
     for tr in tracks:
@@ -101,9 +103,15 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol):
         keys = [(ids_of(tracks[b]), births[b], k) for b in rows.tolist()]
         assert all(key in seen for key in keys), [key for key in keys if key not in seen][:3]
         bel = beliefs[k].index(rows)
+        recent = None
+        if model.forecast.start == "noise_bank":
+            from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
+            lo = max(0, k + 1 - DEFAULT_NOISE_BANK.window)
+            recent = torch.tensor(np.array([[raw[(ids_of(tracks[b]), round(float(tracks[b].times[j]), 6))]
+                                             for j in range(lo, k + 1)] for b in rows.tolist()]), dtype=states.dtype)
         ref = model.predict(states[rows, k], bel, list(predictor.steps),
                             generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
-                            state_std=sd[rows, k], return_all_steps=False)
+                            state_std=sd[rows, k], return_all_steps=False, recent_xy=recent, recent_dt=model.h)
         for j, key in enumerate(keys):
             b_on, f_on, _ = seen[key]
             for fl in fields(bel):
@@ -197,6 +205,90 @@ def test_streaming_equals_batch_on_eth_ucy(tmp_path, model_h04):
         return int(tr.name.split(":ped")[1].split(".")[0])
     n = _compare_with_batch(model_h04, obs.tracks, seen, pred, pid, atol=1e-9)
     assert len(obs.tracks) >= 5 and n == sum(len(t) for t in obs.tracks)
+
+
+def test_streaming_noise_bank_equals_batch_on_eth_ucy(tmp_path, model_h04):
+    """A model starting from the noise bank (with its process noise): on ETH/UCY the detections are
+    at the ticks, so the predictor's bank window holds the raw positions the harness passes, and
+    every forecast equals the batch path's (a track's first state from the tracker in both)."""
+    from navintent_torch.data import load_paired
+    from navintent_torch.online.replay import read_frames
+    path = _zara_cut(tmp_path, dur=12.0)
+    obs, _ = load_paired("eth-ucy", path)
+    frames = read_frames("eth-ucy", path)
+    bank = HumanModel(model_h04.policy, model_h04.config,
+                      replace(model_h04.forecast, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.4),
+                      name="bank")
+    pred = OnlinePredictor(bank, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
+                           dtype=torch.float64)
+    assert pred.model.forecast.start == "noise_bank" and pred.tracker_model.forecast.start == "tracker"
+    seen = _stream(pred, frames)
+    raw = {(int(i), round(float(t), 6)): xy for t, ids, xys in frames for i, xy in zip(ids, xys)}
+
+    def pid(tr):
+        return int(tr.name.split(":ped")[1].split(".")[0])
+    n = _compare_with_batch(bank, obs.tracks, seen, pred, pid, atol=1e-9, raw=raw)
+    assert len(obs.tracks) >= 5 and n == sum(len(t) for t in obs.tracks)
+    assert pred.stats["detections_held_back"] == 0
+
+
+def test_the_bank_window_holds_the_positions_at_the_ticks(model_h02):
+    """Each tick appends the latest accepted detection since the tick before, moved to the tick's
+    time by the tracker's velocity (the detection itself at the tick), NaN where there was none;
+    a ghost held back by the gate is not taken; a new person starts an empty window."""
+    bank = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, start="noise_bank"), name="b")
+    p = OnlinePredictor(bank, (0.4,), OnlineConfig(t_origin=0.0, drop_after=1.0), dtype=torch.float64)
+    p.observe(0.0, [1], [[0.0, 0.0]])
+    p.observe(0.2, [1], [[0.2, 0.0]])
+    p.observe(0.35, [1], [[0.35, 0.01]])  # off the lattice: moved to the tick at 0.4
+    p.flush()
+    p.observe(0.45, [1], [[0.45, 0.0]])  # belongs to the tick at 0.6 ...
+    p.observe(0.6, [1], [[0.6, 0.0]])  # ... and is superseded by this one at it
+    p.flush()
+    p.observe(1.0, [1], [[1.0, 0.0]])  # nothing at 0.8: a missed measurement there
+    p.observe(1.2, [1], [[9.0, 9.0]])  # a ghost
+    p.flush()
+    r = int((p._ids == 1).nonzero()[0])
+    w = p._recent[r]
+    assert bool(torch.isnan(w[:-7]).all())  # ticks 0.0 .. 1.2: seven
+    got = w[-7:]
+    torch.testing.assert_close(got[0], torch.tensor([0.0, 0.0], dtype=torch.float64), atol=0, rtol=0)
+    torch.testing.assert_close(got[1], torch.tensor([0.2, 0.0], dtype=torch.float64), atol=0, rtol=0)
+    assert p.stats["detections_held_back"] == 1
+    assert bool(torch.isnan(got[4]).all()) and bool(torch.isnan(got[6]).all())  # 0.8: none; 1.2: the ghost
+    torch.testing.assert_close(got[3], torch.tensor([0.6, 0.0], dtype=torch.float64), atol=0, rtol=0)
+    torch.testing.assert_close(got[5], torch.tensor([1.0, 0.0], dtype=torch.float64), atol=0, rtol=0)
+    # 0.35 moved by 0.05 s at the tracker's velocity then (about 1 m/s along x)
+    assert float(got[2, 0]) == pytest.approx(0.40, abs=0.01) and float(got[2, 1]) == pytest.approx(0.01, abs=0.01)
+    assert float(got[2, 0]) != 0.35
+    fc = p.predict()  # four measured positions: the bank's start
+    assert fc.particles.shape[0] == 1 and bool(torch.isfinite(fc.particles).all())
+    # a reused slot: the next person's window starts empty
+    p.observe(3.0, [2], [[5.0, 5.0]])
+    p.flush()
+    r2 = int((p._ids == 2).nonzero()[0])
+    assert int((~torch.isnan(p._recent[r2]).any(-1)).sum()) == 1
+
+
+def test_a_bank_forecast_does_not_depend_on_company_and_survives_a_restart(model_h02):
+    """People with two bank positions and people with fewer are forecast apart (the bank's and
+    the tracker's start), each as alone; a restart from state_dict gives the same forecasts."""
+    bank = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, start="noise_bank"), name="b")
+    frames = _crowd(n=4, duration=3.0)
+    t, ids, xy = frames[-1]
+    frames[-1] = (t, np.append(ids, 99), np.concatenate([xy, [[0.0, 0.0]]]))  # a newcomer: one position
+    full = _run(bank, frames)
+    fc = full.predict()
+    assert 99 in fc.ids and len(fc.ids) == 5
+    for pid in fc.ids:
+        alone = _run(bank, [(t, ids[ids == pid], xy[ids == pid]) for t, ids, xy in frames])
+        torch.testing.assert_close(alone.predict([pid]).particles[0], fc.particles[fc.ids.index(pid)], atol=1e-12, rtol=0)
+    q = OnlinePredictor(bank, (0.4, 1.0), OnlineConfig(t_origin=0.0), dtype=torch.float64)
+    buf = io.BytesIO()
+    torch.save(full.state_dict(), buf)
+    buf.seek(0)
+    q.load_state_dict(torch.load(buf, weights_only=False))
+    torch.testing.assert_close(q.predict().particles, fc.particles, atol=0, rtol=0)
 
 
 # -- faults -------------------------------------------------------------------------------------
@@ -316,8 +408,8 @@ def test_bad_frames_raise_and_change_nothing(model_h02):
         p.observe(10.0, [1.5], [[0.0, 0.0]])
     after = p.state_dict()
     assert before["clock"] == after["clock"] and before["stats"] == after["stats"]
-    for k in before["slots"]:
-        assert torch.equal(before["slots"][k], after["slots"][k])
+    for k in before["slots"]:  # (the bank's windows hold NaN for ticks without a measurement)
+        torch.testing.assert_close(before["slots"][k], after["slots"][k], atol=0, rtol=0, equal_nan=True)
     with pytest.raises(KeyError, match="not present"):
         p.predict([12345])
 

@@ -9,6 +9,7 @@ import re
 import pytest
 
 from navintent_torch import HumanModel
+from navintent_torch.online.predictor import STATE_VERSION
 from navintent_torch.utils.paths import PROJECT_ROOT
 
 
@@ -35,4 +36,4 @@ def test_readme_robot_loop_runs(monkeypatch, small_table):
     assert printed[:1] == ["8"] and "torch.Size([8," in " ".join(printed)
     fc = scope["forecast"]
     assert fc[fc.ids[0]]["occupancy"].shape == (3, 80, 80)
-    assert isinstance(scope["state"], dict) and scope["state"]["version"] == 1
+    assert isinstance(scope["state"], dict) and scope["state"]["version"] == STATE_VERSION
