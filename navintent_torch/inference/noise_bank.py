@@ -19,8 +19,13 @@ Gaussian over position and velocity; the bank's estimate is their mixture.
   mixture (a hypothesis per draw, then position and velocity from its Gaussian): what a particle
   forecast with ``ForecastConfig.start = "noise_bank"`` starts from
   (:meth:`~navintent_torch.inference.human_model.HumanModel.predict`);
-* :meth:`NoiseBankEstimate.mean`: the mixture's mean position and velocity (a constant-velocity
-  forecast from it is the benchmark's ``cv-bank``).
+* :meth:`NoiseBankEstimate.mean_state`: the mixture's mean position and velocity (a constant-velocity
+  forecast from it is the benchmark's ``cv-bank``);
+* a missed measurement (a NaN row) is predicted through, so the online predictor's windows of
+  positions at the model's steps may have gaps;
+* with ``ForecastConfig.bank_accel_scale > 0`` each forecast particle keeps the white acceleration
+  of the hypothesis it was drawn from (``sample_states(..., return_hypotheses=True)``,
+  :attr:`NoiseBankEstimate.accel_std`) as process noise (an option; README says what it measured).
 
 The model per axis: state ``(p, v)``, ``p' = p + dt v``, ``v' = v + w`` with white acceleration of
 spectral density ``sigma_a^2`` (``Q = sigma_a^2 [[dt^3/3, dt^2/2], [dt^2/2, dt]]``), measured
