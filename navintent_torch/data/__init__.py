@@ -43,6 +43,7 @@ from .tracks import (
     Track,
     common_step,
     load_tracks,
+    pad_measured,
     pad_tracks,
     resolve_files,
     save_tracks,
@@ -51,7 +52,7 @@ from .tracks import (
 
 __all__ = [
     "Track", "LoadResult", "DataError", "DATASETS",
-    "pad_tracks", "common_step", "split_tracks_by_time", "save_tracks", "load_tracks", "resolve_files",
+    "pad_tracks", "pad_measured", "common_step", "split_tracks_by_time", "save_tracks", "load_tracks", "resolve_files",
     "kalman_rts_smooth", "heading_from_velocity", "controls_from_states", "TrackSettings", "tracks_from_samples",
     "UNRELIABLE_HEADING_STD",
     "load_sfu_store_nav", "read_sfu_file", "load_eth_ucy", "read_eth_ucy_file", "load_dataset",

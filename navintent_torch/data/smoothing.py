@@ -297,6 +297,33 @@ def _pack(seg: torch.Tensor, n_seg: int, *values: torch.Tensor, fill=0.0):
     return (mask, *outs)
 
 
+def _measured_at_grid(t_abs, xy, accepted, t0, n_grid, gtime, gvel, h: float) -> torch.Tensor:
+    """``(S, G, 2)`` each grid step's measured position (m): the latest accepted sample after the
+    step before (within 1 us) and up to the step (within 1 us), moved to the step's time by the
+    estimate's velocity ``gvel (S, G, 2)`` (m/s; not moved within 1 us); NaN where none.
+
+    ``t_abs``, ``xy``, ``accepted``: ``(S, L)`` sample times (s), ``(S, L, 2)`` positions, bool
+    (packed by segment, increasing in time); ``t0 (S,)`` and ``n_grid (S,)``: the grids' first
+    times and lengths; ``gtime (S, G)`` the grid times."""
+    S, L = accepted.shape
+    G = gtime.shape[1]
+    dev = t_abs.device
+    k = torch.ceil((t_abs - t0[:, None] - _SAME_TIME) / h).clamp(min=0).to(torch.int64)  # the step each sample counts for
+    use = accepted & (k < n_grid[:, None])
+    b = torch.arange(S, device=dev)[:, None].expand(S, L)
+    l_idx = torch.arange(L, device=dev)[None, :].expand(S, L)
+    best = torch.full((S * G,), -1, dtype=torch.int64, device=dev)
+    best.scatter_reduce_(0, (b * G + k)[use], l_idx[use], reduce="amax", include_self=True)
+    best = best.view(S, G)
+    has = best >= 0
+    bl = best.clamp(min=0)
+    sx = xy.gather(1, bl[..., None].expand(S, G, 2))
+    dt = gtime - t_abs.gather(1, bl)
+    dt = torch.where(dt.abs() < _SAME_TIME, torch.zeros_like(dt), dt)
+    moved = sx + dt[..., None] * gvel
+    return torch.where(has[..., None], moved, torch.full_like(moved, math.nan))
+
+
 def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor, names: list[str],
                         settings: TrackSettings, source: str, recording: str | list[str] = "",
                         progress: bool = False):
@@ -311,7 +338,9 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     inserted as unobserved samples); then :func:`heading_from_velocity`, speed
     clipping to ``[0, V_MAX]`` and :func:`controls_from_states`. The grid, the
     kept segments and their order do not depend on ``settings.causal``. Each
-    track's ``meta["estimate"]`` is ``"causal"`` or ``"smoothed"``.
+    track's ``meta["estimate"]`` is ``"causal"`` or ``"smoothed"``, and its ``measured``
+    the raw position at each step (:class:`Track`; :func:`_measured_at_grid`, the estimate's
+    velocity moving an off-grid sample to the step, the online predictor's rule).
 
     Args:
         seg: ``(N,)`` int64 segment index in ``0..S-1``, rows sorted by segment
@@ -433,6 +462,7 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     gvel[b_idx, k_idx] = vel[b_idx, l_idx]
     gvar[b_idx, k_idx] = cov[b_idx, l_idx, 1, 1]
     gtime = t0k[:, None] + h * torch.arange(G, device=dev, dtype=f64)[None, :]
+    measured = _measured_at_grid(T_p + t_ref, XY_p, obs & ~gate["gated"], t0k, ng, gtime, gvel, h)
 
     theta_obs, reliable, hstd = heading_from_velocity(gvel, gmask, settings.speed_threshold, gvar,
                                                       causal=settings.causal)
@@ -463,7 +493,7 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
             states=states[j, :T].clone(), controls=controls[j, :T - 1].clone(), times=gtime[j, :T].clone(), h=h,
             heading_reliable=reliable[j, :T].clone(), heading_std=hstd[j, :T].clone(), name=names[i], source=source,
             clip_counts={"omega": int(cc[:, 0].sum()), "a": int(cc[:, 1].sum()), "v": int(sc.sum())},
-            recording=recs[i], control_clipped=cc.clone(), speed_clipped=sc.clone(),
+            recording=recs[i], control_clipped=cc.clone(), speed_clipped=sc.clone(), measured=measured[j, :T].clone(),
             meta={"samples": int(n_samples[j]), "position_residual_rms": float(res_rms[j]),
                   "position_residual_max": float(res_max[j]), "heading_lag_max": float(lag_max[j]),
                   "t_first_sample": float(t0k[j]), "t_last_sample": float(t1[i]),

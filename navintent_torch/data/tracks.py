@@ -29,6 +29,7 @@ __all__ = [
     "Track",
     "LoadResult",
     "pad_tracks",
+    "pad_measured",
     "split_tracks_by_time",
     "save_tracks",
     "load_tracks",
@@ -85,6 +86,12 @@ class Track:
         speed_clipped: optional ``(T,)`` bool, which speeds were clipped.
         meta: plain metadata (str/int/float/bool values), e.g. the position
             residual of the Euler dynamics ``position_residual_rms`` (m).
+        measured: optional ``(T, 2)`` float the raw measured position (m) at each
+            step: the latest sample the loader's gate accepted since the step
+            before, moved to the step's time by the estimate's velocity (the
+            sample itself where it falls on the step), NaN (both coordinates)
+            where there was none; what a forecast that starts from the latest
+            measured positions reads (``ForecastConfig.start``).
 
     Raises:
         DataError: on inconsistent shapes, non-finite values, times not spaced by
@@ -104,6 +111,7 @@ class Track:
     control_clipped: torch.Tensor | None = None
     speed_clipped: torch.Tensor | None = None
     meta: dict = field(default_factory=dict)
+    measured: torch.Tensor | None = None
 
     def __post_init__(self):
         n = self.name
@@ -130,6 +138,13 @@ class Track:
         if self.speed_clipped is not None and (self.speed_clipped.dtype != torch.bool
                                                or tuple(self.speed_clipped.shape) != (T,)):
             raise DataError(f"track {n!r}: speed_clipped must be a bool tensor of shape ({T},)")
+        if self.measured is not None:
+            m = self.measured
+            if not isinstance(m, torch.Tensor) or not m.is_floating_point() or tuple(m.shape) != (T, 2):
+                raise DataError(f"track {n!r}: measured must be a floating-point tensor of shape ({T}, 2)")
+            nan = torch.isnan(m)
+            if bool(torch.isinf(m).any()) or bool((nan[:, 0] != nan[:, 1]).any()):
+                raise DataError(f"track {n!r}: measured has inf or a row with one coordinate NaN (NaN in both: none)")
         self.h = float(self.h)
         if not (self.h > 0 and math.isfinite(self.h)):
             raise DataError(f"track {n!r}: h must be positive, got {self.h}")
@@ -181,7 +196,8 @@ class Track:
             states=self.states[start:stop], controls=self.controls[start:stop - 1], times=self.times[start:stop],
             h=self.h, heading_reliable=self.heading_reliable[start:stop], heading_std=self.heading_std[start:stop],
             name=self.name if name is None else name, source=self.source, clip_counts=counts,
-            recording=self.recording, control_clipped=cc, speed_clipped=sc, meta=dict(self.meta))
+            recording=self.recording, control_clipped=cc, speed_clipped=sc, meta=dict(self.meta),
+            measured=None if self.measured is None else self.measured[start:stop])
 
 
 @dataclass
@@ -251,6 +267,20 @@ def pad_tracks(tracks: list[Track]):
     return states, controls, mask, lengths
 
 
+def pad_measured(tracks: list[Track]) -> torch.Tensor | None:
+    """``(B, Tmax, 2)`` the tracks' measured positions (m), NaN where none and past a track's end;
+    ``None`` where no track has them (a track without them, among others with them, is all NaN)."""
+    if not tracks or all(t.measured is None for t in tracks):
+        return None
+    ref = tracks[0].states
+    Tmax = max(len(t) for t in tracks)
+    out = torch.full((len(tracks), Tmax, 2), math.nan, dtype=ref.dtype, device=ref.device)
+    for b, t in enumerate(tracks):  # set-up only
+        if t.measured is not None:
+            out[b, :len(t)] = t.measured.to(ref.dtype)
+    return out
+
+
 def split_tracks_by_time(tracks: list[Track], fraction: float, min_steps: int = 2):
     """Split tracks at a time cut: the first ``fraction`` of each recording to
     train, the rest to test (SFU-Store-Nav's "first 70 % to fit, last 30 % to report").
@@ -317,7 +347,8 @@ def save_tracks(path: str | os.PathLike, tracks: list[Track]) -> None:
         d.update(h=float(t.h), name=str(t.name), source=str(t.source), recording=str(t.recording),
                  clip_counts=dict(t.clip_counts), meta=dict(t.meta),
                  control_clipped=None if t.control_clipped is None else t.control_clipped.cpu(),
-                 speed_clipped=None if t.speed_clipped is None else t.speed_clipped.cpu())
+                 speed_clipped=None if t.speed_clipped is None else t.speed_clipped.cpu(),
+                 measured=None if t.measured is None else t.measured.detach().cpu())
         items.append(d)
     payload = {"format": TRACKS_FORMAT, "version": TRACKS_VERSION, "tracks": items}
     atomic_save(payload, path)
@@ -339,7 +370,8 @@ def load_tracks(path: str | os.PathLike) -> list[Track]:
     for i, d in enumerate(items):
         try:
             out.append(Track(**{k: d[k] for k in (*_TENSOR_FIELDS, "h", "name", "source", "recording", "clip_counts",
-                                                  "meta", "control_clipped", "speed_clipped")}))
+                                                  "meta", "control_clipped", "speed_clipped")},
+                             measured=d.get("measured")))
         except (KeyError, TypeError) as exc:
             raise DataError(f"{path}: track {i} is corrupt ({exc!r})") from exc
         except DataError as exc:

@@ -128,8 +128,9 @@ class EvalData:
                     position_std: float = 0.05, speed_std: float = 0.1) -> "EvalData":
         """From :class:`~navintent_torch.data.Track` lists; ``truth`` pairs with ``observed`` by position
         (same names and lengths), default the observed tracks themselves. ``state_std`` takes the
-        tracks' per-step ``heading_std`` and the given position (m) and speed (m/s) deviations."""
-        from ..data import pad_tracks
+        tracks' per-step ``heading_std`` and the given position (m) and speed (m/s) deviations;
+        ``measured`` the observed tracks' raw positions where they carry them (the loaders' do)."""
+        from ..data import pad_measured, pad_tracks
         if not observed:
             raise ValueError("no tracks to evaluate")
         truth = observed if truth is None else truth
@@ -145,7 +146,8 @@ class EvalData:
             std[b, : len(t), 2] = t.heading_std.to(s.dtype)
             std[b, len(t):, 2] = std[b, len(t) - 1, 2]
         return cls(states=s, controls=c, truth=st, mask=m, h=float(observed[0].h),
-                   names=[t.name for t in observed], dataset=dataset or observed[0].source, state_std=std)
+                   names=[t.name for t in observed], dataset=dataset or observed[0].source, state_std=std,
+                   measured=pad_measured(observed))
 
 
 def literature_windows(data: EvalData, n_obs: int = 8, n_pred: int = 12, stride: int = 1) -> EvalData:

@@ -25,7 +25,8 @@ from .belief import Belief
 from .filter import FilterConfig, IntentFilter
 from .noise_bank import DEFAULT_NOISE_BANK, noise_bank_posterior
 from .predict import _make_generator, predict_pf
-from .predictions import POINT_KINDS
+from .predictions import POINT_KINDS, ParticlePrediction
+from .rng import TrajectoryRNG
 
 __all__ = ["ForecastConfig", "HumanModel", "FORECAST_STARTS", "HABIT_STARTS", "last_step_states"]
 
@@ -47,20 +48,23 @@ def last_step_states(states: torch.Tensor, recent_xy: torch.Tensor, dt: float) -
 
     Returns:
         ``(B, 4)``: x, y the last position; theta the direction of the displacement; v its length
-        over ``dt``.
+        over ``dt``; the tracker's state where either position is a missed measurement (NaN).
     """
     if recent_xy.shape != (states.shape[0], 2, 2):
         raise ValueError(f"recent_xy must be ({states.shape[0]}, 2, 2): the last two measured positions of "
                          f"each person, got {tuple(recent_xy.shape)}")
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
-    if not torch.isfinite(recent_xy).all():
-        raise ValueError("recent_xy has non-finite positions")
+    if bool(torch.isinf(recent_xy).any()):
+        raise ValueError("recent_xy has infinite positions")
     recent_xy = recent_xy.to(states.dtype)
+    missed = torch.isnan(recent_xy).any(-1).any(-1)  # (B,)
+    recent_xy = torch.where(missed[:, None, None], states[:, None, :2].expand(-1, 2, -1), recent_xy)
     d = recent_xy[:, 1] - recent_xy[:, 0]
     dist = torch.linalg.vector_norm(d, dim=-1)
     theta = torch.where(dist > 1e-9, torch.atan2(d[:, 1], d[:, 0]), states[:, 2])
-    return torch.stack([recent_xy[:, 1, 0], recent_xy[:, 1, 1], theta, dist / dt], -1)
+    out = torch.stack([recent_xy[:, 1, 0], recent_xy[:, 1, 1], theta, dist / dt], -1)
+    return torch.where(missed[:, None], states, out)
 
 
 @dataclass(frozen=True)
@@ -236,8 +240,9 @@ class HumanModel(torch.nn.Module):
         :func:`last_step_states`); with ``"noise_bank"`` the particles start from the noise bank
         over them (its last ``window``, NaN rows missed measurements; a person at rest keeps the
         tracker's heading where a draw has no velocity; with fewer than two measured positions, no
-        velocity yet, from the tracker's state as with ``"tracker"``: all the batch or none of it);
-        a model with either start refuses a call without them. Random streams:
+        velocity yet, from the tracker's state as with ``"tracker"``; a batch mixing both is
+        forecast in two calls, :meth:`_predict_apart`); a model with either start refuses a call
+        without them. Random streams:
         with a :class:`~navintent_torch.inference.rng.TrajectoryRNG` a batch gives its members'
         numbers one at a time; with a ``torch.Generator`` not (each draw is one call for the whole
         batch). Returns
@@ -259,8 +264,6 @@ class HumanModel(torch.nn.Module):
         if fc.start != "tracker":
             dt = self.h if recent_dt is None else float(recent_dt)
         if fc.start == "last_step":
-            if not bool(torch.isfinite(recent_xy[:, -2:]).all()):
-                raise ValueError("the last-step start needs the last two positions of every person measured (finite)")
             states = last_step_states(states, recent_xy[:, -2:], dt)
         if fc.habit_start == "marginal":  # the habit's first context: no previous control
             belief = replace(belief, last_control=torch.full_like(belief.last_control, float("nan")))
@@ -270,10 +273,10 @@ class HumanModel(torch.nn.Module):
         if fc.start == "noise_bank":  # measured positions per person in the bank's window (NaN: missed)
             win = recent_xy[:, -DEFAULT_NOISE_BANK.window:]
             n_seen = (~torch.isnan(win).any(-1)).sum(1)
-            if bool((n_seen >= 2).any()) and not bool((n_seen >= 2).all()):
-                raise ValueError(f"the noise bank's start needs two measured positions of every person or of none "
-                                 f"(then the tracker's start); person(s) "
-                                 f"{(n_seen < 2).nonzero().squeeze(1).tolist()} have fewer: forecast them apart")
+            two = n_seen >= 2
+            if bool(two.any()) and not bool(two.all()):
+                return self._predict_apart(two, states, belief, k_steps, generator, state_std, n_particles,
+                                           return_all_steps, recent_xy, recent_dt)
         if fc.start == "noise_bank" and bool((n_seen >= 2).all()):  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
             bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
@@ -288,6 +291,38 @@ class HumanModel(torch.nn.Module):
                           generator=generator, return_all_steps=return_all_steps, state_std=sd,
                           control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
                           cell_jitter=fc.cell_jitter, start_particles=starts, accel_noise=accel)
+
+    def _predict_apart(self, two, states, belief, k_steps, generator, state_std, n_particles, return_all_steps,
+                       recent_xy, recent_dt):
+        """:meth:`predict` of a batch in which only the people ``two (B,)`` have two measured
+        positions: those from the bank, the others from the tracker's state, in two calls (each
+        group's own streams with a ``TrajectoryRNG``, whose counter then moves on as one call's
+        would; one after the other from a ``torch.Generator``), merged in the batch's order."""
+        gen = _make_generator(generator)
+        groups = (two.nonzero().squeeze(1), (~two).nonzero().squeeze(1))
+        per = isinstance(gen, TrajectoryRNG)
+        gens = [gen.index(g) if per else gen for g in groups]
+        tracker = HumanModel(self.policy, self.config, replace(self.forecast, start="tracker"), name=self.name)
+        outs = []
+        for g, model, gg in zip(groups, (self, tracker), gens):
+            outs.append(model.predict(states[g], belief.index(g), k_steps, generator=gg,
+                                      state_std=None if state_std is None else state_std[g], n_particles=n_particles,
+                                      return_all_steps=return_all_steps,
+                                      recent_xy=recent_xy[g] if model is self else None, recent_dt=recent_dt))
+        if per:
+            gen.counter = max(x.counter for x in gens)
+        single = isinstance(outs[0], ParticlePrediction)
+        dicts = [{0: o} if single else o for o in outs]
+        B = states.shape[0]
+        merged = {}
+        for k in dicts[0]:
+            a = dicts[0][k]
+            st = a.states.new_zeros(B, *a.states.shape[1:])
+            lw = a.log_w.new_zeros(B, *a.log_w.shape[1:])
+            for g, d in zip(groups, dicts):
+                st[g], lw[g] = d[k].states, d[k].log_w
+            merged[k] = ParticlePrediction(states=st, log_w=lw)
+        return merged[0] if single else merged
 
     def point_xy(self, prediction) -> torch.Tensor:
         """``(B, 2)`` the point forecast (m) of one of :meth:`predict`'s predictions, as

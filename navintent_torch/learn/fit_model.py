@@ -50,7 +50,7 @@ from dataclasses import asdict, dataclass, replace
 
 import torch
 
-from ..data import common_step, pad_tracks, split_tracks_by_time
+from ..data import common_step, pad_measured, pad_tracks, split_tracks_by_time
 from ..inference.controls import control_log_likelihood
 from ..inference.filter import FilterConfig
 from ..inference.human_model import FORECAST_STARTS, HABIT_STARTS, ForecastConfig, HumanModel
@@ -297,7 +297,9 @@ def fit_data(observed: list, truth: list, episode: int | None = None, max_pieces
     for b, t in enumerate(obs):  # set-up only
         std[b, : len(t), 2] = t.heading_std.to(s.dtype)
         std[b, len(t):, 2] = std[b, len(t) - 1, 2]
-    return FitData(s.to(dtype), c.to(dtype), st.to(dtype), m, std.to(dtype), [t.name for t in obs])
+    meas = pad_measured(obs)
+    return FitData(s.to(dtype), c.to(dtype), st.to(dtype), m, std.to(dtype), [t.name for t in obs],
+                   measured=None if meas is None else meas.to(dtype))
 
 
 def model_control_log_likelihood(model: HumanModel, states: torch.Tensor, controls: torch.Tensor,

@@ -50,6 +50,9 @@ def test_two_pedestrians_with_a_missing_frame(tmp_path):
     torch.testing.assert_close(b1.states[:, 3], torch.full((19,), 1.2, dtype=torch.float64), atol=0.02, rtol=0)
     x_true = (a.times - a.times[0]) * 1.0
     assert (a.states[:, 0] - x_true).abs().max() < 0.01
+    # the measured positions are the annotated rows themselves (they fall on the steps)
+    torch.testing.assert_close(a.measured, torch.stack([x_true, torch.zeros_like(x_true)], -1), atol=1e-12, rtol=0)
+    assert all(bool(torch.isfinite(t.measured).all()) for t in res.tracks)
     assert all(t.heading_reliable.all() for t in res.tracks)
     for tr in res.tracks:
         back = reintegrate(tr)

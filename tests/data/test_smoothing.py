@@ -294,3 +294,30 @@ def test_the_gate_leaves_the_real_files_alone():
         obs, truth = load_paired(name, path)
         assert obs.stats["ghosts_gated"] == truth.stats["ghosts_gated"] == 0
         assert obs.stats["gate_resets"] == 0
+
+
+def test_measured_positions_at_the_steps():
+    """Each step's measured position: the latest accepted sample since the step before, moved to
+    the step by the estimate's velocity (the sample itself on the step); NaN in a gap; a ghost the
+    gate holds back is not taken."""
+    # 1 m/s along x; samples on the 0.2 s steps until 1.0 s, then off them (0.15 s before the next),
+    # none in (2.0, 2.2], and a ghost at 1.3 s
+    t = torch.tensor([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.05, 1.25, 1.3, 1.45, 1.65, 1.85, 2.25, 2.4, 2.6],
+                     dtype=torch.float64)
+    xy = torch.stack([t, torch.zeros_like(t)], -1)
+    xy[8] = torch.tensor([6.0, 6.0], dtype=torch.float64)  # the ghost
+    st = TrackSettings(h=0.2, meas_std=0.01, accel_std=1.0, causal=True)
+    (tr,), stats = tracks_from_samples(torch.zeros(len(t), dtype=torch.int64), t, xy, ["a"], st, "test", "rec")
+    assert stats["ghosts_gated"] == 1
+    m = tr.measured
+    assert m.shape == (len(tr), 2)
+    assert torch.equal(m[:6], xy[:6])  # on the steps: the samples themselves
+    k = {round(float(x), 6): i for i, x in enumerate(tr.times)}
+    # the step at 1.2 takes the sample at 1.05, moved 0.15 s by the causal velocity (about 1 m/s)
+    vel = (tr.states[k[1.2], 3] * torch.stack([torch.cos(tr.states[k[1.2], 2]), torch.sin(tr.states[k[1.2], 2])]))
+    torch.testing.assert_close(m[k[1.2]], xy[6] + 0.15 * vel, atol=1e-9, rtol=0)
+    # 1.4: the ghost at 1.3 is held back, so the sample at 1.25 (not the ghost) is moved to 1.4
+    assert float(m[k[1.4], 0]) == pytest.approx(1.4, abs=0.02) and abs(float(m[k[1.4], 1])) < 0.05
+    assert float(m[k[2.0], 0]) == pytest.approx(2.0, abs=0.02)  # 1.85 moved to 2.0
+    assert bool(torch.isnan(m[k[2.2]]).all())  # no sample in (2.0, 2.2]: the gap
+    assert float(m[k[2.4], 0]) == pytest.approx(2.4, abs=1e-12)

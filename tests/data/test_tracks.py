@@ -167,3 +167,29 @@ def _empty(tmp_path):
     d = tmp_path / "empty"
     d.mkdir()
     return d
+
+
+def test_measured_positions_are_checked_sliced_padded_and_saved(tmp_path):
+    from navintent_torch.data import pad_measured
+    tr = make_track(T=5)
+    m = tr.states[:, :2] + 0.01
+    m[2] = math.nan
+    kw = {k: getattr(tr, k) for k in ("states", "controls", "times", "h", "heading_reliable", "heading_std",
+                                       "name", "source")}
+    t = Track(**kw, measured=m)
+    s = t.slice(1, 4)
+    torch.testing.assert_close(s.measured, m[1:4], equal_nan=True, atol=0, rtol=0)
+    assert bool(torch.isnan(s.measured[1]).all())
+    half = m.clone()
+    half[0, 1] = math.nan
+    for bad, msg in ((m[:4], "shape"), (half, "one coordinate"), (torch.full_like(m, math.inf), "inf")):
+        with pytest.raises(DataError, match=msg):
+            Track(**kw, measured=bad)
+    pm = pad_measured([t, make_track(T=3)])  # a track without them: all NaN; padding NaN
+    assert pm.shape == (2, 5, 2) and bool(torch.isnan(pm[1]).all())
+    torch.testing.assert_close(pm[0], m, equal_nan=True, atol=0, rtol=0)
+    assert pad_measured([make_track()]) is None
+    save_tracks(tmp_path / "t.pt", [t, make_track()])
+    back = load_tracks(tmp_path / "t.pt")
+    torch.testing.assert_close(back[0].measured, m, equal_nan=True, atol=0, rtol=0)
+    assert back[1].measured is None

@@ -353,8 +353,9 @@ def test_predict_pf_start_particles_checks(small_policy):
 
 def test_the_bank_start_with_missed_positions(small_policy):
     """NaN rows in recent_xy are missed measurements: the start is the bank's over the measured
-    ones; a batch mixing people with two and with fewer measured positions is refused (the online
-    predictor forecasts them apart); the last-step start refuses a missed last position."""
+    ones; a batch mixing people with two and with fewer measured positions is forecast apart, each
+    group as alone (the bank's and the tracker's start); the last-step start takes the tracker's state where either of
+    the last two is missed."""
     people = make_dataset(2, seed=5, policy=small_policy, progress=False)
     s = people.states
     fc = ForecastConfig(n_particles=10, start="noise_bank", state_noise_scale=0.5)
@@ -370,9 +371,18 @@ def test_the_bank_start_with_missed_positions(small_policy):
     ref = predict_pf(small_policy, s[:, 3], bel, 2, n_particles=10, generator=g, start_particles=starts)
     assert_close(p[2].states, ref[2].states, atol=0, rtol=0)
     mixed = xy.clone()
-    mixed[1, :4] = math.nan  # one measured position for person 1
-    with pytest.raises(ValueError, match=r"person\(s\) \[1\] have fewer"):
-        model.predict(s[:, 3], bel, 2, generator=3, recent_xy=mixed, recent_dt=0.2)
+    mixed[1, :4] = math.nan  # one measured position for person 1: the tracker's start for them, each as alone
+    sd1 = torch.full((2, 4), 0.1)
+    gm = TrajectoryRNG.from_seed(3, 2)
+    pm = model.predict(s[:, 3], bel, 2, generator=gm, state_std=sd1, recent_xy=mixed, recent_dt=0.2)
+    g0 = TrajectoryRNG.from_seed(3, 2).index([0])
+    alone0 = model.predict(s[:1, 3], bel.index(torch.tensor([0])), 2, generator=g0, recent_xy=mixed[:1], recent_dt=0.2)
+    trk = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
+    g1 = TrajectoryRNG.from_seed(3, 2).index([1])
+    alone1 = trk.predict(s[1:, 3], bel.index(torch.tensor([1])), 2, generator=g1, state_std=sd1[1:])
+    assert_close(pm[2].states[:1], alone0[2].states, atol=0, rtol=0)
+    assert_close(pm[2].states[1:], alone1[2].states, atol=0, rtol=0)
+    assert gm.counter == max(g0.counter, g1.counter) > 0
     few = xy.clone()
     few[:, :4] = math.nan  # nobody has two: the tracker's start, as with one position
     tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
@@ -381,6 +391,10 @@ def test_the_bank_start_with_missed_positions(small_policy):
                       recent_dt=0.2)
     b = tracker.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd)
     assert_close(a[2].states, b[2].states, atol=0, rtol=0)
-    last = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="last_step"))
-    with pytest.raises(ValueError, match="last two positions"):
-        last.predict(s[:, 3], bel, 2, generator=3, recent_xy=gappy[:, :3], recent_dt=0.2)
+    from navintent_torch.inference.human_model import last_step_states
+    both = last_step_states(s[:, 3], gappy[:, 2:4], 0.2)  # position 2 missed: the tracker's state
+    assert_close(both, s[:, 3], atol=0, rtol=0)
+    fine = last_step_states(s[:, 3], xy[:, 2:4], 0.2)
+    assert not torch.equal(fine, s[:, 3])
+    with pytest.raises(ValueError, match="infinite"):
+        last_step_states(s[:, 3], torch.full((2, 2, 2), math.inf), 0.2)

@@ -107,8 +107,12 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
         if model.forecast.start == "noise_bank":
             from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
             lo = max(0, k + 1 - DEFAULT_NOISE_BANK.window)
-            recent = torch.tensor(np.array([[raw[(ids_of(tracks[b]), round(float(tracks[b].times[j]), 6))]
-                                             for j in range(lo, k + 1)] for b in rows.tolist()]), dtype=states.dtype)
+            if raw is None:  # the loader's measured positions (its rule for detections off the steps)
+                recent = torch.stack([tracks[b].measured[lo:k + 1] for b in rows.tolist()]).to(states.dtype)
+            else:
+                recent = torch.tensor(np.array([[raw[(ids_of(tracks[b]), round(float(tracks[b].times[j]), 6))]
+                                                 for j in range(lo, k + 1)] for b in rows.tolist()]),
+                                      dtype=states.dtype)
         ref = model.predict(states[rows, k], bel, list(predictor.steps),
                             generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
                             state_std=sd[rows, k], return_all_steps=False, recent_xy=recent, recent_dt=model.h)
@@ -160,9 +164,14 @@ def _frames_of(people):
     return frames
 
 
-@pytest.mark.parametrize("extended", [False, True], ids=["thesis", "extended"])
+@pytest.mark.parametrize("extended", [False, True, "bank"], ids=["thesis", "extended", "bank"])
 def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
-    model_h04 = _model(small_table, h=0.4, extended=extended)
+    """``bank``: a model starting from the noise bank, against the batch path given the loader's
+    ``measured`` positions (irregular detections moved to the steps by the same rule)."""
+    model_h04 = _model(small_table, h=0.4, extended=bool(extended))
+    if extended == "bank":
+        model_h04 = HumanModel(model_h04.policy, model_h04.config,
+                               replace(model_h04.forecast, start="noise_bank", bank_accel_scale=0.3), name="bank")
     people = _samples()
     settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
