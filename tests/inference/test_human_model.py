@@ -66,8 +66,14 @@ def test_last_step_states_closed_form():
         last_step_states(z, xy[:, :1], 0.4)
     with pytest.raises(ValueError, match="dt"):
         last_step_states(z, xy, 0.0)
-    with pytest.raises(ValueError, match="non-finite"):
-        last_step_states(z, torch.full_like(xy, math.nan), 0.4)
+    with pytest.raises(ValueError, match="infinite"):
+        last_step_states(z, torch.full_like(xy, math.inf), 0.4)
+    # a missed (NaN) position: the tracker's state for that person, the other's as before
+    gap = xy.clone()
+    gap[1, 0] = math.nan
+    out2 = last_step_states(z, gap, 0.4)
+    assert_close(out2[1], z[1], atol=0, rtol=0)
+    assert_close(out2[0], out[0], atol=0, rtol=0)
 
 
 def test_last_step_start_is_the_tracker_start_from_those_states(small_policy):
