@@ -264,8 +264,9 @@ class OnlinePredictor:
             time with the tracker's velocity (the detection itself where it is at the tick, as
             ETH/UCY's are), a missed measurement where there was none; people with fewer than two
             such positions start from the tracker, as the harness starts them at a track's first
-            state (:attr:`tracker_model`). A model whose start is ``"last_step"`` runs with
-            ``start="tracker"``; ``self.model`` is that copy.
+            state (:attr:`tracker_model`). A model whose start is ``"last_step"`` starts from the
+            last two of those positions (at a person's first state the one position twice, as the
+            harness does; the tracker's state where either is missed).
         horizons: forecast horizons (s), each a whole number of model steps (e.g. ``(1.2, 2.4)``
             for ``h = 0.4``).
         config: :class:`OnlineConfig`.
@@ -292,9 +293,6 @@ class OnlinePredictor:
             raise TypeError(f"config must be an OnlineConfig, got {type(config).__name__}")
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
-        if model.forecast.start == "last_step":
-            model = HumanModel(model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name,
-                               info=model.info)
         self.model = model
         self.bank = model.forecast.start == "noise_bank"
         self.tracker_model = model if not self.bank else HumanModel(
@@ -720,6 +718,11 @@ class OnlinePredictor:
         with torch.no_grad():
             # the noise bank's start for people with two positions in its window, the tracker's for the others
             groups = [(torch.ones(P, dtype=torch.bool, device=dev), self.model, None)]
+            if self.model.forecast.start == "last_step":  # the last two positions; at the first state the one twice
+                w = self._recent[rows]
+                first = (tr["steps"][rows] == 1)[:, None]
+                last2 = torch.stack([torch.where(first, w[:, -1], w[:, -2]), w[:, -1]], 1)
+                groups = [(torch.ones(P, dtype=torch.bool, device=dev), self.model, last2)]
             if self.bank:
                 recent = self._recent[rows]
                 two = (~torch.isnan(recent).any(-1)).sum(1) >= 2

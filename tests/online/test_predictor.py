@@ -104,6 +104,10 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
         assert all(key in seen for key in keys), [key for key in keys if key not in seen][:3]
         bel = beliefs[k].index(rows)
         recent = None
+        if model.forecast.start == "last_step":  # the harness's: the last two, at the first state the first twice
+            lo = max(0, k - 1)
+            recent = torch.stack([tracks[b].measured[lo:k + 1] if k else tracks[b].measured[0:1].expand(2, 2)
+                                  for b in rows.tolist()]).to(states.dtype)
         if model.forecast.start == "noise_bank":
             from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
             lo = max(0, k + 1 - DEFAULT_NOISE_BANK.window)
@@ -164,14 +168,16 @@ def _frames_of(people):
     return frames
 
 
-@pytest.mark.parametrize("extended", [False, True, "bank"], ids=["thesis", "extended", "bank"])
+@pytest.mark.parametrize("extended", [False, True, "bank", "last_step"], ids=["thesis", "extended", "bank", "last_step"])
 def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
-    """``bank``: a model starting from the noise bank, against the batch path given the loader's
-    ``measured`` positions (irregular detections moved to the steps by the same rule)."""
+    """``bank`` / ``last_step``: a model starting from the noise bank / the last two positions,
+    against the batch path given the loader's ``measured`` positions (irregular detections moved to
+    the steps by the same rule)."""
     model_h04 = _model(small_table, h=0.4, extended=bool(extended))
-    if extended == "bank":
+    if extended in ("bank", "last_step"):
         model_h04 = HumanModel(model_h04.policy, model_h04.config,
-                               replace(model_h04.forecast, start="noise_bank", bank_accel_scale=0.3), name="bank")
+                               replace(model_h04.forecast, start="noise_bank" if extended == "bank" else "last_step",
+                                       bank_accel_scale=0.3), name=extended)
     people = _samples()
     settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
