@@ -507,7 +507,10 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
         of one axis (the same for x and y); with ``return_gate``, last, a dict of
         ``(B, T)`` tensors: ``gated`` (bool, observed samples dropped as ghosts),
         ``reset`` (bool, samples that re-started the filter), ``released`` (bool,
-        samples held back before a reset and used after all) and ``d2`` (the
+        samples held back before a reset and used after all), ``retracted`` (bool,
+        samples that showed the one taken before them a ghost), ``accepted_on_arrival``
+        (bool, observed samples the gate let through as they came, before any later
+        reset or retraction changed its mind: a streaming tracker's view) and ``d2`` (the
         gate's squared Mahalanobis distance, 0 where unobserved). Computed in
         float64 on the inputs' device, returned in the dtype of ``positions``.
     """
@@ -591,6 +594,7 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
 
     every = torch.arange(B, device=dev)
     xf_all, Pf_all = forward(every, threshold is not None) if threshold is not None else (None, None)
+    on_arrival = m & ~gated  # what the gate let through as each sample came (a streaming tracker's view)
     if threshold is not None:
         # held-back samples of a run that ended in a reset or a retraction, from its kept_from-th on,
         # were no ghosts: those samples count after all
@@ -612,7 +616,8 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
             ghost_prev[before[kk, bb], bb] = True
         gated = (gated & ~released) | ghost_prev
     gate = {"gated": gated.T.contiguous(), "reset": reset.T.contiguous(), "released": released.T.contiguous(),
-            "retracted": retracted.T.contiguous(), "d2": d2_all.T.contiguous()}
+            "retracted": retracted.T.contiguous(), "d2": d2_all.T.contiguous(),
+            "accepted_on_arrival": on_arrival.T.contiguous()}
     if causal and threshold is not None:
         bar.close()
         return _estimates_out(xf_all, Pf_all, out_dtype, return_cov, gate if return_gate else None)

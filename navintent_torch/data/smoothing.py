@@ -462,7 +462,10 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     gvel[b_idx, k_idx] = vel[b_idx, l_idx]
     gvar[b_idx, k_idx] = cov[b_idx, l_idx, 1, 1]
     gtime = t0k[:, None] + h * torch.arange(G, device=dev, dtype=f64)[None, :]
-    measured = _measured_at_grid(T_p + t_ref, XY_p, obs & ~gate["gated"], t0k, ng, gtime, gvel, h)
+    mvel = gvel  # the load's own estimate: the causal filter's in a causal load (the online predictor's)
+    # the samples the gate let through as they came (not those a later reset released or a later
+    # retraction turned into ghosts): what a streaming tracker holds at each step
+    measured = _measured_at_grid(T_p + t_ref, XY_p, obs & gate["accepted_on_arrival"], t0k, ng, gtime, mvel, h)
 
     theta_obs, reliable, hstd = heading_from_velocity(gvel, gmask, settings.speed_threshold, gvar,
                                                       causal=settings.causal)

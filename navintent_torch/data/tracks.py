@@ -87,9 +87,11 @@ class Track:
         meta: plain metadata (str/int/float/bool values), e.g. the position
             residual of the Euler dynamics ``position_residual_rms`` (m).
         measured: optional ``(T, 2)`` float the raw measured position (m) at each
-            step: the latest sample the loader's gate accepted since the step
-            before, moved to the step's time by the estimate's velocity (the
-            sample itself where it falls on the step), NaN (both coordinates)
+            step: the latest sample the loader's gate let through as it came
+            since the step before, moved to the step's time by the load's velocity
+            estimate (the causal filter's in a causal load, as the online
+            predictor moves its detections; the smoother's in a smoothed load),
+            the sample itself where it falls on the step, NaN (both coordinates)
             where there was none; what a forecast that starts from the latest
             measured positions reads (``ForecastConfig.start``).
 
@@ -140,8 +142,10 @@ class Track:
             raise DataError(f"track {n!r}: speed_clipped must be a bool tensor of shape ({T},)")
         if self.measured is not None:
             m = self.measured
-            if not isinstance(m, torch.Tensor) or not m.is_floating_point() or tuple(m.shape) != (T, 2):
-                raise DataError(f"track {n!r}: measured must be a floating-point tensor of shape ({T}, 2)")
+            if not isinstance(m, torch.Tensor) or not m.is_floating_point() or tuple(m.shape) != (T, 2) \
+                    or m.device != self.states.device:
+                raise DataError(f"track {n!r}: measured must be a floating-point tensor of shape ({T}, 2) on the "
+                                f"states' device")
             nan = torch.isnan(m)
             if bool(torch.isinf(m).any()) or bool((nan[:, 0] != nan[:, 1]).any()):
                 raise DataError(f"track {n!r}: measured has inf or a row with one coordinate NaN (NaN in both: none)")

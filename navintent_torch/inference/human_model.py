@@ -130,9 +130,9 @@ class ForecastConfig:
     bank_accel_scale: float = 0.0
 
     def __post_init__(self):
-        if isinstance(self.bank_accel_scale, bool) or not (float(self.bank_accel_scale) >= 0
-                                                           and math.isfinite(float(self.bank_accel_scale))):
-            raise ValueError(f"bank_accel_scale must be finite and >= 0, got {self.bank_accel_scale!r}")
+        if isinstance(self.bank_accel_scale, bool) or not isinstance(self.bank_accel_scale, (int, float)) \
+                or not (self.bank_accel_scale >= 0 and math.isfinite(self.bank_accel_scale)):
+            raise ValueError(f"bank_accel_scale must be a finite number >= 0, got {self.bank_accel_scale!r}")
         if not isinstance(self.cell_jitter, bool):
             raise ValueError(f"cell_jitter must be a bool, got {self.cell_jitter!r}")
         if self.habit_start not in HABIT_STARTS:
@@ -309,7 +309,10 @@ class HumanModel(torch.nn.Module):
                                       state_std=None if state_std is None else state_std[g], n_particles=n_particles,
                                       return_all_steps=return_all_steps,
                                       recent_xy=recent_xy[g] if model is self else None, recent_dt=recent_dt))
-        if per:
+        if per and hasattr(gen, "counters"):  # per-row counters (a SlotRNG): each row's own
+            for g, gg in zip(groups, gens):
+                gen.counters[g] = gg.counters
+        elif per:
             gen.counter = max(x.counter for x in gens)
         single = isinstance(outs[0], ParticlePrediction)
         dicts = [{0: o} if single else o for o in outs]

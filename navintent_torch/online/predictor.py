@@ -295,7 +295,7 @@ class OnlinePredictor:
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         self.model = model
         self.bank = model.forecast.start == "noise_bank"
-        self.tracker_model = model if not self.bank else HumanModel(
+        self.tracker_model = model if model.forecast.start == "tracker" else HumanModel(
             model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name, info=model.info)
         self.config = config
         self.h = float(model.h)
@@ -809,8 +809,10 @@ class OnlinePredictor:
         cap = int(sd["tracker"]["capacity"])
         for name in self._SLOT_FIELDS:
             v = slots[name.lstrip("_")]
-            if v.shape[0] != cap:
-                raise ValueError(f"slot field {name.lstrip('_')} has {v.shape[0]} rows for capacity {cap}")
+            want = tuple(getattr(self, name).shape[1:])
+            if v.shape[0] != cap or tuple(v.shape[1:]) != want:
+                raise ValueError(f"slot field {name.lstrip('_')} is {tuple(v.shape)}, expected ({cap}, "
+                                 f"{', '.join(map(str, want))}) for capacity {cap}".replace(", )", ")"))
         self._tracker.load_state_dict(sd["tracker"])
         for name in self._SLOT_FIELDS:
             setattr(self, name, slots[name.lstrip("_")].clone().to(self.device))

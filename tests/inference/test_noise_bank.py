@@ -317,7 +317,7 @@ def test_bank_process_noise_kicks_each_particle_by_its_hypothesis(small_policy):
         assert_close(a.predict(s[:, 3], bel, 3, **kw)[3].states,
                      b.predict(s[:, 3], bel, 3, **dict(kw, generator=TrajectoryRNG.from_seed(3, 3)))[3].states,
                      atol=0, rtol=0)
-    for bad in (-0.1, math.inf, True):
+    for bad in (-0.1, math.inf, True, "0.5"):
         with pytest.raises(ValueError, match="bank_accel_scale"):
             ForecastConfig(bank_accel_scale=bad)
 
@@ -383,6 +383,13 @@ def test_the_bank_start_with_missed_positions(small_policy):
     assert_close(pm[2].states[:1], alone0[2].states, atol=0, rtol=0)
     assert_close(pm[2].states[1:], alone1[2].states, atol=0, rtol=0)
     assert gm.counter == max(g0.counter, g1.counter) > 0
+    from navintent_torch.online.rng import SlotRNG  # per-row counters: each row's own moves on
+    sr = SlotRNG(torch.tensor([5, 6]), torch.tensor([0, 10]))
+    ps = model.predict(s[:, 3], bel, 2, generator=sr, state_std=sd1, recent_xy=mixed, recent_dt=0.2)
+    s0 = SlotRNG(torch.tensor([5]), torch.tensor([0]))
+    a0 = model.predict(s[:1, 3], bel.index(torch.tensor([0])), 2, generator=s0, recent_xy=mixed[:1], recent_dt=0.2)
+    assert_close(ps[2].states[:1], a0[2].states, atol=0, rtol=0)
+    assert int(sr.counters[0]) == int(s0.counters[0]) and int(sr.counters[1]) > 10
     few = xy.clone()
     few[:, :4] = math.nan  # nobody has two: the tracker's start, as with one position
     tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))

@@ -525,3 +525,34 @@ def test_detected_heading_and_detection_noise(model_h02):
         q.observe(0.2, [1], [[0.5, 0.0]], xy_std=[sd])
         q.flush()
     assert 0.0 < b.person(1)["state"][0].item() < 0.25 < 0.45 < a.person(1)["state"][0].item() <= 0.5
+
+
+def test_the_bank_window_is_the_loaders_measured_through_ghosts_and_jumps(model_h02):
+    """A ghost and a real jump (the gate holds back the first samples after it, then re-starts):
+    the predictor's window at every tick is the causal loader's ``Track.measured``, both taking
+    the samples the gate let through as they came (not the ones a re-start released later)."""
+    rng = np.random.default_rng(3)
+    t = np.cumsum(np.r_[0.0, rng.uniform(0.05, 0.15, 80)])
+    xy = np.stack([0.9 * t, 0.2 * np.sin(t)], -1) + rng.normal(0, 0.02, (t.size, 2))
+    xy[20] += np.array([3.0, -2.0])  # a ghost
+    xy[50:] += np.array([4.0, 0.0])  # a real jump
+    settings = TrackSettings(h=0.2, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
+    (tr,), stats = tracks_from_samples(torch.zeros(t.size, dtype=torch.int64), torch.from_numpy(t),
+                                       torch.from_numpy(xy), ["1"], settings, "test")
+    assert stats["ghosts_gated"] >= 1 and stats["gate_resets"] == 1
+    bank = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, start="noise_bank"), name="b")
+    p = OnlinePredictor(bank, (0.4,), OnlineConfig(drop_after=1.0, accel_std=1.0, meas_std=0.05, speed_threshold=0.15),
+                        dtype=torch.float64)
+    seen = []
+    for ti, xi in zip(t, xy):
+        tick = p.last_tick
+        p.observe(float(ti), [1], xi[None])
+        if p.last_tick != tick:
+            seen.append((p.last_tick, p._recent[int((p._ids == 1).nonzero()[0])][-1].clone()))
+    if p.flush():
+        seen.append((p.last_tick, p._recent[int((p._ids == 1).nonzero()[0])][-1].clone()))
+    assert p.stats["gate_resets"] == 1 and p.stats["detections_held_back"] >= 2
+    assert len(seen) == len(tr)
+    for k, (n, pos) in enumerate(seen):
+        torch.testing.assert_close(pos, tr.measured[k], atol=1e-9, rtol=0, equal_nan=True, msg=f"step {k}")
+    assert bool(torch.isnan(tr.measured[:, 0]).any())  # the held-back samples left a step without one
