@@ -237,12 +237,14 @@ class HumanModel(torch.nn.Module):
         ``forecast.state_noise_scale``) when ``forecast.state_noise`` is on. ``recent_xy (B, n, 2)``
         (m) are the latest measured positions, oldest first, ``recent_dt`` s apart (default ``h``):
         with ``forecast.start == "last_step"`` the last two replace the start (see
-        :func:`last_step_states`); with ``"noise_bank"`` the particles start from the noise bank
+        :func:`last_step_states`; the tracker's state where either is a missed, NaN, one); with ``"noise_bank"`` the particles start from the noise bank
         over them (its last ``window``, NaN rows missed measurements; a person at rest keeps the
         tracker's heading where a draw has no velocity; with fewer than two measured positions, no
         velocity yet, from the tracker's state as with ``"tracker"``; a batch mixing both is
         forecast in two calls, :meth:`_predict_apart`); a model with either start refuses a call
-        without them. Random streams:
+        without them. With ``forecast.bank_accel_scale > 0`` and the bank's start, each particle's
+        velocity is kicked every step by that factor times its hypothesis's acceleration noise.
+        Random streams:
         with a :class:`~navintent_torch.inference.rng.TrajectoryRNG` a batch gives its members'
         numbers one at a time; with a ``torch.Generator`` not (each draw is one call for the whole
         batch). Returns
