@@ -23,7 +23,8 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
    last eight, :mod:`~navintent_torch.inference.noise_bank`), the factor on the tracker's start
    uncertainty, a small heavy-tailed share of the particles (and, for a Markov habit, its context
    at the first step; a Gaussian jitter of the sampled controls only where ``control_jitters``
-   offers one, not by default), one at a time, by the particle forecast on the validation truth:
+   offers one, and the bank's process noise only where ``bank_accel_scales`` does, neither by
+   default), one at a time, by the particle forecast on the validation truth:
    the candidate whose 90 % regions miss the coverage band (``coverage_band``, 0.85-0.95) least at
    the worst horizon, where the misses differ by more than one standard error of the validation
    coverage (:func:`coverage_bin`), else the lower NLL over the horizons (:func:`_forecast_better`);
