@@ -264,7 +264,8 @@ class OnlinePredictor:
             time with the tracker's velocity (the detection itself where it is at the tick, as
             ETH/UCY's are), a missed measurement where there was none; people with fewer than two
             such positions start from the tracker, as the harness starts them at a track's first
-            state (:attr:`tracker_model`). A model whose start is ``"last_step"`` starts from the
+            state (:meth:`HumanModel.predict <navintent_torch.inference.human_model.HumanModel.predict>`
+            forecasts the two groups apart). A model whose start is ``"last_step"`` starts from the
             last two of those positions (at a person's first state the one position twice, as the
             harness does; the tracker's state where either is missed).
         horizons: forecast horizons (s), each a whole number of model steps (e.g. ``(1.2, 2.4)``
@@ -294,9 +295,6 @@ class OnlinePredictor:
         if not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
             raise ValueError(f"dtype must be a floating torch.dtype, got {dtype!r}")
         self.model = model
-        self.bank = model.forecast.start == "noise_bank"
-        self.tracker_model = model if model.forecast.start == "tracker" else HumanModel(
-            model.policy, model.config, replace(model.forecast, start="tracker"), name=model.name, info=model.info)
         self.config = config
         self.h = float(model.h)
         self.horizons, self.steps = self._check_horizons(horizons)
@@ -715,30 +713,18 @@ class OnlinePredictor:
         std = self._state_std(tr["heading_std"][rows])
         counters = (tr["steps"][rows] - 1) * FORECAST_COUNTER_STRIDE
         bel = self._belief.index(rows)
+        recent = None  # the positions a forecast from measured positions starts from (HumanModel.predict)
+        if self.model.forecast.start == "noise_bank":  # the window (fewer than two: the tracker's start)
+            recent = self._recent[rows].to(dt)
+        elif self.model.forecast.start == "last_step":  # the last two; at the first state the one twice
+            w = self._recent[rows]
+            first = (tr["steps"][rows] == 1)[:, None]
+            recent = torch.stack([torch.where(first, w[:, -1], w[:, -2]), w[:, -1]], 1).to(dt)
         with torch.no_grad():
-            # the noise bank's start for people with two positions in its window, the tracker's for the others
-            groups = [(torch.ones(P, dtype=torch.bool, device=dev), self.model, None)]
-            if self.model.forecast.start == "last_step":  # the last two positions; at the first state the one twice
-                w = self._recent[rows]
-                first = (tr["steps"][rows] == 1)[:, None]
-                last2 = torch.stack([torch.where(first, w[:, -1], w[:, -2]), w[:, -1]], 1)
-                groups = [(torch.ones(P, dtype=torch.bool, device=dev), self.model, last2)]
-            if self.bank:
-                recent = self._recent[rows]
-                two = (~torch.isnan(recent).any(-1)).sum(1) >= 2
-                groups = [(two, self.model, recent), (~two, self.tracker_model, None)]
-            parts = torch.zeros(P, K, M, 4, dtype=dt, device=dev)
-            log_w = torch.zeros(P, K, M, dtype=dt, device=dev)
-            for sel, mdl, rec in groups:  # at most two groups, not a loop over people
-                if not bool(sel.any()):
-                    continue
-                idx = sel.nonzero().squeeze(1)
-                preds = mdl.predict(z[idx], bel.index(idx), list(self.steps),
-                                    generator=SlotRNG(self._fseeds[rows][idx], counters[idx]), state_std=std[idx],
-                                    return_all_steps=False, recent_xy=None if rec is None else rec[idx].to(dt),
-                                    recent_dt=self.h)
-                parts[idx] = torch.stack([preds[k].states for k in self.steps], 1)  # (p, K, M, 4)
-                log_w[idx] = torch.stack([preds[k].log_w for k in self.steps], 1)
+            preds = self.model.predict(z, bel, list(self.steps), generator=SlotRNG(self._fseeds[rows], counters),
+                                       state_std=std, return_all_steps=False, recent_xy=recent, recent_dt=self.h)
+            parts = torch.stack([preds[k].states for k in self.steps], 1)  # (P, K, M, 4)
+            log_w = torch.stack([preds[k].log_w for k in self.steps], 1)
             flat = ParticlePrediction(parts.reshape(P * K, M, 4), log_w.reshape(P * K, M))
             mean = flat.mean_xy().reshape(P, K, 2)
             point = mean if self.model.forecast.point == "mean" else self.model.point_xy(flat).reshape(P, K, 2)
@@ -811,8 +797,8 @@ class OnlinePredictor:
             v = slots[name.lstrip("_")]
             want = tuple(getattr(self, name).shape[1:])
             if v.shape[0] != cap or tuple(v.shape[1:]) != want:
-                raise ValueError(f"slot field {name.lstrip('_')} is {tuple(v.shape)}, expected ({cap}, "
-                                 f"{', '.join(map(str, want))}) for capacity {cap}".replace(", )", ")"))
+                raise ValueError(f"slot field {name.lstrip('_')} is {tuple(v.shape)}, expected {(cap, *want)} for "
+                                 f"capacity {cap}")
         self._tracker.load_state_dict(sd["tracker"])
         for name in self._SLOT_FIELDS:
             setattr(self, name, slots[name.lstrip("_")].clone().to(self.device))

@@ -163,7 +163,7 @@ def test_a_last_step_model_needs_and_uses_the_measured_positions(small_policy):
 
 
 def test_recent_xy_windows():
-    from navintent_torch import ForecastConfig, HumanModel
+    from navintent_torch import ForecastConfig
     from navintent_torch.evaluation.harness import _recent_xy
     from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
     d = straight_tracks(B=3, T=20)

@@ -57,6 +57,20 @@ def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float
     return ll, mean, cov
 
 
+def _assert_each_hypothesis_is_the_joint_gaussian(est, xy: torch.Tensor, s, dt: float = 0.4):
+    """Row 0 of ``est`` against :func:`_joint_reference` of ``xy (n, 2)`` (NaN: missed), for every
+    hypothesis of ``s``: the log-evidence, and per axis the posterior mean and covariance."""
+    sa, sr = s.grid()
+    for j in range(s.n_hypotheses):
+        ll = 0.0
+        for a in range(2):
+            lla, mean, cov = _joint_reference(xy[:, a], dt, float(sa[j]), float(sr[j]), s.velocity_std)
+            ll += lla
+            assert_close(est.mean[0, j, a], mean, atol=1e-9, rtol=1e-9)
+            assert_close(est.cov[0, j], cov, atol=1e-10, rtol=1e-8)
+        assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
+
+
 def test_each_hypothesis_is_the_joint_gaussian():
     g = torch.Generator().manual_seed(0)
     t = torch.arange(8, dtype=torch.float64) * 0.4
@@ -64,15 +78,7 @@ def test_each_hypothesis_is_the_joint_gaussian():
                                                                                           dtype=torch.float64)
     s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
     est = noise_bank_posterior(xy[None], 0.4, s)
-    sa, sr = s.grid()
-    for j in range(s.n_hypotheses):
-        ll = 0.0
-        for a in range(2):
-            lla, mean, cov = _joint_reference(xy[:, a], 0.4, float(sa[j]), float(sr[j]), 1.2)
-            ll += lla
-            assert_close(est.mean[0, j, a], mean, atol=1e-9, rtol=1e-9)
-            assert_close(est.cov[0, j], cov, atol=1e-10, rtol=1e-8)
-        assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
+    _assert_each_hypothesis_is_the_joint_gaussian(est, xy, s)
     post = torch.softmax(est.log_evidence[0], -1)  # uniform prior
     assert_close(est.log_post[0].exp(), post, atol=1e-12, rtol=0)
 
@@ -88,15 +94,7 @@ def test_missed_measurements_are_predicted_through():
     gappy[[0, 1, 4, 6]] = math.nan  # two leading, two inside
     s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
     est = noise_bank_posterior(torch.stack([gappy, xy]), 0.4, s)
-    sa, sr = s.grid()
-    for j in range(s.n_hypotheses):
-        ll = 0.0
-        for a in range(2):
-            lla, mean, cov = _joint_reference(gappy[:, a], 0.4, float(sa[j]), float(sr[j]), 1.2)
-            ll += lla
-            assert_close(est.mean[0, j, a], mean, atol=1e-9, rtol=1e-9)
-            assert_close(est.cov[0, j], cov, atol=1e-10, rtol=1e-8)
-        assert float(est.log_evidence[0, j]) == pytest.approx(float(ll), abs=1e-9)
+    _assert_each_hypothesis_is_the_joint_gaussian(est, gappy, s)
     full = noise_bank_posterior(xy[None], 0.4, s)  # the gap-free row as computed alone (shared covariance)
     for f in ("log_post", "mean", "cov", "log_evidence"):
         assert_close(getattr(est, f)[1:], getattr(full, f), atol=1e-12, rtol=1e-12)

@@ -236,7 +236,7 @@ def test_streaming_noise_bank_equals_batch_on_eth_ucy(tmp_path, model_h04):
                       name="bank")
     pred = OnlinePredictor(bank, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
                            dtype=torch.float64)
-    assert pred.model.forecast.start == "noise_bank" and pred.tracker_model.forecast.start == "tracker"
+    assert pred.model.forecast.start == "noise_bank"
     seen = _stream(pred, frames)
     raw = {(int(i), round(float(t), 6)): xy for t, ids, xys in frames for i, xy in zip(ids, xys)}
 
