@@ -63,7 +63,7 @@ from navintent_torch.utils.plotting import make_figure, plot_heatmap, save_figur
 from navintent_torch.utils.progress import progress_bar
 
 __all__ = ["GROUPS", "SHARE_TIMES", "GOAL_TIMES", "DIMS", "load_policy", "concat_batches",
-           "balanced_dataset", "true_marginal", "belief_metrics", "de_points", "gather_beliefs",
+           "balanced_dataset", "true_marginal", "belief_metrics", "curve_metrics", "bayes_limit", "bayes_limit_curves", "de_points", "gather_beliefs",
            "de_predictions", "de_summary", "known_goal_run", "pick_tracks", "plot_over_time", "plot_heatmaps",
            "markdown_summary", "main"]
 
@@ -213,7 +213,16 @@ def belief_metrics(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor) -
         "goal_error_m": {...}}}``, all plain Python numbers; shares in [0, 1].
     """
     p_beta, p_gamma, err, smask = _curves(batch, run)
-    lengths, h = batch.lengths.cpu(), batch.h
+    return curve_metrics(batch, p_beta, p_gamma, err, smask, group)
+
+
+def curve_metrics(batch: SyntheticBatch, p_beta: torch.Tensor, p_gamma: torch.Tensor, err: torch.Tensor,
+                  smask: torch.Tensor, group: torch.Tensor, lengths: torch.Tensor | None = None) -> dict:
+    """:func:`belief_metrics` from the curves ``P(true beta)``, ``P(true gamma)`` and the goal error (m),
+    each ``(B, T1)`` on the CPU, with the state mask ``smask (B, T1)``; ``lengths (B,)``: the index of
+    each trajectory's last state among the ``T1`` (default ``batch.lengths``)."""
+    lengths = (batch.lengths if lengths is None else lengths).cpu()
+    h = batch.h
     out = {}
     sel_list = [(group_label(*GROUPS[i]), group == i) for i in range(len(GROUPS))] + \
                [("all", torch.ones_like(group, dtype=torch.bool))]
@@ -240,6 +249,68 @@ def _curves(batch: SyntheticBatch, run: FilterRun):
     p_gamma = true_marginal(run.gamma, bel.gammas, batch.gammas).cpu().double()
     err = (run.mean_goal[..., :2] - batch.goals[:, None, :2].to(run.mean_goal)).norm(dim=-1).cpu().double()
     return p_beta, p_gamma, err, batch.state_mask.cpu()
+
+
+def bayes_limit(policy, batch: SyntheticBatch, group: torch.Tensor, horizon: float = 5.0, step: float = 0.5,
+                n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
+                progress: bool = False) -> dict:
+    """:func:`curve_metrics` of :func:`bayes_limit_curves` (arguments as there) per group: the first
+    ``horizon / h`` steps, so ``end`` and ``ever`` mean by ``horizon`` at the latest."""
+    p_beta, p_gamma, err, smask, lengths = bayes_limit_curves(policy, batch, horizon, step, n_headings, region,
+                                                              min_goal_distance, chunk, progress)
+    return curve_metrics(batch, p_beta, p_gamma, err, smask, group, lengths=lengths)
+
+
+def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step: float = 0.5,
+                       n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
+                       progress: bool = False, return_grid: bool = False):
+    """The best any belief can do on these people: the exact posterior under the simulator's own prior.
+
+    The prior is the one :func:`navintent_torch.data.synthetic.random_scenarios` draws from: the goal
+    position uniform in the ``region`` square at ``min_goal_distance`` or more from the start (here the
+    centres of ``step``-m cells, those nearer than ``min_goal_distance`` to the start left out, per
+    trajectory), the goal heading uniform (``n_headings`` values), ``(beta, gamma)`` uniform over the
+    filter's grids (as :data:`GROUPS` are balanced). The posterior after each prefix of the controls comes
+    from :func:`navintent_torch.offline.exact.posterior_over_time` (no particles, no walk), up to
+    ``horizon`` s. A calibrated belief that knows where goals lie cannot tell beta sooner on average; a
+    filter that does not know the square can at best match it.
+
+    Returns:
+        ``(p_beta, p_gamma, err, smask, lengths)``: ``P(true beta)``, ``P(true gamma)`` and the distance
+        (m) from the posterior mean goal position to the true one, each ``(B, n + 1)`` float64 on the CPU
+        for the first ``n = horizon / h`` steps; the state mask ``(B, n + 1)``; each trajectory's last
+        state index, at most ``n`` ``(B,)``. With ``return_grid``, also the ``(K, 3)`` goal cells and the
+        ``(B, K)`` bool prior support.
+    """
+    from navintent_torch.offline.exact import posterior_over_time
+    from navintent_torch.offline.model import make_goal_grid, make_problem
+    n_t = min(_time_index(horizon, batch.h), batch.num_steps)
+    dtype = batch.states.dtype
+    xs = torch.arange(step / 2, region, step, dtype=torch.float64)
+    grid = make_goal_grid(xs, xs, torch.arange(n_headings, dtype=torch.float64) * 2 * math.pi / n_headings - math.pi,
+                          dtype=dtype, device=batch.states.device)
+    far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) >= min_goal_distance  # (B, K)
+    if not bool(far.any(1).all()):
+        raise ValueError(f"some start has no goal cell {min_goal_distance} m or farther inside the {region} m square")
+    cfg = FilterConfig()
+    curves = {"beta": [], "gamma": [], "goal": []}
+    rows = range(0, len(batch), chunk)
+    if progress:
+        rows = progress_bar(rows, desc="bayes limit", unit="chunk")
+    for i in rows:
+        sl = slice(i, i + chunk)
+        prob = make_problem(policy, batch.states[sl, :n_t + 1], batch.control_indices[sl, :n_t],
+                            batch.mask[sl, :n_t], grid, cfg.betas, cfg.gammas, goal_prior=far[sl].to(dtype))
+        lp = posterior_over_time(prob).double()  # (b, n_t + 1, K, Nb, Ng)
+        curves["beta"].append(lp.logsumexp(dim=(2, 4)).exp())
+        curves["gamma"].append(lp.logsumexp(dim=(2, 3)).exp())
+        curves["goal"].append((lp.logsumexp(dim=(3, 4)).exp()[..., None] * grid[:, :2].double()).sum(2))
+    beta, gamma, goal = (torch.cat(curves[k], 0).cpu() for k in ("beta", "gamma", "goal"))
+    p_beta = true_marginal(beta, torch.tensor(cfg.betas, dtype=torch.float64), batch.betas.cpu().double())
+    p_gamma = true_marginal(gamma, torch.tensor(cfg.gammas, dtype=torch.float64), batch.gammas.cpu().double())
+    err = (goal - batch.goals[:, None, :2].cpu().double()).norm(dim=-1)
+    out = (p_beta, p_gamma, err, batch.state_mask.cpu()[:, :n_t + 1], batch.lengths.cpu().clamp(max=n_t))
+    return out + (grid, far) if return_grid else out
 
 
 def known_goal_run(policy, batch: SyntheticBatch, seed: int = 0) -> FilterRun:
@@ -553,6 +624,21 @@ def markdown_summary(result: dict) -> str:
                          f" | {_pct(b['ever_by']['5'])} | {_pct(b['ever_by']['end'])} | {_f(b['mean_p_end'])} | " +
                          " | ".join(_pct(g["at"][t]["share"]) for t in ("3", "5")) +
                          f" | {_pct(g['ever_by']['5'])} | {_pct(g['ever_by']['end'])} | {_f(g['mean_p_end'])} |")
+    bl = result.get("bayes_limit")
+    if bl:
+        grid = result["bayes_limit_grid"]
+        lines += ["", f"Reference: the exact posterior under the simulator's own prior (goal uniform in the 8 m "
+                      f"square at 3 m or more from the start, on {grid['step_m']:g} m cells with {grid['n_headings']} "
+                      f"headings; (β, γ) uniform), up to {grid['horizon_s']:g} s: what a calibrated belief that "
+                      f"knows where goals lie gets. Share with P(true value) > 0.9 by 1 / 3 / 5 s and the median "
+                      f"distance (m) from its mean goal to the true goal at 1 / 3 / 5 s.", "",
+                  "| group | P(true β) > 0.9 by 1 / 3 / 5 s | P(true γ) > 0.9 by 1 / 3 / 5 s | median goal error at 1 / 3 / 5 s |",
+                  "|---|---|---|---|"]
+        for label, m in bl.items():
+            b, g, e = m["beta"]["ever_by"], m["gamma"]["ever_by"], m["goal_error_m"]
+            lines.append(f"| {label} | " + " / ".join(_pct(b[t]) for t in ("1", "3", "5")) + " | " +
+                         " / ".join(_pct(g[t]) for t in ("1", "3", "5")) + " | " +
+                         " / ".join(_f(e[t]["median"]) for t in ("1", "3", "5")) + " |")
     de = result.get("de")
     if de:
         s = de["summary"]
@@ -598,6 +684,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--heading-offsets", default="0",
                     help="goal headings of the motion proposals relative to their bearing (rad, comma-separated)")
     ap.add_argument("--n-goals", type=int, default=50, help="goal particles of the filter")
+    ap.add_argument("--bayes-limit-step", type=float, default=0.5,
+                    help="cell size (m) of the exact posterior under the simulator's prior (0: not computed)")
+    ap.add_argument("--bayes-limit-headings", type=int, default=8, help="goal headings of that posterior")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     progress = not args.no_progress
@@ -626,6 +715,13 @@ def main(argv=None) -> dict:
     ref_run = known_goal_run(policy, batch, args.seed)
     belief_known = belief_metrics(batch, ref_run, group)
     secs["known_goal_filter"] = time.perf_counter() - t0
+
+    limit = None
+    if args.bayes_limit_step > 0:
+        t0 = time.perf_counter()
+        limit = bayes_limit(policy, batch, group, step=args.bayes_limit_step, n_headings=args.bayes_limit_headings,
+                            progress=progress)
+        secs["bayes_limit"] = time.perf_counter() - t0
 
     de = None
     if args.de_tracks > 0:
@@ -658,6 +754,9 @@ def main(argv=None) -> dict:
         "h": batch.h,
         "belief": belief,
         "belief_known_goal": belief_known,
+        "bayes_limit": limit,
+        "bayes_limit_grid": {"step_m": args.bayes_limit_step, "n_headings": args.bayes_limit_headings,
+                             "horizon_s": 5.0} if limit else None,
         "de": de,
         "figures": figs,
         "heatmaps": hm_info,

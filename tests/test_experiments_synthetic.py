@@ -99,6 +99,47 @@ def test_synthetic_inference_known_goal_reference(si_result):
             assert all(s is None or 0.0 <= s <= 1.0 for s in _shares(m[par]))
 
 
+def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
+    """The exact posterior under the simulator's prior, against an independent route: the online filter
+    with the trajectory's own admissible cells as fixed goal particles (no walk, re-draws or resampling),
+    which weights them uniformly, as the prior does."""
+    import math as _m
+    from navintent_torch.inference.filter import FilterConfig
+    batch, _ = si.balanced_dataset(small_policy, 4, seed=1, t_max=4.0, progress=False)
+    p_beta, p_gamma, err, smask, lengths, grid, far = si.bayes_limit_curves(
+        small_policy, batch, horizon=1.0, step=1.0, n_headings=4, chunk=3, return_grid=True)
+    n = int(round(1.0 / batch.h))
+    assert p_beta.shape == (len(batch), n + 1) and bool((lengths <= n).all())
+    assert grid.shape[0] == 8 * 8 * 4 and not bool(far.all())  # some cells lie within 3 m of each start
+    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=_m.inf, ess_fraction=0.0)
+    for b in range(len(batch)):
+        cells = grid[far[b]]
+        run = run_filter(small_policy, batch.states[b:b + 1, :n + 1], batch.control_indices[b:b + 1, :n],
+                         (batch.lengths[b:b + 1] + 1).clamp(max=n + 1), config=cfg, goal_candidates=cells)
+        T1 = int(lengths[b]) + 1
+        truth = [min(range(len(grid_)), key=lambda i: abs(grid_[i] - float(v)))
+                 for grid_, v in ((cfg.betas, batch.betas[b]), (cfg.gammas, batch.gammas[b]))]
+        assert_close(p_beta[b, :T1], run.beta[0, :T1, truth[0]].double(), atol=1e-5)
+        assert_close(p_gamma[b, :T1], run.gamma[0, :T1, truth[1]].double(), atol=1e-5)
+        e = (run.mean_goal[0, :T1, :2].double() - batch.goals[b, :2].double()).norm(dim=-1)
+        assert_close(err[b, :T1], e, atol=1e-4)
+    # before any control it is the prior: P = 1/2 and the mean of the admissible cells
+    assert_close(p_beta[:, 0], torch.full((len(batch),), 0.5, dtype=torch.float64))
+    m0 = (far.double() @ grid[:, :2].double()) / far.double().sum(1, keepdim=True)
+    assert_close(err[:, 0], (m0 - batch.goals[:, :2].double()).norm(dim=-1), atol=1e-5)
+
+
+def test_synthetic_inference_bayes_limit_rows(si_result):
+    _, res = si_result
+    bl = res["bayes_limit"]
+    assert bl.keys() == res["belief"].keys()
+    md = si.markdown_summary(res)
+    assert "exact posterior under the simulator's own prior" in md
+    for m in bl.values():
+        assert all(s is None or 0.0 <= s <= 1.0 for s in _shares(m["beta"]))
+        assert m["goal_error_m"]["8"]["n"] == 0  # past its 5 s horizon
+
+
 def test_synthetic_inference_de_table(si_result):
     _, res = si_result
     de = res["de"]["summary"]["all"]
