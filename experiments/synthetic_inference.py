@@ -54,6 +54,7 @@ from navintent_torch.data.synthetic import SyntheticBatch, make_dataset
 from navintent_torch.evaluation.metrics import per_dimension_error
 from navintent_torch.inference.belief import Belief
 from navintent_torch.inference.filter import FilterConfig, FilterRun, run_filter
+from navintent_torch.inference.moves import MoveConfig
 from navintent_torch.inference.predict import occupancy_grid, predict_bf, predict_pf
 from navintent_torch.inference.proposals import ProposalConfig
 from navintent_torch.model.policy import BoltzmannPolicy
@@ -64,7 +65,7 @@ from navintent_torch.utils.progress import progress_bar
 
 __all__ = ["GROUPS", "SHARE_TIMES", "GOAL_TIMES", "DIMS", "load_policy", "concat_batches",
            "balanced_dataset", "true_marginal", "belief_metrics", "curve_metrics", "bayes_limit", "bayes_limit_curves", "de_points", "gather_beliefs",
-           "de_predictions", "de_summary", "known_goal_run", "pick_tracks", "plot_over_time", "plot_heatmaps",
+           "de_predictions", "de_summary", "known_goal_run", "scene_prior", "pick_tracks", "plot_over_time", "plot_heatmaps",
            "markdown_summary", "main"]
 
 GROUPS = ((0.1, 0.9), (0.1, 0.99), (10.0, 0.9), (10.0, 0.99))
@@ -311,6 +312,15 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     err = (goal - batch.goals[:, None, :2].cpu().double()).norm(dim=-1)
     out = (p_beta, p_gamma, err, batch.state_mask.cpu()[:, :n_t + 1], batch.lengths.cpu().clamp(max=n_t))
     return out + (grid, far) if return_grid else out
+
+
+def scene_prior(n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
+    """``(n, 3)`` goal poses of ``n`` other people of the same scene: drawn by
+    :func:`~navintent_torch.data.synthetic.random_scenarios` (the scored people's own prior) with the seed
+    ``10_000 + seed``, which no scored group uses. What a user who has watched the scene before supplies."""
+    from navintent_torch.data.synthetic import random_scenarios
+    _, goals = random_scenarios(n, torch.Generator().manual_seed(10_000 + int(seed)), dtype=dtype)
+    return goals
 
 
 def known_goal_run(policy, batch: SyntheticBatch, seed: int = 0) -> FilterRun:
@@ -684,6 +694,19 @@ def main(argv=None) -> dict:
     ap.add_argument("--heading-offsets", default="0",
                     help="goal headings of the motion proposals relative to their bearing (rad, comma-separated)")
     ap.add_argument("--n-goals", type=int, default=50, help="goal particles of the filter")
+    ap.add_argument("--move-window", type=int, default=0,
+                    help="resample-move: observed steps the goal moves look back on (0: no moves, the thesis)")
+    ap.add_argument("--move-sweeps", type=int, default=2, help="Metropolis-Hastings sweeps per move")
+    ap.add_argument("--move-step", default="0.5,0.5,0.5", help="proposal std x (m), y (m), heading (rad)")
+    ap.add_argument("--move-always", action="store_true", help="move at every update, not only after resampling")
+    ap.add_argument("--move-radius", type=float, default=10.0, help="goal prior's disc around the person (m)")
+    ap.add_argument("--scene-goals", type=int, default=0,
+                    help="a scene prior: the goals of this many other people of the same square (drawn with "
+                         "another seed, never the scored people's), 0: none")
+    ap.add_argument("--scene-fraction", type=float, default=0.5,
+                    help="share of initial and re-drawn goal particles drawn from the scene prior (with --scene-goals)")
+    ap.add_argument("--scene-bandwidth", type=float, default=1.0, help="kernel width (m) of the moves' scene prior")
+    ap.add_argument("--walk-sigma", default="0.2,0.2,0.1", help="goal random walk per step x (m), y (m), heading (rad)")
     ap.add_argument("--bayes-limit-step", type=float, default=0.5,
                     help="cell size (m) of the exact posterior under the simulator's prior (0: not computed)")
     ap.add_argument("--bayes-limit-headings", type=int, default=8, help="goal headings of that posterior")
@@ -705,9 +728,15 @@ def main(argv=None) -> dict:
     t0 = time.perf_counter()
     config = FilterConfig(n_goals=args.n_goals, proposals=ProposalConfig(motion_fraction=args.motion_fraction,
                                                    refresh_fraction=args.refresh_fraction,
-                                                   heading_offsets=tuple(float(x) for x in args.heading_offsets.split(","))))
+                                                   heading_offsets=tuple(float(x) for x in args.heading_offsets.split(",")),
+                                                   scene_fraction=args.scene_fraction if args.scene_goals else 0.0),
+                          walk_sigma=_triple(args.walk_sigma, "--walk-sigma"),
+                          moves=MoveConfig(window=args.move_window, sweeps=args.move_sweeps,
+                                           step_std=_triple(args.move_step, "--move-step"), radius=args.move_radius,
+                                           scene_bandwidth=args.scene_bandwidth, always=args.move_always))
+    scene = scene_prior(args.scene_goals, args.seed, policy.controls.dtype) if args.scene_goals else None
     run = run_filter(policy, batch.states, batch.control_indices, batch.lengths + 1, config=config,
-                     generator=args.seed, record=True, record_beliefs=True, progress=progress)
+                     generator=args.seed, record=True, record_beliefs=True, progress=progress, scene_goals=scene)
     secs["filter"] = time.perf_counter() - t0
 
     belief = belief_metrics(batch, run, group)
@@ -748,7 +777,9 @@ def main(argv=None) -> dict:
         "config": {"n": args.n, "seed": args.seed, "preset": args.preset, "t_max_s": args.t_max,
                    "table_key": PRESETS[args.preset].key(), "groups": [list(g) for g in GROUPS],
                    "threshold": THRESHOLD, "filter": {k: getattr(config, k) for k in config.__dataclass_fields__
-                                                     if k != "proposals"},
+                                                     if k not in ("proposals", "moves")},
+                   "moves": {k: getattr(config.moves, k) for k in config.moves.__dataclass_fields__},
+                   "scene_goals": args.scene_goals,
                    "proposals": {k: getattr(config.proposals, k) for k in config.proposals.__dataclass_fields__},
                    "command": cmd},
         "h": batch.h,
@@ -769,6 +800,13 @@ def main(argv=None) -> dict:
     (out_dir / "synthetic_inference.md").write_text(md)
     print(md)
     return result
+
+
+def _triple(text: str, flag: str) -> tuple[float, float, float]:
+    v = tuple(float(x) for x in text.split(","))
+    if len(v) != 3:
+        raise SystemExit(f"{flag} needs three comma-separated numbers (x, y, heading), got {text!r}")
+    return v
 
 
 def _json_default(x):

@@ -27,6 +27,16 @@ class Belief:
             (:mod:`navintent_torch.model.habit`). Default: NaN.
         resamples: ``(B,)`` number of systematic resamplings of the goal particles so far (int64).
             Default: zeros.
+        window_states: ``(B, W, 4)`` the states (m, m, rad, m/s) of the last ``W`` observed controls,
+            oldest first, for the goal moves (:mod:`navintent_torch.inference.moves`); ``W = 0``
+            (the default) when the filter makes no moves.
+        window_controls: ``(B, W, 4)`` int64 grid controls of those steps: the bilinear corners of a
+            continuous control, or the index itself, padded with 0.
+        window_log_weights: ``(B, W, 4)`` log-weights of those corners (``-inf`` padding).
+        window_log_prior: ``(B, W, U)`` the habit prior's rows ``log p0(u | context)`` at those steps
+            (zeros without a habit prior); ``(B, W, 0)`` when ``W = 0``.
+        window_valid: ``(B, W)`` bool, which of the ``W`` slots hold an observed step.
+        moves: ``(B,)`` int64 number of accepted goal moves so far. Default: zeros.
 
     Every field but ``betas`` and ``gammas`` is per trajectory (batch-first), so :meth:`index`,
     :meth:`to` and :func:`select` treat them alike; a new field needs no change there.
@@ -40,6 +50,12 @@ class Belief:
     redraws: torch.Tensor
     last_control: torch.Tensor | None = None
     resamples: torch.Tensor | None = None
+    window_states: torch.Tensor | None = None
+    window_controls: torch.Tensor | None = None
+    window_log_weights: torch.Tensor | None = None
+    window_log_prior: torch.Tensor | None = None
+    window_valid: torch.Tensor | None = None
+    moves: torch.Tensor | None = None
 
     SHARED = ("betas", "gammas")
     """Fields that are not per trajectory."""
@@ -54,11 +70,48 @@ class Belief:
             self.resamples = torch.zeros(B, dtype=torch.int64, device=self.goals.device)
         if tuple(self.resamples.shape) != (B,):
             raise ValueError(f"resamples must be ({B},), got {tuple(self.resamples.shape)}")
+        if self.moves is None:
+            self.moves = torch.zeros(B, dtype=torch.int64, device=self.goals.device)
+        if tuple(self.moves.shape) != (B,):
+            raise ValueError(f"moves must be ({B},), got {tuple(self.moves.shape)}")
+        self._check_window(B)
         if self.goals.dim() != 3 or self.goals.shape[-1] != 3:
             raise ValueError(f"goals must be (B, G, 3), got {tuple(self.goals.shape)}")
         expect = (B, G, self.betas.numel(), self.gammas.numel())
         if tuple(self.log_w.shape) != expect:
             raise ValueError(f"log_w must be {expect}, got {tuple(self.log_w.shape)}")
+
+    WINDOW = ("window_states", "window_controls", "window_log_weights", "window_log_prior", "window_valid")
+    """The fields of the observation window of the goal moves."""
+
+    def _check_window(self, B: int) -> None:
+        given = [n for n in self.WINDOW if getattr(self, n) is not None]
+        if not given:  # no window: the filter makes no moves
+            dtype, device = self.goals.dtype, self.goals.device
+            self.window_states = torch.zeros(B, 0, 4, dtype=dtype, device=device)
+            self.window_controls = torch.zeros(B, 0, 4, dtype=torch.int64, device=device)
+            self.window_log_weights = torch.zeros(B, 0, 4, dtype=dtype, device=device)
+            self.window_log_prior = torch.zeros(B, 0, 0, dtype=dtype, device=device)
+            self.window_valid = torch.zeros(B, 0, dtype=torch.bool, device=device)
+            return
+        if len(given) != len(self.WINDOW):
+            raise ValueError(f"the window fields come together: got only {', '.join(given)}")
+        W = self.window_valid.shape[1] if self.window_valid.dim() == 2 else -1
+        want = {"window_states": (B, W, 4), "window_controls": (B, W, 4), "window_log_weights": (B, W, 4),
+                "window_valid": (B, W)}
+        for n, shape in want.items():
+            if tuple(getattr(self, n).shape) != shape:
+                raise ValueError(f"{n} must be {shape}, got {tuple(getattr(self, n).shape)}")
+        lp = self.window_log_prior
+        if lp.dim() != 3 or tuple(lp.shape[:2]) != (B, W):
+            raise ValueError(f"window_log_prior must be ({B}, {W}, U), got {tuple(lp.shape)}")
+        if self.window_controls.dtype != torch.int64 or self.window_valid.dtype != torch.bool:
+            raise ValueError("window_controls must be int64 and window_valid bool")
+
+    @property
+    def window(self) -> int:
+        """``W``, the number of observation slots of the goal moves (0: none)."""
+        return self.window_valid.shape[1]
 
     @property
     def batch_size(self) -> int:

@@ -99,6 +99,7 @@ from ..model.policy import check_policy
 from .belief import Belief, select
 from .controls import control_grid, interpolation_weights
 from .fused_step import filter_terms
+from .moves import MoveConfig, empty_window, move_goals, push_window
 from .proposals import ProposalConfig, _cover_index, motion_set, redraw_set
 from .resampling import effective_sample_size, resample_belief
 from .rng import TrajectoryRNG, _check_generator, _normal, _uniform
@@ -131,6 +132,9 @@ class FilterConfig:
         proposals: where initial and re-drawn particles go beyond the rings
             (:class:`~navintent_torch.inference.proposals.ProposalConfig`; the default is the
             thesis's rings only).
+        moves: Metropolis-Hastings moves of the goal particles of each resampled trajectory over a
+            window of its recent controls (:class:`~navintent_torch.inference.moves.MoveConfig`; the
+            default, a window of 0, makes none, as the thesis).
 
     The defaults were tuned with the small test table on synthetic people
     (:mod:`navintent_torch.data.synthetic`, goals 3-11 m away in an 8 m square, beta = 10,
@@ -155,6 +159,7 @@ class FilterConfig:
     redraw_jitter: tuple[float, float, float] = (0.2, 0.2, 0.1)
     control_tolerance: float = 1e-3
     proposals: ProposalConfig = field(default_factory=ProposalConfig)
+    moves: MoveConfig = field(default_factory=MoveConfig)
 
     def __post_init__(self):
         for name in ("n_goals", "redraw_bearings"):
@@ -163,6 +168,8 @@ class FilterConfig:
                 raise ValueError(f"{name} must be a whole number >= 1, got {v!r}")
         if not isinstance(self.proposals, ProposalConfig):
             raise ValueError(f"proposals must be a ProposalConfig, got {type(self.proposals).__name__}")
+        if not isinstance(self.moves, MoveConfig):
+            raise ValueError(f"moves must be a MoveConfig, got {type(self.moves).__name__}")
         if len(self.betas) < 1 or any(not (b >= 0 and math.isfinite(b)) for b in self.betas):
             raise ValueError(f"betas must be a non-empty tuple of finite values >= 0, got {self.betas}")
         if len(self.gammas) < 1 or any(not 0 < g <= 1 for g in self.gammas):
@@ -303,7 +310,9 @@ class IntentFilter(torch.nn.Module):
                       gammas=torch.tensor(cfg.gammas, dtype=dtype, device=device),
                       zeta=torch.zeros(B, dtype=dtype, device=device),
                       redraws=torch.zeros(B, dtype=torch.int64, device=device),
-                      resamples=torch.zeros(B, dtype=torch.int64, device=device))
+                      resamples=torch.zeros(B, dtype=torch.int64, device=device),
+                      **(empty_window(B, cfg.moves.window, self.num_controls, dtype, device)
+                         if cfg.moves.enabled else {}))
 
     # -- one step ------------------------------------------------------------------
     def update(self, belief: Belief, states: torch.Tensor, controls: torch.Tensor,
@@ -368,14 +377,27 @@ class IntentFilter(torch.nn.Module):
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now
         observed = controls if controls.is_floating_point() else self.policy.controls.to(dtype)[controls]
         new = replace(belief, log_w=log_w, zeta=zeta, last_control=observed.to(dtype))
+        mv = cfg.moves
+        if mv.enabled:  # the window of the goal moves
+            new = push_window(new, mv.window, self.num_controls, states, idx, wts.log(), lp0, mask)
 
         # resampling (where the goal marginal has degenerated)
+        need = torch.zeros(B, dtype=torch.bool, device=device)
         if cfg.ess_fraction > 0:
             u = _uniform(gen, B, (), dtype, device)
             need = ess < cfg.ess_fraction * G
             if bool(need.any()):  # resample only those rows (the same numbers, less work)
                 rows = need.nonzero().squeeze(1)
                 new = new.put(rows, resample_belief(new.index(rows), u[rows]))
+        # resample-move: the resampled rows' particles move by Metropolis-Hastings over the window
+        if mv.enabled:
+            noise = _normal(gen, B, (mv.sweeps, G, 3), dtype, device)  # drawn every step: streams do not
+            unif = _uniform(gen, B, (mv.sweeps, G), dtype, device)    # depend on which rows resampled
+            go = (need | mv.always) & mask
+            if bool(go.any()):
+                rows = go.nonzero().squeeze(1)
+                new = new.put(rows, move_goals(self.policy, new.index(rows), states[rows], mv, noise[rows],
+                                               unif[rows], scene_goals))
         # renewal: the least probable particles become motion proposals at the current state
         n_ref = int(round(cfg.proposals.refresh_fraction * G))
         if n_ref > 0:
@@ -614,7 +636,7 @@ def _state_mask(mask, B: int, T: int, device) -> torch.Tensor:
 def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None = None,
                config: FilterConfig = FilterConfig(), generator=None, record: bool = True,
                record_beliefs: bool = False, goal_candidates: torch.Tensor | None = None,
-               progress: bool = False) -> FilterRun:
+               progress: bool = False, scene_goals: torch.Tensor | None = None) -> FilterRun:
     """Run the filter over whole trajectories, looping over time only.
 
     Args:
@@ -636,6 +658,9 @@ def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch
         record_beliefs: also keep the full belief at every state.
         goal_candidates: passed to :meth:`IntentFilter.init`.
         progress: tqdm bar over time steps.
+        scene_goals: optional ``(K, 3)`` scene prior goal poses (m, m, rad) supplied by the user
+            (earlier tracks of the same scene), for the proposals and the goal moves; see
+            :meth:`IntentFilter.init` and :class:`~navintent_torch.inference.moves.MoveConfig`.
 
     Returns:
         A :class:`FilterRun`.
@@ -651,7 +676,8 @@ def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch
     cmask = smask[:, :-1] & smask[:, 1:]  # (B, T-1)
     gen = _check_generator(generator, B)
     filt = IntentFilter(policy, config)
-    belief = filt.init(states[:, 0], gen, goal_candidates)
+    scene_goals = _check_scene(scene_goals)
+    belief = filt.init(states[:, 0], gen, goal_candidates, scene_goals=scene_goals)
     hist = {"beta": [], "gamma": [], "mean_goal": [], "zeta": [], "redraws": [], "resamples": []}
     beliefs = [] if record_beliefs else None
 
@@ -674,7 +700,7 @@ def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch
     with torch.no_grad():
         for t in steps:
             try:
-                belief = filt.update(belief, states[:, t], controls[:, t], cmask[:, t], gen)
+                belief = filt.update(belief, states[:, t], controls[:, t], cmask[:, t], gen, scene_goals=scene_goals)
             except ValueError as exc:
                 raise ValueError(f"at time step {t}: {exc}") from exc
             keep(belief)

@@ -20,6 +20,7 @@ import torch
 
 from ..inference.filter import FilterConfig
 from ..inference.human_model import ForecastConfig, HumanModel
+from ..inference.moves import MoveConfig
 from ..inference.proposals import ProposalConfig
 from ..model.habit import HabitPrior, HabitSettings
 from ..model.policy import BoltzmannPolicy
@@ -68,6 +69,8 @@ def _from_dict(cls, d: dict):
         kw[k] = _tuples(v)
     if cls is FilterConfig and isinstance(kw.get("proposals"), dict):
         kw["proposals"] = _from_dict(ProposalConfig, kw["proposals"])
+    if cls is FilterConfig and isinstance(kw.get("moves"), dict):
+        kw["moves"] = _from_dict(MoveConfig, kw["moves"])
     return cls(**kw)
 
 
