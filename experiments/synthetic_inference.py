@@ -254,17 +254,18 @@ def _curves(batch: SyntheticBatch, run: FilterRun):
 
 def bayes_limit(policy, batch: SyntheticBatch, group: torch.Tensor, horizon: float = 5.0, step: float = 0.5,
                 n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
-                progress: bool = False) -> dict:
+                progress: bool = False, disc_radius: float | None = None) -> dict:
     """:func:`curve_metrics` of :func:`bayes_limit_curves` (arguments as there) per group: the first
     ``horizon / h`` steps, so ``end`` and ``ever`` mean by ``horizon`` at the latest."""
     p_beta, p_gamma, err, smask, lengths = bayes_limit_curves(policy, batch, horizon, step, n_headings, region,
-                                                              min_goal_distance, chunk, progress)
+                                                              min_goal_distance, chunk, progress,
+                                                              disc_radius=disc_radius)
     return curve_metrics(batch, p_beta, p_gamma, err, smask, group, lengths=lengths)
 
 
 def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step: float = 0.5,
                        n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
-                       progress: bool = False, return_grid: bool = False):
+                       progress: bool = False, return_grid: bool = False, disc_radius: float | None = None):
     """The best any belief can do on these people: the exact posterior under the simulator's own prior.
 
     The prior is the one :func:`navintent_torch.data.synthetic.random_scenarios` draws from: the goal
@@ -275,6 +276,10 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     from :func:`navintent_torch.offline.exact.posterior_over_time` (no particles, no walk), up to
     ``horizon`` s. A calibrated belief that knows where goals lie cannot tell beta sooner on average; a
     filter that does not know the square can at best match it.
+
+    With ``disc_radius`` (m) the prior is instead what a filter that does not know the square can
+    assume: goal positions flat on the disc of that radius around the start (cells of a grid
+    around it), headings uniform; ``region`` and ``min_goal_distance`` are then not used.
 
     Returns:
         ``(p_beta, p_gamma, err, smask, lengths)``: ``P(true beta)``, ``P(true gamma)`` and the distance
@@ -287,10 +292,18 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     from navintent_torch.offline.model import make_goal_grid, make_problem
     n_t = min(_time_index(horizon, batch.h), batch.num_steps)
     dtype = batch.states.dtype
-    xs = torch.arange(step / 2, region, step, dtype=torch.float64)
-    grid = make_goal_grid(xs, xs, torch.arange(n_headings, dtype=torch.float64) * 2 * math.pi / n_headings - math.pi,
-                          dtype=dtype, device=batch.states.device)
-    far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) >= min_goal_distance  # (B, K)
+    heads = torch.arange(n_headings, dtype=torch.float64) * 2 * math.pi / n_headings - math.pi
+    if disc_radius is None:
+        xs = torch.arange(step / 2, region, step, dtype=torch.float64)
+        grid = make_goal_grid(xs, xs, heads, dtype=dtype, device=batch.states.device)
+        far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) >= min_goal_distance  # (B, K)
+    else:
+        lo = batch.states[:, 0, :2].min(0).values.double() - disc_radius
+        hi = batch.states[:, 0, :2].max(0).values.double() + disc_radius
+        grid = make_goal_grid(torch.arange(float(lo[0]), float(hi[0]) + step, step, dtype=torch.float64),
+                              torch.arange(float(lo[1]), float(hi[1]) + step, step, dtype=torch.float64), heads,
+                              dtype=dtype, device=batch.states.device)
+        far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) <= disc_radius
     if not bool(far.any(1).all()):
         raise ValueError(f"some start has no goal cell {min_goal_distance} m or farther inside the {region} m square")
     cfg = FilterConfig()
@@ -640,15 +653,20 @@ def markdown_summary(result: dict) -> str:
         lines += ["", f"Reference: the exact posterior under the simulator's own prior (goal uniform in the 8 m "
                       f"square at 3 m or more from the start, on {grid['step_m']:g} m cells with {grid['n_headings']} "
                       f"headings; (β, γ) uniform), up to {grid['horizon_s']:g} s: what a calibrated belief that "
-                      f"knows where goals lie gets. Share with P(true value) > 0.9 by 1 / 3 / 5 s and the median "
+                      f"knows where goals lie gets; and under a prior flat on a disc around the start, which does "
+                      f"not know the square. Share with P(true value) > 0.9 by 1 / 3 / 5 s and the median "
                       f"distance (m) from its mean goal to the true goal at 1 / 3 / 5 s.", "",
                   "| group | P(true β) > 0.9 by 1 / 3 / 5 s | P(true γ) > 0.9 by 1 / 3 / 5 s | median goal error at 1 / 3 / 5 s |",
                   "|---|---|---|---|"]
-        for label, m in bl.items():
-            b, g, e = m["beta"]["ever_by"], m["gamma"]["ever_by"], m["goal_error_m"]
-            lines.append(f"| {label} | " + " / ".join(_pct(b[t]) for t in ("1", "3", "5")) + " | " +
-                         " / ".join(_pct(g[t]) for t in ("1", "3", "5")) + " | " +
-                         " / ".join(_f(e[t]["median"]) for t in ("1", "3", "5")) + " |")
+        rows = [("square prior", bl)]
+        if result.get("bayes_limit_disc"):
+            rows.append((f"flat on a {grid['disc_radius_m']:g} m disc", result["bayes_limit_disc"]))
+        for prior, lim in rows:
+            for label, m in lim.items():
+                b, g, e = m["beta"]["ever_by"], m["gamma"]["ever_by"], m["goal_error_m"]
+                lines.append(f"| {label}, {prior} | " + " / ".join(_pct(b[t]) for t in ("1", "3", "5")) + " | " +
+                             " / ".join(_pct(g[t]) for t in ("1", "3", "5")) + " | " +
+                             " / ".join(_f(e[t]["median"]) for t in ("1", "3", "5")) + " |")
     de = result.get("de")
     if de:
         s = de["summary"]
@@ -710,6 +728,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--bayes-limit-step", type=float, default=0.5,
                     help="cell size (m) of the exact posterior under the simulator's prior (0: not computed)")
     ap.add_argument("--bayes-limit-headings", type=int, default=8, help="goal headings of that posterior")
+    ap.add_argument("--bayes-limit-disc", type=float, default=10.0,
+                    help="also the exact posterior under a prior flat on this disc (m) around the start, which "
+                         "does not know the square (0: not computed)")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     progress = not args.no_progress
@@ -745,11 +766,15 @@ def main(argv=None) -> dict:
     belief_known = belief_metrics(batch, ref_run, group)
     secs["known_goal_filter"] = time.perf_counter() - t0
 
-    limit = None
+    limit = limit_disc = None
     if args.bayes_limit_step > 0:
         t0 = time.perf_counter()
         limit = bayes_limit(policy, batch, group, step=args.bayes_limit_step, n_headings=args.bayes_limit_headings,
                             progress=progress)
+        if args.bayes_limit_disc > 0:
+            limit_disc = bayes_limit(policy, batch, group, step=args.bayes_limit_step,
+                                     n_headings=args.bayes_limit_headings, progress=progress,
+                                     disc_radius=args.bayes_limit_disc)
         secs["bayes_limit"] = time.perf_counter() - t0
 
     de = None
@@ -786,8 +811,10 @@ def main(argv=None) -> dict:
         "belief": belief,
         "belief_known_goal": belief_known,
         "bayes_limit": limit,
+        "bayes_limit_disc": limit_disc,
         "bayes_limit_grid": {"step_m": args.bayes_limit_step, "n_headings": args.bayes_limit_headings,
-                             "horizon_s": 5.0} if limit else None,
+                             "horizon_s": 5.0, "disc_radius_m": args.bayes_limit_disc if limit_disc else None}
+        if limit else None,
         "de": de,
         "figures": figs,
         "heatmaps": hm_info,

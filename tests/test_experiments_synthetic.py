@@ -35,7 +35,7 @@ fbp = _load("fig_beta_paths")
 def si_result(tmp_path_factory):
     out = tmp_path_factory.mktemp("synthetic")
     res = si.main(["--out", str(out), "--n", "8", "--preset", "small", "--de-tracks", "2", "--stride", "20",
-                   "--t-max", "8", "--heatmap-particles", "200", "--no-progress"])
+                   "--t-max", "8", "--heatmap-particles", "200", "--bayes-limit-step", "1.0", "--no-progress"])
     return out, res
 
 
@@ -127,6 +127,13 @@ def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
     assert_close(p_beta[:, 0], torch.full((len(batch),), 0.5, dtype=torch.float64))
     m0 = (far.double() @ grid[:, :2].double()) / far.double().sum(1, keepdim=True)
     assert_close(err[:, 0], (m0 - batch.goals[:, :2].double()).norm(dim=-1), atol=1e-5)
+    # the prior that does not know the square: flat on a disc around the start, whose mean is the start
+    _, _, err_d, _, _, grid_d, disc = si.bayes_limit_curves(small_policy, batch, horizon=0.4, step=0.25, n_headings=2,
+                                                            return_grid=True, disc_radius=3.0)
+    start_to_goal = (batch.states[:, 0, :2] - batch.goals[:, :2]).double().norm(dim=-1)
+    assert_close(err_d[:, 0], start_to_goal, atol=0.03)
+    d = (grid_d[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1)
+    assert bool((disc == (d <= 3.0)).all()) and int(disc.sum(1).min()) > 400
 
 
 def test_synthetic_inference_bayes_limit_rows(si_result):
@@ -134,7 +141,8 @@ def test_synthetic_inference_bayes_limit_rows(si_result):
     bl = res["bayes_limit"]
     assert bl.keys() == res["belief"].keys()
     md = si.markdown_summary(res)
-    assert "exact posterior under the simulator's own prior" in md
+    assert "exact posterior under the simulator's own prior" in md and "flat on a 10 m disc" in md
+    assert res["bayes_limit_disc"].keys() == bl.keys()
     for m in bl.values():
         assert all(s is None or 0.0 <= s <= 1.0 for s in _shares(m["beta"]))
         assert m["goal_error_m"]["8"]["n"] == 0  # past its 5 s horizon
