@@ -39,6 +39,7 @@ figures. The Markdown is meant for the README.
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 import json
 import math
 import os
@@ -278,8 +279,10 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     filter that does not know the square can at best match it.
 
     With ``disc_radius`` (m) the prior is instead what a filter that does not know the square can
-    assume: goal positions flat on the disc of that radius around the start (cells of a grid
-    around it), headings uniform; ``region`` and ``min_goal_distance`` are then not used.
+    assume: goal positions flat on the disc of that radius around the start, headings uniform;
+    ``region`` and ``min_goal_distance`` are then not used. Each person is then taken in the frame
+    translated to their start (the dynamics, the TTR and the habit prior do not depend on where the
+    frame's origin is), so one grid of cells serves all; the returned grid is in that frame.
 
     Returns:
         ``(p_beta, p_gamma, err, smask, lengths)``: ``P(true beta)``, ``P(true gamma)`` and the distance
@@ -297,13 +300,15 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
         xs = torch.arange(step / 2, region, step, dtype=torch.float64)
         grid = make_goal_grid(xs, xs, heads, dtype=dtype, device=batch.states.device)
         far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) >= min_goal_distance  # (B, K)
-    else:
-        lo = batch.states[:, 0, :2].min(0).values.double() - disc_radius
-        hi = batch.states[:, 0, :2].max(0).values.double() + disc_radius
-        grid = make_goal_grid(torch.arange(float(lo[0]), float(hi[0]) + step, step, dtype=torch.float64),
-                              torch.arange(float(lo[1]), float(hi[1]) + step, step, dtype=torch.float64), heads,
-                              dtype=dtype, device=batch.states.device)
-        far = (grid[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1) <= disc_radius
+    else:  # the model is the same in every translated frame: each person in their own, starting at 0
+        xs = torch.arange(-disc_radius, disc_radius + step / 2, step, dtype=torch.float64)
+        grid = make_goal_grid(xs, xs, heads, dtype=dtype, device=batch.states.device)
+        grid = grid[grid[:, :2].norm(dim=-1) <= disc_radius]
+        origin = batch.states[:, 0, :2].clone()
+        shift = torch.cat([origin, origin.new_zeros(len(batch), 2)], -1)[:, None]
+        batch = replace(batch, states=batch.states - shift, goals=batch.goals - torch.cat(
+            [origin, origin.new_zeros(len(batch), 1)], -1))
+        far = torch.ones(len(batch), grid.shape[0], dtype=torch.bool, device=grid.device)
     if not bool(far.any(1).all()):
         raise ValueError(f"some start has no goal cell {min_goal_distance} m or farther inside the {region} m square")
     cfg = FilterConfig()

@@ -131,9 +131,19 @@ def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
     _, _, err_d, _, _, grid_d, disc = si.bayes_limit_curves(small_policy, batch, horizon=0.4, step=0.25, n_headings=2,
                                                             return_grid=True, disc_radius=3.0)
     start_to_goal = (batch.states[:, 0, :2] - batch.goals[:, :2]).double().norm(dim=-1)
-    assert_close(err_d[:, 0], start_to_goal, atol=0.03)
-    d = (grid_d[None, :, :2] - batch.states[:, 0, None, :2]).norm(dim=-1)
-    assert bool((disc == (d <= 3.0)).all()) and int(disc.sum(1).min()) > 400
+    assert_close(err_d[:, 0], start_to_goal, atol=1e-6)  # the disc's cells are symmetric about the start
+    assert bool(disc.all()) and float(grid_d[:, :2].norm(dim=-1).max()) <= 3.0 and grid_d.shape[0] > 400
+    # each person is taken in their own translated frame, which assumes the policy does not depend on
+    # where the origin is: check that assumption on the observed states and the disc's cells
+    off = torch.tensor([1.3, -0.7], dtype=batch.states.dtype)
+    z = batch.states[:, 3]
+    cells = grid_d[None, ::7].to(z).expand(len(batch), -1, -1)
+    lp = small_policy.log_probs_grid(z, cells, (0.1, 10.0), (0.9, 0.99))
+    lp_moved = small_policy.log_probs_grid(torch.cat([z[:, :2] + off, z[:, 2:]], -1),
+                                           torch.cat([cells[..., :2] + off, cells[..., 2:]], -1), (0.1, 10.0), (0.9, 0.99))
+    assert_close(lp_moved, lp, atol=1e-4)
+    pb_d = si.bayes_limit_curves(small_policy, batch, horizon=1.0, step=1.0, n_headings=4, disc_radius=4.0)[0]
+    assert float((pb_d[:, -1] - 0.5).abs().max()) > 0.01  # the controls moved the belief
 
 
 def test_synthetic_inference_bayes_limit_rows(si_result):
