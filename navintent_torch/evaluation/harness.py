@@ -206,7 +206,10 @@ class EvalConfig:
         filter: the :class:`~navintent_torch.inference.filter.FilterConfig` of our method.
         goal_seed: ``"rings"`` (the filter's spread-out set around the person) or
             ``"train"`` (the goal candidates fitted on training data, as WA-CA's, each with
-            ``goal_headings`` headings) for the initial goal particles.
+            ``goal_headings`` headings) for the initial goal particles; with ``"train"`` they are
+            also the scene prior of the filter's re-draws and goal moves
+            (:class:`~navintent_torch.inference.proposals.ProposalConfig`'s ``scene_fraction``,
+            :class:`~navintent_torch.inference.moves.MoveConfig`).
         n_train_goals: WA-CA goal clusters fitted on training end points.
         goal_headings: headings per candidate goal when ``goal_seed == "train"``.
         coverage_samples: Monte-Carlo samples of the particle HDR threshold.
@@ -393,6 +396,9 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                 beliefs[key] = filters[key].init(d.states[:, 0], generator=gen, goal_candidates=cand,
                                                  state_std=None if sd_all is None else sd_all[:, 0])
         fkey = {m: ("ours" if m in ("pf", "bf") else m) for m in methods if m in model_of}
+        # the training goals are also the scene prior of re-draws and goal moves (a model without a
+        # scene share or moves does not use it)
+        scene = fitted.goal_candidates if config.goal_seed == "train" else None
         waca_b = fitted.waca.init_belief(B, dtype=dtype) if "waca" in methods else None
         t_spent = {m: 0.0 for m in methods}
         t_filter = {k: 0.0 for k in filters}
@@ -402,7 +408,8 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                 for key, flt in filters.items():
                     t0 = time.perf_counter()
                     beliefs[key] = flt.update(beliefs[key], d.states[:, t - 1], d.controls[:, t - 1], mask=valid,
-                                              generator=gen, state_std=None if sd_all is None else sd_all[:, t - 1])
+                                              generator=gen, state_std=None if sd_all is None else sd_all[:, t - 1],
+                                              scene_goals=scene)
                     t_filter[key] += time.perf_counter() - t0
                 if waca_b is not None:
                     t0 = time.perf_counter()

@@ -180,3 +180,37 @@ def test_recent_xy_windows():
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 12), d.measured[active, 13 - n:13])
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 2), d.measured[active, :3])  # fewer at the start
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 0), d.measured[active, :1])
+
+
+@pytest.mark.parametrize("seed_kind", ["train", "rings"])
+def test_the_training_goals_are_the_filters_scene_prior(small_policy, monkeypatch, seed_kind):
+    """With ``goal_seed="train"`` every update gets the training goal candidates as its scene prior
+    (for re-draws and goal moves); with the rings, none."""
+    from navintent_torch import FilterConfig, ForecastConfig, HumanModel
+    from navintent_torch.evaluation import harness
+    seen = []
+    orig = HumanModel.update
+
+    def spy(self, *args, **kwargs):
+        seen.append(kwargs.get("scene_goals"))
+        return orig(self, *args, **kwargs)
+
+    monkeypatch.setattr(HumanModel, "update", spy)
+    d = straight_tracks(B=2, T=14)
+    train = straight_tracks(B=3, T=20)
+    model = HumanModel(small_policy, FilterConfig(n_goals=6), ForecastConfig(n_particles=10))
+    cfg = EvalConfig(horizons=(0.2,), methods=("pf",), warmup=3, stride=5, goal_seed=seed_kind, n_train_goals=2)
+    fitted = []
+    orig_fit = harness._Fitted.__init__
+
+    def keep(self, *a, **k):
+        orig_fit(self, *a, **k)
+        fitted.append(self)
+
+    monkeypatch.setattr(harness._Fitted, "__init__", keep)
+    evaluate(d, model, cfg, train=train, progress=False)
+    assert len(seen) == 13
+    if seed_kind == "train":
+        assert all(s is not None and torch.equal(s, fitted[0].goal_candidates) for s in seen)
+    else:
+        assert all(s is None for s in seen)
