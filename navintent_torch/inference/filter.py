@@ -59,6 +59,9 @@ Goal particles (Eq. 4.15), after the weight update, per trajectory:
    new particle keeps its source's conditional over ``(beta, gamma)``, the
    goal marginal becomes uniform and ``resamples`` is incremented (an ESS of
    exactly ``ess_fraction * G`` is left alone);
+   then, where ``config.moves`` has a window, the resampled trajectories' particles (every
+   trajectory's with ``moves.always``) take Metropolis-Hastings moves over the window of their
+   recent controls (:mod:`~navintent_torch.inference.moves`; the window is kept in the belief);
 3. then (trajectories not re-drawn) a *random walk*
    ``g <- g + N(0, diag(walk_sigma^2))`` on every particle (heading wrapped to
    ``[-pi, pi)``).
@@ -80,7 +83,8 @@ depend on the other trajectories of the batch (a batch of ``B`` gives the same
 numbers as ``B`` runs of one). The re-draw set (and its jitter) is built only on
 steps where some trajectory re-draws; a :class:`TrajectoryRNG` then skips the
 jitter's draw, so its streams do not depend on that, while a ``torch.Generator``
-draws the jitter only on such steps.
+draws the jitter only on such steps. With goal moves, their normals and uniforms are drawn for
+every trajectory at every update, whichever rows move.
 
 The time loop is the only Python loop.
 """
