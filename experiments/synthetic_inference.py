@@ -486,18 +486,19 @@ def _band(ax, times, curves, mask, label, color, min_n):
     ax.fill_between(tt, q1, q3, color=color, alpha=0.2, lw=0)
 
 
-def _median_line(ax, times, curves, mask, color, min_n):
+def _median_line(ax, times, curves, mask, color, min_n, ls="--"):
     n = mask.sum(0)
     med = [float(curves[mask[:, i], i].quantile(0.5)) if int(n[i]) >= min_n else np.nan for i in range(len(times))]
-    ax.plot(times, med, "--", color=color, lw=1.2)
+    ax.plot(times, med, ls, color=color, lw=1.2)
 
 
 def plot_over_time(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor, path, min_n: int = 5,
-                   reference: FilterRun | None = None) -> Path:
+                   reference: FilterRun | None = None, limit: tuple | None = None) -> Path:
     """P(true beta), P(true gamma) and the goal error against time: median and quartile band per group,
     over the trajectories still running (drawn while at least ``min_n`` of a group, or all of a smaller
     group, are). ``reference`` (e.g. :func:`known_goal_run`) adds its medians of P(true beta) and
-    P(true gamma) as dashed lines."""
+    P(true gamma) as dashed lines; ``limit``, the first four of :func:`bayes_limit_curves`, the Bayes
+    limit's medians of all three as dotted lines."""
     p_beta, p_gamma, err, smask = _curves(batch, run)
     ref = _curves(batch, reference) if reference is not None else None
     times = batch.times.cpu().double().numpy()
@@ -514,6 +515,10 @@ def plot_over_time(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor, p
         if ref is not None:
             for ax, c in zip(axes[:2], ref[:2]):
                 _median_line(ax, times, c[sel], smask[sel], colors[i], need)
+        if limit is not None:
+            n1 = limit[0].shape[1]
+            for ax, c in zip(axes, limit[:3]):
+                _median_line(ax, times[:n1], c[sel], limit[3][sel], colors[i], need, ls=":")
     axes[0].set_ylabel("P(true β)")
     axes[1].set_ylabel("P(true γ)")
     axes[2].set_ylabel("|mean goal − true goal| (m)")
@@ -526,6 +531,9 @@ def plot_over_time(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor, p
     axes[0].legend(fontsize=8)
     if ref is not None:
         axes[1].plot([], [], "--", color="gray", label="true goal known (median)")
+    if limit is not None:
+        axes[1].plot([], [], ":", color="gray", label="Bayes limit, the square's prior (median)")
+    if ref is not None or limit is not None:
         axes[1].legend(fontsize=8)
     fig.suptitle("Posterior of the true parameters and goal error over time (median, quartiles; running trajectories)")
     return save_figure(fig, path)
@@ -771,11 +779,12 @@ def main(argv=None) -> dict:
     belief_known = belief_metrics(batch, ref_run, group)
     secs["known_goal_filter"] = time.perf_counter() - t0
 
-    limit = limit_disc = None
+    limit = limit_disc = limit_curves = None
     if args.bayes_limit_step > 0:
         t0 = time.perf_counter()
-        limit = bayes_limit(policy, batch, group, step=args.bayes_limit_step, n_headings=args.bayes_limit_headings,
-                            progress=progress)
+        limit_curves = bayes_limit_curves(policy, batch, step=args.bayes_limit_step,
+                                          n_headings=args.bayes_limit_headings, progress=progress)
+        limit = curve_metrics(batch, *limit_curves[:4], group, lengths=limit_curves[4])
         if args.bayes_limit_disc > 0:
             limit_disc = bayes_limit(policy, batch, group, step=args.bayes_limit_step,
                                      n_headings=args.bayes_limit_headings, progress=progress,
@@ -795,7 +804,7 @@ def main(argv=None) -> dict:
 
     t0 = time.perf_counter()
     figs = {"belief_over_time": str(plot_over_time(batch, run, group, out_dir / "belief_over_time.png",
-                                                   reference=ref_run))}
+                                                   reference=ref_run, limit=limit_curves))}
     hm_path, hm_info = plot_heatmaps(policy, batch, run, group, out_dir / "heatmaps.png",
                                      n_particles=args.heatmap_particles, seed=args.seed)
     figs["heatmaps"] = str(hm_path)
