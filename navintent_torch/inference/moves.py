@@ -126,6 +126,12 @@ def push_window(belief: Belief, window: int, num_controls: int, states: torch.Te
     pad = CORNERS - C
     idx = torch.cat([idx, idx.new_zeros(B, pad)], 1)
     lw = torch.cat([log_wts.to(dtype), log_wts.new_full((B, pad), -math.inf).to(dtype)], 1)
+    # one layout whatever the corners' order or how many the caller kept: live corners by index, then
+    # the zero-weight ones as index 0 (so a person's window does not depend on the rest of the batch)
+    dead = ~torch.isfinite(lw)
+    order = torch.argsort(torch.where(dead, torch.full_like(idx, num_controls), idx), dim=1, stable=True)
+    idx = torch.where(dead, torch.zeros_like(idx), idx).gather(1, order)
+    lw = lw.gather(1, order)
     lp = torch.zeros(B, num_controls, dtype=dtype, device=device) if log_prior is None else log_prior.to(dtype)
 
     def shift(old, new):

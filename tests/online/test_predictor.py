@@ -168,12 +168,18 @@ def _frames_of(people):
     return frames
 
 
-@pytest.mark.parametrize("extended", [False, True, "bank", "last_step"], ids=["thesis", "extended", "bank", "last_step"])
+@pytest.mark.parametrize("extended", [False, True, "bank", "last_step", "moves"],
+                         ids=["thesis", "extended", "bank", "last_step", "moves"])
 def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
     """``bank`` / ``last_step``: a model starting from the noise bank / the last two positions,
     against the batch path given the loader's ``measured`` positions (irregular detections moved to
-    the steps by the same rule)."""
+    the steps by the same rule). ``moves``: goal moves at every update (the window travels with each
+    person's slot)."""
     model_h04 = _model(small_table, h=0.4, extended=bool(extended))
+    if extended == "moves":
+        from navintent_torch.inference.moves import MoveConfig
+        model_h04 = HumanModel(model_h04.policy, replace(model_h04.config, moves=MoveConfig(window=4, always=True)),
+                               model_h04.forecast, name="moves")
     if extended in ("bank", "last_step"):
         model_h04 = HumanModel(model_h04.policy, model_h04.config,
                                replace(model_h04.forecast, start="noise_bank" if extended == "bank" else "last_step",
@@ -190,6 +196,8 @@ def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
     assert n == sum(len(t) for t in tracks)
     assert pred.stats["people_created"] == 4 and pred.stats["model_updates"] > 0
     assert pred.stats["detections_held_back"] == 1 and pred.stats["gate_resets"] == 0
+    if extended == "moves":
+        assert int(pred.state_dict()["belief"]["moves"].sum()) > 0
 
 
 def _zara_cut(tmp_path, t0=60.0, dur=16.0):
@@ -430,7 +438,12 @@ def test_bad_frames_raise_and_change_nothing(model_h02):
 
 
 # -- restart, memory, slots ------------------------------------------------------------------------
-def test_restart_from_state_dict_gives_identical_forecasts(model_h02):
+@pytest.mark.parametrize("moves", [False, True], ids=["thesis", "moves"])
+def test_restart_from_state_dict_gives_identical_forecasts(model_h02, moves):
+    if moves:  # goal moves at every update: their window is part of the saved state
+        from navintent_torch.inference.moves import MoveConfig
+        model_h02 = HumanModel(model_h02.policy, replace(model_h02.config, moves=MoveConfig(window=3, always=True)),
+                               model_h02.forecast, name="moves")
     frames = _crowd(n=6, duration=10.0, stay=3.0, dropout=0.1, jitter=0.04, reuse_ids=True, seed=4)
     a = OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(capacity=2, seed=9), dtype=torch.float64)
     half = len(frames) // 2
