@@ -763,7 +763,8 @@ def main(argv=None) -> dict:
     config = FilterConfig(n_goals=args.n_goals, proposals=ProposalConfig(motion_fraction=args.motion_fraction,
                                                    refresh_fraction=args.refresh_fraction,
                                                    heading_offsets=tuple(float(x) for x in args.heading_offsets.split(",")),
-                                                   scene_fraction=args.scene_fraction if args.scene_goals else 0.0),
+                                                   scene_fraction=min(args.scene_fraction, 1.0 - args.motion_fraction)
+                                                   if args.scene_goals else 0.0),
                           walk_sigma=_triple(args.walk_sigma, "--walk-sigma"),
                           moves=MoveConfig(window=args.move_window, sweeps=args.move_sweeps,
                                            step_std=_triple(args.move_step, "--move-step"), radius=args.move_radius,

@@ -103,7 +103,7 @@ from ..model.policy import check_policy
 from .belief import Belief, select
 from .controls import control_grid, interpolation_weights
 from .fused_step import filter_terms
-from .moves import MoveConfig, empty_window, move_goals, push_window
+from .moves import MoveConfig, empty_window, move_goals, push_window, window_log_likelihood
 from .proposals import ProposalConfig, _cover_index, motion_set, redraw_set
 from .resampling import effective_sample_size, resample_belief
 from .rng import TrajectoryRNG, _check_generator, _normal, _uniform
@@ -369,6 +369,10 @@ class IntentFilter(torch.nn.Module):
         if bool(bad.any()):
             raise ValueError(f"states contains NaN or inf (first bad trajectory {int(bad.nonzero()[0])})")
         cfg = self.config
+        mv = cfg.moves
+        if mv.enabled and (belief.window != mv.window or belief.window_log_prior.shape[-1] != self.num_controls):
+            # a belief made without this window (another filter's): it starts empty, for every row
+            belief = replace(belief, **empty_window(B, mv.window, self.num_controls, dtype, device))
 
         betas = belief.betas.to(dtype)
         # the habit prior's row log p0(u | speed, previous control), one per trajectory (None without one)
@@ -381,7 +385,6 @@ class IntentFilter(torch.nn.Module):
         zeta = (1.0 - cfg.zeta_smoothing) * belief.zeta + cfg.zeta_smoothing * zeta_now
         observed = controls if controls.is_floating_point() else self.policy.controls.to(dtype)[controls]
         new = replace(belief, log_w=log_w, zeta=zeta, last_control=observed.to(dtype))
-        mv = cfg.moves
         if mv.enabled:  # the window of the goal moves
             new = push_window(new, mv.window, self.num_controls, states, idx, wts.log(), lp0, mask)
 
@@ -419,6 +422,8 @@ class IntentFilter(torch.nn.Module):
                 fresh = replace(new, goals=self.spread_goals(states, G, gen, heading_std, scene_goals),
                                 log_w=self.prior_log_w(B, G, dtype, device),
                                 zeta=torch.zeros_like(zeta), redraws=belief.redraws + 1)
+                if mv.enabled:  # the prior holds no evidence, so neither may the window the moves read
+                    fresh = replace(fresh, window_valid=torch.zeros_like(fresh.window_valid))
                 new = select(redraw, fresh, new)
             elif isinstance(gen, TrajectoryRNG) and any(j > 0 for j in cfg.redraw_jitter):
                 gen.skip()  # the jitter draw of spread_goals: the streams stay those of a batch that re-draws
@@ -427,7 +432,8 @@ class IntentFilter(torch.nn.Module):
     def _refresh(self, belief: Belief, states: torch.Tensor, n: int, heading_std) -> Belief:
         """Replace each trajectory's ``n`` least probable goal particles by :func:`motion_set`
         proposals at ``states``; they share the replaced particles' total probability equally, with
-        the prior's (beta, gamma) conditional. Deterministic (no random draw)."""
+        the prior's (beta, gamma) conditional (times the window's likelihood at their goals, where the
+        filter makes goal moves, which read it). Deterministic (no random draw)."""
         B, G = belief.goals.shape[:2]
         cfg = self.config
         log_m = torch.logsumexp(belief.log_w, dim=(2, 3))  # (B, G)
@@ -437,8 +443,13 @@ class IntentFilter(torch.nn.Module):
                            cfg.proposals.heading_offsets)  # (B, n, 3)
         goals = belief.goals.scatter(1, idx[..., None].expand(B, n, 3), fresh)
         lp = self.config.log_prior(belief.log_w.dtype, belief.log_w.device)  # (Nb, Ng)
-        w_new = (mass - math.log(n))[:, None, None, None] + lp[None, None]  # (B, 1, Nb, Ng)
-        log_w = belief.log_w.scatter(1, idx[..., None, None].expand(B, n, *lp.shape), w_new.expand(B, n, *lp.shape))
+        cond = lp[None, None].expand(B, n, *lp.shape)
+        if cfg.moves.enabled and belief.window > 0:  # the moves read the window's evidence off the
+            # conditional, so the new particles' conditional holds it: prior x window likelihood
+            cond = cond + window_log_likelihood(self.policy, belief, fresh)
+            cond = cond - torch.logsumexp(cond, dim=(2, 3), keepdim=True)
+        w_new = (mass - math.log(n))[:, None, None, None] + cond  # (B, n, Nb, Ng)
+        log_w = belief.log_w.scatter(1, idx[..., None, None].expand(B, n, *lp.shape), w_new)
         finite = torch.isfinite(mass)  # a row whose replaced particles had no mass keeps the zeros
         log_w = torch.where(finite[:, None, None, None], log_w, belief.log_w)
         goals = torch.where(finite[:, None, None], goals, belief.goals)

@@ -23,8 +23,11 @@ positions (headings flat), so that the particles stay where that scene's people 
 ``sweeps`` sweeps each particle keeps its goal-marginal weight and its ``(beta, gamma)`` conditional
 becomes ``softmax(c_i + L_W(g_i))`` at its final goal.
 
-With no random walk and a window at least as long as the track, ``c_i`` is the prior and each
-sweep leaves the exact static-goal posterior (flat on the disc) invariant: the particles are then
+The window must hold no evidence the particles' conditionals lack: the filter clears it on a
+re-draw (whose particles start from the prior) and gives renewed particles (``refresh_fraction``)
+the window's likelihood in their conditional. With no random walk, no re-draws and a window at
+least as long as the track, ``c_i`` is the prior and each sweep leaves the exact static-goal
+posterior (flat on the disc) invariant: the particles are then
 a resample-move sampler of it. With the filter's random walk, or a window shorter than the track,
 the target is an approximation (older evidence enters through ``c_i`` only). A window of 0 (the
 default, and the thesis) makes no moves.

@@ -217,3 +217,38 @@ def test_a_checkpoint_keeps_the_move_settings(small_table, tmp_path):
     model = HumanModel(base.policy, replace(base.config, moves=mv), base.forecast, name="moves")
     back = load_human_model(save_human_model(tmp_path / "m.pt", model), table=small_table, progress=False)
     assert back.config.moves == mv and back.config == model.config
+
+
+def test_a_redraw_clears_the_window_and_a_renewal_carries_its_evidence(policy64, data):
+    """The moves read the window's evidence off each particle's conditional: re-drawn particles (the
+    prior) get an empty window; renewed ones get the prior times the window's likelihood."""
+    from navintent_torch.inference.proposals import ProposalConfig
+    B = len(data)
+    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), ess_fraction=0.0, zeta_threshold=math.inf,
+                       proposals=ProposalConfig(refresh_fraction=0.2), moves=MoveConfig(window=5))
+    filt = IntentFilter(policy64, cfg)
+    bel = filt.init(data.states[:, 0], generator=0)
+    for t in range(3):
+        new = filt.update(bel, data.states[:, t], data.control_indices[:, t], generator=0)
+        renewed = ~(new.goals == bel.goals).all(-1)  # (B, G): the particles the renewal replaced
+        assert int(renewed.sum(1).min()) == round(0.2 * cfg.n_goals)
+        cond = new.log_w - torch.logsumexp(new.log_w, dim=(2, 3), keepdim=True)
+        want = window_log_likelihood(policy64, new, new.goals) + cfg.log_prior(torch.float64)
+        want = want - torch.logsumexp(want, dim=(2, 3), keepdim=True)
+        assert_close(cond[renewed], want[renewed], atol=1e-9, rtol=0)
+        bel = new
+    # a re-draw at every step: the re-drawn rows' windows are empty, their weights the prior's
+    red = IntentFilter(policy64, replace(cfg, zeta_threshold=0.0, proposals=ProposalConfig()))
+    b0 = red.init(data.states[:, 0], generator=0)
+    b1 = red.update(b0, data.states[:, 0], data.control_indices[:, 0], generator=0)
+    redrawn = b1.redraws == 1
+    assert int(redrawn.sum()) > 0 and bool((b1.window_valid.any(1) == ~redrawn).all())
+
+
+def test_a_belief_without_the_window_takes_a_partly_masked_update(policy64, data):
+    plain = IntentFilter(policy64, FilterConfig()).init(data.states[:, 0], generator=0)
+    filt = IntentFilter(policy64, FilterConfig(moves=MoveConfig(window=3)))
+    mask = torch.tensor([True, False, True, True])
+    new = filt.update(plain, data.states[:, 0], data.control_indices[:, 0], mask=mask, generator=0)
+    assert new.window == 3 and new.window_valid[:, -1].tolist() == mask.tolist()
+    assert not bool(new.window_valid[:, :-1].any())
