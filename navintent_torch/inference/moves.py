@@ -19,7 +19,10 @@ the window, which the move keeps as a constant in ``g``. The goal prior is flat 
 ``radius`` m around the person's current position: proposals outside it are refused. Where the user
 supplies a scene prior (goal poses ``s_k`` from earlier tracks of the same scene), the prior inside
 the disc is instead the kernel density ``(1/K) sum_k N(g_xy; s_k, scene_bandwidth^2 I)`` of their
-positions (headings flat), so that the particles stay where that scene's people went. After
+positions (headings flat), so that the particles stay where that scene's people went. The disc
+is centred on the position of the update's state and so travels with the person, and the scene
+density is the user's knowledge rather than the filter's own proposals: either way the moves pull
+the particles toward that prior's posterior, which is the intent. After
 ``sweeps`` sweeps each particle keeps its goal-marginal weight and its ``(beta, gamma)`` conditional
 becomes ``softmax(c_i + L_W(g_i))`` at its final goal.
 
