@@ -386,7 +386,7 @@ class IntentFilter(torch.nn.Module):
         observed = controls if controls.is_floating_point() else self.policy.controls.to(dtype)[controls]
         new = replace(belief, log_w=log_w, zeta=zeta, last_control=observed.to(dtype))
         if mv.enabled:  # the window of the goal moves
-            new = push_window(new, mv.window, self.num_controls, states, idx, wts.log(), lp0, mask)
+            new = push_window(new, states, idx, wts.log(), lp0, mask)
 
         # resampling (where the goal marginal has degenerated)
         need = torch.zeros(B, dtype=torch.bool, device=device)

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
@@ -105,15 +105,14 @@ def empty_window(B: int, window: int, num_controls: int, dtype, device) -> dict:
                 window_valid=torch.zeros(B, window, dtype=torch.bool, device=device))
 
 
-def push_window(belief: Belief, window: int, num_controls: int, states: torch.Tensor, idx: torch.Tensor,
-                log_wts: torch.Tensor, log_prior: torch.Tensor | None, observed: torch.Tensor) -> Belief:
+def push_window(belief: Belief, states: torch.Tensor, idx: torch.Tensor, log_wts: torch.Tensor,
+                log_prior: torch.Tensor | None, observed: torch.Tensor) -> Belief:
     """The belief with one observed step appended to its window (the oldest slot dropped).
 
     Args:
-        belief: ``B`` trajectories; a window of another width or control count starts empty.
-        window: ``W``, the slots kept.
-        num_controls: ``U``, the policy's controls.
-        states: ``(B, 4)`` the states the controls were taken from.
+        belief: ``B`` trajectories with a window of ``W >= 1`` slots for ``U`` controls
+            (:func:`empty_window`; the filter gives a belief without one an empty one).
+        states: ``(B, 4)`` the states (m, m, rad, m/s) the controls were taken from.
         idx: ``(B, C)`` int64 grid controls (``C <= 4``), ``log_wts (B, C)`` their log-weights.
         log_prior: ``(B, U)`` the habit prior's rows, or ``None`` (no habit prior: zeros).
         observed: ``(B,)`` bool, whether the step was observed (else the slot is marked empty).
@@ -121,11 +120,13 @@ def push_window(belief: Belief, window: int, num_controls: int, states: torch.Te
     Returns:
         A new :class:`Belief` (the input is not modified).
     """
-    from dataclasses import replace
     B = states.shape[0]
     dtype, device = belief.log_w.dtype, belief.log_w.device
-    if belief.window != window or belief.window_log_prior.shape[-1] != num_controls:
-        belief = replace(belief, **empty_window(B, window, num_controls, dtype, device))
+    num_controls = belief.window_log_prior.shape[-1]
+    if belief.window < 1:
+        raise ValueError("the belief has no window to push to (see empty_window)")
+    if log_prior is not None and tuple(log_prior.shape) != (B, num_controls):
+        raise ValueError(f"log_prior must be ({B}, {num_controls}) for this window, got {tuple(log_prior.shape)}")
     C = idx.shape[1]
     if C > CORNERS:
         raise ValueError(f"at most {CORNERS} grid controls per step, got {C}")
@@ -202,7 +203,6 @@ def move_goals(policy, belief: Belief, states: torch.Tensor, config: MoveConfig,
         The moved :class:`Belief`: new goals, each particle's goal-marginal weight kept, its
         ``(beta, gamma)`` conditional at its final goal, ``moves`` counting the accepted proposals.
     """
-    from dataclasses import replace
     B, G = belief.goals.shape[:2]
     dtype = belief.log_w.dtype
     std = torch.tensor(config.step_std, dtype=dtype, device=belief.goals.device)

@@ -196,6 +196,14 @@ def test_window_fields_are_checked_and_carried():
     assert full.to(torch.float64).window_valid.dtype == torch.bool
     with pytest.raises(ValueError, match="window_controls must be"):
         Belief(**kw, **{**win, "window_controls": torch.zeros(B, 3, 4, dtype=torch.int64)})
+    from navintent_torch.inference.moves import push_window
+    step = (torch.zeros(B, 4), torch.zeros(B, 1, dtype=torch.int64), torch.zeros(B, 1))
+    with pytest.raises(ValueError, match="no window"):
+        push_window(bel, *step, None, torch.ones(B, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"log_prior must be \(2, 5\)"):
+        push_window(full, *step, torch.zeros(B, 4), torch.ones(B, dtype=torch.bool))
+    pushed = push_window(full, *step, None, torch.tensor([True, False]))
+    assert pushed.window_valid[:, -1].tolist() == [True, False] and pushed.window_log_weights[0, -1, 1] == -math.inf
 
 
 @pytest.mark.parametrize("kwargs, match", [
