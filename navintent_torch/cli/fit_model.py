@@ -21,12 +21,21 @@ def add_fit_model(sub) -> None:
     p.add_argument("--preset", default="default", choices=["small", "coarse", "default", "fine"])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quick", action="store_true", help="a smaller search")
+    p.add_argument("--fit-overrides", default=None, metavar="JSON",
+                   help="FitModelConfig fields over the search, a JSON object, e.g. "
+                        "'{\"habit_speed_quantiles\": [[0.25, 0.5, 0.75]]}'")
     p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.add_argument("--quiet", action="store_true")
 
     def run(args):
+        overrides = None
+        if args.fit_overrides:
+            try:
+                overrides = json.loads(args.fit_overrides)
+            except json.JSONDecodeError as e:
+                raise ValueError(f"--fit-overrides is not JSON: {e}") from None
         res = fit_model_command(args.dataset, args.data, args.out, args.holdout, args.split, args.preset, args.seed,
-                                quick=args.quick, force=args.force, progress=not args.quiet)
+                                quick=args.quick, force=args.force, progress=not args.quiet, overrides=overrides)
         print(json.dumps({k: res[k] for k in ("out", "chosen", "validation", "seconds")}, indent=2, default=str))
         return 0
     p.set_defaults(func=run)

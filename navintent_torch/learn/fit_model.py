@@ -4,7 +4,8 @@
 :class:`~navintent_torch.inference.human_model.HumanModel` that the thesis fixes by hand:
 
 1. **the habit prior** ``p0(u | c)`` (:mod:`navintent_torch.model.habit`): its conditioning
-   (state-free or Markov in the previous control, with or without speed bins) and pseudo-count,
+   (state-free or Markov in the previous control, with or without speed bins, fixed ones or at
+   quantiles of the training speeds) and pseudo-count,
    by the held-out log-likelihood of the validation controls under ``p0`` alone; counts from the
    fitting tracks (:mod:`navintent_torch.learn.habit`);
 2. **the goal family and the preferred speed**: the TTR target (the goal pose at rest, or a
@@ -29,7 +30,7 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
    the worst horizon, where the misses differ by more than one standard error of the validation
    coverage (:func:`coverage_bin`), else the lower NLL over the horizons (:func:`_forecast_better`);
 6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
-   prior of 1. and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
+   prior of 1. (and, with ``habit_speed_quantiles``, its best at quantile speed bins) and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
    tracker's noisy controls favours a Markov prior and a large beta, which forecast worse over
    many steps);
 7. **the point forecast**: the particles' mean or their geometric median, by the validation ADE
@@ -62,7 +63,7 @@ from ..model.habit import HabitPrior, HabitSettings
 from ..model.policy import BoltzmannPolicy
 from ..model.ttr import PRESETS, TTRTable, load_or_build
 from ..model.value import QFunction
-from .habit import fit_habit, habit_log_likelihood
+from .habit import fit_habit, habit_log_likelihood, speed_quantile_edges
 
 # the checkpoints' home is .model_checkpoints; re-exported here (same names from the same places)
 from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, load_human_model, save_human_model
@@ -82,6 +83,13 @@ class FitModelConfig:
         observed: states the filter sees before a forecast when ``episode`` is set (8 on ETH/UCY).
         max_pieces: at most this many fitting and validation pieces (a seeded subsample).
         habit_kinds, habit_speed_edges, pseudo_counts: the habit prior's candidates.
+        habit_speed_quantiles: further speed-bin candidates of the habit, each a set of quantile
+            levels of the habit's fitting speeds (:func:`~navintent_torch.learn.habit.speed_quantile_edges`;
+            say ``((0.25, 0.5, 0.75),)`` for the quartiles), so the bins follow the people at hand
+            (a shopper at 0.25 m/s, a street walker at 1.3 m/s) where the fixed
+            ``habit_speed_edges`` suit one of them. Step 1 ranks them with the rest; step 6
+            forecasts each kind's best prior at the fixed edges and its best at quantile bins. Default ``()``, none:
+            measured as not helping (README, "What did not help").
         habit_persistences: a Markov habit's persistence candidates (``HabitSettings.persistence``):
             step 1 counts the plain chain (1); each other value is one more habit of step 6, chosen
             by its forecast like the kinds.
@@ -154,6 +162,7 @@ class FitModelConfig:
     max_pieces: int = 400
     habit_kinds: tuple[str, ...] = ("state_free", "markov")
     habit_speed_edges: tuple[tuple[float, ...], ...] = ((), (0.4, 0.9, 1.4))
+    habit_speed_quantiles: tuple[tuple[float, ...], ...] = ()
     pseudo_counts: tuple[float, ...] = (0.5, 5.0)
     habit_persistences: tuple[float, ...] = (1.0, 0.75, 0.5)
     habit_em_iterations: tuple[int, ...] = (0,)
@@ -198,6 +207,10 @@ class FitModelConfig:
                      "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
+        for qs in self.habit_speed_quantiles:
+            q = tuple(qs)
+            if not q or any(isinstance(x, bool) or not 0.0 < x < 1.0 for x in q) or any(b <= a for a, b in zip(q, q[1:])):
+                raise ValueError(f"habit_speed_quantiles must hold increasing levels in (0, 1), got {self.habit_speed_quantiles}")
         if len(self.bank_accel_scales) == 0 or any(isinstance(x, bool) or not (float(x) >= 0 and math.isfinite(float(x)))
                                                    for x in self.bank_accel_scales):
             raise ValueError(f"bank_accel_scales must be a non-empty tuple of finite values >= 0, got "
@@ -545,18 +558,25 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     hab_f, hab_v = habit_pieces
     record["n_habit_pieces"] = [hab_f.n, hab_v.n]
     best_h, best_hs, best_ll, best_em = None, None, -math.inf, 0
-    by_kind: dict = {}  # the best habit of each kind, for the forecast's own check below
+    by_kind: dict = {}  # the best habit of each kind (and of each kind at quantile bins), for step 6
     scores = []
+    edge_sets = [(tuple(e), False) for e in cfg.habit_speed_edges]
+    for qs in cfg.habit_speed_quantiles:  # bins at quantiles of the habit's own fitting speeds
+        e = speed_quantile_edges(hab_f.states, hab_f.controls, _observed_mask(hab_f), qs)
+        if all(e != x for x, _ in edge_sets):
+            edge_sets.append((e, True))
+    record["habit_speed_edge_sets"] = [list(e) for e, _ in edge_sets]
     for kind in cfg.habit_kinds:
-        for edges in cfg.habit_speed_edges:
+        for edges, at_quantiles in edge_sets:
             for pc in cfg.pseudo_counts:
                 for em in cfg.habit_em_iterations:
                     hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc)
                     hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs, em_iterations=em)
                     ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
                     scores.append({"habit": _jsonable(asdict(hs)), "em_iterations": em, "val_ll": ll})
-                    if ll > by_kind.get(kind, (None, None, -math.inf))[2]:
-                        by_kind[kind] = (hp, hs, ll, em)
+                    key = f"{kind} at quantiles" if at_quantiles else kind
+                    if ll > by_kind.get(key, (None, None, -math.inf))[2]:
+                        by_kind[key] = (hp, hs, ll, em)
                     if ll > best_ll:
                         best_h, best_hs, best_ll, best_em = hp, hs, ll, em
     record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs)),
@@ -704,13 +724,13 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     # what forecasts many steps ahead; each kind's best prior (a Markov one also at each other
     # persistence) and each grid, the rest kept, each compared with its own spread (tuned as in 5.:
     # a structure is worth its calibrated forecast)
-    if "markov" in by_kind:
-        mhs, mem = by_kind["markov"][1], by_kind["markov"][3]
+    for key in [k for k in by_kind if k.startswith("markov")]:
+        mhs, mem = by_kind[key][1], by_kind[key][3]
         for lam in cfg.habit_persistences:
             if lam != mhs.persistence:
                 hs_l = replace(mhs, persistence=float(lam))
-                by_kind[f"markov {lam:g}"] = (fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls,
-                                                        hs_l, em_iterations=mem), hs_l, None, mem)
+                by_kind[f"{key} {lam:g}"] = (fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls,
+                                                       hs_l, em_iterations=mem), hs_l, None, mem)
     tried = [{"habit": _jsonable(asdict(best_hs)), "em_iterations": best_em, "betas": _jsonable(state["betas"]),
               "spread": _jsonable(spread),
               **_jsonable(sc)}]
@@ -738,7 +758,8 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                             "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]),
                                        "spread": _jsonable(spread)}})
     say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}"
-        f"{f' (persistence {best_hs.persistence:g})' if best_hs.kind == 'markov' else ''}, betas {tuple(state['betas'])}, spread "
+        f"{f' (persistence {best_hs.persistence:g})' if best_hs.kind == 'markov' else ''}"
+        f"{f', speed bins {best_hs.speed_edges}' if best_hs.speed_edges else ''}, betas {tuple(state['betas'])}, spread "
         f"{spread} -> forecast NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f} (miss of the band "
         f"{sc['coverage_miss']:.3f})")
 

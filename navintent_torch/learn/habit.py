@@ -20,7 +20,7 @@ from ..model.control_grid import control_grid, interpolation_weights
 from ..model.habit import HabitPrior, HabitSettings
 from ..utils.validation import check_int
 
-__all__ = ["transition_counts", "fit_habit", "habit_log_likelihood"]
+__all__ = ["transition_counts", "fit_habit", "habit_log_likelihood", "speed_quantile_edges"]
 
 
 def _valid_controls(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -123,6 +123,43 @@ def fit_habit(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor |
         counts = transition_counts(states, controls, mask, control_set, settings, log_table=hp.chain_log_table)
         hp = HabitPrior.from_counts(counts.to(control_set.dtype), control_set, settings)
     return hp
+
+
+def speed_quantile_edges(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
+                         quantiles, resolution: float = 0.01) -> tuple[float, ...]:
+    """Speed bin edges (m/s) at ``quantiles`` of the speeds at which the valid controls were taken.
+
+    Args:
+        states, controls, mask: as :func:`transition_counts` (``(B, T, 4)``, ``(B, T-1, 2)``,
+            ``(B, T)`` or ``None``); control ``t`` is taken at speed ``states[:, t, 3]``.
+        quantiles: increasing levels in ``(0, 1)``, e.g. ``(0.25, 0.5, 0.75)`` for bins of equal mass.
+        resolution: edges are rounded to this many m/s (> 0), so a fit's record and checkpoint hold
+            short numbers.
+
+    Returns:
+        Strictly increasing positive edges for :class:`~navintent_torch.model.habit.HabitSettings`:
+        rounded, repeats and edges at or below 0 dropped (the speed of people at rest), so fewer
+        than ``len(quantiles)`` where the speeds pile up; ``()`` where none is left.
+
+    Raises:
+        ValueError: quantiles not increasing in ``(0, 1)``, a resolution not > 0, or no valid control.
+    """
+    q = [float(x) for x in quantiles]
+    if not q or any(not 0.0 < x < 1.0 for x in q) or any(b <= a for a, b in zip(q, q[1:])):
+        raise ValueError(f"quantiles must be increasing levels in (0, 1), got {tuple(quantiles)}")
+    if not (resolution > 0 and math.isfinite(resolution)):
+        raise ValueError(f"resolution must be a finite number > 0, got {resolution!r}")
+    ok = _valid_controls(states, controls, mask)
+    if not bool(ok.any()):
+        raise ValueError("no valid controls to take speed quantiles of")
+    speeds = states[:, :-1, 3][ok].double()
+    vals = torch.quantile(speeds, torch.tensor(q, dtype=torch.float64))
+    edges = []
+    for v in vals.tolist():
+        e = round(round(v / resolution) * resolution, 6)
+        if e > 0 and (not edges or e > edges[-1]):
+            edges.append(e)
+    return tuple(edges)
 
 
 def habit_log_likelihood(habit: HabitPrior, states: torch.Tensor, controls: torch.Tensor,

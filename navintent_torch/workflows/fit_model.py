@@ -13,7 +13,7 @@ and a JSON summary of every choice beside it (``<out>.json``).
 from __future__ import annotations
 
 import json
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 from ..data import load_paired, split_tracks_by_time
@@ -22,7 +22,7 @@ from ..learn.fit_model import FitModelConfig, fit_human_model, save_human_model
 from ..model.ttr import PRESETS
 from ..utils.paths import default_data_dir
 
-__all__ = ["fit_model_command", "training_tracks", "QUICK_FIT"]
+__all__ = ["fit_model_command", "fit_config", "training_tracks", "QUICK_FIT"]
 
 QUICK_FIT = dict(habit_speed_edges=((),), pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), targets=("pose", "position"), v_maxes=(2.2,),
                  motion_fractions=(0.0, 0.7), beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),),
@@ -62,10 +62,47 @@ def training_tracks(dataset: str, data: str | None, holdout: str | None = None, 
     return out[0], out[1], out[2], out[3], info
 
 
+def _tuples(v):
+    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
+
+
+def fit_config(dataset: str, preset: str = "default", seed: int = 0, quick: bool = False,
+               overrides: dict | None = None) -> FitModelConfig:
+    """The :class:`~navintent_torch.learn.fit_model.FitModelConfig` of ``fit-model``: the whole
+    search (or :data:`QUICK_FIT`'s with ``quick``), the ETH/UCY protocol's pieces for ``eth-ucy``,
+    then ``overrides`` (``{field: value}``, JSON lists taken as tuples) over it.
+
+    Raises:
+        ValueError: an override that is not a field of the config, or a value it refuses (the
+            message names it).
+    """
+    cfg = FitModelConfig(preset=preset, seed=seed)
+    if dataset == "eth-ucy":
+        cfg = replace(cfg, episode=20, observed=8)
+    if quick:
+        cfg = replace(cfg, **QUICK_FIT)
+    if overrides:
+        if not isinstance(overrides, dict):
+            raise ValueError(f"--fit-overrides must be a JSON object of FitModelConfig fields, got {overrides!r}")
+        known = {f.name for f in fields(FitModelConfig)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise ValueError(f"--fit-overrides: unknown FitModelConfig field(s) {bad}; choose from {sorted(known)}")
+        try:
+            cfg = replace(cfg, **{k: _tuples(v) for k, v in overrides.items()})
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"--fit-overrides: {e}") from None
+    return cfg
+
+
 def fit_model_command(dataset: str, data: str | None = None, out: str = "results/model.pt",
                       holdout: str | None = None, split: float = 0.7, preset: str = "default", seed: int = 0,
-                      quick: bool = False, force: bool = False, progress: bool = True) -> dict:
+                      quick: bool = False, force: bool = False, progress: bool = True,
+                      overrides: dict | None = None) -> dict:
     """Fit a human model on a data set's training tracks and save it to ``out`` (see the module docstring).
+
+    ``overrides``: :class:`~navintent_torch.learn.fit_model.FitModelConfig` fields over the search
+    (:func:`fit_config`), checked before any work.
 
     Returns a summary dict (also written to ``<out>.json``)."""
     from ..utils.outputs import check_output_file
@@ -82,12 +119,8 @@ def fit_model_command(dataset: str, data: str | None = None, out: str = "results
     check_seed(seed, "--seed")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    cfg = fit_config(dataset, preset, seed, quick, overrides)
     obs, truth, v_obs, v_truth, info = training_tracks(dataset, data, holdout, split)
-    cfg = FitModelConfig(preset=preset, seed=seed)
-    if dataset == "eth-ucy":
-        cfg = replace(cfg, episode=20, observed=8)
-    if quick:
-        cfg = replace(cfg, **QUICK_FIT)
     model = fit_human_model(obs, truth, val_observed=v_obs, val_truth=v_truth, config=cfg, progress=progress,
                             log=print if progress else None)
     model.info["data"] = dict(info, dataset=dataset)

@@ -167,3 +167,19 @@ def test_fit_model_checks_its_output_first(capsys, tmp_path):
                     "--preset", "small"], "lies under")
     _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--split", "1.5",
                     "--quiet", "--preset", "small"], "--split")
+    for bad, says in (("{nope", "not JSON"), ("[1]", "JSON object"), ('{"habit_speed_quantile": [[0.5]]}', "unknown"),
+                      ('{"habit_speed_quantiles": [[0.5, 0.25]]}', "habit_speed_quantiles")):
+        _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--quiet",
+                        "--preset", "small", "--fit-overrides", bad], says)
+    assert not (tmp_path / "m.pt").exists()
+
+
+def test_fit_config_lays_overrides_over_the_search():
+    from navintent_torch.workflows.fit_model import QUICK_FIT, fit_config
+    base = fit_config("eth-ucy", quick=True)
+    assert (base.episode, base.observed, base.max_pieces) == (20, 8, QUICK_FIT["max_pieces"])
+    cfg = fit_config("eth-ucy", quick=True, overrides={"habit_speed_quantiles": [[0.25, 0.5, 0.75]],
+                                                         "noise_scales": [0.5]})
+    assert cfg.habit_speed_quantiles == ((0.25, 0.5, 0.75),) and cfg.noise_scales == (0.5,)
+    assert cfg.episode == 20 and cfg.tail_fractions == base.tail_fractions
+    assert fit_config("sfu-store-nav").episode is None

@@ -22,7 +22,7 @@ from navintent_torch.learn.fit_model import (
     model_control_log_likelihood,
     save_human_model,
 )
-from navintent_torch.learn.habit import fit_habit, habit_log_likelihood, transition_counts
+from navintent_torch.learn.habit import fit_habit, habit_log_likelihood, speed_quantile_edges, transition_counts
 from navintent_torch.model.habit import HabitPrior, HabitSettings
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.testing import assert_close
@@ -69,6 +69,39 @@ def test_speed_bins(small_q):
     s[0, :, 3] = torch.tensor([0.1, 0.1, 2.0, 2.0])
     counts = transition_counts(s, c, m, ctrl, HabitSettings("state_free", speed_edges=(1.0,)))
     assert float(counts[0, 0, 5]) == 2.0 and float(counts[1, 0, 5]) == 1.0
+
+
+def test_speed_quantile_edges_by_hand():
+    """Edges at quantiles of the speeds the valid controls were taken at: the speed of the last
+    state, a masked state and a control next to a masked or NaN one never count; rounded, at or
+    below zero dropped, repeats merged."""
+    speeds = torch.tensor([[0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 9.0],
+                           [5.0, 5.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]], dtype=torch.float64)
+    states = torch.zeros(2, 11, 4, dtype=torch.float64)
+    states[..., 3] = speeds
+    controls = torch.zeros(2, 10, 2, dtype=torch.float64)
+    mask = torch.ones(2, 11, dtype=torch.bool)
+    mask[1, 3:] = False  # person 1: only the controls at states 0, 1 (5 m/s) count
+    controls[0, 1] = float("nan")  # person 0: the control at state 1 (0 m/s) does not count
+    # valid speeds: 0.0, 0.1, ..., 0.8 (9 values, the 9 m/s of the last state never) and 5.0, 5.0
+    vals = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 5.0, 5.0], dtype=torch.float64)
+    q = (0.25, 0.5, 0.75)
+    want = tuple(round(round(float(v) / 0.01) * 0.01, 6) for v in torch.quantile(vals, torch.tensor(q, dtype=torch.float64)))
+    assert speed_quantile_edges(states, controls, mask, q) == want == (0.25, 0.5, 0.75)
+    assert speed_quantile_edges(states, controls, mask, (0.001, 0.5)) == (0.5,)  # 0.001 m/s rounds to 0: dropped
+    assert speed_quantile_edges(states, controls, mask, (0.01, 0.5)) == (0.01, 0.5)
+    assert speed_quantile_edges(states, controls, mask, (0.9, 0.95)) == (5.0,)  # a repeat merged
+    assert speed_quantile_edges(states, controls, mask, (0.5,), resolution=0.2) == (0.4,)
+    for bad in ((), (0.5, 0.25), (0.0, 0.5), (0.5, 1.0)):
+        with pytest.raises(ValueError, match="quantiles"):
+            speed_quantile_edges(states, controls, mask, bad)
+    with pytest.raises(ValueError, match="resolution"):
+        speed_quantile_edges(states, controls, mask, q, resolution=0.0)
+    with pytest.raises(ValueError, match="no valid controls"):
+        speed_quantile_edges(states, controls, torch.zeros_like(mask), q)
+    with pytest.raises(ValueError, match="habit_speed_quantiles"):
+        FitModelConfig(habit_speed_quantiles=((0.5, 0.25),))
+    assert FitModelConfig(habit_speed_quantiles=()).habit_speed_quantiles == ()
 
 
 def test_habit_log_likelihood_by_hand(small_q):
@@ -184,7 +217,7 @@ def tiny_fit(small_table, small_policy):
                          pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), noise_scales=(1.0, 3.0),
                          control_jitters=((0.0, 0.0), (0.3, 0.2)), tail_fractions=(0.0,), em_iterations=1,
                          spread_particles=40, max_pieces=40, horizons=(0.6, 1.2), habit_em_iterations=(0, 2),
-                         cell_jitters=(False, True))
+                         cell_jitters=(False, True), habit_speed_quantiles=((0.25, 0.5, 0.75),))
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     return model, tracks, cfg
 
@@ -208,9 +241,20 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     # step 6: every (habit kind and persistence, beta grid) pair tried by the forecast (coverage band,
     # then NLL), the best kept
     s6 = next(s for s in rec["steps"] if s["part"] == "habit and beta grid by forecast")
-    pairs = [(c["habit"]["kind"], c["habit"]["persistence"], tuple(c["betas"])) for c in s6["candidates"]]
+    # each kind's best prior with and without the speed bins at the training speeds' quartiles
+    sets = [tuple(e) for e in rec["habit_speed_edge_sets"]]
+    assert len(sets) == 2 and sets[0] == () and len(sets[1]) >= 1
+    assert all(b > a > 0 for a, b in zip(sets[1], sets[1][1:])) and sets[1][0] > 0
+    pairs = [(c["habit"]["kind"], tuple(c["habit"]["speed_edges"]), c["habit"]["persistence"], tuple(c["betas"]))
+             for c in s6["candidates"]]
     assert len(pairs) == len(set(pairs)) and set(pairs) == {
-        (k, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for b in ((0.1, 10.0), (0.0, 1.0))}
+        (k, e, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for e in sets
+        for b in ((0.1, 10.0), (0.0, 1.0))}
+    for c in s6["candidates"]:  # each (kind, bins) group's prior is its best held-out likelihood of step 1
+        group = [x for x in s1["candidates"] if x["habit"]["kind"] == c["habit"]["kind"]
+                 and tuple(x["habit"]["speed_edges"]) == tuple(c["habit"]["speed_edges"])]
+        top_g = max(group, key=lambda x: x["val_ll"])
+        assert c["em_iterations"] == top_g["em_iterations"]
     cfg = tiny_fit[2]
     for c in s6["candidates"]:  # the recorded miss is the worst horizon's distance from the band
         lo, hi = cfg.coverage_band
