@@ -342,6 +342,16 @@ MUTATIONS: tuple[Mutation, ...] = (
              "        return torch.cat([new[:, None], old[:, 1:]], 1)",
              ("tests/inference/test_moves.py::test_window_likelihood_is_the_offline_observation_terms",),
              None, "the newest step overwrites the slot of the oldest-but-one instead of the window shifting"),
+    Mutation("bank-settings-not-the-models", P + "inference/human_model.py",
+             "            bank = noise_bank_posterior(recent_xy.to(states.device), dt, fc.noise_bank)",
+             "            bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)",
+             ("tests/learn/test_fit_model.py::test_checkpoint_round_trip",),
+             None, "the forecast's noise bank is the module default, not the model's own settings"),
+    Mutation("speed-quantile-bins-merged-with-fixed", P + "learn/fit_model.py",
+             '                    key = f"{kind} at quantiles" if at_quantiles else kind',
+             "                    key = kind",
+             ("tests/learn/test_fit_model.py::test_fit_never_worse_than_its_start",),
+             None, "step 6 sees only each kind's best habit, not also its best at the quantile speed bins"),
 )
 
 

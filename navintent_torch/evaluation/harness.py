@@ -40,7 +40,6 @@ import torch
 from ..baselines import WACA, CVBaseline
 from ..inference.filter import FilterConfig
 from ..inference.human_model import ForecastConfig, HumanModel
-from ..inference.noise_bank import DEFAULT_NOISE_BANK
 from ..inference.predict import BF_MAX_STEPS, occupancy_grid, predict_bf
 from ..inference.predictions import GaussianPrediction, GridPrediction, ParticlePrediction
 from ..utils.validation import check_int
@@ -185,7 +184,7 @@ def _recent_xy(d: EvalData, model, active: torch.Tensor, t: int):
         raise ValueError(f"the model {getattr(model, 'name', '')!r} starts its forecast from the latest measured "
                          f"positions (start {fc.start!r}), and the {d.dataset!r} data gives none (EvalData.measured)")
     if fc.start == "noise_bank":
-        return d.measured[active, max(t + 1 - DEFAULT_NOISE_BANK.window, 0): t + 1]
+        return d.measured[active, max(t + 1 - fc.noise_bank.window, 0): t + 1]
     return d.measured[active, max(t - 1, 0): t + 1] if t > 0 else d.measured[active, 0:1].expand(-1, 2, -1)
 
 

@@ -23,7 +23,7 @@ import torch
 from ..model.dynamics import DEFAULT_H
 from .belief import Belief
 from .filter import FilterConfig, IntentFilter
-from .noise_bank import DEFAULT_NOISE_BANK, noise_bank_posterior
+from .noise_bank import DEFAULT_NOISE_BANK, NoiseBankSettings, noise_bank_posterior
 from .predict import _make_generator, predict_pf
 from .predictions import POINT_KINDS, ParticlePrediction
 from .rng import TrajectoryRNG
@@ -88,8 +88,8 @@ class ForecastConfig:
             which does not lag a turn or a change of pace as a smoothing tracker does; the caller
             passes the two positions as ``recent_xy`` (:func:`last_step_states`).
             ``"noise_bank"``: each particle from the noise bank's mixture over the last measured
-            positions (:mod:`~navintent_torch.inference.noise_bank`, its
-            :data:`~navintent_torch.inference.noise_bank.DEFAULT_NOISE_BANK`): a constant-velocity
+            positions (:mod:`~navintent_torch.inference.noise_bank`, with the settings
+            ``noise_bank``): a constant-velocity
             Kalman filter under a grid of acceleration and position noises, weighed per person
             by how well each explains the positions, so smooth tracks start from their last
             step and jittery ones from a smoothed velocity; its position and velocity spread
@@ -115,6 +115,10 @@ class ForecastConfig:
             person whose measured positions wandered off a straight line (a large ``sigma_a``
             posterior) is forecast with a wider spread, a steady walker with a narrower one. 0
             (the default): none. No effect with another start or with one position.
+        noise_bank: the bank's hypotheses, priors and window (a
+            :class:`~navintent_torch.inference.noise_bank.NoiseBankSettings`; default
+            :data:`~navintent_torch.inference.noise_bank.DEFAULT_NOISE_BANK`), part of the model,
+            so a checkpoint keeps the bank it was fitted with. Used with ``start="noise_bank"``.
     """
 
     n_particles: int = 200
@@ -128,8 +132,11 @@ class ForecastConfig:
     habit_start: str = "tracker"
     cell_jitter: bool = False
     bank_accel_scale: float = 0.0
+    noise_bank: NoiseBankSettings = DEFAULT_NOISE_BANK
 
     def __post_init__(self):
+        if not isinstance(self.noise_bank, NoiseBankSettings):
+            raise ValueError(f"noise_bank must be a NoiseBankSettings, got {type(self.noise_bank).__name__}")
         if isinstance(self.bank_accel_scale, bool) or not isinstance(self.bank_accel_scale, (int, float)) \
                 or not (self.bank_accel_scale >= 0 and math.isfinite(self.bank_accel_scale)):
             raise ValueError(f"bank_accel_scale must be a finite number >= 0, got {self.bank_accel_scale!r}")
@@ -273,7 +280,7 @@ class HumanModel(torch.nn.Module):
         sd, starts, accel = None, None, None
         n_seen = None
         if fc.start == "noise_bank":  # measured positions per person in the bank's window (NaN: missed)
-            win = recent_xy[:, -DEFAULT_NOISE_BANK.window:]
+            win = recent_xy[:, -fc.noise_bank.window:]
             n_seen = (~torch.isnan(win).any(-1)).sum(1)
             two = n_seen >= 2
             if bool(two.any()) and not bool(two.all()):
@@ -281,7 +288,7 @@ class HumanModel(torch.nn.Module):
                                            return_all_steps, recent_xy, recent_dt)
         if fc.start == "noise_bank" and bool((n_seen >= 2).all()):  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
-            bank = noise_bank_posterior(recent_xy.to(states.device), dt, DEFAULT_NOISE_BANK)
+            bank = noise_bank_posterior(recent_xy.to(states.device), dt, fc.noise_bank)
             starts, j = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
                                            tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
                                            dtype=states.dtype, heading=states[:, 2], return_hypotheses=True)

@@ -21,6 +21,7 @@ import torch
 from ..inference.filter import FilterConfig
 from ..inference.human_model import ForecastConfig, HumanModel
 from ..inference.moves import MoveConfig
+from ..inference.noise_bank import NoiseBankSettings
 from ..inference.proposals import ProposalConfig
 from ..model.habit import HabitPrior, HabitSettings
 from ..model.policy import BoltzmannPolicy
@@ -55,7 +56,12 @@ def _config_dict(cfg) -> dict:
 
 
 def _tuples(x):
-    return tuple(_tuples(v) for v in x) if isinstance(x, list) else x
+    """JSON lists as tuples, and the strings ``_jsonable`` wrote for non-finite floats as floats, at any depth."""
+    if isinstance(x, list):
+        return tuple(_tuples(v) for v in x)
+    if isinstance(x, str) and x in ("inf", "-inf", "nan"):
+        return float(x)
+    return x
 
 
 def _from_dict(cls, d: dict):
@@ -64,13 +70,13 @@ def _from_dict(cls, d: dict):
     for k, v in d.items():
         if k not in names:
             raise CheckpointError(f"unknown {cls.__name__} field {k!r}")
-        if isinstance(v, str) and v in ("inf", "-inf", "nan"):
-            v = float(v)
         kw[k] = _tuples(v)
     if cls is FilterConfig and isinstance(kw.get("proposals"), dict):
         kw["proposals"] = _from_dict(ProposalConfig, kw["proposals"])
     if cls is FilterConfig and isinstance(kw.get("moves"), dict):
         kw["moves"] = _from_dict(MoveConfig, kw["moves"])
+    if cls is ForecastConfig and isinstance(kw.get("noise_bank"), dict):  # absent in older files: the default
+        kw["noise_bank"] = _from_dict(NoiseBankSettings, kw["noise_bank"])
     return cls(**kw)
 
 

@@ -77,7 +77,6 @@ import torch
 from ..data.kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
 from ..inference.belief import Belief
 from ..inference.human_model import HumanModel
-from ..inference.noise_bank import DEFAULT_NOISE_BANK
 from ..inference.predict import occupancy_grid
 from ..inference.predictions import ParticlePrediction
 from .rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
@@ -259,7 +258,7 @@ class OnlinePredictor:
         model: the :class:`~navintent_torch.inference.human_model.HumanModel`; its step ``model.h``
             is the predictor's tick. Forecasts start from the streaming tracker's states, or, for a
             model whose ``forecast.start`` is ``"noise_bank"``, from the noise bank over each
-            person's positions at the last ``DEFAULT_NOISE_BANK.window`` ticks: at a tick, the
+            person's positions at the last ``model.forecast.noise_bank.window`` ticks: at a tick, the
             person's latest detection the gate accepted since the tick before, moved to the tick's
             time with the tracker's velocity (the detection itself where it is at the tick, as
             ETH/UCY's are), a missed measurement where there was none; people with fewer than two
@@ -363,7 +362,8 @@ class OnlinePredictor:
         self._last_seen = torch.zeros(capacity, dtype=torch.float64, device=dev)
         # the noise bank's positions at the last ticks (NaN: none measured), and each person's latest
         # accepted detection since the last tick (t, x, y; NaN: none)
-        self._recent = torch.full((capacity, DEFAULT_NOISE_BANK.window, 2), math.nan, dtype=torch.float64, device=dev)
+        self._recent = torch.full((capacity, self.model.forecast.noise_bank.window, 2), math.nan, dtype=torch.float64,
+                                  device=dev)
         self._det = torch.full((capacity, 3), math.nan, dtype=torch.float64, device=dev)
 
     _SLOT_FIELDS = ("_ids", "_occupied", "_birth", "_seeds", "_fseeds", "_counters", "_last_seen", "_recent", "_det")

@@ -180,6 +180,10 @@ def test_recent_xy_windows():
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 12), d.measured[active, 13 - n:13])
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 2), d.measured[active, :3])  # fewer at the start
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 0), d.measured[active, :1])
+    from dataclasses import replace
+    m4 = _M("noise_bank")  # the model's own bank window
+    m4.forecast = ForecastConfig(start="noise_bank", noise_bank=replace(DEFAULT_NOISE_BANK, window=4))
+    assert torch.equal(_recent_xy(d, m4, active, 12), d.measured[active, 9:13])
 
 
 @pytest.mark.parametrize("seed_kind", ["train", "rings"])

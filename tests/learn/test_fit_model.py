@@ -336,6 +336,30 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     last = HumanModel(model.policy, model.config, replace(model.forecast, start="last_step"), name="fit")
     back = load_human_model(save_human_model(tmp_path / "last.pt", last), table=small_table)
     assert back.forecast.start == "last_step" and back.forecast == last.forecast
+    # the noise bank's settings travel with the model (a prior, a window): the same forecast back;
+    # a file from before the field loads with the default bank, as it was fitted with
+    from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK, NoiseBankSettings
+    nb = NoiseBankSettings(accel_stds=(0.1, 1.0), meas_stds=(0.01, 0.05), window=5, log_prior=(0.0, -1.0, -2.0, -math.inf))
+    bm = HumanModel(model.policy, model.config, replace(model.forecast, start="noise_bank", noise_bank=nb), name="fit")
+    back = load_human_model(save_human_model(tmp_path / "bank.pt", bm), table=small_table)
+    assert back.forecast.noise_bank == nb and back.forecast == bm.forecast
+    xy = torch.cumsum(torch.randn(1, 9, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64) * 0.2, 1)
+    zb = torch.tensor([[float(xy[0, -1, 0]), float(xy[0, -1, 1]), 0.0, 1.0]], dtype=z.dtype)
+    q1 = bm.predict(zb, bm.init(zb, 3), 2, generator=7, recent_xy=xy.to(z.dtype))
+    q2 = back.predict(zb, back.init(zb, 3), 2, generator=7, recent_xy=xy.to(z.dtype))
+    bd = HumanModel(model.policy, model.config, replace(bm.forecast, noise_bank=DEFAULT_NOISE_BANK), name="fit")
+    q3 = bd.predict(zb, bd.init(zb, 3), 2, generator=7, recent_xy=xy.to(z.dtype))  # the default bank: another start
+    assert_close(q1[2].states, q2[2].states, atol=1e-6)
+    assert not torch.allclose(q1[2].states[..., :2], q3[2].states[..., :2], atol=1e-3)
+    from navintent_torch.utils.checkpoints import read_versioned, write_versioned
+    from navintent_torch.learn.model_checkpoints import MODEL_FORMAT, MODEL_VERSION
+    raw = read_versioned(tmp_path / "bank.pt", MODEL_FORMAT, MODEL_VERSION, ValueError, "m", remedy="", checksum=True)
+    del raw["forecast"]["noise_bank"]
+    old = load_human_model(write_versioned(tmp_path / "old.pt", raw), table=small_table)
+    assert old.forecast.noise_bank == DEFAULT_NOISE_BANK and old.forecast.start == "noise_bank"
+    from navintent_torch import ForecastConfig
+    with pytest.raises(ValueError, match="noise_bank"):
+        ForecastConfig(noise_bank={"window": 5})
     # a persistent Markov habit travels as its chain and its persistence: the same prior back
     lam = HabitSettings("markov", persistence=0.4)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5

@@ -109,8 +109,7 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
             recent = torch.stack([tracks[b].measured[lo:k + 1] if k else tracks[b].measured[0:1].expand(2, 2)
                                   for b in rows.tolist()]).to(states.dtype)
         if model.forecast.start == "noise_bank":
-            from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
-            lo = max(0, k + 1 - DEFAULT_NOISE_BANK.window)
+            lo = max(0, k + 1 - model.forecast.noise_bank.window)
             if raw is None:  # the loader's measured positions (its rule for detections off the steps)
                 recent = torch.stack([tracks[b].measured[lo:k + 1] for b in rows.tolist()]).to(states.dtype)
             else:
@@ -239,12 +238,15 @@ def test_streaming_noise_bank_equals_batch_on_eth_ucy(tmp_path, model_h04):
     path = _zara_cut(tmp_path, dur=12.0)
     obs, _ = load_paired("eth-ucy", path)
     frames = read_frames("eth-ucy", path)
+    from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
+    nb = replace(DEFAULT_NOISE_BANK, window=5)  # the model's own bank window, not the default's
     bank = HumanModel(model_h04.policy, model_h04.config,
-                      replace(model_h04.forecast, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.4),
+                      replace(model_h04.forecast, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.4,
+                              noise_bank=nb),
                       name="bank")
     pred = OnlinePredictor(bank, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
                            dtype=torch.float64)
-    assert pred.model.forecast.start == "noise_bank"
+    assert pred.model.forecast.start == "noise_bank" and pred._recent.shape[1] == 5
     seen = _stream(pred, frames)
     raw = {(int(i), round(float(t), 6)): xy for t, ids, xys in frames for i, xy in zip(ids, xys)}
 
