@@ -352,6 +352,11 @@ MUTATIONS: tuple[Mutation, ...] = (
              "                    key = kind",
              ("tests/learn/test_fit_model.py::test_fit_never_worse_than_its_start",),
              None, "step 6 sees only each kind's best habit, not also its best at the quantile speed bins"),
+    Mutation("pooled-chain-counted-per-bin", P + "learn/habit.py",
+             "        if settings.pool_chain:  # one chain over all speeds, its counts in every bin's rows",
+             "        if False:  # one chain over all speeds, its counts in every bin's rows",
+             ("tests/learn/test_fit_model.py::test_a_pooled_chain_counts_every_bin_together",),
+             None, "a pooled habit's chain is counted per speed bin after all"),
 )
 
 

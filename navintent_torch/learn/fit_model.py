@@ -90,6 +90,10 @@ class FitModelConfig:
             ``habit_speed_edges`` suit one of them. Step 1 ranks them with the rest; step 6
             forecasts each kind's best prior at the fixed edges and its best at quantile bins. Default ``()``, none:
             measured as not helping (README, "What did not help").
+        habit_pool_chains: for a Markov habit with speed bins, whether its previous-control rows
+            are counted over all bins together (``HabitSettings.pool_chain``): ``(False,)`` (the
+            default) a chain per bin, ``(True,)`` one pooled chain, ``(False, True)`` both, each a
+            candidate of step 1 and its own kind in step 6.
         habit_persistences: a Markov habit's persistence candidates (``HabitSettings.persistence``):
             step 1 counts the plain chain (1); each other value is one more habit of step 6, chosen
             by its forecast like the kinds.
@@ -163,6 +167,7 @@ class FitModelConfig:
     habit_kinds: tuple[str, ...] = ("state_free", "markov")
     habit_speed_edges: tuple[tuple[float, ...], ...] = ((), (0.4, 0.9, 1.4))
     habit_speed_quantiles: tuple[tuple[float, ...], ...] = ()
+    habit_pool_chains: tuple[bool, ...] = (False,)
     pseudo_counts: tuple[float, ...] = (0.5, 5.0)
     habit_persistences: tuple[float, ...] = (1.0, 0.75, 0.5)
     habit_em_iterations: tuple[int, ...] = (0,)
@@ -207,6 +212,9 @@ class FitModelConfig:
                      "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
+        if len(self.habit_pool_chains) == 0 or any(not isinstance(x, bool) for x in self.habit_pool_chains):
+            raise ValueError(f"habit_pool_chains must be a non-empty selection of (False, True), got "
+                             f"{self.habit_pool_chains}")
         for qs in self.habit_speed_quantiles:
             q = tuple(qs)
             if not q or any(isinstance(x, bool) or not 0.0 < x < 1.0 for x in q) or any(b <= a for a, b in zip(q, q[1:])):
@@ -566,19 +574,20 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         if all(e != x for x, _ in edge_sets):
             edge_sets.append((e, True))
     record["habit_speed_edge_sets"] = [list(e) for e, _ in edge_sets]
-    for kind in cfg.habit_kinds:
-        for edges, at_quantiles in edge_sets:
-            for pc in cfg.pseudo_counts:
-                for em in cfg.habit_em_iterations:
-                    hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc)
-                    hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs, em_iterations=em)
-                    ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
-                    scores.append({"habit": _jsonable(asdict(hs)), "em_iterations": em, "val_ll": ll})
-                    key = f"{kind} at quantiles" if at_quantiles else kind
-                    if ll > by_kind.get(key, (None, None, -math.inf))[2]:
-                        by_kind[key] = (hp, hs, ll, em)
-                    if ll > best_ll:
-                        best_h, best_hs, best_ll, best_em = hp, hs, ll, em
+    combos = [(kind, edges, q, pool) for kind in cfg.habit_kinds for edges, q in edge_sets
+              for pool in (cfg.habit_pool_chains if kind == "markov" and edges else (False,))]
+    for kind, edges, at_quantiles, pool in combos:
+        for pc in cfg.pseudo_counts:
+            for em in cfg.habit_em_iterations:
+                hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc, pool_chain=pool)
+                hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs, em_iterations=em)
+                ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
+                scores.append({"habit": _jsonable(asdict(hs)), "em_iterations": em, "val_ll": ll})
+                key = kind + (" at quantiles" if at_quantiles else "") + (" pooled" if pool else "")
+                if ll > by_kind.get(key, (None, None, -math.inf))[2]:
+                    by_kind[key] = (hp, hs, ll, em)
+                if ll > best_ll:
+                    best_h, best_hs, best_ll, best_em = hp, hs, ll, em
     record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs)),
                             "em_iterations": best_em})
     say(f"[fit-model] habit prior: {best_hs.kind}, speed bins {best_hs.speed_edges}, pseudo-count "

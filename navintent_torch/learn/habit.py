@@ -93,7 +93,12 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
         if log_table is not None:
             n = pair.shape[:-2]
             pair = _responsibilities(pair.reshape(*n, 16), lt[flat].reshape(*n, 16)).reshape(pair.shape)
-        counts.index_put_((flat.reshape(-1),), pair.reshape(-1), accumulate=True)
+        if settings.pool_chain:  # one chain over all speeds, its counts in every bin's rows
+            one = torch.zeros(C * U, dtype=torch.float64)
+            one.index_put_(((flat % (C * U)).reshape(-1),), pair.reshape(-1), accumulate=True)
+            counts += one.repeat(S)
+        else:
+            counts.index_put_((flat.reshape(-1),), pair.reshape(-1), accumulate=True)
     return counts.reshape(S, C, U)
 
 

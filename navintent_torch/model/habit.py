@@ -24,7 +24,11 @@ Contexts ``c`` (:class:`HabitSettings`):
   first-order chain, ``0`` forecasts exactly as the state-free prior (a fitted model chooses it by
   its forecast, :mod:`navintent_torch.learn.fit_model`);
 * ``speed_edges``: optionally, the current speed's bin (m/s) as a further context (the rows are
-  per (speed bin, previous control)).
+  per (speed bin, previous control));
+* ``pool_chain`` (Markov with speed bins only): the previous-control rows counted over every speed
+  bin together (one chain, the same in every bin), the "no previous control" row per bin: with a
+  persistence below 1 a person keeps turning as anyone does and otherwise picks a control as people
+  at their speed do, from far fewer numbers than a chain per bin (``35 x 35`` per bin).
 
 The table is stored as log-probabilities ``(S, C, U)`` (``S`` speed bins, ``C`` contexts),
 normalized per row and floored at ``floor`` times the row's largest probability (then
@@ -60,6 +64,8 @@ class HabitSettings:
         persistence: ``lambda`` in ``[0, 1]`` (``kind="markov"`` only; see the module docstring):
             each previous-control row is ``lambda`` times its own estimate plus ``1 - lambda``
             times the "no previous control" row, after the floor. ``1`` is the plain chain.
+        pool_chain: the previous-control rows counted over all speed bins together (``kind="markov"``
+            with ``speed_edges`` only; the module docstring); the table keeps its ``(S, C, U)`` layout.
     """
 
     kind: str = "markov"
@@ -67,6 +73,7 @@ class HabitSettings:
     pseudo_count: float = 1.0
     floor: float = 1e-4
     persistence: float = 1.0
+    pool_chain: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -80,6 +87,11 @@ class HabitSettings:
             raise ValueError(f"floor must lie in (0, 1), got {self.floor}")
         if isinstance(self.persistence, bool) or not 0.0 <= self.persistence <= 1.0:
             raise ValueError(f"persistence must lie in [0, 1], got {self.persistence!r}")
+        if not isinstance(self.pool_chain, bool):
+            raise ValueError(f"pool_chain must be a bool, got {self.pool_chain!r}")
+        if self.pool_chain and (self.kind != "markov" or not self.speed_edges):
+            raise ValueError("pool_chain applies to a markov habit with speed bins only (it pools the "
+                             "previous-control rows over the bins)")
         if self.kind != "markov" and self.persistence != 1.0:
             raise ValueError(f"persistence applies to a markov habit only (kind {self.kind!r} has no previous "
                              f"control to persist), got {self.persistence}")
@@ -238,4 +250,5 @@ class HabitPrior(torch.nn.Module):
 
     def extra_repr(self) -> str:
         s = self.settings
-        return f"kind={s.kind!r}, speed_edges={s.speed_edges}, persistence={s.persistence:g}, U={self.num_controls}"
+        pool = ", pool_chain=True" if s.pool_chain else ""
+        return f"kind={s.kind!r}, speed_edges={s.speed_edges}, persistence={s.persistence:g}{pool}, U={self.num_controls}"

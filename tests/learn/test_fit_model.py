@@ -71,6 +71,34 @@ def test_speed_bins(small_q):
     assert float(counts[0, 0, 5]) == 2.0 and float(counts[1, 0, 5]) == 1.0
 
 
+@pytest.mark.parametrize("em", [0, 2])
+def test_a_pooled_chain_counts_every_bin_together(small_q, em):
+    """``pool_chain``: each speed bin's previous-control rows hold the transitions of every bin (the
+    sum of the per-bin chain's rows), its "no previous control" row only its own bin's controls; the
+    prior's rows then the same in every bin. Continuous controls between grid nodes, with and
+    without EM (whose responsibilities read the pooled rows)."""
+    ctrl = small_q.controls.double()
+    g = torch.Generator().manual_seed(3)
+    s = torch.zeros(6, 12, 4, dtype=torch.float64)
+    s[..., 3] = torch.rand(6, 12, generator=g, dtype=torch.float64) * 2.0
+    lo, hi = ctrl.min(0).values, ctrl.max(0).values
+    c = lo + (hi - lo) * torch.rand(6, 11, 2, generator=g, dtype=torch.float64)
+    m = torch.ones(6, 12, dtype=torch.bool)
+    m[2, 7:] = False
+    per = HabitSettings("markov", speed_edges=(0.5, 1.2))
+    pooled = HabitSettings("markov", speed_edges=(0.5, 1.2), pool_chain=True)
+    a = transition_counts(s, c, m, ctrl, per)
+    b = transition_counts(s, c, m, ctrl, pooled)
+    assert_close(b[:, :35], a[:, :35].sum(0, keepdim=True).expand(3, -1, -1), atol=1e-12, rtol=0)
+    assert_close(b[:, 35], a[:, 35], atol=1e-12, rtol=0)
+    assert float(a[:, :35].sum()) == pytest.approx(float(b[0, :35].sum()))
+    hp = fit_habit(s, c, m, ctrl, pooled, em_iterations=em)
+    assert_close(hp.chain_log_table[1, :35], hp.chain_log_table[0, :35], atol=1e-12, rtol=0)
+    assert_close(hp.chain_log_table[2, :35], hp.chain_log_table[0, :35], atol=1e-12, rtol=0)
+    assert not torch.allclose(hp.chain_log_table[0, 35], hp.chain_log_table[2, 35])
+    assert "pool_chain=True" in repr(hp)
+
+
 def test_speed_quantile_edges_by_hand():
     """Edges at quantiles of the speeds the valid controls were taken at: the speed of the last
     state, a masked state and a control next to a masked or NaN one never count; rounded, at or
@@ -217,7 +245,8 @@ def tiny_fit(small_table, small_policy):
                          pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), noise_scales=(1.0, 3.0),
                          control_jitters=((0.0, 0.0), (0.3, 0.2)), tail_fractions=(0.0,), em_iterations=1,
                          spread_particles=40, max_pieces=40, horizons=(0.6, 1.2), habit_em_iterations=(0, 2),
-                         cell_jitters=(False, True), habit_speed_quantiles=((0.25, 0.5, 0.75),))
+                         cell_jitters=(False, True), habit_speed_quantiles=((0.25, 0.5, 0.75),),
+                         habit_pool_chains=(False, True))
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     return model, tracks, cfg
 
@@ -245,14 +274,15 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     sets = [tuple(e) for e in rec["habit_speed_edge_sets"]]
     assert len(sets) == 2 and sets[0] == () and len(sets[1]) >= 1
     assert all(b > a > 0 for a, b in zip(sets[1], sets[1][1:])) and sets[1][0] > 0
-    pairs = [(c["habit"]["kind"], tuple(c["habit"]["speed_edges"]), c["habit"]["persistence"], tuple(c["betas"]))
-             for c in s6["candidates"]]
+    pairs = [(c["habit"]["kind"], tuple(c["habit"]["speed_edges"]), c["habit"]["pool_chain"], c["habit"]["persistence"],
+              tuple(c["betas"])) for c in s6["candidates"]]
     assert len(pairs) == len(set(pairs)) and set(pairs) == {
-        (k, e, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for e in sets
-        for b in ((0.1, 10.0), (0.0, 1.0))}
-    for c in s6["candidates"]:  # each (kind, bins) group's prior is its best held-out likelihood of step 1
+        (k, e, pool, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for e in sets
+        for pool in ((False, True) if k == "markov" and e else (False,)) for b in ((0.1, 10.0), (0.0, 1.0))}
+    for c in s6["candidates"]:  # each (kind, bins, pooling) group's prior is its best held-out likelihood of step 1
         group = [x for x in s1["candidates"] if x["habit"]["kind"] == c["habit"]["kind"]
-                 and tuple(x["habit"]["speed_edges"]) == tuple(c["habit"]["speed_edges"])]
+                 and tuple(x["habit"]["speed_edges"]) == tuple(c["habit"]["speed_edges"])
+                 and x["habit"]["pool_chain"] == c["habit"]["pool_chain"]]
         top_g = max(group, key=lambda x: x["val_ll"])
         assert c["em_iterations"] == top_g["em_iterations"]
     cfg = tiny_fit[2]

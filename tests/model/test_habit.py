@@ -59,7 +59,9 @@ def test_from_counts_normalized_and_floored(small_q):
 @pytest.mark.parametrize("kw", [dict(kind="other"), dict(speed_edges=(1.0, 0.5)), dict(pseudo_count=0.0),
                                 dict(floor=0.0), dict(floor=1.0), dict(speed_edges=(float("nan"),)),
                                 dict(persistence=1.5), dict(persistence=-0.1), dict(persistence=float("nan")),
-                                dict(persistence=True), dict(kind="state_free", persistence=0.5)])
+                                dict(persistence=True), dict(kind="state_free", persistence=0.5),
+                                dict(pool_chain=True), dict(kind="state_free", speed_edges=(1.0,), pool_chain=True),
+                                dict(speed_edges=(1.0,), pool_chain=1)])
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
         HabitSettings(**kw)
