@@ -30,7 +30,8 @@ coordinate at a time, each choice kept only if it raises the validation likeliho
    the worst horizon, where the misses differ by more than one standard error of the validation
    coverage (:func:`coverage_bin`), else the lower NLL over the horizons (:func:`_forecast_better`);
 6. **the habit's kind and the beta grid once more**, in the same order, each pair of a kind's best
-   prior of 1. (and, with ``habit_speed_quantiles``, its best at quantile speed bins) and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
+   prior of 1. (and, with ``habit_speed_quantiles`` or ``habit_pool_chains``, its best at quantile
+   speed bins or with a pooled chain) and a beta grid with its own spread tuned as in 5. (the one-step likelihood of the
    tracker's noisy controls favours a Markov prior and a large beta, which forecast worse over
    many steps);
 7. **the point forecast**: the particles' mean or their geometric median, by the validation ADE
@@ -63,10 +64,10 @@ from ..model.habit import HabitPrior, HabitSettings
 from ..model.policy import BoltzmannPolicy
 from ..model.ttr import PRESETS, TTRTable, load_or_build
 from ..model.value import QFunction
-from .habit import fit_habit, habit_log_likelihood, speed_quantile_edges
+from .habit import check_quantile_levels, fit_habit, habit_log_likelihood, speed_quantile_edges
 
 # the checkpoints' home is .model_checkpoints; re-exported here (same names from the same places)
-from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, load_human_model, save_human_model
+from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, _tuples, load_human_model, save_human_model
 
 __all__ = ["FitModelConfig", "FitData", "fit_data", "fit_human_model", "ablations", "ABLATIONS", "model_control_log_likelihood", "save_human_model", "coverage_bin",
            "load_human_model", "MODEL_FORMAT", "MODEL_VERSION", "thesis_model"]
@@ -88,12 +89,12 @@ class FitModelConfig:
             say ``((0.25, 0.5, 0.75),)`` for the quartiles), so the bins follow the people at hand
             (a shopper at 0.25 m/s, a street walker at 1.3 m/s) where the fixed
             ``habit_speed_edges`` suit one of them. Step 1 ranks them with the rest; step 6
-            forecasts each kind's best prior at the fixed edges and its best at quantile bins. Default ``()``, none:
-            measured as not helping (README, "What did not help").
+            forecasts each kind's best prior at the fixed edges and its best at quantile bins.
+            Default ``()``, none: measured as not helping (README, "What did not help").
         habit_pool_chains: for a Markov habit with speed bins, whether its previous-control rows
             are counted over all bins together (``HabitSettings.pool_chain``): ``(False,)`` (the
             default) a chain per bin, ``(True,)`` one pooled chain, ``(False, True)`` both, each a
-            candidate of step 1 and its own kind in step 6.
+            candidate of step 1 and its own kind in step 6. Measured as not helping (README).
         habit_persistences: a Markov habit's persistence candidates (``HabitSettings.persistence``):
             step 1 counts the plain chain (1); each other value is one more habit of step 6, chosen
             by its forecast like the kinds.
@@ -216,9 +217,7 @@ class FitModelConfig:
             raise ValueError(f"habit_pool_chains must be a non-empty selection of (False, True), got "
                              f"{self.habit_pool_chains}")
         for qs in self.habit_speed_quantiles:
-            q = tuple(qs)
-            if not q or any(isinstance(x, bool) or not 0.0 < x < 1.0 for x in q) or any(b <= a for a, b in zip(q, q[1:])):
-                raise ValueError(f"habit_speed_quantiles must hold increasing levels in (0, 1), got {self.habit_speed_quantiles}")
+            check_quantile_levels(qs, "habit_speed_quantiles")
         if len(self.bank_accel_scales) == 0 or any(isinstance(x, bool) or not (float(x) >= 0 and math.isfinite(float(x)))
                                                    for x in self.bank_accel_scales):
             raise ValueError(f"bank_accel_scales must be a non-empty tuple of finite values >= 0, got "
@@ -250,6 +249,27 @@ class FitModelConfig:
         if isinstance(self.coverage_se_factor, bool) or not (
                 isinstance(self.coverage_se_factor, (int, float)) and 0 <= self.coverage_se_factor < math.inf):
             raise ValueError(f"coverage_se_factor must be a finite number >= 0, got {self.coverage_se_factor!r}")
+
+
+    def with_overrides(self, overrides: dict) -> "FitModelConfig":
+        """A copy with ``overrides`` (``{field: value}``, e.g. parsed JSON: lists are taken as tuples)
+        laid over it.
+
+        Raises:
+            ValueError: not a dict, a name that is not a field (listing the fields), or a value the
+                config refuses (its message).
+        """
+        if not isinstance(overrides, dict):
+            raise ValueError(f"overrides must be an object of FitModelConfig fields, got {overrides!r}")
+        from dataclasses import fields
+        known = {f.name for f in fields(FitModelConfig)}
+        bad = sorted(set(overrides) - known)
+        if bad:
+            raise ValueError(f"unknown FitModelConfig field(s) {bad}; choose from {sorted(known)}")
+        try:
+            return replace(self, **{k: _tuples(v) for k, v in overrides.items()})
+        except TypeError as e:
+            raise ValueError(str(e)) from None
 
 
 def thesis_model(table: TTRTable | None = None, h: float = 0.2) -> HumanModel:

@@ -20,7 +20,7 @@ from ..model.control_grid import control_grid, interpolation_weights
 from ..model.habit import HabitPrior, HabitSettings
 from ..utils.validation import check_int
 
-__all__ = ["transition_counts", "fit_habit", "habit_log_likelihood", "speed_quantile_edges"]
+__all__ = ["transition_counts", "fit_habit", "habit_log_likelihood", "speed_quantile_edges", "check_quantile_levels"]
 
 
 def _valid_controls(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
@@ -130,6 +130,19 @@ def fit_habit(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor |
     return hp
 
 
+def check_quantile_levels(levels, what: str = "quantiles") -> list[float]:
+    """``levels`` as floats, checked: a non-empty, strictly increasing sequence of numbers in ``(0, 1)``
+    (no bools). Raises ValueError naming ``what`` otherwise."""
+    try:
+        q = list(levels)
+    except TypeError:
+        q = None
+    if not q or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not 0.0 < x < 1.0 for x in q) \
+            or any(b <= a for a, b in zip(q, q[1:])):
+        raise ValueError(f"{what} must be increasing levels in (0, 1), got {levels!r}")
+    return [float(x) for x in q]
+
+
 def speed_quantile_edges(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
                          quantiles, resolution: float = 0.01) -> tuple[float, ...]:
     """Speed bin edges (m/s) at ``quantiles`` of the speeds at which the valid controls were taken.
@@ -149,9 +162,7 @@ def speed_quantile_edges(states: torch.Tensor, controls: torch.Tensor, mask: tor
     Raises:
         ValueError: quantiles not increasing in ``(0, 1)``, a resolution not > 0, or no valid control.
     """
-    q = [float(x) for x in quantiles]
-    if not q or any(not 0.0 < x < 1.0 for x in q) or any(b <= a for a, b in zip(q, q[1:])):
-        raise ValueError(f"quantiles must be increasing levels in (0, 1), got {tuple(quantiles)}")
+    q = check_quantile_levels(quantiles)
     if not (resolution > 0 and math.isfinite(resolution)):
         raise ValueError(f"resolution must be a finite number > 0, got {resolution!r}")
     ok = _valid_controls(states, controls, mask)

@@ -13,7 +13,7 @@ and a JSON summary of every choice beside it (``<out>.json``).
 from __future__ import annotations
 
 import json
-from dataclasses import fields, replace
+from dataclasses import replace
 from pathlib import Path
 
 from ..data import load_paired, split_tracks_by_time
@@ -62,10 +62,6 @@ def training_tracks(dataset: str, data: str | None, holdout: str | None = None, 
     return out[0], out[1], out[2], out[3], info
 
 
-def _tuples(v):
-    return tuple(_tuples(x) for x in v) if isinstance(v, list) else v
-
-
 def fit_config(dataset: str, preset: str = "default", seed: int = 0, quick: bool = False,
                overrides: dict | None = None) -> FitModelConfig:
     """The :class:`~navintent_torch.learn.fit_model.FitModelConfig` of ``fit-model``: the whole
@@ -81,16 +77,10 @@ def fit_config(dataset: str, preset: str = "default", seed: int = 0, quick: bool
         cfg = replace(cfg, episode=20, observed=8)
     if quick:
         cfg = replace(cfg, **QUICK_FIT)
-    if overrides:
-        if not isinstance(overrides, dict):
-            raise ValueError(f"--fit-overrides must be a JSON object of FitModelConfig fields, got {overrides!r}")
-        known = {f.name for f in fields(FitModelConfig)}
-        bad = sorted(set(overrides) - known)
-        if bad:
-            raise ValueError(f"--fit-overrides: unknown FitModelConfig field(s) {bad}; choose from {sorted(known)}")
+    if overrides is not None:
         try:
-            cfg = replace(cfg, **{k: _tuples(v) for k, v in overrides.items()})
-        except (TypeError, ValueError) as e:
+            cfg = cfg.with_overrides(overrides)
+        except ValueError as e:
             raise ValueError(f"--fit-overrides: {e}") from None
     return cfg
 

@@ -167,7 +167,7 @@ def test_fit_model_checks_its_output_first(capsys, tmp_path):
                     "--preset", "small"], "lies under")
     _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--split", "1.5",
                     "--quiet", "--preset", "small"], "--split")
-    for bad, says in (("{nope", "not JSON"), ("[1]", "JSON object"), ('{"habit_speed_quantile": [[0.5]]}', "unknown"),
+    for bad, says in (("{nope", "not JSON"), ("[1]", "object of FitModelConfig fields"), ('{"habit_speed_quantile": [[0.5]]}', "unknown"),
                       ('{"habit_speed_quantiles": [[0.5, 0.25]]}', "habit_speed_quantiles")):
         _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--quiet",
                         "--preset", "small", "--fit-overrides", bad], says)

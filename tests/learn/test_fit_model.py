@@ -120,7 +120,7 @@ def test_speed_quantile_edges_by_hand():
     assert speed_quantile_edges(states, controls, mask, (0.01, 0.5)) == (0.01, 0.5)
     assert speed_quantile_edges(states, controls, mask, (0.9, 0.95)) == (5.0,)  # a repeat merged
     assert speed_quantile_edges(states, controls, mask, (0.5,), resolution=0.2) == (0.4,)
-    for bad in ((), (0.5, 0.25), (0.0, 0.5), (0.5, 1.0)):
+    for bad in ((), (0.5, 0.25), (0.0, 0.5), (0.5, 1.0), (True,), ("0.5",)):
         with pytest.raises(ValueError, match="quantiles"):
             speed_quantile_edges(states, controls, mask, bad)
     with pytest.raises(ValueError, match="resolution"):
