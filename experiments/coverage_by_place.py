@@ -40,11 +40,12 @@ def _bank_features(w, step: float):
     """Per window: ``(squared error at 4.8 s of the bank's line (m^2), its predictive variance per
     axis there (m^2), mean posterior acceleration noise (m/s^2 per sqrt(s)), speed (m/s))``."""
     from navintent_torch.inference.noise_bank import noise_bank_posterior
+
     est = noise_bank_posterior(w.observed, step)
     wgt = est.log_post.exp()  # (W, H)
     T = HORIZON
     P = est.cov
-    var_j = P[..., 0, 0] + 2 * T * P[..., 0, 1] + T * T * P[..., 1, 1] + est.accel_std ** 2 * T ** 3 / 3
+    var_j = P[..., 0, 0] + 2 * T * P[..., 0, 1] + T * T * P[..., 1, 1] + est.accel_std**2 * T**3 / 3
     mean_j = est.mean[..., 0] + T * est.mean[..., 1]  # (W, H, 2)
     mean = (wgt[..., None] * mean_j).sum(1)
     var = (wgt * (var_j + ((mean_j - mean[:, None]) ** 2).sum(-1) / 2)).sum(1)
@@ -55,6 +56,7 @@ def _bank_features(w, step: float):
 
 def part_cv(data: Path) -> dict:
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
+
     step = BenchmarkProtocol().annotation_step
     plans, _ = plan_scenes(data, list(SCENES))
     out = {}
@@ -65,11 +67,13 @@ def part_cv(data: Path) -> dict:
         te2, tvar, tacc, _ = _bank_features(test, step)
         fixed = float(torch.quantile(e2, 0.9))  # the squared radius covering 90 % of the training windows
         factor = float(torch.quantile(e2 / var, 0.9))
-        out[p.scene] = {"windows": len(test),
-                        "coverage90 fixed spread": float((te2 <= fixed).double().mean()),
-                        "coverage90 bank predictive spread": float((te2 <= factor * tvar).double().mean()),
-                        "median accel noise, test scene": float(tacc.median()),
-                        "median accel noise, training windows": float(acc.median())}
+        out[p.scene] = {
+            "windows": len(test),
+            "coverage90 fixed spread": float((te2 <= fixed).double().mean()),
+            "coverage90 bank predictive spread": float((te2 <= factor * tvar).double().mean()),
+            "median accel noise, test scene": float(tacc.median()),
+            "median accel noise, training windows": float(acc.median()),
+        }
     return out
 
 
@@ -78,6 +82,7 @@ def part_pf(data: Path, scene: str, max_windows: int | None) -> dict:
     from navintent_torch.evaluation.benchmark.runner import SceneContext, score_chunk
     from navintent_torch.workflows.benchmark import QUICK_SETTINGS, scene_model
     from navintent_torch.workflows.fit_model import QUICK_FIT
+
     proto = BenchmarkProtocol()
     plans, _ = plan_scenes(data, [scene])
     if not plans:
@@ -88,7 +93,7 @@ def part_pf(data: Path, scene: str, max_windows: int | None) -> dict:
     if max_windows is not None and len(w) > max_windows:
         w = w.index(torch.linspace(0, len(w) - 1, max_windows).long())
     ctx = SceneContext(p.scene, proto, QUICK_SETTINGS, ("pf",), model=model)
-    parts = [score_chunk(w.xy[i:i + 128], w.seeds[i:i + 128], ctx)["methods"]["pf"] for i in range(0, len(w), 128)]
+    parts = [score_chunk(w.xy[i : i + 128], w.seeds[i : i + 128], ctx)["methods"]["pf"] for i in range(0, len(w), 128)]
     cov = torch.cat([torch.as_tensor(r["coverage90"]) for r in parts])
     fde = torch.cat([torch.as_tensor(r["fde"]) for r in parts])
     nll = torch.cat([torch.as_tensor(r["nll_final"]) for r in parts])
@@ -97,14 +102,28 @@ def part_pf(data: Path, scene: str, max_windows: int | None) -> dict:
     for lo, hi in SPEED_BINS:
         k = (speed >= lo) & (speed < hi)
         if int(k.sum()):
-            bins.append({"speed m/s": [lo, hi], "windows": int(k.sum()), "coverage90": float(cov[k].mean()),
-                         "fde": float(fde[k].mean()), "nll@4.8s": float(nll[k].mean())})
-    return {scene: {"windows": len(w), "coverage90": float(cov.mean()), "by speed": bins,
-                    "forecast": dict(vars(model.forecast))}}
+            bins.append(
+                {
+                    "speed m/s": [lo, hi],
+                    "windows": int(k.sum()),
+                    "coverage90": float(cov[k].mean()),
+                    "fde": float(fde[k].mean()),
+                    "nll@4.8s": float(nll[k].mean()),
+                }
+            )
+    return {
+        scene: {
+            "windows": len(w),
+            "coverage90": float(cov.mean()),
+            "by speed": bins,
+            "forecast": dict(vars(model.forecast)),
+        }
+    }
 
 
 def main(argv=None) -> int:
     from navintent_torch.utils.paths import default_data_dir
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--part", choices=("cv", "pf"), required=True)
     ap.add_argument("--scene", choices=SCENES, help="with --part pf")

@@ -31,7 +31,9 @@ import torch
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description="NON-STANDARD seen-scene ETH/UCY experiment (not the benchmark: see navintent benchmark)")
+    ap = argparse.ArgumentParser(
+        description="NON-STANDARD seen-scene ETH/UCY experiment (not the benchmark: see navintent benchmark)"
+    )
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data" / "eth_ucy"))
     ap.add_argument("--out", default="results/eth_ucy")
     ap.add_argument("--scenes", default=None, help="comma-separated scene file stems (default: all)")
@@ -61,8 +63,15 @@ def main(argv=None) -> int:
         test_files = files
     policy = _policy(args.preset, True, h=0.4)
     horizons = tuple(round(0.4 * k, 6) for k in range(1, 13))
-    cfg = EvalConfig(horizons=horizons, methods=tuple(args.methods.split(",")), warmup=7, stride=10_000,
-                     n_particles=args.particles, seed=args.seed, goal_seed=args.goal_seed)
+    cfg = EvalConfig(
+        horizons=horizons,
+        methods=tuple(args.methods.split(",")),
+        warmup=7,
+        stride=10_000,
+        n_particles=args.particles,
+        seed=args.seed,
+        goal_seed=args.goal_seed,
+    )
     summary = {}
     for test in test_files:
         print(f"== {test.stem}: fit on {len(files) - 1} other scenes", flush=True)
@@ -70,44 +79,74 @@ def main(argv=None) -> int:
         obs, truth = load_paired("eth-ucy", scored)
         goal_tr = None
         if args.score == "val":
-            goal_tr = EvalData.from_tracks(load_dataset("eth-ucy", root / "train" / f"{test.stem}_train.txt").tracks,
-                                           dataset="eth-ucy/goals")
+            goal_tr = EvalData.from_tracks(
+                load_dataset("eth-ucy", root / "train" / f"{test.stem}_train.txt").tracks, dataset="eth-ucy/goals"
+            )
         train_tracks = []
         for other in files:
             if other != test:
                 train_tracks += load_dataset("eth-ucy", other).tracks
-        d = literature_windows(EvalData.from_tracks(obs.tracks, truth.tracks, dataset=f"eth-ucy/{test.stem}"),
-                               8, 12, stride=args.window_stride)
+        d = literature_windows(
+            EvalData.from_tracks(obs.tracks, truth.tracks, dataset=f"eth-ucy/{test.stem}"),
+            8,
+            12,
+            stride=args.window_stride,
+        )
         if d.batch_size > args.max_windows:
             idx = torch.linspace(0, d.batch_size - 1, args.max_windows).round().long()
             d = d.index(idx)
         tr = EvalData.from_tracks(train_tracks, dataset="eth-ucy/train")
-        res = evaluate(d, policy, cfg, train=tr, progress=True, heatmap_dir=Path(args.out) / test.stem,
-                       goal_train=goal_tr)
+        res = evaluate(
+            d, policy, cfg, train=tr, progress=True, heatmap_dir=Path(args.out) / test.stem, goal_train=goal_tr
+        )
         res["protocol"] = "literature (8 observed, 12 predicted)"
-        res["data"] = {"scored": str(scored), "train_scenes": [p.stem for p in files if p != test],
-                       "goal_data": None if goal_tr is None else f"train/{test.stem}_train.txt",
-                       "skipped": obs.skipped}
+        res["data"] = {
+            "scored": str(scored),
+            "train_scenes": [p.stem for p in files if p != test],
+            "goal_data": None if goal_tr is None else f"train/{test.stem}_train.txt",
+            "skipped": obs.skipped,
+        }
         res = write_report(res, Path(args.out) / test.stem)
-        summary[test.stem] = {m: {"ade": r["ade"]["4.8"], "fde": r["fde"]["4.8"], "nll_4.8": r["nll"]["4.8"],
-                                  "coverage90_4.8": r["coverage90"]["4.8"], "nll_1.2": r["nll"]["1.2"],
-                                  "n": r["n"]["4.8"]}
-                              for m, r in res["methods"].items()}
+        summary[test.stem] = {
+            m: {
+                "ade": r["ade"]["4.8"],
+                "fde": r["fde"]["4.8"],
+                "nll_4.8": r["nll"]["4.8"],
+                "coverage90_4.8": r["coverage90"]["4.8"],
+                "nll_1.2": r["nll"]["1.2"],
+                "n": r["n"]["4.8"],
+            }
+            for m, r in res["methods"].items()
+        }
         print(json.dumps(summary[test.stem], indent=1), flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     methods = list(next(iter(summary.values())).keys()) if summary else []
-    lines = ["| scene | " + " | ".join(f"{m} ADE/FDE (m)" for m in methods) + " | " +
-             " | ".join(f"{m} NLL@4.8s" for m in methods) + " | " + " | ".join(f"{m} cov90@4.8s" for m in methods) + " |",
-             "|---|" + "---|" * (3 * len(methods))]
+    lines = [
+        "| scene | "
+        + " | ".join(f"{m} ADE/FDE (m)" for m in methods)
+        + " | "
+        + " | ".join(f"{m} NLL@4.8s" for m in methods)
+        + " | "
+        + " | ".join(f"{m} cov90@4.8s" for m in methods)
+        + " |",
+        "|---|" + "---|" * (3 * len(methods)),
+    ]
 
     def f(v):
         return "—" if v is None else f"{v:.2f}"
+
     for scene, r in summary.items():
-        lines.append(f"| {scene} | " + " | ".join(f"{f(r[m]['ade'])}/{f(r[m]['fde'])}" for m in methods) + " | " +
-                     " | ".join(f(r[m]["nll_4.8"]) for m in methods) + " | " +
-                     " | ".join(f(r[m]["coverage90_4.8"]) for m in methods) + " |")
+        lines.append(
+            f"| {scene} | "
+            + " | ".join(f"{f(r[m]['ade'])}/{f(r[m]['fde'])}" for m in methods)
+            + " | "
+            + " | ".join(f(r[m]["nll_4.8"]) for m in methods)
+            + " | "
+            + " | ".join(f(r[m]["coverage90_4.8"]) for m in methods)
+            + " |"
+        )
     (out / "summary.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

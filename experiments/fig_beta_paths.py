@@ -51,8 +51,9 @@ def _floats(text: str, n: int | None, name: str) -> list[float]:
     return vals
 
 
-def greedy_path(q: QFunction, start: torch.Tensor, goal: torch.Tensor, t_max: float,
-                arrive_radius: float = ARRIVE_RADIUS) -> tuple[torch.Tensor, bool]:
+def greedy_path(
+    q: QFunction, start: torch.Tensor, goal: torch.Tensor, t_max: float, arrive_radius: float = ARRIVE_RADIUS
+) -> tuple[torch.Tensor, bool]:
     """The greedy path ``u_t = argmax_u Q(z_t, u)`` (ties: the first control) from ``start (4,)`` to
     ``goal (3,)`` until the position is within ``arrive_radius`` m of the goal or ``t_max`` s pass.
 
@@ -110,9 +111,17 @@ def main(argv=None) -> dict:
     goal = torch.tensor(goal_l, dtype=dtype)
     S, nb = args.samples, len(betas)
     beta_per = torch.tensor(betas, dtype=dtype).repeat_interleave(S)
-    batch = simulate(policy, start.expand(nb * S, 4), goal.expand(nb * S, 3), beta_per, args.gamma,
-                     t_max=args.t_max, generator=args.seed, arrive_radius=ARRIVE_RADIUS,
-                     progress=not args.no_progress)
+    batch = simulate(
+        policy,
+        start.expand(nb * S, 4),
+        goal.expand(nb * S, 3),
+        beta_per,
+        args.gamma,
+        t_max=args.t_max,
+        generator=args.seed,
+        arrive_radius=ARRIVE_RADIUS,
+        progress=not args.no_progress,
+    )
     lens = path_lengths(batch.states, batch.lengths)
     opt, opt_arrived = greedy_path(q, start, goal, args.t_max)
     opt_len = float(path_lengths(opt[None], torch.tensor([opt.shape[0] - 1]))[0])
@@ -134,15 +143,26 @@ def main(argv=None) -> dict:
             "mean_arrival_time_s": float(np.mean(at)) if at else None,
             "path_lengths_m": [round(float(v), 4) for v in lens[sl]],
             "mean_path_length_m": float(lens[sl].double().mean()),
-            "final_distance_m": [round(float(v), 4) for v in
-                                 (batch.states[sl, -1, :2] - goal[:2]).norm(dim=-1)],
+            "final_distance_m": [round(float(v), 4) for v in (batch.states[sl, -1, :2] - goal[:2]).norm(dim=-1)],
         }
     result = {
-        "preset": args.preset, "table_key": PRESETS[args.preset].key(), "gamma": args.gamma, "seed": args.seed,
-        "start": start_l, "goal": goal_l, "t_max_s": args.t_max, "h": h, "arrive_radius_m": ARRIVE_RADIUS,
+        "preset": args.preset,
+        "table_key": PRESETS[args.preset].key(),
+        "gamma": args.gamma,
+        "seed": args.seed,
+        "start": start_l,
+        "goal": goal_l,
+        "t_max_s": args.t_max,
+        "h": h,
+        "arrive_radius_m": ARRIVE_RADIUS,
         "straight_line_m": float((goal[:2] - start[:2]).norm()),
-        "optimal": {"arrived": bool(opt_arrived), "arrival_time_s": round((opt.shape[0] - 1) * h, 6) if opt_arrived else None,
-                    "steps": int(opt.shape[0] - 1), "path_length_m": opt_len, "ttr_start_s": ttr_start},
+        "optimal": {
+            "arrived": bool(opt_arrived),
+            "arrival_time_s": round((opt.shape[0] - 1) * h, 6) if opt_arrived else None,
+            "steps": int(opt.shape[0] - 1),
+            "path_length_m": opt_len,
+            "ttr_start_s": ttr_start,
+        },
         "betas": per_beta,
         "command": "python experiments/fig_beta_paths.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
@@ -154,26 +174,53 @@ def main(argv=None) -> dict:
     for i, (beta, ax) in enumerate(zip(betas, axes)):
         for j in range(S):
             b = i * S + j
-            p = batch.states[b, :int(batch.lengths[b]) + 1, :2].numpy()
-            ax.plot(p[:, 0], p[:, 1], "-", color=colors[i % len(colors)], lw=1.0, alpha=0.8,
-                    label="samples" if j == 0 else None)
+            p = batch.states[b, : int(batch.lengths[b]) + 1, :2].numpy()
+            ax.plot(
+                p[:, 0],
+                p[:, 1],
+                "-",
+                color=colors[i % len(colors)],
+                lw=1.0,
+                alpha=0.8,
+                label="samples" if j == 0 else None,
+            )
         ax.plot(o[:, 0], o[:, 1], "--", color="black", lw=2, label="optimal (greedy)")
         for pose, col, lab in ((start_l, "tab:green", "start"), (goal_l, "magenta", "goal")):
-            ax.plot([pose[0]], [pose[1]], "o" if lab == "start" else "*", ms=9 if lab == "start" else 14,
-                    color=col, mec="black", label=lab, zorder=5)
-            ax.quiver([pose[0]], [pose[1]], [math.cos(pose[2])], [math.sin(pose[2])], angles="xy",
-                      scale_units="xy", scale=1.5, color=col, zorder=5)
+            ax.plot(
+                [pose[0]],
+                [pose[1]],
+                "o" if lab == "start" else "*",
+                ms=9 if lab == "start" else 14,
+                color=col,
+                mec="black",
+                label=lab,
+                zorder=5,
+            )
+            ax.quiver(
+                [pose[0]],
+                [pose[1]],
+                [math.cos(pose[2])],
+                [math.sin(pose[2])],
+                angles="xy",
+                scale_units="xy",
+                scale=1.5,
+                color=col,
+                zorder=5,
+            )
         pb = per_beta[f"{beta:g}"]
-        ax.set_title(f"β = {beta:g}: {100 * pb['arrival_share']:.0f}% arrive, "
-                     f"mean path {pb['mean_path_length_m']:.1f} m")
+        ax.set_title(
+            f"β = {beta:g}: {100 * pb['arrival_share']:.0f}% arrive, mean path {pb['mean_path_length_m']:.1f} m"
+        )
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(f"Boltzmann paths from the same start to the same goal (γ = {args.gamma:g}, h = {h:g} s, "
-                 f"{S} samples per β, at most {args.t_max:g} s); optimal path {opt_len:.1f} m "
-                 f"in {result['optimal']['steps'] * h:.1f} s")
+    fig.suptitle(
+        f"Boltzmann paths from the same start to the same goal (γ = {args.gamma:g}, h = {h:g} s, "
+        f"{S} samples per β, at most {args.t_max:g} s); optimal path {opt_len:.1f} m "
+        f"in {result['optimal']['steps'] * h:.1f} s"
+    )
     out = Path(args.out)
     png = save_figure(fig, out / "fig_beta_paths.png")
     result["figure"] = str(png)
@@ -181,8 +228,10 @@ def main(argv=None) -> dict:
     (out / "fig_beta_paths.json").write_text(json.dumps(result, indent=2))
     print(json.dumps({k: result[k] for k in ("optimal", "straight_line_m", "seconds")}, indent=2))
     for k, v in per_beta.items():
-        print(f"beta={k}: arrived {v['arrival_share']:.0%}, mean arrival {v['mean_arrival_time_s']}, "
-              f"mean path {v['mean_path_length_m']:.2f} m")
+        print(
+            f"beta={k}: arrived {v['arrival_share']:.0%}, mean arrival {v['mean_arrival_time_s']}, "
+            f"mean path {v['mean_path_length_m']:.2f} m"
+        )
     return result
 
 

@@ -29,6 +29,7 @@ def fold_plan(data: str, fold: str):
     """The :class:`~navintent_torch.evaluation.benchmark.protocol.ScenePlan` of the held-out scene
     ``fold`` in the ETH/UCY folder ``data`` (exits with a message where it is absent)."""
     from navintent_torch.evaluation.benchmark.protocol import plan_scenes
+
     plans, _ = plan_scenes(data, [fold])
     if not plans:
         raise SystemExit(f"scene {fold} not found in {data}")
@@ -72,4 +73,4 @@ def fold_validation(data: str, fold: str, n_windows: int) -> Fold:
     w = make_windows(val, "val", proto, 0)
     w = w.index(torch.linspace(0, len(w) - 1, min(n_windows, len(w))).long())
     model = scene_model("fit", plan, h=proto.annotation_step, progress=False, fit_overrides=QUICK_FIT)
-    return Fold(plan, proto, train, w, model, w.observed.double(), w.xy[:, proto.n_obs:].double())
+    return Fold(plan, proto, train, w, model, w.observed.double(), w.xy[:, proto.n_obs :].double())

@@ -56,8 +56,11 @@ def main(argv=None) -> int:
 
     def summary(hp):
         p0 = hp.log_table.exp().reshape(-1, c.shape[0])[0]
-        return {"mean_acceleration": float((p0 * c[:, 1]).sum()), "share_accelerating": float(p0[c[:, 1] > 0].sum()),
-                "share_braking": float(p0[c[:, 1] < 0].sum())}
+        return {
+            "mean_acceleration": float((p0 * c[:, 1]).sum()),
+            "share_accelerating": float(p0[c[:, 1] > 0].sum()),
+            "share_braking": float(p0[c[:, 1] < 0].sum()),
+        }
 
     fd = benchmark_fit_data(train, 1500, 0)
     obs = torch.zeros_like(fd.mask)
@@ -67,7 +70,7 @@ def main(argv=None) -> int:
     hp = fit_habit(hd.states.double(), hd.controls.double(), None, c, hs)
     out["habit_from_smoothed_tracks"] = summary(hp)
 
-    truth = w.xy[:, proto.n_obs:]
+    truth = w.xy[:, proto.n_obs :]
     o = w.observed
     cv = o[:, -1:] + (o[:, -1] - o[:, -2])[:, None] * torch.arange(1, proto.n_pred + 1)[None, :, None]
     err = (cv - truth).norm(dim=-1)

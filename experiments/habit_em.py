@@ -39,17 +39,24 @@ def main(argv=None) -> int:
 
     plan = fold_plan(args.data, args.fold)
     out = {"fold": args.fold, "fits": {}}
-    variants = {"quick fit": {}, f"habit EM x{args.em}": dict(habit_em_iterations=(args.em,)),
-                "cell jitter candidate": dict(cell_jitters=(False, True)),
-                f"habit EM x{args.em} + cell jitter candidate": dict(habit_em_iterations=(args.em,),
-                                                                    cell_jitters=(False, True))}
+    variants = {
+        "quick fit": {},
+        f"habit EM x{args.em}": dict(habit_em_iterations=(args.em,)),
+        "cell jitter candidate": dict(cell_jitters=(False, True)),
+        f"habit EM x{args.em} + cell jitter candidate": dict(
+            habit_em_iterations=(args.em,), cell_jitters=(False, True)
+        ),
+    }
     for name, extra in variants.items():
         model = scene_model("fit", plan, h=0.4, progress=False, fit_overrides=dict(QUICK_FIT, **extra))
         rec = model.info["fit"]
         habit = next(s for s in rec["steps"] if s["part"] == "habit")
-        out["fits"][name] = {"habit_val_ll": max(c["val_ll"] for c in habit["candidates"]),
-                             "filter_control_ll": rec["validation"]["control_ll"],
-                             "forecast": rec["validation"]["forecast"], "chosen": rec["chosen"]}
+        out["fits"][name] = {
+            "habit_val_ll": max(c["val_ll"] for c in habit["candidates"]),
+            "filter_control_ll": rec["validation"]["control_ll"],
+            "forecast": rec["validation"]["forecast"],
+            "chosen": rec["chosen"],
+        }
     print(json.dumps(out, indent=1, default=str))
     return 0
 

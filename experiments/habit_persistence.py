@@ -56,14 +56,18 @@ def main(argv=None) -> int:
         return {k: float(s[k].mean()) for k in ("ade", "fde", "kde_nll", "nll_final", "coverage90")}
 
     out = {"fold": args.fold, "val_windows": len(w), "fit": model.info["fit"]["chosen"], "rows": {}}
-    out["rows"]["cv"] = score(*cv_forecast(obs, w.seeds, fit_cv_spread(make_windows(train, "train", proto, 0), proto),
-                                           proto, settings.n_samples))
+    out["rows"]["cv"] = score(
+        *cv_forecast(
+            obs, w.seeds, fit_cv_spread(make_windows(train, "train", proto, 0), proto), proto, settings.n_samples
+        )
+    )
     out["rows"]["fit"] = score(*pf_forecast(obs, w.seeds, model, proto, settings))
     hs = model.policy.habit.settings
     hab = benchmark_habit_data(train, 8000, 0)
     for lam in lams:  # a handful of settings, each a whole batched forecast
-        mk = HabitSettings("markov", speed_edges=hs.speed_edges, pseudo_count=hs.pseudo_count, floor=hs.floor,
-                           persistence=lam)
+        mk = HabitSettings(
+            "markov", speed_edges=hs.speed_edges, pseudo_count=hs.pseudo_count, floor=hs.floor, persistence=lam
+        )
         hp = fit_habit(hab.states, hab.controls, _observed_mask(hab), model.policy.q.controls, mk)
         m = HumanModel(BoltzmannPolicy(model.policy.q, habit=hp), model.config, replace(model.forecast), name="lambda")
         out["rows"][f"markov persistence {lam:g}"] = score(*pf_forecast(obs, w.seeds, m, proto, settings))

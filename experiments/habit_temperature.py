@@ -35,8 +35,8 @@ def _pieces(d, length: int = 20):
     for b in range(d.n):  # set-up only
         n = int(d.mask[b].sum())
         for s0 in range(0, n - length + 1, length):
-            states.append(d.states[b, s0:s0 + length].double())
-            controls.append(d.controls[b, s0:s0 + length - 1].double())
+            states.append(d.states[b, s0 : s0 + length].double())
+            controls.append(d.controls[b, s0 : s0 + length - 1].double())
     s, c = torch.stack(states), torch.stack(controls)
     ok = torch.isfinite(c).all(-1).all(-1) & torch.isfinite(s).all(-1).all(-1)
     return s[ok], c[ok]
@@ -45,6 +45,7 @@ def _pieces(d, length: int = 20):
 def _step_ll(habit, kappas, states, controls):
     """``(N, T-1, K)`` log-likelihood of each control under each tempered habit, in its chain context."""
     from navintent_torch.inference.controls import control_log_likelihood
+
     om, ac = habit.omegas.double(), habit.accels.double()
     N, T1 = controls.shape[:2]
     prev = torch.full((N, 2), math.nan, dtype=torch.float64)
@@ -99,13 +100,19 @@ def main(argv=None) -> int:
     past, future = l_va[:, :7], l_va[:, 7:]
     per_k = future.mean((0, 1))
     N = future.shape[0]
-    out = {"fold": args.fold, "training_pieces": int(tr[0].shape[0]), "validation_pieces": N, "kappas": list(KAPPAS),
-           "prior": [round(float(x), 4) for x in log_pi.exp()],
-           "future_ll": {"pooled habit (k = 1)": float(per_k[KAPPAS.index(1.0)]),
-                         "best global k": {"k": KAPPAS[int(per_k.argmax())], "ll": float(per_k.max())},
-                         "mixture over k, fitted prior": _sequential(log_pi.expand(N, -1), future),
-                         "per-person k from the 7 past controls": _sequential(
-                             torch.log_softmax(past.sum(1) + log_pi, -1), future)}}
+    out = {
+        "fold": args.fold,
+        "training_pieces": int(tr[0].shape[0]),
+        "validation_pieces": N,
+        "kappas": list(KAPPAS),
+        "prior": [round(float(x), 4) for x in log_pi.exp()],
+        "future_ll": {
+            "pooled habit (k = 1)": float(per_k[KAPPAS.index(1.0)]),
+            "best global k": {"k": KAPPAS[int(per_k.argmax())], "ll": float(per_k.max())},
+            "mixture over k, fitted prior": _sequential(log_pi.expand(N, -1), future),
+            "per-person k from the 7 past controls": _sequential(torch.log_softmax(past.sum(1) + log_pi, -1), future),
+        },
+    }
     print(json.dumps(out, indent=1))
     return 0
 

@@ -30,6 +30,7 @@ def _bank_line(obs: torch.Tensor, settings, step: float, n_pred: int) -> tuple[t
     """``(line (C, K, 2) m, mean posterior position noise (C,) m)`` of the bank with ``settings``."""
     from navintent_torch.evaluation.benchmark.runner import _line
     from navintent_torch.inference.noise_bank import noise_bank_posterior
+
     est = noise_bank_posterior(obs, step, settings)
     p, v = est.mean_state()
     _, sr = settings.grid()
@@ -41,6 +42,7 @@ def _fitted_prior(obs: torch.Tensor, settings, step: float, iterations: int = 50
     from dataclasses import replace
 
     from navintent_torch.inference.noise_bank import noise_bank_posterior
+
     ll = noise_bank_posterior(obs, step, settings).log_evidence
     w = torch.full((ll.shape[1],), 1.0 / ll.shape[1], dtype=torch.float64)
     for _ in range(iterations):
@@ -75,7 +77,7 @@ def main(argv=None) -> int:
         if not files:
             continue
         w = make_windows(files, "val", proto, 0)
-        obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()
+        obs, truth = w.observed.double(), w.xy[:, proto.n_obs :].double()
         v = (obs[:, -1] - obs[:, -2]) / step
         lines = {"cv": _line(obs[:, -1], v, n_pred, step)[0]}
         lines["cv-bank"], r_post = _bank_line(obs, DEFAULT_NOISE_BANK, step, n_pred)

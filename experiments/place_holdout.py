@@ -67,6 +67,7 @@ def main(argv=None) -> int:
 
     from navintent_torch.learn.fit_model import FitModelConfig
     from navintent_torch.workflows.fit_model import QUICK_FIT
+
     fit_overrides = {**QUICK_FIT, **overrides}
     try:  # the fields scene_model lays the overrides over, checked before any work
         FitModelConfig(**{**dict(episode=20, observed=8, seed=0, max_pieces=800), **fit_overrides})
@@ -85,8 +86,15 @@ def main(argv=None) -> int:
 
     plan, proto, S = fold_plan(args.data, args.fold), BenchmarkProtocol(), BenchmarkSettings()
     places = sorted({place_of(p.name) for p in plan.train_files})
-    out = {"fold": args.fold, "training places": places, "windows per place": args.windows, "arms": arms,
-           "fit overrides": overrides, "inner": {}, "skipped": {}}
+    out = {
+        "fold": args.fold,
+        "training places": places,
+        "windows per place": args.windows,
+        "arms": arms,
+        "fit overrides": overrides,
+        "inner": {},
+        "skipped": {},
+    }
     t0 = time.perf_counter()
     for q in places:
         rest = tuple(p for p in plan.train_files if place_of(p.name) != q)
@@ -96,15 +104,16 @@ def main(argv=None) -> int:
         scored = [p for p in plan.train_files if place_of(p.name) == q and p.parent.name == "val"]
         w = make_windows(scored, "val", proto, 0)
         w = w.index(torch.linspace(0, len(w) - 1, min(args.windows, len(w))).long())
-        obs, truth = w.observed.double(), w.xy[:, proto.n_obs:].double()
+        obs, truth = w.observed.double(), w.xy[:, proto.n_obs :].double()
         inner = ScenePlan(scene=f"{args.fold}-without-{q}", test_files=(), train_files=rest)
         train_w = make_windows([p for p in rest if p.parent.name == "train"], "train", proto, 0)
         cv_point, cv_samples = cv_forecast(obs, w.seeds, fit_cv_spread(train_w, proto), proto, S.n_samples)
         row = {"windows": len(w), "cv": _summary(_scores(cv_point, cv_samples, truth, w.seeds, S))}
         for arm in arms:
             name, balance = ARMS[arm]
-            model = scene_model("fit", inner, h=proto.annotation_step, progress=False, fit_overrides=fit_overrides,
-                                balance=balance)
+            model = scene_model(
+                "fit", inner, h=proto.annotation_step, progress=False, fit_overrides=fit_overrides, balance=balance
+            )
             point, samples = pf_forecast(obs.float(), w.seeds, model, proto, S)
             row[name] = _summary(_scores(point, samples, truth, w.seeds, S))
             polar = _polar_median(samples.double(), obs[:, -1])
@@ -114,9 +123,14 @@ def main(argv=None) -> int:
         out["inner"][q] = row
         print(f"[place_holdout] fold {args.fold}, unseen {q}: done at {time.perf_counter() - t0:.0f} s", flush=True)
     keys = ("ade", "fde", "nll@4.8s", "coverage90")
-    out["average over inner places"] = {
-        m: {k: sum(r[m][k] for r in out["inner"].values()) / len(out["inner"]) for k in keys}
-        for m in [ARMS[a][0] for a in arms] + ["cv"]} if out["inner"] else {}
+    out["average over inner places"] = (
+        {
+            m: {k: sum(r[m][k] for r in out["inner"].values()) / len(out["inner"]) for k in keys}
+            for m in [ARMS[a][0] for a in arms] + ["cv"]
+        }
+        if out["inner"]
+        else {}
+    )
     out["seconds"] = time.perf_counter() - t0
     text = json.dumps(out, indent=1, default=str)
     print(text)
@@ -147,8 +161,12 @@ def _polar_median(samples: torch.Tensor, origin: torch.Tensor) -> torch.Tensor:
 
 
 def _summary(sc: dict) -> dict:
-    return {"ade": float(sc["ade"].mean()), "fde": float(sc["fde"].mean()),
-            "nll@4.8s": float(sc["nll_final"].mean()), "coverage90": float(sc["coverage90"].mean())}
+    return {
+        "ade": float(sc["ade"].mean()),
+        "fde": float(sc["fde"].mean()),
+        "nll@4.8s": float(sc["nll_final"].mean()),
+        "coverage90": float(sc["coverage90"].mean()),
+    }
 
 
 if __name__ == "__main__":

@@ -45,13 +45,21 @@ def _per_control(ll: torch.Tensor, n: int) -> float:
 def control_likelihoods(policies: dict, parts: dict, cfg, seeds: list, offline: dict | None, progress: bool) -> dict:
     """Online (mean and sd over the filter seeds) and offline nats per control of each policy on each part."""
     from navintent_torch.learn.likelihood import marginal_control_log_likelihood, online_control_log_likelihood
+
     out = {}
     for part, d in parts.items():
         n = int((d.mask[:, :-1] & d.mask[:, 1:]).sum())
         row = {"n_controls": n}
         for name, pol in policies.items():
-            vals = [_per_control(online_control_log_likelihood(pol, d.states, d.controls, d.mask, cfg, generator=sd,
-                                                               progress=progress), n) for sd in seeds]
+            vals = [
+                _per_control(
+                    online_control_log_likelihood(
+                        pol, d.states, d.controls, d.mask, cfg, generator=sd, progress=progress
+                    ),
+                    n,
+                )
+                for sd in seeds
+            ]
             row[f"online/{name}"] = statistics.fmean(vals)
             row[f"online/{name} (sd over seeds)"] = statistics.stdev(vals) if len(vals) > 1 else 0.0
             if offline is not None and part in offline:
@@ -65,6 +73,7 @@ def histogram_reference(parts: dict, fit_part: str, controls_set: torch.Tensor) 
     """Nats per control of a state-independent categorical over the control grid (soft counts of the
     fitted-on part's controls, add-one smoothing): how much a plain control histogram explains."""
     from navintent_torch.inference.controls import control_grid, interpolation_weights
+
     omegas, accels = control_grid(controls_set)
     U = controls_set.shape[0]
 
@@ -103,8 +112,11 @@ def summarize(runs: list[dict]) -> dict:
         for key in ("nll", "ade", "fde", "coverage90"):
             delta[key] = {}
             for h in hs:
-                d = [r["methods"]["pf+residual"][key][h] - r["methods"]["pf"][key][h] for r in runs
-                     if r["methods"]["pf"][key][h] is not None and r["methods"]["pf+residual"][key][h] is not None]
+                d = [
+                    r["methods"]["pf+residual"][key][h] - r["methods"]["pf"][key][h]
+                    for r in runs
+                    if r["methods"]["pf"][key][h] is not None and r["methods"]["pf+residual"][key][h] is not None
+                ]
                 delta[key][h] = _mean_sd(d)
     return {"horizons": hs, "methods": table, "delta": delta, "n": runs[0]["methods"][methods[0]]["n"]}
 
@@ -119,9 +131,13 @@ def markdown(report: dict) -> str:
             return "—"
         return f"{m:.{nd}f}" if not sd else f"{m:.{nd}f} ± {sd:.{nd}f}"
 
-    lines = [f"### {report['dataset']}: value residual ({len(report['seeds'])} seed(s): {report['seeds']}; "
-             f"mean ± seed-to-seed sd)", "", f"Residual: `{report['residual']}` (table {report['table_key']}); "
-             f"scored predictions per horizon: {s['n']}", ""]
+    lines = [
+        f"### {report['dataset']}: value residual ({len(report['seeds'])} seed(s): {report['seeds']}; "
+        f"mean ± seed-to-seed sd)",
+        "",
+        f"Residual: `{report['residual']}` (table {report['table_key']}); scored predictions per horizon: {s['n']}",
+        "",
+    ]
     for key, label in (("nll", "NLL (nats)"), ("ade", "ADE (m)"), ("coverage90", "90% coverage")):
         lines.append(f"| {label} | " + " | ".join(f"{h} s" for h in hs) + " |")
         lines.append("|---|" + "---|" * len(hs))
@@ -131,8 +147,11 @@ def markdown(report: dict) -> str:
             lines.append("| **pf+residual − pf** | " + " | ".join(f(s["delta"][key][h]) for h in hs) + " |")
         lines.append("")
     ll = report["control_log_likelihood"]
-    lines.append("| control log-likelihood (nats / control, higher is better) | controls | " +
-                 " | ".join(k for k in next(iter(ll.values())) if k != "n_controls") + " |")
+    lines.append(
+        "| control log-likelihood (nats / control, higher is better) | controls | "
+        + " | ".join(k for k in next(iter(ll.values())) if k != "n_controls")
+        + " |"
+    )
     cols = [k for k in next(iter(ll.values())) if k != "n_controls"]
     lines.append("|---|---|" + "---|" * len(cols))
     for part, row in ll.items():
@@ -149,15 +168,21 @@ def main(argv=None) -> int:
     ap.add_argument("--methods", default="pf,pf+residual,waca,cv")
     ap.add_argument("--split", type=float, default=0.7, help="SFU: scored part = after the first SPLIT")
     ap.add_argument("--holdout", default=None, help="ETH/UCY: the held-out scene (file stem)")
-    ap.add_argument("--horizons", default=None, help="seconds, comma-separated (default: 0.2,0.6,1.2,2.4,4.8 for "
-                                                     "SFU; 0.4, 0.8, ..., 4.8 for ETH/UCY)")
+    ap.add_argument(
+        "--horizons",
+        default=None,
+        help="seconds, comma-separated (default: 0.2,0.6,1.2,2.4,4.8 for SFU; 0.4, 0.8, ..., 4.8 for ETH/UCY)",
+    )
     ap.add_argument("--stride", type=int, default=5, help="SFU: score every STRIDE steps")
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--particles", type=int, default=200)
     ap.add_argument("--seeds", default="0", help="comma-separated evaluation seeds")
-    ap.add_argument("--goal-seed", default="rings", choices=["rings", "train"],
-                    help="initial goal particles (rings: the filter's default, as in the online likelihood "
-                         "and the fit)")
+    ap.add_argument(
+        "--goal-seed",
+        default="rings",
+        choices=["rings", "train"],
+        help="initial goal particles (rings: the filter's default, as in the online likelihood and the fit)",
+    )
     ap.add_argument("--max-windows", type=int, default=100, help="ETH/UCY: windows scored (evenly spread)")
     ap.add_argument("--window-stride", type=int, default=10, help="ETH/UCY: steps between window starts")
     ap.add_argument("--preset", default="default")
@@ -187,8 +212,10 @@ def main(argv=None) -> int:
         root = Path(args.data) if args.data else DATA / "sfu_store_nav"
         fitted_on = float(fit_split.get("fit_fraction", args.split))
         if fit_split.get("kind") == "time" and abs(fitted_on - args.split) > 1e-9:
-            raise SystemExit(f"the residual was fitted on the first {fitted_on:.0%}, not {args.split:.0%}: "
-                             f"scoring would include data it was fitted on")
+            raise SystemExit(
+                f"the residual was fitted on the first {fitted_on:.0%}, not {args.split:.0%}: "
+                f"scoring would include data it was fitted on"
+            )
         d, tr, info = load_eval_data("sfu-store-nav", str(root), None, args.split, policy, 0, seeds[0], progress)
         hs = tuple(float(x) for x in (args.horizons or "0.2,0.6,1.2,2.4,4.8").split(","))
         cfg_kw = dict(warmup=args.warmup, stride=args.stride)
@@ -196,20 +223,27 @@ def main(argv=None) -> int:
         obs, truth = load_paired("sfu-store-nav", root)
         o_fit, o_test = split_tracks_by_time(obs.tracks, args.split)
         t_fit, t_test = split_tracks_by_time(truth.tracks, args.split)
-        parts = {"held-out (last 30 %)" if abs(args.split - 0.7) < 1e-9 else "held-out": d,
-                 "fitted on (first 70 %)" if abs(args.split - 0.7) < 1e-9 else "fitted on":
-                     EvalData.from_tracks(o_fit, t_fit, dataset="sfu-store-nav")}
+        parts = {
+            "held-out (last 30 %)" if abs(args.split - 0.7) < 1e-9 else "held-out": d,
+            "fitted on (first 70 %)" if abs(args.split - 0.7) < 1e-9 else "fitted on": EvalData.from_tracks(
+                o_fit, t_fit, dataset="sfu-store-nav"
+            ),
+        }
         stops = pool_goals(torch.cat([hindsight_stops(t.states, t.h) for t in t_fit]), 32)
         win = int(fit_split.get("window", 25))
-        offline = {list(parts)[0]: control_windows(o_test, win, goals=stops.to(policy.controls.dtype)),
-                   list(parts)[1]: control_windows(o_fit, win, goals=stops.to(policy.controls.dtype))}
+        offline = {
+            list(parts)[0]: control_windows(o_test, win, goals=stops.to(policy.controls.dtype)),
+            list(parts)[1]: control_windows(o_fit, win, goals=stops.to(policy.controls.dtype)),
+        }
     else:
         root = Path(args.data) if args.data else DATA / "eth_ucy"
         if not args.holdout:
             raise SystemExit("--holdout SCENE is required for eth-ucy")
         if fit_split.get("holdout") != args.holdout:
-            raise SystemExit(f"the residual was fitted with holdout {fit_split.get('holdout')!r}, not "
-                             f"{args.holdout!r}: the scored scene may be in its training data")
+            raise SystemExit(
+                f"the residual was fitted with holdout {fit_split.get('holdout')!r}, not "
+                f"{args.holdout!r}: the scored scene may be in its training data"
+            )
         files = sorted(p for p in root.iterdir() if p.suffix == ".txt" and p.is_file())
         test = [p for p in files if p.stem == args.holdout]
         if not test:
@@ -219,14 +253,21 @@ def main(argv=None) -> int:
         for other in files:
             if other != test[0]:
                 train_tracks += load_dataset("eth-ucy", other).tracks
-        d = literature_windows(EvalData.from_tracks(obs.tracks, truth.tracks, dataset=f"eth-ucy/{args.holdout}"),
-                               8, 12, stride=args.window_stride)
+        d = literature_windows(
+            EvalData.from_tracks(obs.tracks, truth.tracks, dataset=f"eth-ucy/{args.holdout}"),
+            8,
+            12,
+            stride=args.window_stride,
+        )
         if d.batch_size > args.max_windows:
             d = d.index(torch.linspace(0, d.batch_size - 1, args.max_windows).round().long())
         tr = EvalData.from_tracks(train_tracks, dataset="eth-ucy/train")
         info = {"scene": str(test[0]), "train_scenes": [p.stem for p in files if p != test[0]]}
-        hs = tuple(float(x) for x in args.horizons.split(",")) if args.horizons else \
-            tuple(round(0.4 * k, 6) for k in range(1, 13))
+        hs = (
+            tuple(float(x) for x in args.horizons.split(","))
+            if args.horizons
+            else tuple(round(0.4 * k, 6) for k in range(1, 13))
+        )
         cfg_kw = dict(warmup=7, stride=10_000)
         # fitted-on sample: the same protocol's windows from the training scenes (evenly spread)
         fit_o, fit_t = [], []
@@ -235,19 +276,29 @@ def main(argv=None) -> int:
                 o, t = load_paired("eth-ucy", other)
                 fit_o += o.tracks
                 fit_t += t.tracks
-        fit_w = literature_windows(EvalData.from_tracks(fit_o, fit_t, dataset="eth-ucy/train"), 8, 12,
-                                   stride=args.window_stride)
-        fit_w = fit_w.index(torch.linspace(0, fit_w.batch_size - 1, min(fit_w.batch_size, args.max_windows))
-                            .round().long())
+        fit_w = literature_windows(
+            EvalData.from_tracks(fit_o, fit_t, dataset="eth-ucy/train"), 8, 12, stride=args.window_stride
+        )
+        fit_w = fit_w.index(
+            torch.linspace(0, fit_w.batch_size - 1, min(fit_w.batch_size, args.max_windows)).round().long()
+        )
         parts = {f"held-out scene {args.holdout}": d, "fitted-on scenes (sample)": fit_w}
 
     runs = []
     for seed in seeds:
-        cfg = EvalConfig(horizons=hs, methods=methods, n_particles=args.particles, seed=seed, goal_seed=args.goal_seed,
-                         **cfg_kw)
+        cfg = EvalConfig(
+            horizons=hs, methods=methods, n_particles=args.particles, seed=seed, goal_seed=args.goal_seed, **cfg_kw
+        )
         with torch.no_grad():
-            res = evaluate(d, policy, cfg, train=tr, extra_policies={"pf+residual": rpol}, progress=progress,
-                           heatmap_dir=out / f"seed{seed}")
+            res = evaluate(
+                d,
+                policy,
+                cfg,
+                train=tr,
+                extra_policies={"pf+residual": rpol},
+                progress=progress,
+                heatmap_dir=out / f"seed{seed}",
+            )
         res["data"] = info
         res["table"] = {"preset": args.preset, "key": policy.q.table.settings.key()}
         res["residual"] = args.residual
@@ -259,18 +310,27 @@ def main(argv=None) -> int:
     hist_ref = histogram_reference(parts, list(parts)[1], policy.controls)
     for part in ll:
         ll[part]["histogram (reference)"] = hist_ref[part]
-    report = {"dataset": args.dataset, "residual": args.residual, "table_key": policy.q.table.settings.key(),
-              "seeds": seeds, "summary": summarize(runs), "control_log_likelihood": ll,
-              "residual_fit": rpol.info.get("meta", {}).get("final_losses"), "fit_split": fit_split,
-              "seconds": round(time.perf_counter() - t_start, 1),
-              "notes": {"online": "mean over controls of log sum_h w_t(h) P(u_t | z_t; h), belief from the past only "
-                                  "(the filter's default goal particles around the person); mean over the filter "
-                                  "seeds (the evaluation seeds), with the seed-to-seed sd",
-                        "offline": "window mixture over hindsight-stop candidates of the training part "
-                                   "(the fit criterion); SFU only",
-                        "histogram (reference)": "a state-independent categorical over the 35 grid controls fitted "
-                                                 "on the fitted-on part (soft counts): not a predictor, a yardstick "
-                                                 "for how much of the gain is the marginal control statistics"}}
+    report = {
+        "dataset": args.dataset,
+        "residual": args.residual,
+        "table_key": policy.q.table.settings.key(),
+        "seeds": seeds,
+        "summary": summarize(runs),
+        "control_log_likelihood": ll,
+        "residual_fit": rpol.info.get("meta", {}).get("final_losses"),
+        "fit_split": fit_split,
+        "seconds": round(time.perf_counter() - t_start, 1),
+        "notes": {
+            "online": "mean over controls of log sum_h w_t(h) P(u_t | z_t; h), belief from the past only "
+            "(the filter's default goal particles around the person); mean over the filter "
+            "seeds (the evaluation seeds), with the seed-to-seed sd",
+            "offline": "window mixture over hindsight-stop candidates of the training part "
+            "(the fit criterion); SFU only",
+            "histogram (reference)": "a state-independent categorical over the 35 grid controls fitted "
+            "on the fitted-on part (soft counts): not a predictor, a yardstick "
+            "for how much of the gain is the marginal control statistics",
+        },
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "residual_report.json").write_text(json.dumps(report, indent=2))
     md = markdown(report)

@@ -40,6 +40,7 @@ KEYS = ("ade", "fde", "nll_final", "kde_nll", "coverage90")
 
 def _tracks(files):
     from navintent_torch.data import load_dataset
+
     out = []
     for f in files:
         out.extend(load_dataset("eth-ucy", str(f), causal=True).tracks)
@@ -53,6 +54,7 @@ def _score(plan, methods: dict, cv, settings, protocol, max_windows, progress: b
     from navintent_torch.evaluation.benchmark.protocol import make_windows
     from navintent_torch.evaluation.benchmark.runner import SceneContext, merge_chunks, score_chunk
     from navintent_torch.workflows.benchmark import _subsample, aggregate
+
     win = make_windows(plan.test_files, plan.scene, protocol, settings.seed)
     n_all = len(win)
     idx = _subsample(n_all, max_windows)
@@ -61,12 +63,14 @@ def _score(plan, methods: dict, cv, settings, protocol, max_windows, progress: b
     out = {"n_windows": len(win), "n_windows_protocol": n_all, "methods": {}}
     for label, model in methods.items():
         m = "cv" if model is None else "pf"
-        ctx = SceneContext(plan.scene, protocol, settings, (m,), cv if m == "cv" else None,
-                           None if m == "cv" else model)
+        ctx = SceneContext(
+            plan.scene, protocol, settings, (m,), cv if m == "cv" else None, None if m == "cv" else model
+        )
         chunks, t0 = [], time.perf_counter()
         rng = range(0, len(win), settings.chunk_size)
         if progress:
             from navintent_torch.utils.progress import progress_bar
+
             rng = progress_bar(rng, desc=f"{plan.scene} {label}", unit="chunk")
         for c0 in rng:
             sl = slice(c0, min(len(win), c0 + settings.chunk_size))
@@ -119,43 +123,97 @@ def main(argv=None) -> int:
     plans, skipped = plan_scenes(args.data, args.scenes)
     for s, why in skipped:
         print(f"skipping scene {s}: {why}", flush=True)
-    fcfg = FitConfig(hidden=hidden, lr=args.lr, weight_decay=args.weight_decay, epochs=args.epochs,
-                     batch_size=16, patience=args.patience, seed=args.seed)
+    fcfg = FitConfig(
+        hidden=hidden,
+        lr=args.lr,
+        weight_decay=args.weight_decay,
+        epochs=args.epochs,
+        batch_size=16,
+        patience=args.patience,
+        seed=args.seed,
+    )
     t_start = time.perf_counter()
-    res = {"command": "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:])),
-           "settings": {"max_windows": args.max_windows, "samples": args.samples, "pieces": args.pieces,
-                        "val_pieces": max(1, args.pieces // 2), "epochs": args.epochs, "patience": args.patience,
-                        "hidden": list(hidden), "lr": args.lr, "weight_decay": args.weight_decay, "seed": args.seed,
-                        "base_fit": "scene_model('fit', plan, fit_overrides=QUICK_FIT)",
-                        "torch_threads": torch.get_num_threads()},
-           "scenes": {}, "skipped": skipped}
+    res = {
+        "command": "python " + " ".join([sys.argv[0]] + (argv if argv is not None else sys.argv[1:])),
+        "settings": {
+            "max_windows": args.max_windows,
+            "samples": args.samples,
+            "pieces": args.pieces,
+            "val_pieces": max(1, args.pieces // 2),
+            "epochs": args.epochs,
+            "patience": args.patience,
+            "hidden": list(hidden),
+            "lr": args.lr,
+            "weight_decay": args.weight_decay,
+            "seed": args.seed,
+            "base_fit": "scene_model('fit', plan, fit_overrides=QUICK_FIT)",
+            "torch_threads": torch.get_num_threads(),
+        },
+        "scenes": {},
+        "skipped": skipped,
+    }
     for plan in plans:
         t0 = time.perf_counter()
-        base = scene_model("fit", plan, h=protocol.annotation_step, seed=settings.seed, progress=progress,
-                           fit_overrides=dict(QUICK_FIT))
+        base = scene_model(
+            "fit",
+            plan,
+            h=protocol.annotation_step,
+            seed=settings.seed,
+            progress=progress,
+            fit_overrides=dict(QUICK_FIT),
+        )
         t_base = time.perf_counter() - t0
         train = [p for p in plan.train_files if p.parent.name == "train"]
         val = [p for p in plan.train_files if p.parent.name == "val"]
         t1 = time.perf_counter()
-        model, hist = fit_residual_on_model(base, _tracks(train), _tracks(val), window=protocol.window_len,
-                                            episode=protocol.window_len, max_windows=args.pieces,
-                                            max_val_windows=max(1, args.pieces // 2), seed=args.seed, config=fcfg,
-                                            progress=progress)
+        model, hist = fit_residual_on_model(
+            base,
+            _tracks(train),
+            _tracks(val),
+            window=protocol.window_len,
+            episode=protocol.window_len,
+            max_windows=args.pieces,
+            max_val_windows=max(1, args.pieces // 2),
+            seed=args.seed,
+            config=fcfg,
+            progress=progress,
+        )
         t_res = time.perf_counter() - t1
         cv = fit_cv_spread(make_windows(plan.train_files, f"{plan.scene}-train", protocol, settings.seed), protocol)
-        scores = _score(plan, {"pf (fitted)": base, "pf (fitted + residual)": model, "cv": None}, cv, settings,
-                        protocol, args.max_windows, progress)
+        scores = _score(
+            plan,
+            {"pf (fitted)": base, "pf (fitted + residual)": model, "cv": None},
+            cv,
+            settings,
+            protocol,
+            args.max_windows,
+            progress,
+        )
         rf = model.info["residual_fit"]
-        scores.update(base_fit_s=t_base, residual_fit_s=t_res, base_fingerprint=rf["base_model"]["fingerprint"],
-                      base=base.describe(), residual_fit={k: rf[k] for k in rf if k != "base_model"},
-                      residual_history={k: hist[k] for k in ("epoch", "train", "val", "val_online")},
-                      train_files=[f"train/{p.name}" for p in train], val_files=[f"val/{p.name}" for p in val])
+        scores.update(
+            base_fit_s=t_base,
+            residual_fit_s=t_res,
+            base_fingerprint=rf["base_model"]["fingerprint"],
+            base=base.describe(),
+            residual_fit={k: rf[k] for k in rf if k != "base_model"},
+            residual_history={k: hist[k] for k in ("epoch", "train", "val", "val_online")},
+            train_files=[f"train/{p.name}" for p in train],
+            val_files=[f"val/{p.name}" for p in val],
+        )
         res["scenes"][plan.scene] = scores
         m = scores["methods"]
-        print(json.dumps({"scene": plan.scene, "base_fit_s": round(t_base, 1), "residual_fit_s": round(t_res, 1),
-                          "losses": rf["final_losses"],
-                          **{k: {kk: round(v[kk], 3) for kk in KEYS if v.get(kk) is not None} for k, v in m.items()}}),
-              flush=True)
+        print(
+            json.dumps(
+                {
+                    "scene": plan.scene,
+                    "base_fit_s": round(t_base, 1),
+                    "residual_fit_s": round(t_res, 1),
+                    "losses": rf["final_losses"],
+                    **{k: {kk: round(v[kk], 3) for kk in KEYS if v.get(kk) is not None} for k, v in m.items()},
+                }
+            ),
+            flush=True,
+        )
         js.write_text(json.dumps(res, indent=2))  # partial results survive an interrupted run
     labels = ["pf (fitted)", "pf (fitted + residual)", "cv"]
     avg = {}
@@ -171,22 +229,32 @@ def main(argv=None) -> int:
     def f(v, d=2):
         return "-" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
 
-    lines = [f"`{res['command']}` ({res['seconds'] / 60:.1f} min, {torch.get_num_threads()} torch thread(s))", "",
-             "| scene | windows | method | ADE | FDE | NLL @4.8 s | KDE-NLL | coverage90 | residual val NLL/control (base -> +res) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"`{res['command']}` ({res['seconds'] / 60:.1f} min, {torch.get_num_threads()} torch thread(s))",
+        "",
+        "| scene | windows | method | ADE | FDE | NLL @4.8 s | KDE-NLL | coverage90 | residual val NLL/control (base -> +res) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for scene, s in res["scenes"].items():
         fl = s["residual_fit"]["final_losses"]
         for lab in labels:
             v = s["methods"][lab]
-            extra = (f"{f(fl['val_online_base'], 3)} -> {f(fl['val_online'], 3)} (epoch {fl['best_epoch']})"
-                     if lab == "pf (fitted + residual)" else "")
-            lines.append(f"| {scene} | {s['n_windows']} | {lab} | {f(v['ade'])} | {f(v['fde'])} | {f(v['nll_final'])} "
-                         f"| {f(v['kde_nll'])} | {f(v['coverage90'])} | {extra} |")
+            extra = (
+                f"{f(fl['val_online_base'], 3)} -> {f(fl['val_online'], 3)} (epoch {fl['best_epoch']})"
+                if lab == "pf (fitted + residual)"
+                else ""
+            )
+            lines.append(
+                f"| {scene} | {s['n_windows']} | {lab} | {f(v['ade'])} | {f(v['fde'])} | {f(v['nll_final'])} "
+                f"| {f(v['kde_nll'])} | {f(v['coverage90'])} | {extra} |"
+            )
     n = sum(s["n_windows"] for s in res["scenes"].values())
     for lab in labels:
         v = avg[lab]
-        lines.append(f"| average | {n} | {lab} | {f(v['ade'])} | {f(v['fde'])} | {f(v['nll_final'])} | {f(v['kde_nll'])} "
-                     f"| {f(v['coverage90'])} | |")
+        lines.append(
+            f"| average | {n} | {lab} | {f(v['ade'])} | {f(v['fde'])} | {f(v['nll_final'])} | {f(v['kde_nll'])} "
+            f"| {f(v['coverage90'])} | |"
+        )
     md.write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0

@@ -49,15 +49,25 @@ def main(argv=None) -> int:
         if k in preds and t + k < truth.shape[1]:
             ok = valid_at[k]
             seen[kinds[type(preds[k]).__name__]].append(
-                (preds[k].point_xy(point)[ok], truth[ok, t + k, :2], truth[ok, t, :2], truth[ok, t, 3]))
+                (preds[k].point_xy(point)[ok], truth[ok, t + k, :2], truth[ok, t, :2], truth[ok, t, 3])
+            )
         return score(acc, preds, truth, t, valid_at, hsteps, config, gen, point)
 
     harness._score = recording  # read what is scored, score as before
     try:
         with tempfile.TemporaryDirectory() as out:
-            evaluate_command(dataset="sfu-store-nav", data=args.data, split=0.7, goal_seed="train",
-                             methods="pf,waca,cv", model=args.model, out=out, stride=1, seed=args.seed,
-                             progress=False)
+            evaluate_command(
+                dataset="sfu-store-nav",
+                data=args.data,
+                split=0.7,
+                goal_seed="train",
+                methods="pf,waca,cv",
+                model=args.model,
+                out=out,
+                stride=1,
+                seed=args.seed,
+                progress=False,
+            )
     finally:
         harness._score = score
 
@@ -67,17 +77,24 @@ def main(argv=None) -> int:
         d_pred = (point - origin).norm(dim=-1)
         d_true = (true - origin).norm(dim=-1)
         unit = (true - origin) / d_true[:, None].clamp(min=1e-6)
-        r = {"n": int(point.shape[0]), "fde": float((point - true).norm(dim=-1).mean()),
-             "mean_predicted_displacement": float(d_pred.mean()), "mean_true_displacement": float(d_true.mean()),
-             "displacement_correlation": float(torch.corrcoef(torch.stack([d_pred, d_true]))[0, 1]),
-             "mean_along_true_direction": float(((point - origin) * unit).sum(-1).mean()), "by_speed": {}}
+        r = {
+            "n": int(point.shape[0]),
+            "fde": float((point - true).norm(dim=-1).mean()),
+            "mean_predicted_displacement": float(d_pred.mean()),
+            "mean_true_displacement": float(d_true.mean()),
+            "displacement_correlation": float(torch.corrcoef(torch.stack([d_pred, d_true]))[0, 1]),
+            "mean_along_true_direction": float(((point - origin) * unit).sum(-1).mean()),
+            "by_speed": {},
+        }
         for lo, hi in SPEED_BINS:
             sel = (speed >= lo) & (speed < hi)
             if bool(sel.any()):
                 r["by_speed"][f"{lo}-{hi} m/s"] = {
-                    "n": int(sel.sum()), "fde": float((point - true).norm(dim=-1)[sel].mean()),
+                    "n": int(sel.sum()),
+                    "fde": float((point - true).norm(dim=-1)[sel].mean()),
                     "mean_predicted_displacement": float(d_pred[sel].mean()),
-                    "mean_true_displacement": float(d_true[sel].mean())}
+                    "mean_true_displacement": float(d_true[sel].mean()),
+                }
         report[m] = r
     print(json.dumps(report, indent=1))
     return 0

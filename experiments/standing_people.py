@@ -66,22 +66,34 @@ def main(argv=None) -> int:
             b = model.update(b, states[:, k], controls[:, k], generator=rng, state_std=std[:, k])
         last = std[:, -1].clone()
         last[speed < unknown_below, 2] = math.pi / math.sqrt(3.0) / model.forecast.state_noise_scale
-        preds = model.predict(states[:, -1], b, proto.n_pred, generator=rng, state_std=last,
-                              recent_xy=obs[:, -2:].to(dtype), recent_dt=proto.annotation_step, n_particles=S.n_samples)
+        preds = model.predict(
+            states[:, -1],
+            b,
+            proto.n_pred,
+            generator=rng,
+            state_std=last,
+            recent_xy=obs[:, -2:].to(dtype),
+            recent_dt=proto.annotation_step,
+            n_particles=S.n_samples,
+        )
         smp = torch.stack([preds[k].states[..., :2] for k in range(1, proto.n_pred + 1)], 2)
         point = smp.mean(1) if model.forecast.point == "mean" else geometric_median(smp.transpose(1, 2))
         return point.double()
 
-    cv_point, _ = cv_forecast(obs, w.seeds, fit_cv_spread(make_windows(train, "train", proto, 0), proto), proto,
-                              S.n_samples)
+    cv_point, _ = cv_forecast(
+        obs, w.seeds, fit_cv_spread(make_windows(train, "train", proto, 0), proto), proto, S.n_samples
+    )
     points = {"cv": cv_point.double(), "pf": pf(0.0), "pf, unknown heading below 0.1 m/s": pf(0.1)}
     out = {"fold": args.fold, "val_windows": len(w), "fit": model.info["fit"]["chosen"], "groups": []}
     for lo, hi in zip(SPEED_EDGES, SPEED_EDGES[1:]):
         m = (speed >= lo) & (speed < hi)
         if not bool(m.any()):
             continue
-        g = {"speed": [lo, hi if math.isfinite(hi) else None], "windows": int(m.sum()),
-             "truth_along_at_4.8s": float(((truth[m, -1] - obs[m, -1]) * along[m]).sum(-1).mean())}
+        g = {
+            "speed": [lo, hi if math.isfinite(hi) else None],
+            "windows": int(m.sum()),
+            "truth_along_at_4.8s": float(((truth[m, -1] - obs[m, -1]) * along[m]).sum(-1).mean()),
+        }
         for k, p in points.items():
             g[f"ade {k}"] = float(torch.linalg.vector_norm(p[m] - truth[m], dim=-1).mean())
             g[f"along_at_4.8s {k}"] = float(((p[m, -1] - obs[m, -1]) * along[m]).sum(-1).mean())

@@ -39,13 +39,13 @@ figures. The Markdown is meant for the README.
 from __future__ import annotations
 
 import argparse
-from dataclasses import replace
 import json
 import math
 import os
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -64,10 +64,31 @@ from navintent_torch.model.value import QFunction
 from navintent_torch.utils.plotting import make_figure, plot_heatmap, save_figure
 from navintent_torch.utils.progress import progress_bar
 
-__all__ = ["GROUPS", "SHARE_TIMES", "GOAL_TIMES", "DIMS", "load_policy", "concat_batches",
-           "balanced_dataset", "true_marginal", "belief_metrics", "curve_metrics", "bayes_limit", "bayes_limit_curves", "de_points", "gather_beliefs",
-           "de_predictions", "de_summary", "known_goal_run", "scene_prior", "pick_tracks", "plot_over_time", "plot_heatmaps",
-           "markdown_summary", "main"]
+__all__ = [
+    "GROUPS",
+    "SHARE_TIMES",
+    "GOAL_TIMES",
+    "DIMS",
+    "load_policy",
+    "concat_batches",
+    "balanced_dataset",
+    "true_marginal",
+    "belief_metrics",
+    "curve_metrics",
+    "bayes_limit",
+    "bayes_limit_curves",
+    "de_points",
+    "gather_beliefs",
+    "de_predictions",
+    "de_summary",
+    "known_goal_run",
+    "scene_prior",
+    "pick_tracks",
+    "plot_over_time",
+    "plot_heatmaps",
+    "markdown_summary",
+    "main",
+]
 
 GROUPS = ((0.1, 0.9), (0.1, 0.99), (10.0, 0.9), (10.0, 0.99))
 """The four ``(beta, gamma)`` combinations, in group-index order."""
@@ -104,11 +125,14 @@ def concat_batches(batches: list[SyntheticBatch]) -> SyntheticBatch:
             raise ValueError("batches differ in time step or control set")
         pad = T - b.num_steps
         parts["states"].append(torch.cat([b.states, b.states[:, -1:].expand(-1, pad, -1)], 1))
-        parts["control_indices"].append(torch.cat([b.control_indices, b.control_indices.new_full((len(b), pad), -1)], 1))
+        parts["control_indices"].append(
+            torch.cat([b.control_indices, b.control_indices.new_full((len(b), pad), -1)], 1)
+        )
         parts["controls"].append(torch.cat([b.controls, b.controls.new_zeros((len(b), pad, 2))], 1))
         parts["mask"].append(torch.cat([b.mask, b.mask.new_zeros((len(b), pad))], 1))
-    rest = {k: torch.cat([getattr(b, k) for b in batches], 0)
-            for k in ("lengths", "arrived", "goals", "betas", "gammas")}
+    rest = {
+        k: torch.cat([getattr(b, k) for b in batches], 0) for k in ("lengths", "arrived", "goals", "betas", "gammas")
+    }
     return SyntheticBatch(**{k: torch.cat(v, 0) for k, v in parts.items()}, **rest, control_set=cs, h=h)
 
 
@@ -126,8 +150,9 @@ def balanced_dataset(policy, n: int, seed: int, t_max: float = 20.0, progress: b
     for i, ((beta, gamma), m) in enumerate(zip(GROUPS, sizes)):
         if m == 0:
             continue
-        batches.append(make_dataset(m, seed=4 * seed + i, fixed=(beta, gamma), policy=policy, t_max=t_max,
-                                    progress=progress))
+        batches.append(
+            make_dataset(m, seed=4 * seed + i, fixed=(beta, gamma), policy=policy, t_max=t_max, progress=progress)
+        )
         group += [i] * m
     return concat_batches(batches), torch.tensor(group, dtype=torch.int64)
 
@@ -146,8 +171,9 @@ def true_marginal(marginal: torch.Tensor, grid: torch.Tensor, truth: torch.Tenso
     hit = torch.isclose(truth[:, None].to(grid), grid[None, :], rtol=1e-5, atol=1e-8)  # (B, N)
     if not bool(hit.any(1).all()):
         bad = int((~hit.any(1)).nonzero()[0])
-        raise ValueError(f"true value {float(truth[bad])} of trajectory {bad} is not among the hypotheses "
-                         f"{grid.tolist()}")
+        raise ValueError(
+            f"true value {float(truth[bad])} of trajectory {bad} is not among the hypotheses {grid.tolist()}"
+        )
     idx = hit.to(torch.int64).argmax(1)
     return marginal.gather(2, idx[:, None, None].expand(-1, marginal.shape[1], 1))[..., 0]
 
@@ -172,7 +198,7 @@ def _param_metrics(p: torch.Tensor, smask: torch.Tensor, lengths: torch.Tensor, 
         i = _time_index(t, h)
         if i < T1:
             run = smask[:, i]
-            ever = above[:, :i + 1].any(1)
+            ever = above[:, : i + 1].any(1)
         else:
             run = torch.zeros(B, dtype=torch.bool)
             ever = above.any(1)
@@ -185,9 +211,12 @@ def _param_metrics(p: torch.Tensor, smask: torch.Tensor, lengths: torch.Tensor, 
     first = torch.where(above.any(1), above.to(torch.int8).argmax(1), torch.full((B,), -1))
     ok = first >= 0
     times = first[ok].double() * h
-    out["first_exceed_s"] = {"n": int(ok.sum()), "median": float(times.quantile(0.5)) if ok.any() else None,
-                             "mean": float(times.mean()) if ok.any() else None,
-                             "never_share": float((~ok).double().mean())}
+    out["first_exceed_s"] = {
+        "n": int(ok.sum()),
+        "median": float(times.quantile(0.5)) if ok.any() else None,
+        "mean": float(times.mean()) if ok.any() else None,
+        "never_share": float((~ok).double().mean()),
+    }
     out["mean_p_end"] = float(p_end.double().mean())
     return out
 
@@ -218,16 +247,24 @@ def belief_metrics(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor) -
     return curve_metrics(batch, p_beta, p_gamma, err, smask, group)
 
 
-def curve_metrics(batch: SyntheticBatch, p_beta: torch.Tensor, p_gamma: torch.Tensor, err: torch.Tensor,
-                  smask: torch.Tensor, group: torch.Tensor, lengths: torch.Tensor | None = None) -> dict:
+def curve_metrics(
+    batch: SyntheticBatch,
+    p_beta: torch.Tensor,
+    p_gamma: torch.Tensor,
+    err: torch.Tensor,
+    smask: torch.Tensor,
+    group: torch.Tensor,
+    lengths: torch.Tensor | None = None,
+) -> dict:
     """:func:`belief_metrics` from the curves ``P(true beta)``, ``P(true gamma)`` and the goal error (m),
     each ``(B, T1)`` on the CPU, with the state mask ``smask (B, T1)``; ``lengths (B,)``: the index of
     each trajectory's last state among the ``T1`` (default ``batch.lengths``)."""
     lengths = (batch.lengths if lengths is None else lengths).cpu()
     h = batch.h
     out = {}
-    sel_list = [(group_label(*GROUPS[i]), group == i) for i in range(len(GROUPS))] + \
-               [("all", torch.ones_like(group, dtype=torch.bool))]
+    sel_list = [(group_label(*GROUPS[i]), group == i) for i in range(len(GROUPS))] + [
+        ("all", torch.ones_like(group, dtype=torch.bool))
+    ]
     for label, sel in sel_list:
         if not bool(sel.any()):
             continue
@@ -253,20 +290,40 @@ def _curves(batch: SyntheticBatch, run: FilterRun):
     return p_beta, p_gamma, err, batch.state_mask.cpu()
 
 
-def bayes_limit(policy, batch: SyntheticBatch, group: torch.Tensor, horizon: float = 5.0, step: float = 0.5,
-                n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
-                progress: bool = False, disc_radius: float | None = None) -> dict:
+def bayes_limit(
+    policy,
+    batch: SyntheticBatch,
+    group: torch.Tensor,
+    horizon: float = 5.0,
+    step: float = 0.5,
+    n_headings: int = 8,
+    region: float = 8.0,
+    min_goal_distance: float = 3.0,
+    chunk: int = 10,
+    progress: bool = False,
+    disc_radius: float | None = None,
+) -> dict:
     """:func:`curve_metrics` of :func:`bayes_limit_curves` (arguments as there) per group: the first
     ``horizon / h`` steps, so ``end`` and ``ever`` mean by ``horizon`` at the latest."""
-    p_beta, p_gamma, err, smask, lengths = bayes_limit_curves(policy, batch, horizon, step, n_headings, region,
-                                                              min_goal_distance, chunk, progress,
-                                                              disc_radius=disc_radius)
+    p_beta, p_gamma, err, smask, lengths = bayes_limit_curves(
+        policy, batch, horizon, step, n_headings, region, min_goal_distance, chunk, progress, disc_radius=disc_radius
+    )
     return curve_metrics(batch, p_beta, p_gamma, err, smask, group, lengths=lengths)
 
 
-def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step: float = 0.5,
-                       n_headings: int = 8, region: float = 8.0, min_goal_distance: float = 3.0, chunk: int = 10,
-                       progress: bool = False, return_grid: bool = False, disc_radius: float | None = None):
+def bayes_limit_curves(
+    policy,
+    batch: SyntheticBatch,
+    horizon: float = 5.0,
+    step: float = 0.5,
+    n_headings: int = 8,
+    region: float = 8.0,
+    min_goal_distance: float = 3.0,
+    chunk: int = 10,
+    progress: bool = False,
+    return_grid: bool = False,
+    disc_radius: float | None = None,
+):
     """The best any belief can do on these people: the exact posterior under the simulator's own prior.
 
     The prior is the one :func:`navintent_torch.data.synthetic.random_scenarios` draws from: the goal
@@ -293,6 +350,7 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     """
     from navintent_torch.offline.exact import posterior_over_time
     from navintent_torch.offline.model import make_goal_grid, make_problem
+
     n_t = min(_time_index(horizon, batch.h), batch.num_steps)
     dtype = batch.states.dtype
     heads = torch.arange(n_headings, dtype=torch.float64) * 2 * math.pi / n_headings - math.pi
@@ -306,8 +364,11 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
         grid = grid[grid[:, :2].norm(dim=-1) <= disc_radius]
         origin = batch.states[:, 0, :2].clone()
         shift = torch.cat([origin, origin.new_zeros(len(batch), 2)], -1)[:, None]
-        batch = replace(batch, states=batch.states - shift, goals=batch.goals - torch.cat(
-            [origin, origin.new_zeros(len(batch), 1)], -1))
+        batch = replace(
+            batch,
+            states=batch.states - shift,
+            goals=batch.goals - torch.cat([origin, origin.new_zeros(len(batch), 1)], -1),
+        )
         far = torch.ones(len(batch), grid.shape[0], dtype=torch.bool, device=grid.device)
     if not bool(far.any(1).all()):
         raise ValueError(f"some start has no goal cell {min_goal_distance} m or farther inside the {region} m square")
@@ -318,8 +379,16 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
         rows = progress_bar(rows, desc="bayes limit", unit="chunk")
     for i in rows:
         sl = slice(i, i + chunk)
-        prob = make_problem(policy, batch.states[sl, :n_t + 1], batch.control_indices[sl, :n_t],
-                            batch.mask[sl, :n_t], grid, cfg.betas, cfg.gammas, goal_prior=far[sl].to(dtype))
+        prob = make_problem(
+            policy,
+            batch.states[sl, : n_t + 1],
+            batch.control_indices[sl, :n_t],
+            batch.mask[sl, :n_t],
+            grid,
+            cfg.betas,
+            cfg.gammas,
+            goal_prior=far[sl].to(dtype),
+        )
         lp = posterior_over_time(prob).double()  # (b, n_t + 1, K, Nb, Ng)
         curves["beta"].append(lp.logsumexp(dim=(2, 4)).exp())
         curves["gamma"].append(lp.logsumexp(dim=(2, 3)).exp())
@@ -328,7 +397,7 @@ def bayes_limit_curves(policy, batch: SyntheticBatch, horizon: float = 5.0, step
     p_beta = true_marginal(beta, torch.tensor(cfg.betas, dtype=torch.float64), batch.betas.cpu().double())
     p_gamma = true_marginal(gamma, torch.tensor(cfg.gammas, dtype=torch.float64), batch.gammas.cpu().double())
     err = (goal - batch.goals[:, None, :2].cpu().double()).norm(dim=-1)
-    out = (p_beta, p_gamma, err, batch.state_mask.cpu()[:, :n_t + 1], batch.lengths.cpu().clamp(max=n_t))
+    out = (p_beta, p_gamma, err, batch.state_mask.cpu()[:, : n_t + 1], batch.lengths.cpu().clamp(max=n_t))
     return out + (grid, far) if return_grid else out
 
 
@@ -337,6 +406,7 @@ def scene_prior(n: int, seed: int, dtype=torch.float32) -> torch.Tensor:
     :func:`~navintent_torch.data.synthetic.random_scenarios` (the scored people's own prior) with the seed
     ``10_000 + seed``, which no scored group uses. What a user who has watched the scene before supplies."""
     from navintent_torch.data.synthetic import random_scenarios
+
     _, goals = random_scenarios(n, torch.Generator().manual_seed(10_000 + int(seed)), dtype=dtype)
     return goals
 
@@ -347,11 +417,20 @@ def known_goal_run(policy, batch: SyntheticBatch, seed: int = 0) -> FilterRun:
     ``(beta, gamma)`` are inferred. It separates what the goal search costs from how identifiable
     ``beta`` and ``gamma`` are from the controls at all."""
     cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=math.inf, ess_fraction=0.0)
-    return run_filter(policy, batch.states, batch.control_indices, batch.lengths + 1, config=cfg,
-                      generator=seed, record=True, goal_candidates=batch.goals[:, None, :])
+    return run_filter(
+        policy,
+        batch.states,
+        batch.control_indices,
+        batch.lengths + 1,
+        config=cfg,
+        generator=seed,
+        record=True,
+        goal_candidates=batch.goals[:, None, :],
+    )
 
 
 # --------------------------------------------------------------------------- DE table
+
 
 def de_points(batch: SyntheticBatch, tracks: torch.Tensor, stride: int, k_max: int = 3) -> torch.Tensor:
     """``(P, 2)`` int64 ``(trajectory, time step)`` pairs: every ``stride``-th state ``t = 0, stride, ...``
@@ -380,9 +459,18 @@ def gather_beliefs(run: FilterRun, points: torch.Tensor) -> Belief:
     return Belief(**shared, **{name: stack(name) for name in Belief.per_trajectory()})
 
 
-def de_predictions(policy, batch: SyntheticBatch, run: FilterRun, points: torch.Tensor, ks=(1, 3),
-                   n_particles: int = 200, seed: int = 0, bf_batch: int = 8, methods=("PF", "BF"),
-                   progress: bool = True) -> dict:
+def de_predictions(
+    policy,
+    batch: SyntheticBatch,
+    run: FilterRun,
+    points: torch.Tensor,
+    ks=(1, 3),
+    n_particles: int = 200,
+    seed: int = 0,
+    bf_batch: int = 8,
+    methods=("PF", "BF"),
+    progress: bool = True,
+) -> dict:
     """Predicted mean states and their per-dimension errors at the points of :func:`de_points`.
 
     Args:
@@ -416,8 +504,9 @@ def de_predictions(policy, batch: SyntheticBatch, run: FilterRun, points: torch.
             out["mean"][method] = {k: states[:0] for k in ks}
             continue
         if method == "PF":
-            pred = predict_pf(policy, states, belief, ks, n_particles=n_particles, generator=seed,
-                              return_all_steps=False)
+            pred = predict_pf(
+                policy, states, belief, ks, n_particles=n_particles, generator=seed, return_all_steps=False
+            )
             means = {k: pred[k].mean() for k in ks}
         elif method == "BF":
             parts = {k: [] for k in ks}
@@ -440,15 +529,19 @@ def de_summary(pred: dict, group: torch.Tensor) -> dict:
     b = pred["points"][:, 0]
     pg = group[b]
     out = {}
-    sels = [("all", torch.ones_like(pg, dtype=torch.bool))] + \
-           [(group_label(*GROUPS[i]), pg == i) for i in range(len(GROUPS))]
+    sels = [("all", torch.ones_like(pg, dtype=torch.bool))] + [
+        (group_label(*GROUPS[i]), pg == i) for i in range(len(GROUPS))
+    ]
     for label, sel in sels:
         if not bool(sel.any()):
             continue
-        out[label] = {m: {f"k={k}": {**{d: float(e[sel, j].double().mean()) for j, d in enumerate(DIMS)},
-                                     "n": int(sel.sum())}
-                          for k, e in errs.items()}
-                      for m, errs in pred["error"].items()}
+        out[label] = {
+            m: {
+                f"k={k}": {**{d: float(e[sel, j].double().mean()) for j, d in enumerate(DIMS)}, "n": int(sel.sum())}
+                for k, e in errs.items()
+            }
+            for m, errs in pred["error"].items()
+        }
     return out
 
 
@@ -466,6 +559,7 @@ def pick_tracks(group: torch.Tensor, n_tracks: int) -> torch.Tensor:
 
 # --------------------------------------------------------------------------- figures
 
+
 def _band(ax, times, curves, mask, label, color, min_n):
     """Median and quartiles of ``curves (B, T)`` over the rows where ``mask`` is true, per time, while >= min_n rows."""
     n = mask.sum(0)
@@ -477,10 +571,14 @@ def _band(ax, times, curves, mask, label, color, min_n):
     for i in range(last):
         v = curves[mask[:, i], i]
         if v.numel() < min_n:
-            med.append(np.nan); q1.append(np.nan); q3.append(np.nan)
+            med.append(np.nan)
+            q1.append(np.nan)
+            q3.append(np.nan)
             continue
         q = torch.quantile(v, torch.tensor([0.25, 0.5, 0.75], dtype=v.dtype))
-        q1.append(float(q[0])); med.append(float(q[1])); q3.append(float(q[2]))
+        q1.append(float(q[0]))
+        med.append(float(q[1]))
+        q3.append(float(q[2]))
     tt = times[:last]
     ax.plot(tt, med, color=color, label=label)
     ax.fill_between(tt, q1, q3, color=color, alpha=0.2, lw=0)
@@ -492,8 +590,15 @@ def _median_line(ax, times, curves, mask, color, min_n, ls="--"):
     ax.plot(times, med, ls, color=color, lw=1.2)
 
 
-def plot_over_time(batch: SyntheticBatch, run: FilterRun, group: torch.Tensor, path, min_n: int = 5,
-                   reference: FilterRun | None = None, limit: tuple | None = None) -> Path:
+def plot_over_time(
+    batch: SyntheticBatch,
+    run: FilterRun,
+    group: torch.Tensor,
+    path,
+    min_n: int = 5,
+    reference: FilterRun | None = None,
+    limit: tuple | None = None,
+) -> Path:
     """P(true beta), P(true gamma) and the goal error against time: median and quartile band per group,
     over the trajectories still running (drawn while at least ``min_n`` of a group, or all of a smaller
     group, are). ``reference`` (e.g. :func:`known_goal_run`) adds its medians of P(true beta) and
@@ -551,8 +656,18 @@ def _pick_heatmap_tracks(batch: SyntheticBatch, group: torch.Tensor, need: int) 
     return out
 
 
-def plot_heatmaps(policy, batch: SyntheticBatch, run: FilterRun, group: torch.Tensor, path, t_obs: float = 2.0,
-                  horizons=(3, 8), n_particles: int = 2000, seed: int = 0, cell: float = 0.1) -> tuple[Path, list]:
+def plot_heatmaps(
+    policy,
+    batch: SyntheticBatch,
+    run: FilterRun,
+    group: torch.Tensor,
+    path,
+    t_obs: float = 2.0,
+    horizons=(3, 8),
+    n_particles: int = 2000,
+    seed: int = 0,
+    cell: float = 0.1,
+) -> tuple[Path, list]:
     """PF occupancy ``horizons`` steps ahead (0.6 s and 1.6 s at h = 0.2) from the belief after ``t_obs`` s,
     for 3 trajectories (one per group with beta = 10, gamma = 0.99 / 0.9, then beta = 0.1, gamma = 0.99).
 
@@ -562,7 +677,9 @@ def plot_heatmaps(policy, batch: SyntheticBatch, run: FilterRun, group: torch.Te
     h = batch.h
     k_obs = _time_index(t_obs, h)
     tracks = _pick_heatmap_tracks(batch, group, k_obs + max(horizons))
-    fig, axes = make_figure(max(1, len(tracks)), len(horizons), figsize=(5.2 * len(horizons), 4.6 * max(1, len(tracks))))
+    fig, axes = make_figure(
+        max(1, len(tracks)), len(horizons), figsize=(5.2 * len(horizons), 4.6 * max(1, len(tracks)))
+    )
     axes = np.asarray(axes).reshape(max(1, len(tracks)), len(horizons))
     info = []
     gen = torch.Generator().manual_seed(seed)
@@ -570,13 +687,14 @@ def plot_heatmaps(policy, batch: SyntheticBatch, run: FilterRun, group: torch.Te
         L = int(batch.lengths[b])
         t0 = max(0, min(k_obs, L - max(horizons)))
         bel = run.beliefs[t0].index([b])
-        z = batch.states[b:b + 1, t0]
-        pred = predict_pf(policy, z, bel, list(horizons), n_particles=n_particles, generator=gen,
-                          return_all_steps=False)
-        obs = batch.states[b, :t0 + 1, :2]
-        fut = batch.states[b, t0:L + 1, :2]
+        z = batch.states[b : b + 1, t0]
+        pred = predict_pf(
+            policy, z, bel, list(horizons), n_particles=n_particles, generator=gen, return_all_steps=False
+        )
+        obs = batch.states[b, : t0 + 1, :2]
+        fut = batch.states[b, t0 : L + 1, :2]
         goal = batch.goals[b]
-        pts = torch.cat([obs, fut[:max(horizons) + 1], goal[None, :2], z[:, :2] - 2.5, z[:, :2] + 2.5], 0)
+        pts = torch.cat([obs, fut[: max(horizons) + 1], goal[None, :2], z[:, :2] - 2.5, z[:, :2] + 2.5], 0)
         lo, hi = pts.min(0).values - 0.5, pts.max(0).values + 0.5
         side = float((hi - lo).max())
         centre = (lo + hi) / 2
@@ -588,23 +706,56 @@ def plot_heatmaps(policy, batch: SyntheticBatch, run: FilterRun, group: torch.Te
         for c, k in enumerate(horizons):
             ax = axes[r, c]
             occ = occupancy_grid(pred[k], xe, ye, bandwidth=0.05)[0]
-            plot_heatmap(ax, occ, xe, ye, goals=bel.goals[0], goal_weights=w_goal, true_path=fut,
-                         observed_path=obs,
-                         title=f"traj {b} (β={beta:g}, γ={gamma:g}): t={t0 * h:.1f} s, +{k * h:.1f} s")
-            ax.plot([float(goal[0])], [float(goal[1])], marker="*", ms=14, color="magenta", mec="black",
-                    ls="none", zorder=5, label="true goal")
+            plot_heatmap(
+                ax,
+                occ,
+                xe,
+                ye,
+                goals=bel.goals[0],
+                goal_weights=w_goal,
+                true_path=fut,
+                observed_path=obs,
+                title=f"traj {b} (β={beta:g}, γ={gamma:g}): t={t0 * h:.1f} s, +{k * h:.1f} s",
+            )
+            ax.plot(
+                [float(goal[0])],
+                [float(goal[1])],
+                marker="*",
+                ms=14,
+                color="magenta",
+                mec="black",
+                ls="none",
+                zorder=5,
+                label="true goal",
+            )
             zk = batch.states[b, min(L, t0 + k)]
-            ax.plot([float(zk[0])], [float(zk[1])], marker="x", ms=9, mew=2, color="white", ls="none", zorder=5,
-                    label=f"true position at +{k * h:.1f} s")
+            ax.plot(
+                [float(zk[0])],
+                [float(zk[1])],
+                marker="x",
+                ms=9,
+                mew=2,
+                color="white",
+                ls="none",
+                zorder=5,
+                label=f"true position at +{k * h:.1f} s",
+            )
             if r == 0 and c == 0:
                 ax.legend(fontsize=7, loc="upper left")
-        info.append({"trajectory": b, "group": group_label(beta, gamma), "t_obs_s": round(t0 * h, 6),
-                     "horizons_s": [round(k * h, 6) for k in horizons]})
+        info.append(
+            {
+                "trajectory": b,
+                "group": group_label(beta, gamma),
+                "t_obs_s": round(t0 * h, 6),
+                "horizons_s": [round(k * h, 6) for k in horizons],
+            }
+        )
     fig.suptitle(f"PF occupancy ({n_particles} particles, Gaussian kernel 0.05 m) with the goal particles")
     return save_figure(fig, path), info
 
 
 # --------------------------------------------------------------------------- report
+
 
 def _f(x, nd=2):
     return "–" if x is None else f"{x:.{nd}f}"
@@ -618,81 +769,127 @@ def markdown_summary(result: dict) -> str:
     """The Markdown tables of ``result`` (the dict :func:`main` writes as JSON)."""
     bm = result["belief"]
     cfg = result["config"]
-    lines = [f"Synthetic online inference: {cfg['n']} trajectories ({cfg['n'] // 4} per (β, γ)), "
-             f"TTR preset `{cfg['preset']}`, `FilterConfig` with motion fraction {cfg.get('proposals', {}).get('motion_fraction', 0.0):g}, seed {cfg['seed']}. "
-             f"Command: `{cfg['command']}`.", ""]
-    lines += ["Trajectories: share that arrived (within 0.3 m of the goal) and median duration.", "",
-              "| group | n | arrived | median duration (s) |", "|---|---|---|---|"]
+    lines = [
+        f"Synthetic online inference: {cfg['n']} trajectories ({cfg['n'] // 4} per (β, γ)), "
+        f"TTR preset `{cfg['preset']}`, `FilterConfig` with motion fraction {cfg.get('proposals', {}).get('motion_fraction', 0.0):g}, seed {cfg['seed']}. "
+        f"Command: `{cfg['command']}`.",
+        "",
+    ]
+    lines += [
+        "Trajectories: share that arrived (within 0.3 m of the goal) and median duration.",
+        "",
+        "| group | n | arrived | median duration (s) |",
+        "|---|---|---|---|",
+    ]
     for label, m in bm.items():
         lines.append(f"| {label} | {m['n']} | {_pct(m['arrived_share'])} | {_f(m['duration_s']['median'], 1)} |")
     for par, sym in (("beta", "β"), ("gamma", "γ")):
         ts = [f"{t:g}" for t in SHARE_TIMES]
-        lines += ["", f"Share of trajectories with P(true {sym}) > {THRESHOLD} at t (among those still running; "
-                      f"n running in brackets), at their end, and having exceeded it at some time by 3 s / 5 s / "
-                      f"ever; median time of first exceeding it (those that did); mean P(true {sym}) at the end.", "",
-                  "| group | " + " | ".join(f"t={t} s" for t in ts) +
-                  " | end | by 3 s | by 5 s | ever | first > 0.9 (s) | mean P at end |",
-                  "|---|" + "---|" * (len(ts) + 6)]
+        lines += [
+            "",
+            f"Share of trajectories with P(true {sym}) > {THRESHOLD} at t (among those still running; "
+            f"n running in brackets), at their end, and having exceeded it at some time by 3 s / 5 s / "
+            f"ever; median time of first exceeding it (those that did); mean P(true {sym}) at the end.",
+            "",
+            "| group | "
+            + " | ".join(f"t={t} s" for t in ts)
+            + " | end | by 3 s | by 5 s | ever | first > 0.9 (s) | mean P at end |",
+            "|---|" + "---|" * (len(ts) + 6),
+        ]
         for label, m in bm.items():
             p = m[par]
             cells = [f"{_pct(p['at'][t]['share'])} ({p['at'][t]['n']})" for t in ts]
-            lines.append(f"| {label} | " + " | ".join(cells) + f" | {_pct(p['at']['end']['share'])} | "
-                         f"{_pct(p['ever_by']['3'])} | {_pct(p['ever_by']['5'])} | {_pct(p['ever_by']['end'])} | "
-                         f"{_f(p['first_exceed_s']['median'], 1)} | {_f(p['mean_p_end'])} |")
+            lines.append(
+                f"| {label} | " + " | ".join(cells) + f" | {_pct(p['at']['end']['share'])} | "
+                f"{_pct(p['ever_by']['3'])} | {_pct(p['ever_by']['5'])} | {_pct(p['ever_by']['end'])} | "
+                f"{_f(p['first_exceed_s']['median'], 1)} | {_f(p['mean_p_end'])} |"
+            )
     ts = [f"{t:g}" for t in GOAL_TIMES]
-    lines += ["", "Distance (m) from the posterior mean goal to the true goal position: median / mean over the "
-                  "trajectories still running at t (n in brackets), and at their end.", "",
-              "| group | " + " | ".join(f"t={t} s" for t in ts) + " | end |", "|---|" + "---|" * (len(ts) + 1)]
+    lines += [
+        "",
+        "Distance (m) from the posterior mean goal to the true goal position: median / mean over the "
+        "trajectories still running at t (n in brackets), and at their end.",
+        "",
+        "| group | " + " | ".join(f"t={t} s" for t in ts) + " | end |",
+        "|---|" + "---|" * (len(ts) + 1),
+    ]
     for label, m in bm.items():
         g = m["goal_error_m"]
         cells = [f"{_f(g[t]['median'])} / {_f(g[t]['mean'])} ({g[t]['n']})" for t in ts + ["end"]]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     kg = result.get("belief_known_goal")
     if kg:
-        lines += ["", "Reference: the same update with the true goal as the only goal hypothesis (no walk, no "
-                      "re-draws), i.e. only (β, γ) inferred. Share with P(true value) > 0.9 at t (running), having "
-                      "exceeded it by 5 s / ever, and the mean P(true value) at the end.", "",
-                  "| group | β: t=1 s | t=3 s | t=5 s | by 5 s | ever | mean P end | γ: t=3 s | t=5 s | by 5 s | ever | mean P end |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Reference: the same update with the true goal as the only goal hypothesis (no walk, no "
+            "re-draws), i.e. only (β, γ) inferred. Share with P(true value) > 0.9 at t (running), having "
+            "exceeded it by 5 s / ever, and the mean P(true value) at the end.",
+            "",
+            "| group | β: t=1 s | t=3 s | t=5 s | by 5 s | ever | mean P end | γ: t=3 s | t=5 s | by 5 s | ever | mean P end |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
         for label, m in kg.items():
             b, g = m["beta"], m["gamma"]
-            lines.append(f"| {label} | " + " | ".join(_pct(b["at"][t]["share"]) for t in ("1", "3", "5")) +
-                         f" | {_pct(b['ever_by']['5'])} | {_pct(b['ever_by']['end'])} | {_f(b['mean_p_end'])} | " +
-                         " | ".join(_pct(g["at"][t]["share"]) for t in ("3", "5")) +
-                         f" | {_pct(g['ever_by']['5'])} | {_pct(g['ever_by']['end'])} | {_f(g['mean_p_end'])} |")
+            lines.append(
+                f"| {label} | "
+                + " | ".join(_pct(b["at"][t]["share"]) for t in ("1", "3", "5"))
+                + f" | {_pct(b['ever_by']['5'])} | {_pct(b['ever_by']['end'])} | {_f(b['mean_p_end'])} | "
+                + " | ".join(_pct(g["at"][t]["share"]) for t in ("3", "5"))
+                + f" | {_pct(g['ever_by']['5'])} | {_pct(g['ever_by']['end'])} | {_f(g['mean_p_end'])} |"
+            )
     bl = result.get("bayes_limit")
     if bl:
         grid = result["bayes_limit_grid"]
-        lines += ["", f"Reference: the exact posterior under the simulator's own prior (goal uniform in the 8 m "
-                      f"square at 3 m or more from the start, on {grid['step_m']:g} m cells with {grid['n_headings']} "
-                      f"headings; (β, γ) uniform), up to {grid['horizon_s']:g} s: what a calibrated belief that "
-                      f"knows where goals lie gets; and under a prior flat on a disc around the start, which does "
-                      f"not know the square. Share with P(true value) > 0.9 by 1 / 3 / 5 s and the median "
-                      f"distance (m) from its mean goal to the true goal at 1 / 3 / 5 s.", "",
-                  "| group | P(true β) > 0.9 by 1 / 3 / 5 s | P(true γ) > 0.9 by 1 / 3 / 5 s | median goal error at 1 / 3 / 5 s |",
-                  "|---|---|---|---|"]
+        lines += [
+            "",
+            f"Reference: the exact posterior under the simulator's own prior (goal uniform in the 8 m "
+            f"square at 3 m or more from the start, on {grid['step_m']:g} m cells with {grid['n_headings']} "
+            f"headings; (β, γ) uniform), up to {grid['horizon_s']:g} s: what a calibrated belief that "
+            f"knows where goals lie gets; and under a prior flat on a disc around the start, which does "
+            f"not know the square. Share with P(true value) > 0.9 by 1 / 3 / 5 s and the median "
+            f"distance (m) from its mean goal to the true goal at 1 / 3 / 5 s.",
+            "",
+            "| group | P(true β) > 0.9 by 1 / 3 / 5 s | P(true γ) > 0.9 by 1 / 3 / 5 s | median goal error at 1 / 3 / 5 s |",
+            "|---|---|---|---|",
+        ]
         rows = [("square prior", bl)]
         if result.get("bayes_limit_disc"):
             rows.append((f"flat on a {grid['disc_radius_m']:g} m disc", result["bayes_limit_disc"]))
         for prior, lim in rows:
             for label, m in lim.items():
                 b, g, e = m["beta"]["ever_by"], m["gamma"]["ever_by"], m["goal_error_m"]
-                lines.append(f"| {label}, {prior} | " + " / ".join(_pct(b[t]) for t in ("1", "3", "5")) + " | " +
-                             " / ".join(_pct(g[t]) for t in ("1", "3", "5")) + " | " +
-                             " / ".join(_f(e[t]["median"]) for t in ("1", "3", "5")) + " |")
+                lines.append(
+                    f"| {label}, {prior} | "
+                    + " / ".join(_pct(b[t]) for t in ("1", "3", "5"))
+                    + " | "
+                    + " / ".join(_pct(g[t]) for t in ("1", "3", "5"))
+                    + " | "
+                    + " / ".join(_f(e[t]["median"]) for t in ("1", "3", "5"))
+                    + " |"
+                )
     de = result.get("de")
     if de:
         s = de["summary"]
         n_pts = de["n_points"]
-        lines += ["", f"Mean absolute error of the predicted mean state (DE), k steps of {result['h']:g} s ahead, "
-                      f"from the filter's belief at every {de['stride']}-th state of {de['tracks']} trajectories "
-                      f"({n_pts} predictions; PF with {de['particles']} particles, BF exact).", "",
-                  "| method | k | x (m) | y (m) | θ (rad) | v (m/s) |", "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            f"Mean absolute error of the predicted mean state (DE), k steps of {result['h']:g} s ahead, "
+            f"from the filter's belief at every {de['stride']}-th state of {de['tracks']} trajectories "
+            f"({n_pts} predictions; PF with {de['particles']} particles, BF exact).",
+            "",
+            "| method | k | x (m) | y (m) | θ (rad) | v (m/s) |",
+            "|---|---|---|---|---|---|",
+        ]
         for method, per_k in s["all"].items():
             for k, e in per_k.items():
                 lines.append(f"| {method} | {k[2:]} | " + " | ".join(_f(e[d], 3) for d in DIMS) + " |")
-        lines += ["", "DE at k = 3 per group (PF / BF).", "",
-                  "| group | n | x (m) | y (m) | θ (rad) | v (m/s) |", "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "DE at k = 3 per group (PF / BF).",
+            "",
+            "| group | n | x (m) | y (m) | θ (rad) | v (m/s) |",
+            "|---|---|---|---|---|---|",
+        ]
         for label, per_m in s.items():
             if label == "all":
                 continue
@@ -701,8 +898,12 @@ def markdown_summary(result: dict) -> str:
             cells = [f"{_f(pf[d] if pf else None, 3)} / {_f(bf[d] if bf else None, 3)}" for d in DIMS]
             lines.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
     tm = result["seconds"]
-    lines += ["", "Run time (s): " + ", ".join(f"{k} {v:.0f}" for k, v in tm.items()) +
-              f" ({result['machine']['threads']} threads)."]
+    lines += [
+        "",
+        "Run time (s): "
+        + ", ".join(f"{k} {v:.0f}" for k, v in tm.items())
+        + f" ({result['machine']['threads']} threads).",
+    ]
     return "\n".join(lines) + "\n"
 
 
@@ -718,32 +919,63 @@ def main(argv=None) -> dict:
     ap.add_argument("--particles", type=int, default=200, help="PF particles for the DE table")
     ap.add_argument("--bf-batch", type=int, default=8, help="predictions per BF call")
     ap.add_argument("--heatmap-particles", type=int, default=2000)
-    ap.add_argument("--motion-fraction", type=float, default=0.0,
-                    help="share of goal particles proposed where the motion points (0: the thesis's rings)")
-    ap.add_argument("--refresh-fraction", type=float, default=0.0,
-                    help="share of goal particles renewed from the motion at every update (0: none)")
-    ap.add_argument("--heading-offsets", default="0",
-                    help="goal headings of the motion proposals relative to their bearing (rad, comma-separated)")
+    ap.add_argument(
+        "--motion-fraction",
+        type=float,
+        default=0.0,
+        help="share of goal particles proposed where the motion points (0: the thesis's rings)",
+    )
+    ap.add_argument(
+        "--refresh-fraction",
+        type=float,
+        default=0.0,
+        help="share of goal particles renewed from the motion at every update (0: none)",
+    )
+    ap.add_argument(
+        "--heading-offsets",
+        default="0",
+        help="goal headings of the motion proposals relative to their bearing (rad, comma-separated)",
+    )
     ap.add_argument("--n-goals", type=int, default=50, help="goal particles of the filter")
-    ap.add_argument("--move-window", type=int, default=0,
-                    help="resample-move: observed steps the goal moves look back on (0: no moves, the thesis)")
+    ap.add_argument(
+        "--move-window",
+        type=int,
+        default=0,
+        help="resample-move: observed steps the goal moves look back on (0: no moves, the thesis)",
+    )
     ap.add_argument("--move-sweeps", type=int, default=2, help="Metropolis-Hastings sweeps per move")
     ap.add_argument("--move-step", default="0.5,0.5,0.5", help="proposal std x (m), y (m), heading (rad)")
     ap.add_argument("--move-always", action="store_true", help="move at every update, not only after resampling")
     ap.add_argument("--move-radius", type=float, default=10.0, help="goal prior's disc around the person (m)")
-    ap.add_argument("--scene-goals", type=int, default=0,
-                    help="a scene prior: the goals of this many other people of the same square (drawn with "
-                         "another seed, never the scored people's), 0: none")
-    ap.add_argument("--scene-fraction", type=float, default=0.5,
-                    help="share of initial and re-drawn goal particles drawn from the scene prior (with --scene-goals)")
+    ap.add_argument(
+        "--scene-goals",
+        type=int,
+        default=0,
+        help="a scene prior: the goals of this many other people of the same square (drawn with "
+        "another seed, never the scored people's), 0: none",
+    )
+    ap.add_argument(
+        "--scene-fraction",
+        type=float,
+        default=0.5,
+        help="share of initial and re-drawn goal particles drawn from the scene prior (with --scene-goals)",
+    )
     ap.add_argument("--scene-bandwidth", type=float, default=1.0, help="kernel width (m) of the moves' scene prior")
     ap.add_argument("--walk-sigma", default="0.2,0.2,0.1", help="goal random walk per step x (m), y (m), heading (rad)")
-    ap.add_argument("--bayes-limit-step", type=float, default=0.5,
-                    help="cell size (m) of the exact posterior under the simulator's prior (0: not computed)")
+    ap.add_argument(
+        "--bayes-limit-step",
+        type=float,
+        default=0.5,
+        help="cell size (m) of the exact posterior under the simulator's prior (0: not computed)",
+    )
     ap.add_argument("--bayes-limit-headings", type=int, default=8, help="goal headings of that posterior")
-    ap.add_argument("--bayes-limit-disc", type=float, default=10.0,
-                    help="also the exact posterior under a prior flat on this disc (m) around the start, which "
-                         "does not know the square (0: not computed)")
+    ap.add_argument(
+        "--bayes-limit-disc",
+        type=float,
+        default=10.0,
+        help="also the exact posterior under a prior flat on this disc (m) around the start, which "
+        "does not know the square (0: not computed)",
+    )
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(argv)
     progress = not args.no_progress
@@ -760,18 +992,37 @@ def main(argv=None) -> dict:
     secs["simulate"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    config = FilterConfig(n_goals=args.n_goals, proposals=ProposalConfig(motion_fraction=args.motion_fraction,
-                                                   refresh_fraction=args.refresh_fraction,
-                                                   heading_offsets=tuple(float(x) for x in args.heading_offsets.split(",")),
-                                                   scene_fraction=min(args.scene_fraction, 1.0 - args.motion_fraction)
-                                                   if args.scene_goals else 0.0),
-                          walk_sigma=_triple(args.walk_sigma, "--walk-sigma"),
-                          moves=MoveConfig(window=args.move_window, sweeps=args.move_sweeps,
-                                           step_std=_triple(args.move_step, "--move-step"), radius=args.move_radius,
-                                           scene_bandwidth=args.scene_bandwidth, always=args.move_always))
+    config = FilterConfig(
+        n_goals=args.n_goals,
+        proposals=ProposalConfig(
+            motion_fraction=args.motion_fraction,
+            refresh_fraction=args.refresh_fraction,
+            heading_offsets=tuple(float(x) for x in args.heading_offsets.split(",")),
+            scene_fraction=min(args.scene_fraction, 1.0 - args.motion_fraction) if args.scene_goals else 0.0,
+        ),
+        walk_sigma=_triple(args.walk_sigma, "--walk-sigma"),
+        moves=MoveConfig(
+            window=args.move_window,
+            sweeps=args.move_sweeps,
+            step_std=_triple(args.move_step, "--move-step"),
+            radius=args.move_radius,
+            scene_bandwidth=args.scene_bandwidth,
+            always=args.move_always,
+        ),
+    )
     scene = scene_prior(args.scene_goals, args.seed, policy.controls.dtype) if args.scene_goals else None
-    run = run_filter(policy, batch.states, batch.control_indices, batch.lengths + 1, config=config,
-                     generator=args.seed, record=True, record_beliefs=True, progress=progress, scene_goals=scene)
+    run = run_filter(
+        policy,
+        batch.states,
+        batch.control_indices,
+        batch.lengths + 1,
+        config=config,
+        generator=args.seed,
+        record=True,
+        record_beliefs=True,
+        progress=progress,
+        scene_goals=scene,
+    )
     secs["filter"] = time.perf_counter() - t0
 
     belief = belief_metrics(batch, run, group)
@@ -783,13 +1034,20 @@ def main(argv=None) -> dict:
     limit = limit_disc = limit_curves = None
     if args.bayes_limit_step > 0:
         t0 = time.perf_counter()
-        limit_curves = bayes_limit_curves(policy, batch, step=args.bayes_limit_step,
-                                          n_headings=args.bayes_limit_headings, progress=progress)
+        limit_curves = bayes_limit_curves(
+            policy, batch, step=args.bayes_limit_step, n_headings=args.bayes_limit_headings, progress=progress
+        )
         limit = curve_metrics(batch, *limit_curves[:4], group, lengths=limit_curves[4])
         if args.bayes_limit_disc > 0:
-            limit_disc = bayes_limit(policy, batch, group, step=args.bayes_limit_step,
-                                     n_headings=args.bayes_limit_headings, progress=progress,
-                                     disc_radius=args.bayes_limit_disc)
+            limit_disc = bayes_limit(
+                policy,
+                batch,
+                group,
+                step=args.bayes_limit_step,
+                n_headings=args.bayes_limit_headings,
+                progress=progress,
+                disc_radius=args.bayes_limit_disc,
+            )
         secs["bayes_limit"] = time.perf_counter() - t0
 
     de = None
@@ -797,45 +1055,71 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         tracks = pick_tracks(group, args.de_tracks)
         points = de_points(batch, tracks, args.stride, 3)
-        pred = de_predictions(policy, batch, run, points, (1, 3), args.particles, args.seed, args.bf_batch,
-                              progress=progress)
-        de = {"tracks": int(tracks.numel()), "stride": args.stride, "particles": args.particles,
-              "n_points": int(points.shape[0]), "trajectories": tracks.tolist(), "summary": de_summary(pred, group)}
+        pred = de_predictions(
+            policy, batch, run, points, (1, 3), args.particles, args.seed, args.bf_batch, progress=progress
+        )
+        de = {
+            "tracks": int(tracks.numel()),
+            "stride": args.stride,
+            "particles": args.particles,
+            "n_points": int(points.shape[0]),
+            "trajectories": tracks.tolist(),
+            "summary": de_summary(pred, group),
+        }
         secs["de"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    figs = {"belief_over_time": str(plot_over_time(batch, run, group, out_dir / "belief_over_time.png",
-                                                   reference=ref_run, limit=limit_curves))}
-    hm_path, hm_info = plot_heatmaps(policy, batch, run, group, out_dir / "heatmaps.png",
-                                     n_particles=args.heatmap_particles, seed=args.seed)
+    figs = {
+        "belief_over_time": str(
+            plot_over_time(batch, run, group, out_dir / "belief_over_time.png", reference=ref_run, limit=limit_curves)
+        )
+    }
+    hm_path, hm_info = plot_heatmaps(
+        policy, batch, run, group, out_dir / "heatmaps.png", n_particles=args.heatmap_particles, seed=args.seed
+    )
     figs["heatmaps"] = str(hm_path)
     secs["figures"] = time.perf_counter() - t0
     secs["total"] = sum(secs.values())
 
     cmd = "python experiments/synthetic_inference.py " + " ".join(sys.argv[1:] if argv is None else argv)
     result = {
-        "config": {"n": args.n, "seed": args.seed, "preset": args.preset, "t_max_s": args.t_max,
-                   "table_key": PRESETS[args.preset].key(), "groups": [list(g) for g in GROUPS],
-                   "threshold": THRESHOLD, "filter": {k: getattr(config, k) for k in config.__dataclass_fields__
-                                                     if k not in ("proposals", "moves")},
-                   "moves": {k: getattr(config.moves, k) for k in config.moves.__dataclass_fields__},
-                   "scene_goals": args.scene_goals,
-                   "proposals": {k: getattr(config.proposals, k) for k in config.proposals.__dataclass_fields__},
-                   "command": cmd},
+        "config": {
+            "n": args.n,
+            "seed": args.seed,
+            "preset": args.preset,
+            "t_max_s": args.t_max,
+            "table_key": PRESETS[args.preset].key(),
+            "groups": [list(g) for g in GROUPS],
+            "threshold": THRESHOLD,
+            "filter": {k: getattr(config, k) for k in config.__dataclass_fields__ if k not in ("proposals", "moves")},
+            "moves": {k: getattr(config.moves, k) for k in config.moves.__dataclass_fields__},
+            "scene_goals": args.scene_goals,
+            "proposals": {k: getattr(config.proposals, k) for k in config.proposals.__dataclass_fields__},
+            "command": cmd,
+        },
         "h": batch.h,
         "belief": belief,
         "belief_known_goal": belief_known,
         "bayes_limit": limit,
         "bayes_limit_disc": limit_disc,
-        "bayes_limit_grid": {"step_m": args.bayes_limit_step, "n_headings": args.bayes_limit_headings,
-                             "horizon_s": 5.0, "disc_radius_m": args.bayes_limit_disc if limit_disc else None}
-        if limit else None,
+        "bayes_limit_grid": {
+            "step_m": args.bayes_limit_step,
+            "n_headings": args.bayes_limit_headings,
+            "horizon_s": 5.0,
+            "disc_radius_m": args.bayes_limit_disc if limit_disc else None,
+        }
+        if limit
+        else None,
         "de": de,
         "figures": figs,
         "heatmaps": hm_info,
         "seconds": secs,
-        "machine": {"cores": os.cpu_count(), "threads": torch.get_num_threads(), "torch": torch.__version__,
-                    "python": platform.python_version()},
+        "machine": {
+            "cores": os.cpu_count(),
+            "threads": torch.get_num_threads(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+        },
     }
     (out_dir / "synthetic_inference.json").write_text(json.dumps(result, indent=2, default=_json_default))
     md = markdown_summary(result)
@@ -853,6 +1137,7 @@ def _triple(text: str, flag: str) -> tuple[float, float, float]:
 
 def _json_default(x):
     import dataclasses
+
     if dataclasses.is_dataclass(x) and not isinstance(x, type):
         return dataclasses.asdict(x)
     if isinstance(x, float) and not math.isfinite(x):

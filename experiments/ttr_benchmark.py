@@ -25,14 +25,21 @@ def _one(preset: str) -> dict:
 
     from navintent_torch.model.ttr import PRESETS, TTRTable
     from navintent_torch.model.ttr_reference import reference_errors
+
     s = PRESETS[preset]
     table = TTRTable.build(s, progress=True)
     errs = reference_errors(table)
     return {
         "preset": preset,
-        "grid": {"n_theta": s.n_theta, "n_v": s.n_v, "n_x": s.n_xy, "n_y": s.n_xy,
-                 "nodes": s.n_theta * s.n_v * s.n_xy ** 2, "dt": s.dt,
-                 "min_xy_spacing_m": s.x_axis.min_spacing()},
+        "grid": {
+            "n_theta": s.n_theta,
+            "n_v": s.n_v,
+            "n_x": s.n_xy,
+            "n_y": s.n_xy,
+            "nodes": s.n_theta * s.n_v * s.n_xy**2,
+            "dt": s.dt,
+            "min_xy_spacing_m": s.x_axis.min_spacing(),
+        },
         "build_seconds": table.build_info["seconds"],
         "sweeps": table.build_info["sweeps"],
         "converged": table.build_info["converged"],
@@ -52,19 +59,30 @@ def main(argv=None) -> int:
         print("RESULT " + json.dumps(_one(args._one)))
         return 0
     import torch
+
     rows = []
     for preset in args.presets.split(","):
         proc = subprocess.run([sys.executable, __file__, "--_one", preset], capture_output=True, text=True)
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not line:
             raise SystemExit(f"preset {preset} failed:\n{proc.stderr[-3000:]}")
-        rows.append(json.loads(line[-1][len("RESULT "):]))
+        rows.append(json.loads(line[-1][len("RESULT ") :]))
     out = {
-        "machine": {"cores": os.cpu_count(), "torch": torch.__version__, "python": platform.python_version(),
-                    "processor": platform.processor() or platform.machine(),
-                    "load_average_1min_at_end": os.getloadavg()[0]},
-        "targets": {"mae_s": 0.25, "max_abs_s": 0.5, "rotation_s": 0.1, "lower_bound_violation_s": 0.05,
-                    "default_build_s": 300, "default_peak_memory_mb": 4096},
+        "machine": {
+            "cores": os.cpu_count(),
+            "torch": torch.__version__,
+            "python": platform.python_version(),
+            "processor": platform.processor() or platform.machine(),
+            "load_average_1min_at_end": os.getloadavg()[0],
+        },
+        "targets": {
+            "mae_s": 0.25,
+            "max_abs_s": 0.5,
+            "rotation_s": 0.1,
+            "lower_bound_violation_s": 0.05,
+            "default_build_s": 300,
+            "default_peak_memory_mb": 4096,
+        },
         "results": rows,
     }
     text = json.dumps(out, indent=2)
@@ -72,13 +90,17 @@ def main(argv=None) -> int:
     path = Path(args.out)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
-    md = ["| preset | grid (theta x v x x x y) | build (s) | peak mem (MB) | MAE (s) | max err (s) | rotation err (s) | worst lower-bound violation (s) | mirror asymmetry (s) |",
-          "|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        "| preset | grid (theta x v x x x y) | build (s) | peak mem (MB) | MAE (s) | max err (s) | rotation err (s) | worst lower-bound violation (s) | mirror asymmetry (s) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         g = r["grid"]
-        md.append(f"| {r['preset']} | {g['n_theta']} x {g['n_v']} x {g['n_x']} x {g['n_y']} | {r['build_seconds']:.0f} | "
-                  f"{r['peak_memory_mb']:.0f} | {r['mae']:.3f} | {r['max_abs']:.3f} | {r['rotation_max_abs']:.3f} | "
-                  f"{r['lower_bound_violation']:.3f} | {r['mirror_symmetry_max']:.1e} |")
+        md.append(
+            f"| {r['preset']} | {g['n_theta']} x {g['n_v']} x {g['n_x']} x {g['n_y']} | {r['build_seconds']:.0f} | "
+            f"{r['peak_memory_mb']:.0f} | {r['mae']:.3f} | {r['max_abs']:.3f} | {r['rotation_max_abs']:.3f} | "
+            f"{r['lower_bound_violation']:.3f} | {r['mirror_symmetry_max']:.1e} |"
+        )
     path.with_suffix(".md").write_text("\n".join(md) + "\n")
     return 0
 

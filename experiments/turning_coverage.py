@@ -46,9 +46,13 @@ def main(argv=None) -> int:
     S = BenchmarkSettings(n_samples=1000)
     obs, truth, w, proto = f.obs, f.truth, f.windows, f.protocol
     pf_point, pf_samples = pf_forecast(obs.float(), w.seeds, f.model, proto, S)
-    cv_point, cv_samples = cv_forecast(obs, w.seeds, fit_cv_spread(make_windows(f.train, "train", proto, 0), proto),
-                                       proto, S.n_samples)
-    sc = {"pf": _scores(pf_point, pf_samples, truth, w.seeds, S), "cv": _scores(cv_point, cv_samples, truth, w.seeds, S)}
+    cv_point, cv_samples = cv_forecast(
+        obs, w.seeds, fit_cv_spread(make_windows(f.train, "train", proto, 0), proto), proto, S.n_samples
+    )
+    sc = {
+        "pf": _scores(pf_point, pf_samples, truth, w.seeds, S),
+        "cv": _scores(cv_point, cv_samples, truth, w.seeds, S),
+    }
     d = obs[:, 1:] - obs[:, :-1]  # (C, 7, 2) the observed steps
     speed = torch.linalg.vector_norm(d, dim=-1) / proto.annotation_step
     ang = torch.atan2(d[..., 1], d[..., 0])
@@ -60,7 +64,12 @@ def main(argv=None) -> int:
     def along(p):
         return ((p[:, -1].double() - obs[:, -1]) * last).sum(-1)
 
-    out = {"fold": args.fold, "val_windows": len(w), "walking": int(walking.sum()), "fit": f.model.info["fit"]["chosen"]}
+    out = {
+        "fold": args.fold,
+        "val_windows": len(w),
+        "walking": int(walking.sum()),
+        "fit": f.model.info["fit"]["chosen"],
+    }
     for name, feat in (("heading change (rad / step)", turn), ("speed change (m/s / step)", pace)):
         q = torch.quantile(feat[walking], torch.tensor([0.25, 0.5, 0.75], dtype=feat.dtype))
         group = torch.bucketize(feat, q)
@@ -68,14 +77,20 @@ def main(argv=None) -> int:
         for g in range(4):
             m = walking & (group == g)
             mn = m.numpy()
-            rows.append({"quarter": g + 1, "windows": int(m.sum()),
-                         "range": [round(float(feat[m].min()), 4), round(float(feat[m].max()), 4)],
-                         "ade pf": float(sc["pf"]["ade"][mn].mean()), "ade cv": float(sc["cv"]["ade"][mn].mean()),
-                         "coverage90 pf": float(sc["pf"]["coverage90"][mn].mean()),
-                         "coverage90 cv": float(sc["cv"]["coverage90"][mn].mean()),
-                         "nll@4.8s pf": float(sc["pf"]["nll_final"][mn].mean()),
-                         "along truth / cv": float(along(truth)[m].mean() / along(cv_point)[m].mean()),
-                         "along pf / cv": float(along(pf_point)[m].mean() / along(cv_point)[m].mean())})
+            rows.append(
+                {
+                    "quarter": g + 1,
+                    "windows": int(m.sum()),
+                    "range": [round(float(feat[m].min()), 4), round(float(feat[m].max()), 4)],
+                    "ade pf": float(sc["pf"]["ade"][mn].mean()),
+                    "ade cv": float(sc["cv"]["ade"][mn].mean()),
+                    "coverage90 pf": float(sc["pf"]["coverage90"][mn].mean()),
+                    "coverage90 cv": float(sc["cv"]["coverage90"][mn].mean()),
+                    "nll@4.8s pf": float(sc["pf"]["nll_final"][mn].mean()),
+                    "along truth / cv": float(along(truth)[m].mean() / along(cv_point)[m].mean()),
+                    "along pf / cv": float(along(pf_point)[m].mean() / along(cv_point)[m].mean()),
+                }
+            )
         out[name] = rows
     print(json.dumps(out, indent=1, default=str))
     return 0

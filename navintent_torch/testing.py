@@ -31,8 +31,14 @@ def _as_tensor(x, like: torch.Tensor | None = None) -> torch.Tensor:
     return t
 
 
-def assert_close(actual, expected, atol: float | None = None, rtol: float | None = None,
-                 equal_nan: bool = False, msg: str | None = None) -> None:
+def assert_close(
+    actual,
+    expected,
+    atol: float | None = None,
+    rtol: float | None = None,
+    equal_nan: bool = False,
+    msg: str | None = None,
+) -> None:
     """Assert ``|actual - expected| <= atol + rtol |expected|`` elementwise (broadcasting ``expected``).
 
     Args:
@@ -71,14 +77,16 @@ def reintegrate(track) -> torch.Tensor:
     :func:`navintent_torch.model.dynamics.step` at the track's ``h`` (s): equal to ``track.states``
     when the track's controls are consistent with its states."""
     from .model.dynamics import step
+
     s = [track.states[0]]
     for k in range(len(track) - 1):
         s.append(step(s[-1], track.controls[k], track.h))
     return torch.stack(s)
 
 
-def assert_grid_matches_calls(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor,
-                              gammas: torch.Tensor, atol: float) -> torch.Tensor:
+def assert_grid_matches_calls(
+    policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor, atol: float
+) -> torch.Tensor:
     """Assert that ``policy.log_probs_grid`` equals ``policy(states, goal, beta, gamma)`` for every
     ``(beta, gamma)`` of the grid.
 
@@ -94,8 +102,9 @@ def assert_grid_matches_calls(policy, states: torch.Tensor, goals: torch.Tensor,
     grid = policy.log_probs_grid(states, goals, betas, gammas)
     for ib, b in enumerate(betas.tolist()):
         for ig, gm in enumerate(gammas.tolist()):
-            assert_close(grid[:, :, ib, ig], policy(states[:, None], goals, b, gm), atol=atol,
-                         msg=f"beta {b}, gamma {gm}")
+            assert_close(
+                grid[:, :, ib, ig], policy(states[:, None], goals, b, gm), atol=atol, msg=f"beta {b}, gamma {gm}"
+            )
     return grid
 
 
@@ -110,6 +119,7 @@ class DieOnce:
 
     def __call__(self, *args, **kwargs):
         import os
+
         try:
             fd = os.open(self.marker, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
         except FileExistsError:

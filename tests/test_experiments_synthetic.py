@@ -34,8 +34,27 @@ fbp = _load("fig_beta_paths")
 @pytest.fixture(scope="module")
 def si_result(tmp_path_factory):
     out = tmp_path_factory.mktemp("synthetic")
-    res = si.main(["--out", str(out), "--n", "8", "--preset", "small", "--de-tracks", "2", "--stride", "20",
-                   "--t-max", "8", "--heatmap-particles", "200", "--bayes-limit-step", "1.0", "--no-progress"])
+    res = si.main(
+        [
+            "--out",
+            str(out),
+            "--n",
+            "8",
+            "--preset",
+            "small",
+            "--de-tracks",
+            "2",
+            "--stride",
+            "20",
+            "--t-max",
+            "8",
+            "--heatmap-particles",
+            "200",
+            "--bayes-limit-step",
+            "1.0",
+            "--no-progress",
+        ]
+    )
     return out, res
 
 
@@ -63,7 +82,7 @@ def test_synthetic_inference_belief_numbers_are_consistent(si_result):
     bm = res["belief"]
     groups = [k for k in bm if k != "all"]
     assert len(groups) == 4 and sum(bm[g]["n"] for g in groups) == bm["all"]["n"] == 8
-    for label, m in bm.items():
+    for _label, m in bm.items():
         assert 0.0 <= m["arrived_share"] <= 1.0
         for par in ("beta", "gamma"):
             p = m[par]
@@ -104,21 +123,32 @@ def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
     with the trajectory's own admissible cells as fixed goal particles (no walk, re-draws or resampling),
     which weights them uniformly, as the prior does."""
     import math as _m
+
     from navintent_torch.inference.filter import FilterConfig
+
     batch, _ = si.balanced_dataset(small_policy, 4, seed=1, t_max=4.0, progress=False)
     p_beta, p_gamma, err, smask, lengths, grid, far = si.bayes_limit_curves(
-        small_policy, batch, horizon=1.0, step=1.0, n_headings=4, chunk=3, return_grid=True)
+        small_policy, batch, horizon=1.0, step=1.0, n_headings=4, chunk=3, return_grid=True
+    )
     n = int(round(1.0 / batch.h))
     assert p_beta.shape == (len(batch), n + 1) and bool((lengths <= n).all())
     assert grid.shape[0] == 8 * 8 * 4 and not bool(far.all())  # some cells lie within 3 m of each start
     cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=_m.inf, ess_fraction=0.0)
     for b in range(len(batch)):
         cells = grid[far[b]]
-        run = run_filter(small_policy, batch.states[b:b + 1, :n + 1], batch.control_indices[b:b + 1, :n],
-                         (batch.lengths[b:b + 1] + 1).clamp(max=n + 1), config=cfg, goal_candidates=cells)
+        run = run_filter(
+            small_policy,
+            batch.states[b : b + 1, : n + 1],
+            batch.control_indices[b : b + 1, :n],
+            (batch.lengths[b : b + 1] + 1).clamp(max=n + 1),
+            config=cfg,
+            goal_candidates=cells,
+        )
         T1 = int(lengths[b]) + 1
-        truth = [min(range(len(grid_)), key=lambda i: abs(grid_[i] - float(v)))
-                 for grid_, v in ((cfg.betas, batch.betas[b]), (cfg.gammas, batch.gammas[b]))]
+        truth = [
+            min(range(len(grid_)), key=lambda i: abs(grid_[i] - float(v)))
+            for grid_, v in ((cfg.betas, batch.betas[b]), (cfg.gammas, batch.gammas[b]))
+        ]
         assert_close(p_beta[b, :T1], run.beta[0, :T1, truth[0]].double(), atol=1e-5)
         assert_close(p_gamma[b, :T1], run.gamma[0, :T1, truth[1]].double(), atol=1e-5)
         e = (run.mean_goal[0, :T1, :2].double() - batch.goals[b, :2].double()).norm(dim=-1)
@@ -128,8 +158,9 @@ def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
     m0 = (far.double() @ grid[:, :2].double()) / far.double().sum(1, keepdim=True)
     assert_close(err[:, 0], (m0 - batch.goals[:, :2].double()).norm(dim=-1), atol=1e-5)
     # the prior that does not know the square: flat on a disc around the start, whose mean is the start
-    _, _, err_d, _, _, grid_d, disc = si.bayes_limit_curves(small_policy, batch, horizon=0.4, step=0.25, n_headings=2,
-                                                            return_grid=True, disc_radius=3.0)
+    _, _, err_d, _, _, grid_d, disc = si.bayes_limit_curves(
+        small_policy, batch, horizon=0.4, step=0.25, n_headings=2, return_grid=True, disc_radius=3.0
+    )
     start_to_goal = (batch.states[:, 0, :2] - batch.goals[:, :2]).double().norm(dim=-1)
     assert_close(err_d[:, 0], start_to_goal, atol=1e-6)  # the disc's cells are symmetric about the start
     assert bool(disc.all()) and float(grid_d[:, :2].norm(dim=-1).max()) <= 3.0 and grid_d.shape[0] > 400
@@ -139,8 +170,12 @@ def test_bayes_limit_is_the_filter_on_the_simulators_goal_cells(small_policy):
     z = batch.states[:, 3]
     cells = grid_d[None, ::7].to(z).expand(len(batch), -1, -1)
     lp = small_policy.log_probs_grid(z, cells, (0.1, 10.0), (0.9, 0.99))
-    lp_moved = small_policy.log_probs_grid(torch.cat([z[:, :2] + off, z[:, 2:]], -1),
-                                           torch.cat([cells[..., :2] + off, cells[..., 2:]], -1), (0.1, 10.0), (0.9, 0.99))
+    lp_moved = small_policy.log_probs_grid(
+        torch.cat([z[:, :2] + off, z[:, 2:]], -1),
+        torch.cat([cells[..., :2] + off, cells[..., 2:]], -1),
+        (0.1, 10.0),
+        (0.9, 0.99),
+    )
     assert_close(lp_moved, lp, atol=1e-4)
     pb_d = si.bayes_limit_curves(small_policy, batch, horizon=1.0, step=1.0, n_headings=4, disc_radius=4.0)[0]
     assert float((pb_d[:, -1] - 0.5).abs().max()) > 0.01  # the controls moved the belief
@@ -180,8 +215,15 @@ def test_de_predictions_against_an_independent_one_step_mean(small_policy):
     """Belief alignment (state t, belief after t controls) and target alignment (true state t + k)."""
     batch, group = si.balanced_dataset(small_policy, 4, seed=3, t_max=4.0, progress=False)
     B = len(batch)
-    run = run_filter(small_policy, batch.states, batch.control_indices, batch.lengths + 1, generator=5,
-                     record=True, record_beliefs=True)
+    run = run_filter(
+        small_policy,
+        batch.states,
+        batch.control_indices,
+        batch.lengths + 1,
+        generator=5,
+        record=True,
+        record_beliefs=True,
+    )
     pts = si.de_points(batch, torch.arange(B), stride=4, k_max=1)
     assert pts.shape[0] == sum(len(range(0, int(L), 4)) for L in batch.lengths)
     pred = si.de_predictions(small_policy, batch, run, pts, ks=(1,), n_particles=400, seed=0, progress=False)
@@ -191,10 +233,15 @@ def test_de_predictions_against_an_independent_one_step_mean(small_policy):
     for i in range(0, pts.shape[0], 3):
         b, t = pts[i].tolist()
         # the filter re-run on this trajectory alone, up to state t (per-trajectory random streams)
-        alone = run_filter(small_policy, batch.states[b:b + 1, :t + 1], batch.control_indices[b:b + 1, :t],
-                           generator=TrajectoryRNG.from_seed(5, B).index([b]), record=False)
+        alone = run_filter(
+            small_policy,
+            batch.states[b : b + 1, : t + 1],
+            batch.control_indices[b : b + 1, :t],
+            generator=TrajectoryRNG.from_seed(5, B).index([b]),
+            record=False,
+        )
         bel = alone.belief
-        z = batch.states[b:b + 1, t]
+        z = batch.states[b : b + 1, t]
         lp = small_policy.log_probs_grid(z, bel.goals, bel.betas, bel.gammas)  # (1, G, Nb, Ng, U)
         pbar = torch.logsumexp(bel.log_w[..., None] + lp, dim=(1, 2, 3)).exp()[0]  # (U,)
         v_next = (z[0, 3] + h * controls[:, 1]).clamp(0.0, V_MAX)
@@ -223,6 +270,7 @@ def test_true_marginal_and_concat(small_policy):
     with pytest.raises(ValueError, match="not among the hypotheses"):
         si.true_marginal(marg, grid, torch.tensor([1.0, 0.1]))
     from navintent_torch.data.synthetic import make_dataset
+
     a = make_dataset(2, seed=0, fixed=(10.0, 0.99), policy=small_policy, t_max=2.0)
     b = make_dataset(1, seed=1, fixed=(0.1, 0.9), policy=small_policy, t_max=4.0)
     c = si.concat_batches([a, b])
@@ -231,14 +279,13 @@ def test_true_marginal_and_concat(small_policy):
     assert torch.equal(c.lengths, torch.cat([a.lengths, b.lengths]))
     assert torch.equal(c.mask, torch.arange(T)[None] < c.lengths[:, None])
     assert (c.control_indices[~c.mask] == -1).all()
-    assert_close(c.states[:2, :a.num_steps + 1], a.states)
+    assert_close(c.states[:2, : a.num_steps + 1], a.states)
     assert_close(c.states[:2, -1], a.states[:, -1])  # padding repeats the final state
     assert_close(c.betas, [10.0, 10.0, 0.1])
 
 
 def test_fig_beta_paths(tmp_path, small_policy):
-    fbp.main(["--out", str(tmp_path), "--preset", "small", "--samples", "2", "--t-max", "8",
-                    "--no-progress"])
+    fbp.main(["--out", str(tmp_path), "--preset", "small", "--samples", "2", "--t-max", "8", "--no-progress"])
     assert (tmp_path / "fig_beta_paths.png").stat().st_size > 10_000
     on_disk = json.loads((tmp_path / "fig_beta_paths.json").read_text())
     assert set(on_disk["betas"]) == {"0.1", "1", "10", "100"}

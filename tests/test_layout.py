@@ -18,13 +18,19 @@ import navintent_torch
 PACKAGE = Path(navintent_torch.__file__).resolve().parent
 
 LAYERS = {
-    "utils": 0, "kernels": 0,
+    "utils": 0,
+    "kernels": 0,
     "model": 1,
     "inference": 2,
-    "data": 3, "baselines": 3,
-    "offline": 4, "evaluation": 4, "online": 4,
+    "data": 3,
+    "baselines": 3,
+    "offline": 4,
+    "evaluation": 4,
+    "online": 4,
     "learn": 5,
-    "bench": 6, "testing": 6, "workflows": 6,
+    "bench": 6,
+    "testing": 6,
+    "workflows": 6,
     "cli": 7,
     "": 8,  # navintent_torch/__init__.py: the public names
 }
@@ -101,7 +107,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
         stack.append(n)
         for d in sorted(graph.get(n, ())):
             if state.get(d) == 1:
-                return stack[stack.index(d):] + [d]
+                return stack[stack.index(d) :] + [d]
             if d not in state:
                 c = visit(d)
                 if c:
@@ -136,11 +142,20 @@ def test_public_names_importable():
         assert getattr(navintent_torch, name) is not None
 
 
-@pytest.mark.parametrize("graph, n_bad", [
-    ({"navintent_torch.model.policy": {"navintent_torch.inference.filter"}, "navintent_torch.inference.filter": set()}, 1),
-    ({"navintent_torch.data.tracks": {"navintent_torch.baselines.cv"}, "navintent_torch.baselines.cv": set()}, 1),
-    ({"navintent_torch.cli.ttr": {"navintent_torch.model.ttr"}, "navintent_torch.model.ttr": set()}, 0),
-])
+@pytest.mark.parametrize(
+    "graph, n_bad",
+    [
+        (
+            {
+                "navintent_torch.model.policy": {"navintent_torch.inference.filter"},
+                "navintent_torch.inference.filter": set(),
+            },
+            1,
+        ),
+        ({"navintent_torch.data.tracks": {"navintent_torch.baselines.cv"}, "navintent_torch.baselines.cv": set()}, 1),
+        ({"navintent_torch.cli.ttr": {"navintent_torch.model.ttr"}, "navintent_torch.model.ttr": set()}, 0),
+    ],
+)
 def test_layer_checker_can_fail(graph, n_bad):
     assert len(layer_violations(graph)) == n_bad
 

@@ -28,8 +28,8 @@ composite likelihood; the estimates stay consistent).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -54,8 +54,9 @@ def _pad_tracks(tracks, mask):
         if mask is None:
             mask = torch.ones(tracks.shape[:2], dtype=torch.bool, device=tracks.device)
         if mask.dtype != torch.bool or tuple(mask.shape) != tuple(tracks.shape[:2]):
-            raise ValueError(f"mask must be a bool tensor of shape {tuple(tracks.shape[:2])}, got "
-                             f"{mask.dtype} {tuple(mask.shape)}")
+            raise ValueError(
+                f"mask must be a bool tensor of shape {tuple(tracks.shape[:2])}, got {mask.dtype} {tuple(mask.shape)}"
+            )
         states = tracks
     else:
         if mask is not None:
@@ -65,15 +66,17 @@ def _pad_tracks(tracks, mask):
             raise ValueError("no training tracks given")
         for i, t in enumerate(tracks):
             if not isinstance(t, torch.Tensor) or t.dim() != 2 or t.shape[-1] != 4:
-                raise ValueError(f"track {i} must be a (T, 4) tensor, got "
-                                 f"{tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__}")
+                raise ValueError(
+                    f"track {i} must be a (T, 4) tensor, got "
+                    f"{tuple(t.shape) if isinstance(t, torch.Tensor) else type(t).__name__}"
+                )
         T = max(t.shape[0] for t in tracks)
         ref = tracks[0]
         states = torch.zeros(len(tracks), T, 4, dtype=ref.dtype, device=ref.device)
         mask = torch.zeros(len(tracks), T, dtype=torch.bool, device=ref.device)
         for i, t in enumerate(tracks):  # data assembly, not a hot path
-            states[i, :t.shape[0]] = t.to(states)
-            mask[i, :t.shape[0]] = True
+            states[i, : t.shape[0]] = t.to(states)
+            mask[i, : t.shape[0]] = True
     if not states.is_floating_point():
         raise ValueError(f"tracks must be floating point, got {states.dtype}")
     if not torch.isfinite(states[mask]).all():
@@ -87,8 +90,8 @@ def _cv_errors(states: torch.Tensor, mask: torch.Tensor, k: int, h: float):
     T = states.shape[1]
     if k >= T:
         return states.new_zeros(0), states.new_zeros(0)
-    o, tgt = states[:, :T - k], states[:, k:, :2]
-    valid = mask[:, :T - k] & mask[:, k:]
+    o, tgt = states[:, : T - k], states[:, k:, :2]
+    valid = mask[:, : T - k] & mask[:, k:]
     t = k * h
     c, s = torch.cos(o[..., 2]), torch.sin(o[..., 2])
     e = tgt - o[..., :2] - t * o[..., 3:4] * torch.stack([c, s], -1)
@@ -121,8 +124,9 @@ class CVBaseline:
 
     def __post_init__(self):
         if not (self.rate_par >= 0 and self.rate_perp >= 0 and self.min_std > 0):
-            raise ValueError(f"rates must be >= 0 and min_std > 0, got {self.rate_par}, {self.rate_perp}, "
-                             f"{self.min_std}")
+            raise ValueError(
+                f"rates must be >= 0 and min_std > 0, got {self.rate_par}, {self.rate_perp}, {self.min_std}"
+            )
         n = len(self.horizons_s)
         if not (len(self.var_par) == len(self.var_perp) == n) or (self.n_samples and len(self.n_samples) != n):
             raise ValueError("horizons_s, var_par, var_perp (and n_samples) must have equal lengths")
@@ -130,7 +134,7 @@ class CVBaseline:
             raise ValueError("per-horizon variances must be finite and >= 0")
 
     @classmethod
-    def default(cls) -> "CVBaseline":
+    def default(cls) -> CVBaseline:
         """The built-in model for when no training data is given.
 
         Rate model only, ``rate_par = 0.20`` and ``rate_perp = 0.25`` m/s,
@@ -141,8 +145,14 @@ class CVBaseline:
         return cls()
 
     @classmethod
-    def fit(cls, tracks, h: float, horizons_steps: Sequence[int], mask: torch.Tensor | None = None,
-            min_std: float = DEFAULT_MIN_STD) -> "CVBaseline":
+    def fit(
+        cls,
+        tracks,
+        h: float,
+        horizons_steps: Sequence[int],
+        mask: torch.Tensor | None = None,
+        min_std: float = DEFAULT_MIN_STD,
+    ) -> CVBaseline:
         """Maximum-likelihood fit on training tracks (closed form, module docstring).
 
         Args:
@@ -176,18 +186,25 @@ class CVBaseline:
             e_par, e_perp = _cv_errors(states, mask, k, h)
             n = int(e_par.numel())
             if n < 2:
-                raise ValueError(f"only {n} (origin, horizon) pairs at horizon k = {k}; need at least 2 "
-                                 "(tracks too short?)")
-            var_par.append(float((e_par ** 2).mean()))
-            var_perp.append(float((e_perp ** 2).mean()))
+                raise ValueError(
+                    f"only {n} (origin, horizon) pairs at horizon k = {k}; need at least 2 (tracks too short?)"
+                )
+            var_par.append(float((e_par**2).mean()))
+            var_perp.append(float((e_perp**2).mean()))
             counts.append(n)
             t2 = (k * h) ** 2
-            sum_par += float((e_par ** 2).sum()) / t2
-            sum_perp += float((e_perp ** 2).sum()) / t2
+            sum_par += float((e_par**2).sum()) / t2
+            sum_perp += float((e_perp**2).sum()) / t2
             n_total += n
-        return cls(rate_par=math.sqrt(sum_par / n_total), rate_perp=math.sqrt(sum_perp / n_total),
-                   min_std=min_std, horizons_s=tuple(k * h for k in ks), var_par=tuple(var_par),
-                   var_perp=tuple(var_perp), n_samples=tuple(counts))
+        return cls(
+            rate_par=math.sqrt(sum_par / n_total),
+            rate_perp=math.sqrt(sum_perp / n_total),
+            min_std=min_std,
+            horizons_s=tuple(k * h for k in ks),
+            var_par=tuple(var_par),
+            var_perp=tuple(var_perp),
+            n_samples=tuple(counts),
+        )
 
     def variances(self, t: float) -> tuple[float, float]:
         """``(var_par, var_perp)`` (m^2) at horizon ``t`` (s).
@@ -201,7 +218,7 @@ class CVBaseline:
             if abs(ts - t) <= 1e-9 * max(1.0, t):
                 vp, vq = a, b
                 break
-        floor = self.min_std ** 2
+        floor = self.min_std**2
         return max(vp, floor), max(vq, floor)
 
     def predict(self, states: torch.Tensor, k_steps: int, h: float = DEFAULT_H) -> GaussianPrediction:

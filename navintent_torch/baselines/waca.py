@@ -77,7 +77,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -121,9 +121,18 @@ class WACA:
             neighbouring ring headings (else: nearest ring heading).
     """
 
-    def __init__(self, goals: torch.Tensor, speed: float = DEFAULT_SPEED, betas: Sequence[float] = DEFAULT_BETAS,
-                 h: float = DEFAULT_H, cell: float = DEFAULT_CELL, n_headings: int = 16,
-                 stay_cost: float | None = None, stay_threshold: float = 0.5, interpolate: bool = True):
+    def __init__(
+        self,
+        goals: torch.Tensor,
+        speed: float = DEFAULT_SPEED,
+        betas: Sequence[float] = DEFAULT_BETAS,
+        h: float = DEFAULT_H,
+        cell: float = DEFAULT_CELL,
+        n_headings: int = 16,
+        stay_cost: float | None = None,
+        stay_threshold: float = 0.5,
+        interpolate: bool = True,
+    ):
         if not isinstance(goals, torch.Tensor):
             goals = torch.as_tensor(goals, dtype=torch.get_default_dtype())
         check_states(goals, "goals", 2)
@@ -236,8 +245,10 @@ class WACA:
     def _check_belief(self, log_belief: torch.Tensor) -> int:
         K, Nb = self.goals.shape[0], len(self.betas)
         if not isinstance(log_belief, torch.Tensor) or log_belief.dim() != 3 or tuple(log_belief.shape[1:]) != (K, Nb):
-            raise ValueError(f"log_belief must be (B, {K}, {Nb}) (batch, goals, betas), got "
-                             f"{tuple(log_belief.shape) if isinstance(log_belief, torch.Tensor) else log_belief!r}")
+            raise ValueError(
+                f"log_belief must be (B, {K}, {Nb}) (batch, goals, betas), got "
+                f"{tuple(log_belief.shape) if isinstance(log_belief, torch.Tensor) else log_belief!r}"
+            )
         if torch.isnan(log_belief).any() or (log_belief == math.inf).any():
             raise ValueError("log_belief contains NaN or +inf")
         tot = torch.logsumexp(log_belief.flatten(1), -1)
@@ -261,8 +272,10 @@ class WACA:
             if t.dim() != 2:
                 raise ValueError(f"{n} must be (B, 2), got {tuple(t.shape)}")
         if positions_prev.shape != positions_now.shape:
-            raise ValueError(f"positions_prev {tuple(positions_prev.shape)} and positions_now "
-                             f"{tuple(positions_now.shape)} differ in shape")
+            raise ValueError(
+                f"positions_prev {tuple(positions_prev.shape)} and positions_now "
+                f"{tuple(positions_now.shape)} differ in shape"
+            )
         logpi = self.log_policy(positions_prev)  # (B, K, Nb, A)
         d = positions_now - positions_prev
         n = self.n_headings
@@ -287,8 +300,13 @@ class WACA:
         ring = torch.logaddexp(l0 + w0.view(B, 1, 1), l1 + w1.view(B, 1, 1))
         return torch.where(stay.view(B, 1, 1), logpi[..., 0], ring)
 
-    def update(self, log_belief: torch.Tensor, positions_prev: torch.Tensor, positions_now: torch.Tensor,
-               valid: torch.Tensor | None = None) -> torch.Tensor:
+    def update(
+        self,
+        log_belief: torch.Tensor,
+        positions_prev: torch.Tensor,
+        positions_now: torch.Tensor,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Bayes' rule for one observed step.
 
         Args:
@@ -314,8 +332,9 @@ class WACA:
 
     # ------------------------------------------------------------------ prediction
 
-    def predict(self, log_belief: torch.Tensor, positions: torch.Tensor, k_steps: int | Sequence[int],
-                progress: bool = False):
+    def predict(
+        self, log_belief: torch.Tensor, positions: torch.Tensor, k_steps: int | Sequence[int], progress: bool = False
+    ):
         """Occupancy ``k`` steps (of ``h`` s) ahead, the belief frozen over the horizon.
 
         Args:
@@ -357,7 +376,8 @@ class WACA:
         dx = xs[:, None, None, :] + delta[None, None, :, 0, None] - g[None, :, None, 0, None]  # (B, K, A, Hn)
         dy = ys[:, None, None, :] + delta[None, None, :, 1, None] - g[None, :, None, 1, None]
         q = -self.action_costs(dtype, device)[:, None, None] - torch.sqrt(
-            dx[..., :, None] ** 2 + dy[..., None, :] ** 2)  # (B, K, A, Hn, Hn)
+            dx[..., :, None] ** 2 + dy[..., None, :] ** 2
+        )  # (B, K, A, Hn, Hn)
         beta = self._betas(positions).view(1, 1, Nb, 1, 1, 1)
         pi = torch.softmax(beta * q[:, :, None], dim=3)  # (B, K, Nb, A, Hn, Hn)
         del q, dx, dy
@@ -388,6 +408,7 @@ class WACA:
         steps = range(1, ks[-1] + 1)
         if progress:
             from ..utils.progress import progress_bar
+
             steps = progress_bar(steps, desc="WA-CA prediction")
         for t in steps:  # loop over time (and the fixed transition table), never over people or hypotheses
             occ = self._transition(occ, pi)
@@ -412,15 +433,16 @@ class WACA:
             if a != last_a:
                 moved = occ * pi[:, a]
                 last_a = a
-            src = moved[:, max(0, -ox):H - max(0, ox), max(0, -oy):W - max(0, oy)]
-            new[:, max(0, ox):H - max(0, -ox), max(0, oy):W - max(0, -oy)].add_(src, alpha=w)
+            src = moved[:, max(0, -ox) : H - max(0, ox), max(0, -oy) : W - max(0, oy)]
+            new[:, max(0, ox) : H - max(0, -ox), max(0, oy) : W - max(0, -oy)].add_(src, alpha=w)
         return new
 
     # ------------------------------------------------------------------ fitting
 
     @staticmethod
-    def fit_goals(endpoints: torch.Tensor, n_goals: int, seed: int = 0, n_init: int = 8,
-                  n_iter: int = 100) -> torch.Tensor:
+    def fit_goals(
+        endpoints: torch.Tensor, n_goals: int, seed: int = 0, n_init: int = 8, n_iter: int = 100
+    ) -> torch.Tensor:
         """The known goal set: k-means centres of the end points of *training* tracks.
 
         k-means++ seeding and Lloyd iterations, ``n_init`` restarts run side by

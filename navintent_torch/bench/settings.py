@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ['BenchSettings', 'FULL', 'QUICK', 'TARGETS']
+__all__ = ["BenchSettings", "FULL", "QUICK", "TARGETS"]
 
 
 @dataclass(frozen=True)
@@ -74,9 +74,22 @@ class BenchSettings:
             v = getattr(self, name)
             if len(v) == 0 or any(int(b) < 1 for b in v):
                 raise ValueError(f"{name} must be positive integers, got {v}")
-        for name in ("n_goals", "reference_trajectories", "latency_particles", "latency_repeats", "bf_repeats",
-                     "memory_batch", "lookup_batch", "scaling_batch", "repeats", "online_people", "online_particles",
-                     "online_frames", "online_memory_people", "online_memory_predict_every"):
+        for name in (
+            "n_goals",
+            "reference_trajectories",
+            "latency_particles",
+            "latency_repeats",
+            "bf_repeats",
+            "memory_batch",
+            "lookup_batch",
+            "scaling_batch",
+            "repeats",
+            "online_people",
+            "online_particles",
+            "online_frames",
+            "online_memory_people",
+            "online_memory_predict_every",
+        ):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if self.warmup < 0:
@@ -97,22 +110,47 @@ class BenchSettings:
 FULL = BenchSettings()
 """The sizes of issue 7."""
 
-QUICK = BenchSettings(batch_sizes=(1, 8), n_goals=10, reference_trajectories=4, latency_particles=50,
-                      latency_repeats=5, latency_people=(1, 2), bf_repeats=1, memory_batch=8, lookup_batch=8, scaling_batch=4,
-                      scaling_goals=(5, 10), scaling_particles=(20, 50), warmup=1, repeats=2,
-                      online_people=4, online_particles=20, online_frames=3, online_warmup_frames=3,
-                      online_memory_s=20.0, online_memory_people=4, online_memory_stay_s=4.0,
-                      online_memory_predict_every=5, online_memory_sample_s=5.0)
+QUICK = BenchSettings(
+    batch_sizes=(1, 8),
+    n_goals=10,
+    reference_trajectories=4,
+    latency_particles=50,
+    latency_repeats=5,
+    latency_people=(1, 2),
+    bf_repeats=1,
+    memory_batch=8,
+    lookup_batch=8,
+    scaling_batch=4,
+    scaling_goals=(5, 10),
+    scaling_particles=(20, 50),
+    warmup=1,
+    repeats=2,
+    online_people=4,
+    online_particles=20,
+    online_frames=3,
+    online_warmup_frames=3,
+    online_memory_s=20.0,
+    online_memory_people=4,
+    online_memory_stay_s=4.0,
+    online_memory_predict_every=5,
+    online_memory_sample_s=5.0,
+)
 """A tiny run (seconds, small table) that produces every figure: for tests."""
 
 TARGETS = {
     "speedup_at_1024": (">=", 20.0, "batched update at B = 1024 vs the B = 1 reference loop"),
-    "latency_median_ms": ("<=", 20.0, "one person: update + 3 s PF prediction (M = 200), median, on one core "
-                                      "(one thread)"),
+    "latency_median_ms": (
+        "<=",
+        20.0,
+        "one person: update + 3 s PF prediction (M = 200), median, on one core (one thread)",
+    ),
     "lookup_ratio": (">=", 0.5, "TTR look-ups per second inside the filter / look-up alone, B = 1024"),
     "peak_memory_mb": ("<", 2048.0, "peak resident memory of the B = 1024 case"),
-    "online_median_ms": ("<=", 100.0, "streaming predictor, 50 people in view: observe + predict 3 s ahead "
-                                      "(M = 200) per frame, median, 2 threads"),
+    "online_median_ms": (
+        "<=",
+        100.0,
+        "streaming predictor, 50 people in view: observe + predict 3 s ahead (M = 200) per frame, median, 2 threads",
+    ),
 }
 """Targets of issue 7 and, for the streaming predictor, issue 15 (on 2 CPU cores, full sizes, default
 table): name -> (comparison, bound, meaning)."""

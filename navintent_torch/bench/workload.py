@@ -66,11 +66,18 @@ def _machine(threads: int) -> dict:
         load = list(os.getloadavg())
     except OSError:
         load = None
-    return {"cpu_count": os.cpu_count(), "cores_available": affinity, "cpu_model": _cpu_model(),
-            "platform": platform.platform(), "python": platform.python_version(), "torch": torch.__version__,
-            "threads": threads, "interop_threads": torch.get_num_interop_threads(),
-            "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY")},
-            "loadavg_start": load}
+    return {
+        "cpu_count": os.cpu_count(),
+        "cores_available": affinity,
+        "cpu_model": _cpu_model(),
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "threads": threads,
+        "interop_threads": torch.get_num_interop_threads(),
+        "env": {k: os.environ.get(k) for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OMP_WAIT_POLICY")},
+        "loadavg_start": load,
+    }
 
 
 # -- the workload ----------------------------------------------------------------
@@ -82,6 +89,7 @@ class _Workload:
         from ..inference.filter import FilterConfig
         from ..model.policy import BoltzmannPolicy
         from ..model.value import QFunction
+
         self.table = table if model is None else model.policy.q.table
         self.settings = settings
         # the model's policy (a fitted model's habit prior and table) and filter settings, or the thesis's
@@ -94,13 +102,20 @@ class _Workload:
             # short walks, goals far enough that few arrive before the timed steps
             self.data = make_dataset(n, settings.seed, policy=self.policy, t_max=steps * h, min_goal_distance=4.0)
             # long walks for the latency case (restarted when they end)
-            self.walk = make_dataset(max(settings.latency_people), settings.seed + 1, policy=self.policy,
-                                     fixed=(10.0, 0.99), region=10.0, min_goal_distance=6.0,
-                                     t_max=max(8.0, (settings.latency_repeats + settings.warmup + 2) * h))
+            self.walk = make_dataset(
+                max(settings.latency_people),
+                settings.seed + 1,
+                policy=self.policy,
+                fixed=(10.0, 0.99),
+                region=10.0,
+                min_goal_distance=6.0,
+                t_max=max(8.0, (settings.latency_repeats + settings.warmup + 2) * h),
+            )
         self.h = h
 
     def filt(self, n_goals: int):
         from ..inference.filter import IntentFilter
+
         return IntentFilter(self.policy, replace(self.filter_config, n_goals=n_goals))
 
     def slice(self, B: int):
@@ -113,6 +128,7 @@ def _warm_up(w: _Workload) -> None:
     """Untimed first calls (allocator, caches, lazy initialisation) before any measurement."""
     from ..inference.predict import predict_pf
     from ..inference.rng import TrajectoryRNG
+
     states, controls, mask = w.slice(min(64, w.data.states.shape[0]))
     filt = w.filt(w.settings.n_goals)
     with torch.no_grad():
@@ -120,8 +136,14 @@ def _warm_up(w: _Workload) -> None:
         belief = filt.init(states[:, 0], rng)
         for t in range(2):
             belief = filt.update(belief, states[:, t], controls[:, t], mask[:, t], rng)
-        predict_pf(w.policy, states[:1, 2], belief.index([0]), 2, n_particles=w.settings.latency_particles,
-                   generator=torch.Generator().manual_seed(0))
+        predict_pf(
+            w.policy,
+            states[:1, 2],
+            belief.index([0]),
+            2,
+            n_particles=w.settings.latency_particles,
+            generator=torch.Generator().manual_seed(0),
+        )
 
 
 def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone=None):
@@ -131,6 +153,7 @@ def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone
     the same step, then ``alone``), so that a slow spell of the machine falls on both sides of
     a ratio; ratios are medians of the per-step ratios."""
     from ..inference.rng import TrajectoryRNG
+
     s = w.settings
     states, controls, mask = w.slice(B)
     filt = w.filt(n_goals)
@@ -142,7 +165,7 @@ def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone
         belief = filt.init(states[:, 0], rng)
         if with_reference:
             streams = [TrajectoryRNG.from_seed(seed, B).index([b]) for b in range(n)]
-            beliefs = [filt.init(states[b:b + 1, 0], streams[b]) for b in range(n)]
+            beliefs = [filt.init(states[b : b + 1, 0], streams[b]) for b in range(n)]
         times, rtimes, atimes = [], [], []
         for t in range(s.warmup + s.repeats):
             t0 = time.perf_counter()
@@ -151,8 +174,9 @@ def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone
             if with_reference:
                 t0 = time.perf_counter()
                 for b in range(n):  # the reference path: one trajectory at a time
-                    beliefs[b] = filt.update(beliefs[b], states[b:b + 1, t], controls[b:b + 1, t],
-                                             mask[b:b + 1, t], streams[b])
+                    beliefs[b] = filt.update(
+                        beliefs[b], states[b : b + 1, t], controls[b : b + 1, t], mask[b : b + 1, t], streams[b]
+                    )
                 rt = time.perf_counter() - t0
             if alone is not None:
                 t0 = time.perf_counter()
@@ -165,21 +189,28 @@ def _update_case(w: _Workload, B: int, n_goals: int, with_reference: bool, alone
                 if alone is not None:
                     atimes.append(at)
         med = statistics.median(times)
-        out.update(batched_step_ms=1e3 * med, batched_steps_per_s=B / med,
-                   batched_step_ms_each=[1e3 * x for x in times])
+        out.update(
+            batched_step_ms=1e3 * med, batched_steps_per_s=B / med, batched_step_ms_each=[1e3 * x for x in times]
+        )
         if alone is not None:
-            out.update(alone_ms=1e3 * statistics.median(atimes), alone_ms_each=[1e3 * x for x in atimes],
-                       alone_over_update=statistics.median([a / b for a, b in zip(atimes, times)]))
+            out.update(
+                alone_ms=1e3 * statistics.median(atimes),
+                alone_ms_each=[1e3 * x for x in atimes],
+                alone_over_update=statistics.median([a / b for a, b in zip(atimes, times)]),
+            )
         if not with_reference:
             return out, belief
         rmed = statistics.median(rtimes)
         ref_p = torch.cat([bel.log_w for bel in beliefs], 0).exp()
         diff = float((ref_p - belief.log_w[:n].exp()).abs().max())
-        out.update(reference_steps_per_s=n / rmed, reference_trajectories_timed=n,
-                   reference_step_ms_per_trajectory=1e3 * rmed / n,
-                   reference_loop_ms_each=[1e3 * x for x in rtimes],
-                   speedup=statistics.median([(B / b) / (n / r) for b, r in zip(times, rtimes)]),
-                   reference_max_abs_diff=diff)
+        out.update(
+            reference_steps_per_s=n / rmed,
+            reference_trajectories_timed=n,
+            reference_step_ms_per_trajectory=1e3 * rmed / n,
+            reference_loop_ms_each=[1e3 * x for x in rtimes],
+            speedup=statistics.median([(B / b) / (n / r) for b, r in zip(times, rtimes)]),
+            reference_max_abs_diff=diff,
+        )
     return out, belief
 
 
@@ -189,6 +220,7 @@ def _latency_case(w: _Workload, n_particles: int, repeats: int, warmup: int, peo
     The walks restart (untimed) when the shortest of them ends."""
     from ..inference.predict import predict_pf
     from ..inference.rng import TrajectoryRNG
+
     s = w.settings
     filt = w.filt(s.n_goals)
     k = max(1, round(s.horizon_s / w.h))
@@ -217,14 +249,19 @@ def _latency_case(w: _Workload, n_particles: int, repeats: int, warmup: int, peo
 
 def _pf_only(w: _Workload, belief, z, n_particles: int, k: int):
     from ..inference.predict import predict_pf
+
     gen = torch.Generator().manual_seed(w.settings.seed + 7)
     with torch.no_grad():
-        return _timed(lambda: predict_pf(w.policy, z, belief, k, n_particles=n_particles, generator=gen,
-                                         return_all_steps=True), w.settings.warmup, w.settings.repeats)
+        return _timed(
+            lambda: predict_pf(w.policy, z, belief, k, n_particles=n_particles, generator=gen, return_all_steps=True),
+            w.settings.warmup,
+            w.settings.repeats,
+        )
 
 
 def _bf_case(w: _Workload, belief, z, k: int):
     from ..inference.predict import predict_bf
+
     s = w.settings
     with torch.no_grad():
         return _timed(lambda: predict_bf(w.policy, z, belief, k), 1, s.bf_repeats)
@@ -240,12 +277,12 @@ def _pointwise_fn(w: _Workload, n: int):
     def u(lo, hi):
         return lo + (hi - lo) * torch.rand(n, generator=g, dtype=dtype)
 
-    z = torch.stack([u(-st.extent, st.extent), u(-st.extent, st.extent), u(-math.pi, math.pi), u(0.0, st.v_max)],
-                    -1)
+    z = torch.stack([u(-st.extent, st.extent), u(-st.extent, st.extent), u(-math.pi, math.pi), u(0.0, st.v_max)], -1)
 
     def run():
         with torch.no_grad():
             return w.table(z)
+
     return run
 
 
@@ -271,9 +308,11 @@ def _lookup_alone_product_fn(w: _Workload, n_states: int):
     x, y = u(-st.extent, st.extent), u(-st.extent, st.extent)
     th = u(-math.pi, math.pi)[:, None] + q.h * q._omegas.to(dtype)
     v = (u(0.0, st.v_max)[:, None] + q.h * q._accels.to(dtype)).clamp(0.0, st.v_max)
+
     def run():
         with torch.no_grad():
             return w.table.lookup_product(x, y, th, v)
+
     return run
 
 
@@ -282,6 +321,7 @@ def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[d
     from torch.profiler import ProfilerActivity, profile
 
     from ..inference.rng import TrajectoryRNG
+
     states, controls, mask = w.slice(B)
     filt = w.filt(n_goals)
     with torch.no_grad():
@@ -292,16 +332,23 @@ def _profile_update(w: _Workload, B: int, n_goals: int, top: int = 10) -> list[d
             filt.update(belief, states[:, 1], controls[:, 1], mask[:, 1], rng)
     rows = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     total = sum(e.self_cpu_time_total for e in rows) or 1.0
-    return [{"op": e.key, "self_ms": e.self_cpu_time_total / 1e3, "share": e.self_cpu_time_total / total,
-             "calls": e.count} for e in rows[:top]]
+    return [
+        {"op": e.key, "self_ms": e.self_cpu_time_total / 1e3, "share": e.self_cpu_time_total / total, "calls": e.count}
+        for e in rows[:top]
+    ]
 
 
 # -- the streaming predictor ---------------------------------------------------------------
 def _online_model(w: _Workload):
     from ..inference.human_model import ForecastConfig, HumanModel
+
     s = w.settings
-    return HumanModel(w.policy, replace(w.filter_config, n_goals=s.n_goals), ForecastConfig(n_particles=s.online_particles),
-                      name="bench")
+    return HumanModel(
+        w.policy,
+        replace(w.filter_config, n_goals=s.n_goals),
+        ForecastConfig(n_particles=s.online_particles),
+        name="bench",
+    )
 
 
 def _online_horizons(w: _Workload) -> tuple:
@@ -318,14 +365,16 @@ def _online_latency(w: _Workload, threads: int) -> dict:
     from ..online.crowd import synthetic_crowd
     from ..online.predictor import OnlineConfig, OnlinePredictor
     from ..online.rng import SlotRNG
+
     s = w.settings
     P = s.online_people
     model = _online_model(w)
     horizons = _online_horizons(w)
     steps = [round(x / w.h) for x in horizons]
     n = s.online_warmup_frames + s.online_frames
-    frames = list(synthetic_crowd(n_people=P, duration=(n - 1) * w.h, frame_dt=w.h, area=4.0 * math.sqrt(P),
-                                  seed=s.seed + 21))
+    frames = list(
+        synthetic_crowd(n_people=P, duration=(n - 1) * w.h, frame_dt=w.h, area=4.0 * math.sqrt(P), seed=s.seed + 21)
+    )
     old = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
@@ -351,19 +400,25 @@ def _online_latency(w: _Workload, threads: int) -> dict:
                 rng = SlotRNG(torch.arange(B, dtype=torch.int64), torch.zeros(B, dtype=torch.int64))
                 t0 = time.perf_counter()
                 model.update(bel, z, torch.zeros(B, 2, dtype=z.dtype), generator=rng)
-                model.predict(z, bel, steps, generator=rng, state_std=torch.full_like(z, 0.05),
-                              return_all_steps=False)
+                model.predict(z, bel, steps, generator=rng, state_std=torch.full_like(z, 0.05), return_all_steps=False)
                 ref.append(time.perf_counter() - t0)
     finally:
         torch.set_num_threads(old)
     med = statistics.median(times)
-    return {"threads": threads, "median_ms": 1e3 * med, "p95_ms": 1e3 * _percentile(times, 0.95),
-            "min_ms": 1e3 * min(times), "max_ms": 1e3 * max(times), "frames": len(times),
-            "people": {"min": min(people), "max": max(people)},
-            "cpu_median_ms": 1e3 * statistics.median(cpu),
-            "reference_median_ms": 1e3 * statistics.median(ref),
-            "overhead": statistics.median([a / b for a, b in zip(times, ref)]),
-            "frame_ms_each": [1e3 * x for x in times], "reference_ms_each": [1e3 * x for x in ref]}
+    return {
+        "threads": threads,
+        "median_ms": 1e3 * med,
+        "p95_ms": 1e3 * _percentile(times, 0.95),
+        "min_ms": 1e3 * min(times),
+        "max_ms": 1e3 * max(times),
+        "frames": len(times),
+        "people": {"min": min(people), "max": max(people)},
+        "cpu_median_ms": 1e3 * statistics.median(cpu),
+        "reference_median_ms": 1e3 * statistics.median(ref),
+        "overhead": statistics.median([a / b for a, b in zip(times, ref)]),
+        "frame_ms_each": [1e3 * x for x in times],
+        "reference_ms_each": [1e3 * x for x in ref],
+    }
 
 
 def _online_memory(w: _Workload) -> dict:
@@ -372,6 +427,7 @@ def _online_memory(w: _Workload) -> dict:
     frames), sampled every ``online_memory_sample_s`` simulated seconds."""
     from ..online.crowd import synthetic_crowd
     from ..online.predictor import OnlineConfig, OnlinePredictor
+
     s = w.settings
     model = _online_model(w)
     pred = OnlinePredictor(model, _online_horizons(w), OnlineConfig(seed=s.seed, capacity=16))
@@ -379,22 +435,44 @@ def _online_memory(w: _Workload) -> dict:
     samples, t_next = [], 0.0
     t_wall = time.perf_counter()
     with torch.no_grad():
-        for i, (t, ids, xy) in enumerate(synthetic_crowd(n_people=P, duration=s.online_memory_s, frame_dt=w.h,
-                                                         stay=s.online_memory_stay_s, dropout=0.05,
-                                                         area=4.0 * math.sqrt(P), seed=s.seed + 23)):
+        for i, (t, ids, xy) in enumerate(
+            synthetic_crowd(
+                n_people=P,
+                duration=s.online_memory_s,
+                frame_dt=w.h,
+                stay=s.online_memory_stay_s,
+                dropout=0.05,
+                area=4.0 * math.sqrt(P),
+                seed=s.seed + 23,
+            )
+        ):
             pred.observe(t, ids, xy)
             if i % s.online_memory_predict_every == 0:
                 pred.predict()
             if t >= t_next - 1e-9:
-                samples.append({"t_s": round(t, 3), "rss_mb": _rss_mb(), "present": pred.num_present,
-                                "capacity": pred.capacity, "people_seen": pred.stats["people_created"]})
+                samples.append(
+                    {
+                        "t_s": round(t, 3),
+                        "rss_mb": _rss_mb(),
+                        "present": pred.num_present,
+                        "capacity": pred.capacity,
+                        "people_seen": pred.stats["people_created"],
+                    }
+                )
                 t_next += s.online_memory_sample_s
     base = samples[min(2, len(samples) - 1)]["rss_mb"]  # after the first minute (full settings): warm
-    return {"simulated_s": s.online_memory_s, "wall_s": time.perf_counter() - t_wall, "samples": samples,
-            "rss_growth_mb": samples[-1]["rss_mb"] - base, "rss_base_mb": base,
-            "rss_max_mb": max(x["rss_mb"] for x in samples), "people_seen": pred.stats["people_created"],
-            "present_max": max(x["present"] for x in samples), "capacity_max": max(x["capacity"] for x in samples),
-            "stats": dict(pred.stats)}
+    return {
+        "simulated_s": s.online_memory_s,
+        "wall_s": time.perf_counter() - t_wall,
+        "samples": samples,
+        "rss_growth_mb": samples[-1]["rss_mb"] - base,
+        "rss_base_mb": base,
+        "rss_max_mb": max(x["rss_mb"] for x in samples),
+        "people_seen": pred.stats["people_created"],
+        "present_max": max(x["present"] for x in samples),
+        "capacity_max": max(x["capacity"] for x in samples),
+        "stats": dict(pred.stats),
+    }
 
 
 # -- peak memory in a child process -------------------------------------------------------
@@ -402,14 +480,14 @@ def _rss_mb() -> float:
     """Current resident memory (MB) of this process (Linux ``/proc``), else the peak so far."""
     try:
         pages = int(Path("/proc/self/statm").read_text().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
     except (OSError, ValueError, IndexError):
         return _peak_rss_mb()
 
 
 def _peak_rss_mb() -> float:
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return peak / 2 ** 20 if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0  # bytes on macOS, KiB on Linux
 
 
 def _memory_child(spec_path: str) -> dict:
@@ -420,6 +498,7 @@ def _memory_child(spec_path: str) -> dict:
     from ..model.policy import BoltzmannPolicy
     from ..model.ttr import TTRTable
     from ..model.value import QFunction
+
     spec = torch.load(spec_path, weights_only=True)
     torch.set_num_threads(int(spec["threads"]))
     table = TTRTable.load(spec["table"])
@@ -427,9 +506,17 @@ def _memory_child(spec_path: str) -> dict:
     habit = None
     if spec["habit"]:
         hb = spec["habit"]
-        habit = HabitPrior(hb["log_table"], hb["controls"], HabitSettings(
-            kind=hb["kind"], speed_edges=tuple(hb["speed_edges"]), pseudo_count=float(hb["pseudo_count"]),
-            floor=float(hb["floor"]), persistence=float(hb["persistence"])))
+        habit = HabitPrior(
+            hb["log_table"],
+            hb["controls"],
+            HabitSettings(
+                kind=hb["kind"],
+                speed_edges=tuple(hb["speed_edges"]),
+                pseudo_count=float(hb["pseudo_count"]),
+                floor=float(hb["floor"]),
+                persistence=float(hb["persistence"]),
+            ),
+        )
     cfg = FilterConfig(n_goals=int(spec["n_goals"]), betas=tuple(spec["betas"]), gammas=tuple(spec["gammas"]))
     filt = IntentFilter(BoltzmannPolicy(q, habit=habit), cfg)
     states, controls, mask = spec["states"], spec["controls"], spec["mask"]
@@ -450,25 +537,50 @@ def _memory_case(w: _Workload, B: int, threads: int) -> dict:
         table_path = Path(tmp) / "table.pt"
         w.table.save(table_path)
         hp = getattr(w.policy, "habit", None)
-        habit = {} if hp is None else {"log_table": hp.chain_log_table.clone(), "controls": hp.controls.clone(),
-                                       "persistence": float(hp.settings.persistence),
-                                       "kind": hp.settings.kind, "speed_edges": list(hp.settings.speed_edges),
-                                       "pseudo_count": float(hp.settings.pseudo_count), "floor": float(hp.settings.floor)}
-        spec = {"table": str(table_path), "states": states.clone(), "controls": controls.clone(),
-                "mask": mask.clone(), "n_goals": w.settings.n_goals, "threads": threads,
-                "seed": w.settings.seed, "steps": steps, "h": float(w.h), "habit": habit,
-                "betas": list(w.filter_config.betas), "gammas": list(w.filter_config.gammas)}
+        habit = (
+            {}
+            if hp is None
+            else {
+                "log_table": hp.chain_log_table.clone(),
+                "controls": hp.controls.clone(),
+                "persistence": float(hp.settings.persistence),
+                "kind": hp.settings.kind,
+                "speed_edges": list(hp.settings.speed_edges),
+                "pseudo_count": float(hp.settings.pseudo_count),
+                "floor": float(hp.settings.floor),
+            }
+        )
+        spec = {
+            "table": str(table_path),
+            "states": states.clone(),
+            "controls": controls.clone(),
+            "mask": mask.clone(),
+            "n_goals": w.settings.n_goals,
+            "threads": threads,
+            "seed": w.settings.seed,
+            "steps": steps,
+            "h": float(w.h),
+            "habit": habit,
+            "betas": list(w.filter_config.betas),
+            "gammas": list(w.filter_config.gammas),
+        }
         spec_path = Path(tmp) / "spec.pt"
         torch.save(spec, spec_path)
-        proc = subprocess.run([sys.executable, "-m", "navintent_torch.bench.workload", "--_memory-child", str(spec_path)],
-                              capture_output=True, text=True, cwd=str(Path(__file__).resolve().parents[2]))
+        proc = subprocess.run(
+            [sys.executable, "-m", "navintent_torch.bench.workload", "--_memory-child", str(spec_path)],
+            capture_output=True,
+            text=True,
+            cwd=str(Path(__file__).resolve().parents[2]),
+        )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"the peak-memory child process failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    res = json.loads(lines[-1][len("RESULT "):])
+    res = json.loads(lines[-1][len("RESULT ") :])
     res["steps"] = steps
-    res["method"] = ("ru_maxrss of a child process that loads the table and the data and runs only "
-                     f"{steps} filter updates at B = {B}")
+    res["method"] = (
+        "ru_maxrss of a child process that loads the table and the data and runs only "
+        f"{steps} filter updates at B = {B}"
+    )
     return res
 
 

@@ -12,7 +12,7 @@ import sys
 
 from .ttr import add_ttr
 
-__all__ = ['main', 'build_parser']
+__all__ = ["main", "build_parser"]
 
 
 def _registry():
@@ -26,8 +26,19 @@ def _registry():
     from .posterior_check import add_posterior_check
     from .replay import add_replay
     from .synth import add_synth
-    return [add_ttr, add_synth, add_evaluate, add_demo, add_posterior_check, add_bench, add_benchmark, add_fit_model,
-            add_fit_residual, add_replay]
+
+    return [
+        add_ttr,
+        add_synth,
+        add_evaluate,
+        add_demo,
+        add_posterior_check,
+        add_bench,
+        add_benchmark,
+        add_fit_model,
+        add_fit_residual,
+        add_replay,
+    ]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     from ..utils.checkpoints import CheckpointError
+
     try:
         return int(args.func(args) or 0)
     except (CheckpointError, OSError, ValueError) as exc:  # OSError: missing files, permissions, full disks

@@ -7,12 +7,19 @@ import sys
 
 from ..bench.runner import run_bench, summary
 
-__all__ = ['add_bench', 'main_from_args']
+__all__ = ["add_bench", "main_from_args"]
 
 
 def _cmd_bench(args) -> int:
-    res = run_bench(args.out, quick=args.quick, progress=not args.quiet, preset=args.preset, threads=args.threads,
-                    force=args.force, model=args.model)
+    res = run_bench(
+        args.out,
+        quick=args.quick,
+        progress=not args.quiet,
+        preset=args.preset,
+        threads=args.threads,
+        force=args.force,
+        model=args.model,
+    )
     print(summary(res))
     print(f"wrote {args.out} and {res['plot']}")
     return 0
@@ -20,18 +27,28 @@ def _cmd_bench(args) -> int:
 
 def add_bench(subparsers) -> None:
     """Register ``bench`` on an ``argparse`` sub-parser collection."""
-    p = subparsers.add_parser("bench", help="measure filter throughput, latency, memory and scaling (JSON)",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "bench",
+        help="measure filter throughput, latency, memory and scaling (JSON)",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("--out", required=True, help="JSON file to write (the scaling plot goes beside it)")
     p.add_argument("--quick", action="store_true", help="tiny sizes on the small table (seconds)")
-    p.add_argument("--preset", default=None, choices=["small", "default"],
-                   help="TTR table (default: small with --quick, else default)")
+    p.add_argument(
+        "--preset",
+        default=None,
+        choices=["small", "default"],
+        help="TTR table (default: small with --quick, else default)",
+    )
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's setting)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument("--force", action="store_true", help="allow overwriting files tracked by git")
-    p.add_argument("--model", default="thesis",
-                   help="thesis (default), or a model file from navintent fit-model: its policy, habit prior, table "
-                        "and grids are what the bench runs")
+    p.add_argument(
+        "--model",
+        default="thesis",
+        help="thesis (default), or a model file from navintent fit-model: its policy, habit prior, table "
+        "and grids are what the bench runs",
+    )
     p.set_defaults(func=_cmd_bench)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..workflows.demo import demo_command
 
-__all__ = ['add_demo']
+__all__ = ["add_demo"]
 
 
 def add_demo(sub) -> None:
@@ -19,4 +19,5 @@ def add_demo(sub) -> None:
     def run(args):
         demo_command(args.out, args.preset, args.data, args.quick, progress=not args.quiet, force=args.force)
         return 0
+
     p.set_defaults(func=run)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-__all__ = ['add_synth']
+__all__ = ["add_synth"]
 
 
 def add_synth(sub) -> None:
@@ -21,11 +21,17 @@ def add_synth(sub) -> None:
         from ..model.ttr import PRESETS, load_or_build
         from ..utils.outputs import check_output_file
         from ..utils.validation import check_int, check_seed
+
         check_int(args.n, "--n", 1)  # everything checked before the table is built
         check_seed(args.seed, "--seed")
         check_output_file(args.out, force=args.force, what="--out file")
         table = load_or_build(PRESETS[args.preset], progress=not args.quiet)
-        print(json.dumps(synth_command(args.out, args.n, args.seed, table=table, progress=not args.quiet,
-                                       force=args.force), indent=2))
+        print(
+            json.dumps(
+                synth_command(args.out, args.n, args.seed, table=table, progress=not args.quiet, force=args.force),
+                indent=2,
+            )
+        )
         return 0
+
     p.set_defaults(func=run)

@@ -51,12 +51,30 @@ from .tracks import (
 )
 
 __all__ = [
-    "Track", "LoadResult", "DataError", "DATASETS",
-    "pad_tracks", "pad_measured", "common_step", "split_tracks_by_time", "save_tracks", "load_tracks", "resolve_files",
-    "kalman_rts_smooth", "heading_from_velocity", "controls_from_states", "TrackSettings", "tracks_from_samples",
+    "Track",
+    "LoadResult",
+    "DataError",
+    "DATASETS",
+    "pad_tracks",
+    "pad_measured",
+    "common_step",
+    "split_tracks_by_time",
+    "save_tracks",
+    "load_tracks",
+    "resolve_files",
+    "kalman_rts_smooth",
+    "heading_from_velocity",
+    "controls_from_states",
+    "TrackSettings",
+    "tracks_from_samples",
     "UNRELIABLE_HEADING_STD",
-    "load_sfu_store_nav", "read_sfu_file", "load_eth_ucy", "read_eth_ucy_file", "load_dataset",
-    "load_paired", "check_paired",
+    "load_sfu_store_nav",
+    "read_sfu_file",
+    "load_eth_ucy",
+    "read_eth_ucy_file",
+    "load_dataset",
+    "load_paired",
+    "check_paired",
 ]
 
 _LOADERS = {"sfu-store-nav": load_sfu_store_nav, "eth-ucy": load_eth_ucy}
@@ -98,13 +116,16 @@ def check_paired(observed: LoadResult, truth: LoadResult) -> None:
             raise DataError(f"unpaired loads: track {i} is {x.name!r} (observed) but {y.name!r} (ground truth)")
         for key in ("source", "recording"):
             if getattr(x, key) != getattr(y, key):
-                raise DataError(f"unpaired loads: track {x.name!r} has {key} {getattr(x, key)!r} (observed) but "
-                                f"{getattr(y, key)!r} (ground truth)")
+                raise DataError(
+                    f"unpaired loads: track {x.name!r} has {key} {getattr(x, key)!r} (observed) but "
+                    f"{getattr(y, key)!r} (ground truth)"
+                )
         if not math.isclose(x.h, y.h, rel_tol=0.0, abs_tol=1e-12):
             raise DataError(f"unpaired loads: track {x.name!r} has h={x.h} (observed) but h={y.h} (ground truth)")
         if len(x) != len(y):
-            raise DataError(f"unpaired loads: track {x.name!r} has {len(x)} states (observed) but {len(y)} "
-                            f"(ground truth)")
+            raise DataError(
+                f"unpaired loads: track {x.name!r} has {len(x)} states (observed) but {len(y)} (ground truth)"
+            )
         dt = float((x.times.double() - y.times.double().to(x.times.device)).abs().max())
         if not dt <= _PAIR_TIME_TOL:
             raise DataError(f"unpaired loads: track {x.name!r} times differ by up to {dt:.3g} s")

@@ -49,8 +49,16 @@ from .kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
 from .smoothing import TrackSettings, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
-__all__ = ["load_eth_ucy", "read_eth_ucy_file", "ETH_UCY_DEFAULTS", "SOURCE", "ETH_UCY_SCENES", "TRAINING_ONLY",
-           "scene_files", "training_files"]
+__all__ = [
+    "load_eth_ucy",
+    "read_eth_ucy_file",
+    "ETH_UCY_DEFAULTS",
+    "SOURCE",
+    "ETH_UCY_SCENES",
+    "TRAINING_ONLY",
+    "scene_files",
+    "training_files",
+]
 
 ETH_UCY_SCENES = {
     "eth": ("biwi_eth",),
@@ -88,17 +96,33 @@ def training_files(root: str | os.PathLike, holdout: str | None) -> tuple[list[P
         raise DataError(f"{root} has no train/ and val/ splits (see shared/data/README.md)")
     held = set(ETH_UCY_SCENES[holdout]) if holdout else set()
     names = [f for fs in ETH_UCY_SCENES.values() for f in fs] + list(TRAINING_ONLY)
-    train = [root / "train" / f"{n}_train.txt" for n in names if n not in held and (root / "train" / f"{n}_train.txt").is_file()]
+    train = [
+        root / "train" / f"{n}_train.txt"
+        for n in names
+        if n not in held and (root / "train" / f"{n}_train.txt").is_file()
+    ]
     val = [root / "val" / f"{n}_val.txt" for n in names if n not in held and (root / "val" / f"{n}_val.txt").is_file()]
     if not train or not val:
         raise DataError(f"no training or validation files left in {root} without scene {holdout!r}")
     return train, val
 
+
 SOURCE = "eth-ucy"
 
-ETH_UCY_DEFAULTS = dict(h=0.4, annotation_step=0.4, frame_step=10.0, max_gap=None, accel_std=1.0, meas_std=0.05,
-                        speed_threshold=0.15, min_steps=2, causal=False, gate_quantile=GATE_QUANTILE,
-                        gate_std=GATE_STD, gate_max_rejections=GATE_MAX_REJECTIONS)
+ETH_UCY_DEFAULTS = dict(
+    h=0.4,
+    annotation_step=0.4,
+    frame_step=10.0,
+    max_gap=None,
+    accel_std=1.0,
+    meas_std=0.05,
+    speed_threshold=0.15,
+    min_steps=2,
+    causal=False,
+    gate_quantile=GATE_QUANTILE,
+    gate_std=GATE_STD,
+    gate_max_rejections=GATE_MAX_REJECTIONS,
+)
 """Default loader parameters (see :func:`load_eth_ucy`); ``max_gap=None`` means ``1.5 * annotation_step``."""
 
 
@@ -106,8 +130,9 @@ def _fmt_id(pid: float) -> str:
     return str(int(pid)) if float(pid).is_integer() else repr(float(pid))
 
 
-def read_eth_ucy_file(path, annotation_step: float = 0.4, frame_step: float = 10.0,
-                      max_gap: float | None = None) -> dict:
+def read_eth_ucy_file(
+    path, annotation_step: float = 0.4, frame_step: float = 10.0, max_gap: float | None = None
+) -> dict:
     """Read and check one ETH/UCY file and cut it into per-pedestrian segments.
 
     Returns:
@@ -132,8 +157,9 @@ def read_eth_ucy_file(path, annotation_step: float = 0.4, frame_step: float = 10
     if dup.size:
         i = dup[0]
         a, b = sorted((lines[i], lines[i + 1]))
-        raise DataError(f"{path}:{b}: pedestrian {_fmt_id(pid[i])} appears twice in frame {frame[i]:g} "
-                        f"(lines {a} and {b})")
+        raise DataError(
+            f"{path}:{b}: pedestrian {_fmt_id(pid[i])} appears twice in frame {frame[i]:g} (lines {a} and {b})"
+        )
     times = frame * (annotation_step / frame_step)
     gap_cut = same_ped & (np.diff(times) > gap)
     brk = ~same_ped | gap_cut
@@ -145,22 +171,37 @@ def read_eth_ucy_file(path, annotation_step: float = 0.4, frame_step: float = 10
     ped_start = np.maximum.accumulate(np.where(new_ped, np.arange(n_seg), 0))
     part = np.arange(n_seg) - ped_start
     n_parts = np.bincount(ped_start, minlength=n_seg)[ped_start]
-    names = [f"{Path(path).name}:ped{_fmt_id(p)}" + (f".{k}" if n > 1 else "")
-             for p, k, n in zip(seg_pid.tolist(), part.tolist(), n_parts.tolist())]
-    return dict(times=times, xy=xy, seg=seg, names=names, rows=int(vals.shape[0]),
-                pedestrians=int(new_ped.sum()), gaps_split=int(gap_cut.sum()))
+    names = [
+        f"{Path(path).name}:ped{_fmt_id(p)}" + (f".{k}" if n > 1 else "")
+        for p, k, n in zip(seg_pid.tolist(), part.tolist(), n_parts.tolist())
+    ]
+    return dict(
+        times=times,
+        xy=xy,
+        seg=seg,
+        names=names,
+        rows=int(vals.shape[0]),
+        pedestrians=int(new_ped.sum()),
+        gaps_split=int(gap_cut.sum()),
+    )
 
 
-def load_eth_ucy(path: str | os.PathLike, h: float = ETH_UCY_DEFAULTS["h"],
-                 annotation_step: float = ETH_UCY_DEFAULTS["annotation_step"],
-                 frame_step: float = ETH_UCY_DEFAULTS["frame_step"], max_gap: float | None = None,
-                 accel_std: float = ETH_UCY_DEFAULTS["accel_std"], meas_std: float = ETH_UCY_DEFAULTS["meas_std"],
-                 speed_threshold: float = ETH_UCY_DEFAULTS["speed_threshold"],
-                 min_steps: int = ETH_UCY_DEFAULTS["min_steps"], progress: bool = False,
-                 causal: bool = ETH_UCY_DEFAULTS["causal"],
-                 gate_quantile: float | None = ETH_UCY_DEFAULTS["gate_quantile"],
-                 gate_std: float = ETH_UCY_DEFAULTS["gate_std"],
-                 gate_max_rejections: int = ETH_UCY_DEFAULTS["gate_max_rejections"]) -> LoadResult:
+def load_eth_ucy(
+    path: str | os.PathLike,
+    h: float = ETH_UCY_DEFAULTS["h"],
+    annotation_step: float = ETH_UCY_DEFAULTS["annotation_step"],
+    frame_step: float = ETH_UCY_DEFAULTS["frame_step"],
+    max_gap: float | None = None,
+    accel_std: float = ETH_UCY_DEFAULTS["accel_std"],
+    meas_std: float = ETH_UCY_DEFAULTS["meas_std"],
+    speed_threshold: float = ETH_UCY_DEFAULTS["speed_threshold"],
+    min_steps: int = ETH_UCY_DEFAULTS["min_steps"],
+    progress: bool = False,
+    causal: bool = ETH_UCY_DEFAULTS["causal"],
+    gate_quantile: float | None = ETH_UCY_DEFAULTS["gate_quantile"],
+    gate_std: float = ETH_UCY_DEFAULTS["gate_std"],
+    gate_max_rejections: int = ETH_UCY_DEFAULTS["gate_max_rejections"],
+) -> LoadResult:
     """Load ETH/UCY files as per-pedestrian tracks on the step ``h``.
 
     Args:
@@ -193,22 +234,35 @@ def load_eth_ucy(path: str | os.PathLike, h: float = ETH_UCY_DEFAULTS["h"],
         raise ValueError(f"annotation_step and frame_step must be positive, got {annotation_step}, {frame_step}")
     if max_gap is not None and not (max_gap > 0):
         raise ValueError(f"max_gap must be positive, got {max_gap}")
-    settings = TrackSettings(h=h, accel_std=accel_std, meas_std=meas_std, speed_threshold=speed_threshold,
-                             min_steps=min_steps, causal=causal, gate_quantile=gate_quantile,
-                             gate_std=gate_std, gate_max_rejections=gate_max_rejections)
+    settings = TrackSettings(
+        h=h,
+        accel_std=accel_std,
+        meas_std=meas_std,
+        speed_threshold=speed_threshold,
+        min_steps=min_steps,
+        causal=causal,
+        gate_quantile=gate_quantile,
+        gate_std=gate_std,
+        gate_max_rejections=gate_max_rejections,
+    )
     files, explicit = resolve_files(path, SOURCE)
 
     def parse(f):
         d = read_eth_ucy_file(f, annotation_step, frame_step, max_gap)
         dur = segment_durations(d["seg"], d["times"], len(d["names"]))
         if not (dur >= (settings.min_steps - 1) * h - 1e-9).any():
-            raise DataError(f"{f}: no pedestrian track spans {settings.min_steps} steps of {h} s "
-                            f"(longest lasts {dur.max():.3g} s)")
+            raise DataError(
+                f"{f}: no pedestrian track spans {settings.min_steps} steps of {h} s (longest lasts {dur.max():.3g} s)"
+            )
         return d
 
     parsed, skipped = parse_files(files, explicit, parse, progress=progress, desc="ETH/UCY files")
     tracks, st = tracks_from_files(parsed, [d["names"] for _, d in parsed], settings, SOURCE, progress=progress)
-    st.update(files_read=len(parsed), files_skipped=len(skipped), rows=sum(d["rows"] for _, d in parsed),
-              pedestrians=sum(d["pedestrians"] for _, d in parsed),
-              gaps_split=sum(d["gaps_split"] for _, d in parsed))
+    st.update(
+        files_read=len(parsed),
+        files_skipped=len(skipped),
+        rows=sum(d["rows"] for _, d in parsed),
+        pedestrians=sum(d["pedestrians"] for _, d in parsed),
+        gaps_split=sum(d["gaps_split"] for _, d in parsed),
+    )
     return LoadResult(tracks=tracks, skipped=skipped, stats=st)

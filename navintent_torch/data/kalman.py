@@ -65,13 +65,18 @@ def _ca_matrices(dt: torch.Tensor, q: float):
     constant-acceleration model over steps ``dt (...)`` (s), white jerk of
     spectral density ``q`` (m^2/s^5), for one axis with state (p, v, a)."""
     one, zero = torch.ones_like(dt), torch.zeros_like(dt)
-    d2, d3, d4, d5 = dt ** 2, dt ** 3, dt ** 4, dt ** 5
-    F = torch.stack([torch.stack([one, dt, d2 / 2], -1),
-                     torch.stack([zero, one, dt], -1),
-                     torch.stack([zero, zero, one], -1)], -2)
-    Q = q * torch.stack([torch.stack([d5 / 20, d4 / 8, d3 / 6], -1),
-                         torch.stack([d4 / 8, d3 / 3, d2 / 2], -1),
-                         torch.stack([d3 / 6, d2 / 2, dt], -1)], -2)
+    d2, d3, d4, d5 = dt**2, dt**3, dt**4, dt**5
+    F = torch.stack(
+        [torch.stack([one, dt, d2 / 2], -1), torch.stack([zero, one, dt], -1), torch.stack([zero, zero, one], -1)], -2
+    )
+    Q = q * torch.stack(
+        [
+            torch.stack([d5 / 20, d4 / 8, d3 / 6], -1),
+            torch.stack([d4 / 8, d3 / 3, d2 / 2], -1),
+            torch.stack([d3 / 6, d2 / 2, dt], -1),
+        ],
+        -2,
+    )
     return F, Q
 
 
@@ -112,8 +117,11 @@ def chi2_2_quantile(level: float) -> float:
 
 
 def _prior_cov(B: int, device) -> torch.Tensor:
-    return torch.diag(torch.tensor([s * s for s in _INIT_STD], dtype=torch.float64, device=device)
-                      ).expand(B, 3, 3).contiguous()
+    return (
+        torch.diag(torch.tensor([s * s for s in _INIT_STD], dtype=torch.float64, device=device))
+        .expand(B, 3, 3)
+        .contiguous()
+    )
 
 
 @dataclass
@@ -159,7 +167,7 @@ class KalmanState:
     quiet: bool | None = None
 
     @classmethod
-    def start(cls, positions: torch.Tensor, max_rejections: int = GATE_MAX_REJECTIONS) -> "KalmanState":
+    def start(cls, positions: torch.Tensor, max_rejections: int = GATE_MAX_REJECTIONS) -> KalmanState:
         """The prior at a track's first time: mean (``positions``, 0, 0), standard deviations
         (1 m, 2 m/s, 2 m/s^2); ``positions`` ``(B, 2)`` (m); room for ``max_rejections - 1``
         held-back measurements. float64 on ``positions``' device. Its first
@@ -179,11 +187,23 @@ class KalmanState:
         P = _prior_cov(B, dev)
         zero = torch.zeros(B, dtype=f64, device=dev)
         C = max_rejections - 1
-        return cls(x=x, P=P, clock=zero, rejections=torch.zeros(B, dtype=torch.int64, device=dev), gate_P=P,
-                   anchor_x=x, anchor_P=P, anchor_t=zero, pending_z=torch.zeros(B, C, 2, dtype=f64, device=dev),
-                   pending_t=torch.zeros(B, C, dtype=f64, device=dev),
-                   can_retract=torch.zeros(B, dtype=torch.bool, device=dev), prior_x=x, prior_P=P, prior_t=zero,
-                   quiet=True)
+        return cls(
+            x=x,
+            P=P,
+            clock=zero,
+            rejections=torch.zeros(B, dtype=torch.int64, device=dev),
+            gate_P=P,
+            anchor_x=x,
+            anchor_P=P,
+            anchor_t=zero,
+            pending_z=torch.zeros(B, C, 2, dtype=f64, device=dev),
+            pending_t=torch.zeros(B, C, dtype=f64, device=dev),
+            can_retract=torch.zeros(B, dtype=torch.bool, device=dev),
+            prior_x=x,
+            prior_P=P,
+            prior_t=zero,
+            quiet=True,
+        )
 
 
 @dataclass
@@ -216,8 +236,9 @@ class GateStep:
 
 def _check_gate(threshold, max_rejections, gate_std) -> None:
     if threshold is not None and not (isinstance(threshold, (int, float)) and threshold > 0):
-        raise ValueError(f"the gate threshold must be a positive number (squared Mahalanobis distance) or None, "
-                         f"got {threshold!r}")
+        raise ValueError(
+            f"the gate threshold must be a positive number (squared Mahalanobis distance) or None, got {threshold!r}"
+        )
     if isinstance(max_rejections, bool) or not isinstance(max_rejections, int) or max_rejections < 1:
         raise ValueError(f"max_rejections must be an integer >= 1, got {max_rejections!r}")
     if isinstance(gate_std, bool) or not isinstance(gate_std, (int, float)) or not (0 <= gate_std < math.inf):
@@ -238,8 +259,19 @@ def _predict(x, P, F, Q):
     return x @ F.mT, F @ P @ F.mT + Q
 
 
-def _replay(x, P, t0, st: KalmanState, rows: torch.Tensor, z: torch.Tensor, now: torch.Tensor, q: float, R: float,
-            gate_var: float = 0.0, skip: int = 0):
+def _replay(
+    x,
+    P,
+    t0,
+    st: KalmanState,
+    rows: torch.Tensor,
+    z: torch.Tensor,
+    now: torch.Tensor,
+    q: float,
+    R: float,
+    gate_var: float = 0.0,
+    skip: int = 0,
+):
     """A plain Kalman filter from ``x, P`` at ``clock`` ``t0 (B,)`` over the held-back measurements
     of ``rows (B,)`` but the first ``skip``, then ``z (B, 2)`` at ``now (B,)``. Returns ``(x, P, d2)``:
     the state (other rows: ``x, P``) and the largest squared innovation distance (against
@@ -271,8 +303,19 @@ def _where(c, a, b):
     return torch.where(c.reshape(c.shape + (1,) * (a.dim() - 1)), a, b)
 
 
-def _gate_update(st: KalmanState, Fk, Qk, z, observed, R: float, q: float, threshold, max_rejections: int,
-                 gate_var: float, suspect: float):
+def _gate_update(
+    st: KalmanState,
+    Fk,
+    Qk,
+    z,
+    observed,
+    R: float,
+    q: float,
+    threshold,
+    max_rejections: int,
+    gate_var: float,
+    suspect: float,
+):
     """Predict with ``Fk, Qk (B, 3, 3)`` over ``dt (B,)`` (``Fk[:, 0, 1]``), gate and update: the body
     of :func:`kalman_gate_step` on checked float64 tensors (``z (B, 2)``, ``observed (B,)`` bool)."""
     x, P = _predict(st.x, st.P, Fk, Qk)
@@ -280,9 +323,12 @@ def _gate_update(st: KalmanState, Fk, Qk, z, observed, R: float, q: float, thres
     no = torch.zeros_like(observed)
     if threshold is None:  # a plain Kalman filter
         x, P = _kf_update(x, P, z, observed.to(x.dtype), R)
-        return (replace(st, x=x, P=P, clock=clock, gate_P=P),
-                GateStep(d2=torch.zeros_like(clock), accepted=observed, gated=no, reset=no, retracted=no,
-                         kept_from=st.rejections))
+        return (
+            replace(st, x=x, P=P, clock=clock, gate_P=P),
+            GateStep(
+                d2=torch.zeros_like(clock), accepted=observed, gated=no, reset=no, retracted=no, kept_from=st.rejections
+            ),
+        )
     in_run = st.rejections > 0
     busy = st.quiet is not True and bool((in_run | st.can_retract).any())
     Pg = _where(in_run, Fk @ st.gate_P @ Fk.mT + Qk, P) if busy else P
@@ -301,8 +347,9 @@ def _gate_update(st: KalmanState, Fk, Qk, z, observed, R: float, q: float, thres
     if bool((outlier & st.can_retract).any()):
         # an outlier that agrees (with the held-back ones) with the track before the suspect: the
         # suspect was the ghost, and the filter re-starts from the state before it
-        xb, Pb, worst = _replay(st.prior_x, st.prior_P, st.prior_t, st, outlier & st.can_retract, z, clock, q, R,
-                                gate_var)
+        xb, Pb, worst = _replay(
+            st.prior_x, st.prior_P, st.prior_t, st, outlier & st.can_retract, z, clock, q, R, gate_var
+        )
         retracted = outlier & st.can_retract & (worst <= suspect)
     reset = outlier & ~retracted & (st.rejections + 1 >= max_rejections)
     gated = outlier & ~retracted & ~reset
@@ -333,8 +380,7 @@ def _gate_update(st: KalmanState, Fk, Qk, z, observed, R: float, q: float, thres
             rows = reset & (st.rejections >= j)
             if not bool(rows.any()):
                 continue
-            xj, Pj, worst = _replay(st.anchor_x, st.anchor_P, st.anchor_t, st, rows, z, clock, q, R, gate_var,
-                                    skip=j)
+            xj, Pj, worst = _replay(st.anchor_x, st.anchor_P, st.anchor_t, st, rows, z, clock, q, R, gate_var, skip=j)
             good = rows & (worst <= threshold)
             xa, Pa = _where(good, xj, xa), _where(good, Pj, Pa)
             kept_from = torch.where(good, j, kept_from)
@@ -346,18 +392,35 @@ def _gate_update(st: KalmanState, Fk, Qk, z, observed, R: float, q: float, thres
     acc = ok | restart
     Pg = _where(acc, P, Pg)
     new = KalmanState(
-        x=x, P=P, clock=clock, rejections=torch.where(gated, st.rejections + 1, torch.where(acc, 0, st.rejections)),
-        gate_P=Pg, anchor_x=anchor_x, anchor_P=anchor_P, anchor_t=anchor_t, pending_z=pending_z, pending_t=pending_t,
-        can_retract=torch.where(acc, sus, st.can_retract), prior_x=_where(sus, st.x, st.prior_x),
-        prior_P=_where(sus, st.P, st.prior_P), prior_t=torch.where(sus, st.clock, st.prior_t))
+        x=x,
+        P=P,
+        clock=clock,
+        rejections=torch.where(gated, st.rejections + 1, torch.where(acc, 0, st.rejections)),
+        gate_P=Pg,
+        anchor_x=anchor_x,
+        anchor_P=anchor_P,
+        anchor_t=anchor_t,
+        pending_z=pending_z,
+        pending_t=pending_t,
+        can_retract=torch.where(acc, sus, st.can_retract),
+        prior_x=_where(sus, st.x, st.prior_x),
+        prior_P=_where(sus, st.P, st.prior_P),
+        prior_t=torch.where(sus, st.clock, st.prior_t),
+    )
     return new, GateStep(d2=d2, accepted=acc, gated=gated, reset=reset, retracted=retracted, kept_from=kept_from)
 
 
-def kalman_gate_step(state: KalmanState, positions: torch.Tensor, observed: torch.Tensor | None,
-                     dt: torch.Tensor | float, accel_std: float = DEFAULT_ACCEL_STD,
-                     meas_std: float = DEFAULT_MEAS_STD, gate_quantile: float | None = GATE_QUANTILE,
-                     max_rejections: int = GATE_MAX_REJECTIONS,
-                     gate_std: float = GATE_STD) -> tuple[KalmanState, GateStep]:
+def kalman_gate_step(
+    state: KalmanState,
+    positions: torch.Tensor,
+    observed: torch.Tensor | None,
+    dt: torch.Tensor | float,
+    accel_std: float = DEFAULT_ACCEL_STD,
+    meas_std: float = DEFAULT_MEAS_STD,
+    gate_quantile: float | None = GATE_QUANTILE,
+    max_rejections: int = GATE_MAX_REJECTIONS,
+    gate_std: float = GATE_STD,
+) -> tuple[KalmanState, GateStep]:
     """One causal step of the constant-acceleration Kalman filter for ``B`` people: predict over
     ``dt``, gate the position measurement, update.
 
@@ -407,18 +470,39 @@ def kalman_gate_step(state: KalmanState, positions: torch.Tensor, observed: torc
     if not isinstance(state, KalmanState):
         raise TypeError(f"state must be a KalmanState, got {type(state).__name__}")
     B, dev = state.x.shape[0], state.x.device
-    want = dict(x=(B, 2, 3), P=(B, 3, 3), clock=(B,), rejections=(B,), gate_P=(B, 3, 3), anchor_x=(B, 2, 3),
-                anchor_P=(B, 3, 3), anchor_t=(B,), can_retract=(B,), prior_x=(B, 2, 3), prior_P=(B, 3, 3),
-                prior_t=(B,))
-    bad = [k for k, shp in want.items() if not isinstance(getattr(state, k), torch.Tensor)
-           or tuple(getattr(state, k).shape) != shp]
-    if bad or state.pending_z.dim() != 3 or tuple(state.pending_z.shape[::2]) != (B, 2) \
-            or tuple(state.pending_t.shape) != tuple(state.pending_z.shape[:2]):
-        raise ValueError(f"state does not hold {B} people (fields {bad or ['pending_z', 'pending_t']} have other "
-                         f"shapes); make it with KalmanState.start")
+    want = dict(
+        x=(B, 2, 3),
+        P=(B, 3, 3),
+        clock=(B,),
+        rejections=(B,),
+        gate_P=(B, 3, 3),
+        anchor_x=(B, 2, 3),
+        anchor_P=(B, 3, 3),
+        anchor_t=(B,),
+        can_retract=(B,),
+        prior_x=(B, 2, 3),
+        prior_P=(B, 3, 3),
+        prior_t=(B,),
+    )
+    bad = [
+        k
+        for k, shp in want.items()
+        if not isinstance(getattr(state, k), torch.Tensor) or tuple(getattr(state, k).shape) != shp
+    ]
+    if (
+        bad
+        or state.pending_z.dim() != 3
+        or tuple(state.pending_z.shape[::2]) != (B, 2)
+        or tuple(state.pending_t.shape) != tuple(state.pending_z.shape[:2])
+    ):
+        raise ValueError(
+            f"state does not hold {B} people (fields {bad or ['pending_z', 'pending_t']} have other "
+            f"shapes); make it with KalmanState.start"
+        )
     if not isinstance(positions, torch.Tensor) or tuple(positions.shape) != (B, 2) or not positions.is_floating_point():
-        raise ValueError(f"positions must be a floating-point ({B}, 2) tensor, got "
-                         f"{tuple(getattr(positions, 'shape', ()))}")
+        raise ValueError(
+            f"positions must be a floating-point ({B}, 2) tensor, got {tuple(getattr(positions, 'shape', ()))}"
+        )
     if observed is None:
         observed = torch.ones(B, dtype=torch.bool, device=dev)
     if not isinstance(observed, torch.Tensor) or observed.dtype != torch.bool or tuple(observed.shape) != (B,):
@@ -430,29 +514,57 @@ def kalman_gate_step(state: KalmanState, positions: torch.Tensor, observed: torc
     dt = dt.expand(B)
     if not torch.isfinite(dt).all() or (dt < 0).any():
         raise ValueError(f"dt must be finite and >= 0, got {dt.tolist()}")
-    if not (isinstance(accel_std, (int, float)) and isinstance(meas_std, (int, float)) and accel_std > 0
-            and meas_std > 0 and math.isfinite(accel_std) and math.isfinite(meas_std)):
+    if not (
+        isinstance(accel_std, (int, float))
+        and isinstance(meas_std, (int, float))
+        and accel_std > 0
+        and meas_std > 0
+        and math.isfinite(accel_std)
+        and math.isfinite(meas_std)
+    ):
         raise ValueError(f"accel_std and meas_std must be positive numbers, got {accel_std!r}, {meas_std!r}")
     threshold = None if gate_quantile is None else chi2_2_quantile(gate_quantile)
     _check_gate(threshold, max_rejections, gate_std)
     if threshold is not None and state.pending_z.shape[1] < max_rejections - 1:
-        raise ValueError(f"the state holds {state.pending_z.shape[1]} held-back measurements, max_rejections = "
-                         f"{max_rejections} needs {max_rejections - 1}: KalmanState.start(..., max_rejections)")
+        raise ValueError(
+            f"the state holds {state.pending_z.shape[1]} held-back measurements, max_rejections = "
+            f"{max_rejections} needs {max_rejections - 1}: KalmanState.start(..., max_rejections)"
+        )
     z = positions.to(dev, torch.float64)
     if not torch.isfinite(z[observed]).all():
         raise ValueError("observed positions contain NaN or inf")
     z = torch.where(observed[:, None], z, torch.zeros_like(z))
     q = float(accel_std) ** 2
     Fk, Qk = _ca_matrices(dt, q)
-    return _gate_update(state, Fk, Qk, z, observed, float(meas_std) ** 2, q, threshold, max_rejections,
-                        float(gate_std) ** 2, chi2_2_quantile(SUSPECT_QUANTILE))
+    return _gate_update(
+        state,
+        Fk,
+        Qk,
+        z,
+        observed,
+        float(meas_std) ** 2,
+        q,
+        threshold,
+        max_rejections,
+        float(gate_std) ** 2,
+        chi2_2_quantile(SUSPECT_QUANTILE),
+    )
 
 
-def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor | None = None,
-                      accel_std: float = DEFAULT_ACCEL_STD, meas_std: float = DEFAULT_MEAS_STD,
-                      return_cov: bool = False, progress: bool = False, causal: bool = False,
-                      gate_quantile: float | None = None, max_rejections: int = GATE_MAX_REJECTIONS,
-                      gate_std: float = GATE_STD, return_gate: bool = False):
+def kalman_rts_smooth(
+    times: torch.Tensor,
+    positions: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    accel_std: float = DEFAULT_ACCEL_STD,
+    meas_std: float = DEFAULT_MEAS_STD,
+    return_cov: bool = False,
+    progress: bool = False,
+    causal: bool = False,
+    gate_quantile: float | None = None,
+    max_rejections: int = GATE_MAX_REJECTIONS,
+    gate_std: float = GATE_STD,
+    return_gate: bool = False,
+):
     """Kalman filter + RTS smoother (or, with ``causal``, the filter alone),
     constant-acceleration model, batched.
 
@@ -541,14 +653,16 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
     if not torch.isfinite(positions[mask]).all():
         raise ValueError("observed positions contain NaN or inf")
     if causal and not mask[:, 0].all():
-        raise ValueError(f"causal=True needs the first sample of every track observed; track "
-                         f"{int((~mask[:, 0]).nonzero()[0])} starts unobserved (its estimate there would use a "
-                         f"later observation)")
+        raise ValueError(
+            f"causal=True needs the first sample of every track observed; track "
+            f"{int((~mask[:, 0]).nonzero()[0])} starts unobserved (its estimate there would use a "
+            f"later observation)"
+        )
 
     out_dtype = positions.dtype
     f64 = torch.float64
     dev = times.device
-    t = (times.to(f64) - times[:, :1].to(f64))
+    t = times.to(f64) - times[:, :1].to(f64)
     z = torch.where(mask[..., None], positions.to(f64), torch.zeros((), dtype=f64, device=dev))
     m = mask
     dt = torch.cat([torch.zeros(B, 1, dtype=f64, device=dev), torch.diff(t, dim=1)], 1)
@@ -571,8 +685,11 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
     retracted = torch.zeros(T, B, dtype=torch.bool, device=dev)
     kept_from = torch.zeros(T, B, dtype=torch.int64, device=dev)
     d2_all = torch.zeros(T, B, dtype=f64, device=dev)
-    bar = progress_bar(total=T if causal else 2 * T - 1, desc="Kalman filter" if causal else "Kalman/RTS smoother",
-                       disable=not progress)
+    bar = progress_bar(
+        total=T if causal else 2 * T - 1,
+        desc="Kalman filter" if causal else "Kalman/RTS smoother",
+        disable=not progress,
+    )
 
     def forward(rows, gate_on):
         """The causal pass over the tracks ``rows``: filtered states ``(T, b, 2, 3)``, ``(T, b, 3, 3)``."""
@@ -583,8 +700,9 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
         xf = torch.empty(T, int(rows.numel()), 2, 3, dtype=f64, device=dev)
         Pf = torch.empty(T, int(rows.numel()), 3, 3, dtype=f64, device=dev)
         for k in range(T):
-            st, step = _gate_update(st, Fr[k], Qr[k], zr[k], obs[k], R, q, threshold if gate_on else None,
-                                    max_rejections, gate_var, suspect)
+            st, step = _gate_update(
+                st, Fr[k], Qr[k], zr[k], obs[k], R, q, threshold if gate_on else None, max_rejections, gate_var, suspect
+            )
             xf[k], Pf[k] = st.x, st.P
             if gate_on:
                 gated[k], reset[k], retracted[k], d2_all[k] = step.gated, step.reset, step.retracted, step.d2
@@ -615,9 +733,14 @@ def kalman_rts_smooth(times: torch.Tensor, positions: torch.Tensor, mask: torch.
             kk, bb = hit.nonzero(as_tuple=True)
             ghost_prev[before[kk, bb], bb] = True
         gated = (gated & ~released) | ghost_prev
-    gate = {"gated": gated.T.contiguous(), "reset": reset.T.contiguous(), "released": released.T.contiguous(),
-            "retracted": retracted.T.contiguous(), "d2": d2_all.T.contiguous(),
-            "accepted_on_arrival": on_arrival.T.contiguous()}
+    gate = {
+        "gated": gated.T.contiguous(),
+        "reset": reset.T.contiguous(),
+        "released": released.T.contiguous(),
+        "retracted": retracted.T.contiguous(),
+        "d2": d2_all.T.contiguous(),
+        "accepted_on_arrival": on_arrival.T.contiguous(),
+    }
     if causal and threshold is not None:
         bar.close()
         return _estimates_out(xf_all, Pf_all, out_dtype, return_cov, gate if return_gate else None)

@@ -53,9 +53,18 @@ __all__ = ["load_sfu_store_nav", "read_sfu_file", "SFU_DEFAULTS", "SOURCE"]
 
 SOURCE = "sfu-store-nav"
 
-SFU_DEFAULTS = dict(h=0.2, max_gap=0.5, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, min_steps=2,
-                    causal=False, gate_quantile=GATE_QUANTILE, gate_std=GATE_STD,
-                    gate_max_rejections=GATE_MAX_REJECTIONS)
+SFU_DEFAULTS = dict(
+    h=0.2,
+    max_gap=0.5,
+    accel_std=0.5,
+    meas_std=0.05,
+    speed_threshold=0.15,
+    min_steps=2,
+    causal=False,
+    gate_quantile=GATE_QUANTILE,
+    gate_std=GATE_STD,
+    gate_max_rejections=GATE_MAX_REJECTIONS,
+)
 """Default loader parameters (see :func:`load_sfu_store_nav`)."""
 
 
@@ -68,9 +77,11 @@ def _refuse_angles(path, vals: np.ndarray) -> None:
     v = vals[:, 1:]
     z = v[:, 2]
     if np.abs(v).max() <= np.pi + 1e-6 and z.min() < 0 < z.max() and z.max() - z.min() > 1.0:
-        raise DataError(f"{path}: its three value columns all lie in [-pi, pi] and the last one (a marker height in "
-                        f"a translation file) spans {z.min():.2f} to {z.max():.2f}: this looks like an orientation "
-                        f"file (rotation angles, rad), not positions; pass the matching *_translation.csv")
+        raise DataError(
+            f"{path}: its three value columns all lie in [-pi, pi] and the last one (a marker height in "
+            f"a translation file) spans {z.min():.2f} to {z.max():.2f}: this looks like an orientation "
+            f"file (rotation angles, rad), not positions; pass the matching *_translation.csv"
+        )
 
 
 def read_sfu_file(path, max_gap: float = SFU_DEFAULTS["max_gap"]) -> dict:
@@ -87,8 +98,10 @@ def read_sfu_file(path, max_gap: float = SFU_DEFAULTS["max_gap"]) -> dict:
             (named so, or whose columns are angles: see :func:`_refuse_angles`).
     """
     if "orientation" in Path(path).name.lower():
-        raise DataError(f"{path}: an orientation file (rotation angles of the marker), not positions; pass the "
-                        f"matching *_translation.csv")
+        raise DataError(
+            f"{path}: an orientation file (rotation angles of the marker), not positions; pass the "
+            f"matching *_translation.csv"
+        )
     vals, lines = read_numeric_table(path, (3, 4), ",", "unix_time, x, y, z")
     _refuse_angles(path, vals)
     t = vals[:, 0]
@@ -98,8 +111,10 @@ def read_sfu_file(path, max_gap: float = SFU_DEFAULTS["max_gap"]) -> dict:
     back = np.nonzero(dt < 0)[0]
     if back.size:
         i = back[0] + 1
-        raise DataError(f"{path}:{lines[i]}: time stamp {t[i]!r} is earlier than the previous one {t[i - 1]!r} "
-                        f"(line {lines[i - 1]}); time stamps must increase")
+        raise DataError(
+            f"{path}:{lines[i]}: time stamp {t[i]!r} is earlier than the previous one {t[i - 1]!r} "
+            f"(line {lines[i - 1]}); time stamps must increase"
+        )
     keep = np.r_[True, dt > 0]
     dup = int((~keep).sum())
     t, xy = t[keep], vals[keep, 1:3]
@@ -107,19 +122,30 @@ def read_sfu_file(path, max_gap: float = SFU_DEFAULTS["max_gap"]) -> dict:
         raise DataError(f"{path}: only one distinct time stamp; a track needs at least two samples")
     brk = np.diff(t) > max_gap
     seg = np.r_[0, np.cumsum(brk)]
-    return dict(times=t, xy=xy, seg=seg.astype(np.int64), rows=int(vals.shape[0]), duplicate_times=dup,
-                gaps_split=int(brk.sum()))
+    return dict(
+        times=t,
+        xy=xy,
+        seg=seg.astype(np.int64),
+        rows=int(vals.shape[0]),
+        duplicate_times=dup,
+        gaps_split=int(brk.sum()),
+    )
 
 
-def load_sfu_store_nav(path: str | os.PathLike, h: float = SFU_DEFAULTS["h"],
-                       max_gap: float = SFU_DEFAULTS["max_gap"], accel_std: float = SFU_DEFAULTS["accel_std"],
-                       meas_std: float = SFU_DEFAULTS["meas_std"],
-                       speed_threshold: float = SFU_DEFAULTS["speed_threshold"],
-                       min_steps: int = SFU_DEFAULTS["min_steps"], progress: bool = False,
-                       causal: bool = SFU_DEFAULTS["causal"],
-                       gate_quantile: float | None = SFU_DEFAULTS["gate_quantile"],
-                       gate_std: float = SFU_DEFAULTS["gate_std"],
-                       gate_max_rejections: int = SFU_DEFAULTS["gate_max_rejections"]) -> LoadResult:
+def load_sfu_store_nav(
+    path: str | os.PathLike,
+    h: float = SFU_DEFAULTS["h"],
+    max_gap: float = SFU_DEFAULTS["max_gap"],
+    accel_std: float = SFU_DEFAULTS["accel_std"],
+    meas_std: float = SFU_DEFAULTS["meas_std"],
+    speed_threshold: float = SFU_DEFAULTS["speed_threshold"],
+    min_steps: int = SFU_DEFAULTS["min_steps"],
+    progress: bool = False,
+    causal: bool = SFU_DEFAULTS["causal"],
+    gate_quantile: float | None = SFU_DEFAULTS["gate_quantile"],
+    gate_std: float = SFU_DEFAULTS["gate_std"],
+    gate_max_rejections: int = SFU_DEFAULTS["gate_max_rejections"],
+) -> LoadResult:
     """Load SFU-Store-Nav translation files as tracks on the step ``h``.
 
     Args:
@@ -148,24 +174,37 @@ def load_sfu_store_nav(path: str | os.PathLike, h: float = SFU_DEFAULTS["h"],
     """
     if not (max_gap > 0):
         raise ValueError(f"max_gap must be positive, got {max_gap}")
-    settings = TrackSettings(h=h, accel_std=accel_std, meas_std=meas_std, speed_threshold=speed_threshold,
-                             min_steps=min_steps, causal=causal, gate_quantile=gate_quantile,
-                             gate_std=gate_std, gate_max_rejections=gate_max_rejections)
+    settings = TrackSettings(
+        h=h,
+        accel_std=accel_std,
+        meas_std=meas_std,
+        speed_threshold=speed_threshold,
+        min_steps=min_steps,
+        causal=causal,
+        gate_quantile=gate_quantile,
+        gate_std=gate_std,
+        gate_max_rejections=gate_max_rejections,
+    )
     files, explicit = resolve_files(path, SOURCE)
 
     def parse(f):
         d = read_sfu_file(f, max_gap)
         dur = segment_durations(d["seg"], d["times"], int(d["seg"][-1]) + 1)
         if not (dur >= (settings.min_steps - 1) * h - 1e-9).any():
-            raise DataError(f"{f}: no segment (cut at gaps > {max_gap} s) spans {settings.min_steps} steps of "
-                            f"{h} s; longest lasts {dur.max():.3g} s")
+            raise DataError(
+                f"{f}: no segment (cut at gaps > {max_gap} s) spans {settings.min_steps} steps of "
+                f"{h} s; longest lasts {dur.max():.3g} s"
+            )
         return d
 
     parsed, skipped = parse_files(files, explicit, parse, progress=progress, desc="SFU-Store-Nav files")
     names = [[f"{f.name}:seg{j:03d}" for j in range(int(d["seg"][-1]) + 1)] for f, d in parsed]
     tracks, st = tracks_from_files(parsed, names, settings, SOURCE, progress=progress)
-    st.update(files_read=len(parsed), files_skipped=len(skipped),
-              rows=sum(d["rows"] for _, d in parsed),
-              duplicate_times=sum(d["duplicate_times"] for _, d in parsed),
-              gaps_split=sum(d["gaps_split"] for _, d in parsed))
+    st.update(
+        files_read=len(parsed),
+        files_skipped=len(skipped),
+        rows=sum(d["rows"] for _, d in parsed),
+        duplicate_times=sum(d["duplicate_times"] for _, d in parsed),
+        gaps_split=sum(d["gaps_split"] for _, d in parsed),
+    )
     return LoadResult(tracks=tracks, skipped=skipped, stats=st)

@@ -111,8 +111,13 @@ _SAME_TIME = 1e-6
 """Two times closer than this (s) are the same time (grid points on samples)."""
 
 
-def heading_from_velocity(vel: torch.Tensor, mask: torch.Tensor | None = None, speed_threshold: float = 0.15,
-                          vel_var: torch.Tensor | None = None, causal: bool = False):
+def heading_from_velocity(
+    vel: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    speed_threshold: float = 0.15,
+    vel_var: torch.Tensor | None = None,
+    causal: bool = False,
+):
     """Heading from velocity, with the standing-still heading held.
 
     Where the speed ``|vel|`` exceeds ``speed_threshold`` (and ``mask``), the
@@ -161,13 +166,20 @@ def heading_from_velocity(vel: torch.Tensor, mask: torch.Tensor | None = None, s
         rel_std = torch.zeros_like(speed)
     else:
         rel_std = vel_var.clamp_min(0).sqrt() / speed.clamp_min(1e-12)
-    std = torch.where(reliable, rel_std.clamp(max=UNRELIABLE_HEADING_STD),
-                      torch.full_like(speed, UNRELIABLE_HEADING_STD))
+    std = torch.where(
+        reliable, rel_std.clamp(max=UNRELIABLE_HEADING_STD), torch.full_like(speed, UNRELIABLE_HEADING_STD)
+    )
     return theta, reliable, std
 
 
-def controls_from_states(theta_obs: torch.Tensor, v_obs: torch.Tensor, h: float,
-                         omega_max: float = OMEGA_MAX, a_max: float = A_MAX, v_max: float = V_MAX):
+def controls_from_states(
+    theta_obs: torch.Tensor,
+    v_obs: torch.Tensor,
+    h: float,
+    omega_max: float = OMEGA_MAX,
+    a_max: float = A_MAX,
+    v_max: float = V_MAX,
+):
     """Bounded controls that make the Euler dynamics track a heading/speed sequence.
 
     For ``k = 0..T-2`` (a loop over time, batched over tracks)::
@@ -192,8 +204,9 @@ def controls_from_states(theta_obs: torch.Tensor, v_obs: torch.Tensor, h: float,
         ``clipped`` marks the controls whose raw value exceeded the bound.
     """
     if theta_obs.dim() != 2 or v_obs.shape != theta_obs.shape:
-        raise ValueError(f"theta_obs and v_obs must have the same shape (B, T), got "
-                         f"{tuple(theta_obs.shape)}, {tuple(v_obs.shape)}")
+        raise ValueError(
+            f"theta_obs and v_obs must have the same shape (B, T), got {tuple(theta_obs.shape)}, {tuple(v_obs.shape)}"
+        )
     if not h > 0:
         raise ValueError(f"h must be positive, got {h}")
     th, v = theta_obs[:, 0], v_obs[:, 0]
@@ -308,7 +321,9 @@ def _measured_at_grid(t_abs, xy, accepted, t0, n_grid, gtime, gvel, h: float) ->
     S, L = accepted.shape
     G = gtime.shape[1]
     dev = t_abs.device
-    k = torch.ceil((t_abs - t0[:, None] - _SAME_TIME) / h).clamp(min=0).to(torch.int64)  # the step each sample counts for
+    k = (
+        torch.ceil((t_abs - t0[:, None] - _SAME_TIME) / h).clamp(min=0).to(torch.int64)
+    )  # the step each sample counts for
     use = accepted & (k < n_grid[:, None])
     b = torch.arange(S, device=dev)[:, None].expand(S, L)
     l_idx = torch.arange(L, device=dev)[None, :].expand(S, L)
@@ -324,9 +339,16 @@ def _measured_at_grid(t_abs, xy, accepted, t0, n_grid, gtime, gvel, h: float) ->
     return torch.where(has[..., None], moved, torch.full_like(moved, math.nan))
 
 
-def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor, names: list[str],
-                        settings: TrackSettings, source: str, recording: str | list[str] = "",
-                        progress: bool = False):
+def tracks_from_samples(
+    seg: torch.Tensor,
+    times: torch.Tensor,
+    xy: torch.Tensor,
+    names: list[str],
+    settings: TrackSettings,
+    source: str,
+    recording: str | list[str] = "",
+    progress: bool = False,
+):
     """Smooth segments of position samples and resample them as :class:`Track`.
 
     Each segment ``s`` gives the grid ``t_s0 + k h``, ``k = 0..floor((t_s1 -
@@ -370,23 +392,36 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     h = float(settings.h)
     dev = times.device
     f64 = torch.float64
-    empty_stats = dict(segments=0, dropped_short=0, steps=0, samples=0,
-                       clip_counts={"omega": 0, "a": 0, "v": 0},
-                       position_residual_rms=0.0, position_residual_max=0.0, reliable_fraction=0.0,
-                       causal=settings.causal, ghosts_gated=0, gate_resets=0, gate_released=0,
-                       gate_quantile=settings.gate_quantile)
+    empty_stats = dict(
+        segments=0,
+        dropped_short=0,
+        steps=0,
+        samples=0,
+        clip_counts={"omega": 0, "a": 0, "v": 0},
+        position_residual_rms=0.0,
+        position_residual_max=0.0,
+        reliable_fraction=0.0,
+        causal=settings.causal,
+        ghosts_gated=0,
+        gate_resets=0,
+        gate_released=0,
+        gate_quantile=settings.gate_quantile,
+    )
     if S == 0:
         return [], empty_stats
     if seg.dim() != 1 or times.shape != seg.shape or tuple(xy.shape) != (seg.numel(), 2):
-        raise ValueError(f"tracks_from_samples: need seg (N,), times (N,), xy (N, 2), got {tuple(seg.shape)}, "
-                         f"{tuple(times.shape)}, {tuple(xy.shape)}")
+        raise ValueError(
+            f"tracks_from_samples: need seg (N,), times (N,), xy (N, 2), got {tuple(seg.shape)}, "
+            f"{tuple(times.shape)}, {tuple(xy.shape)}"
+        )
     if not (torch.isfinite(times).all() and torch.isfinite(xy).all()):
         raise ValueError("tracks_from_samples: times or positions contain NaN or inf")
     if seg.numel() > 1:
         same = seg[1:] == seg[:-1]
         if (seg[1:] < seg[:-1]).any() or (same & (torch.diff(times) <= 0)).any():
-            raise ValueError("tracks_from_samples: rows must be sorted by segment, with strictly increasing times "
-                             "within a segment")
+            raise ValueError(
+                "tracks_from_samples: rows must be sorted by segment, with strictly increasing times within a segment"
+            )
     counts = torch.bincount(seg, minlength=S)
     if counts.numel() != S or (counts == 0).any():
         raise ValueError("tracks_from_samples: every segment index 0..S-1 needs samples")
@@ -417,8 +452,11 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     span = float((t1[kept_idx].to(f64) - t0k).max()) + 10.0 * h + 1.0
     key_m = seg_k.to(f64) * span + (t_k - t0k[seg_k])  # sorted (rows sorted by segment, then time)
     key_g = g_seg.to(f64) * span + h * g_k.to(f64)
-    j = torch.searchsorted(key_m, key_g).clamp(1, key_m.numel() - 1) if key_m.numel() > 1 else \
-        torch.zeros_like(key_g, dtype=torch.int64)
+    j = (
+        torch.searchsorted(key_m, key_g).clamp(1, key_m.numel() - 1)
+        if key_m.numel() > 1
+        else torch.zeros_like(key_g, dtype=torch.int64)
+    )
     cand = torch.stack([j - 1, j], 1).clamp(0, key_m.numel() - 1)  # (Ng, 2)
     err = (key_m[cand] - key_g[:, None]).abs()
     best = cand.gather(1, err.argmin(1, keepdim=True)).squeeze(1)
@@ -435,17 +473,27 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     all_gk = torch.cat([m_gk, g_k_u])
     order = torch.argsort(all_t, stable=True)
     order = order[torch.argsort(all_seg[order], stable=True)]
-    valid, T_p, XY_p, OBS_p, GK_p = _pack(all_seg[order], S2, all_t[order], all_xy[order],
-                                          all_obs[order].to(f64), all_gk[order].to(f64), fill=-1.0)
+    valid, T_p, XY_p, OBS_p, GK_p = _pack(
+        all_seg[order], S2, all_t[order], all_xy[order], all_obs[order].to(f64), all_gk[order].to(f64), fill=-1.0
+    )
     # pad times with each row's last time (zero-length steps)
     row_last = torch.where(valid, T_p, torch.full_like(T_p, -math.inf)).max(1).values
     T_p = torch.where(valid, T_p, row_last[:, None])
     obs = (OBS_p > 0.5) & valid
-    pos, vel, _, cov, gate = kalman_rts_smooth(T_p, XY_p, obs, settings.accel_std, settings.meas_std,
-                                                return_cov=True, progress=progress, causal=settings.causal,
-                                                gate_quantile=settings.gate_quantile,
-                                                max_rejections=settings.gate_max_rejections,
-                                                gate_std=settings.gate_std, return_gate=True)
+    pos, vel, _, cov, gate = kalman_rts_smooth(
+        T_p,
+        XY_p,
+        obs,
+        settings.accel_std,
+        settings.meas_std,
+        return_cov=True,
+        progress=progress,
+        causal=settings.causal,
+        gate_quantile=settings.gate_quantile,
+        max_rejections=settings.gate_max_rejections,
+        gate_std=settings.gate_std,
+        return_gate=True,
+    )
     n_ghosts = (gate["gated"] & obs).sum(1)  # (S2,) samples dropped by the gate, per track
     n_resets = (gate["reset"] & obs).sum(1)
     n_released = (gate["released"] & obs).sum(1)
@@ -467,22 +515,23 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     # retraction turned into ghosts): what a streaming tracker holds at each step
     measured = _measured_at_grid(T_p + t_ref, XY_p, obs & gate["accepted_on_arrival"], t0k, ng, gtime, mvel, h)
 
-    theta_obs, reliable, hstd = heading_from_velocity(gvel, gmask, settings.speed_threshold, gvar,
-                                                      causal=settings.causal)
+    theta_obs, reliable, hstd = heading_from_velocity(
+        gvel, gmask, settings.speed_threshold, gvar, causal=settings.causal
+    )
     speed = torch.linalg.vector_norm(gvel, dim=-1)
     v_clipped = (speed > V_MAX) & gmask
     v_obs = speed.clamp(0.0, V_MAX)
     theta, v, controls, c_clipped = controls_from_states(theta_obs, v_obs, h)
     c_clipped = c_clipped & gmask[:, 1:, None]
     lag = wrap_angle(theta - theta_obs).abs()
-    hstd = torch.sqrt(hstd ** 2 + lag ** 2).clamp(max=UNRELIABLE_HEADING_STD)
+    hstd = torch.sqrt(hstd**2 + lag**2).clamp(max=UNRELIABLE_HEADING_STD)
     hstd = torch.where(reliable, hstd, torch.full_like(hstd, UNRELIABLE_HEADING_STD))
     states = torch.cat([gpos, theta[..., None], v[..., None]], -1)
     # Euler position residual
     pred = gpos[:, :-1] + h * v[:, :-1, None] * torch.stack([torch.cos(theta[:, :-1]), torch.sin(theta[:, :-1])], -1)
     res = torch.linalg.vector_norm(gpos[:, 1:] - pred, dim=-1) * gmask[:, 1:]
     n_res = (ng - 1).clamp_min(1).to(f64)
-    res_rms = torch.sqrt((res ** 2).sum(1) / n_res)
+    res_rms = torch.sqrt((res**2).sum(1) / n_res)
     res_max = res.max(1).values
     n_samples = torch.bincount(seg_k, minlength=S2)
     lag_max = (lag * gmask).max(1).values
@@ -491,27 +540,57 @@ def tracks_from_samples(seg: torch.Tensor, times: torch.Tensor, xy: torch.Tensor
     for j in range(S2):  # build the containers (no numerics here)
         T = int(ng[j])
         i = int(kept_idx[j])
-        cc, sc = c_clipped[j, :T - 1], v_clipped[j, :T]
-        tracks.append(Track(
-            states=states[j, :T].clone(), controls=controls[j, :T - 1].clone(), times=gtime[j, :T].clone(), h=h,
-            heading_reliable=reliable[j, :T].clone(), heading_std=hstd[j, :T].clone(), name=names[i], source=source,
-            clip_counts={"omega": int(cc[:, 0].sum()), "a": int(cc[:, 1].sum()), "v": int(sc.sum())},
-            recording=recs[i], control_clipped=cc.clone(), speed_clipped=sc.clone(), measured=measured[j, :T].clone(),
-            meta={"samples": int(n_samples[j]), "position_residual_rms": float(res_rms[j]),
-                  "position_residual_max": float(res_max[j]), "heading_lag_max": float(lag_max[j]),
-                  "t_first_sample": float(t0k[j]), "t_last_sample": float(t1[i]),
-                  "ghosts_gated": int(n_ghosts[j]), "gate_resets": int(n_resets[j]),
-                  "gate_released": int(n_released[j]),
-                  "estimate": "causal" if settings.causal else "smoothed"}))
+        cc, sc = c_clipped[j, : T - 1], v_clipped[j, :T]
+        tracks.append(
+            Track(
+                states=states[j, :T].clone(),
+                controls=controls[j, : T - 1].clone(),
+                times=gtime[j, :T].clone(),
+                h=h,
+                heading_reliable=reliable[j, :T].clone(),
+                heading_std=hstd[j, :T].clone(),
+                name=names[i],
+                source=source,
+                clip_counts={"omega": int(cc[:, 0].sum()), "a": int(cc[:, 1].sum()), "v": int(sc.sum())},
+                recording=recs[i],
+                control_clipped=cc.clone(),
+                speed_clipped=sc.clone(),
+                measured=measured[j, :T].clone(),
+                meta={
+                    "samples": int(n_samples[j]),
+                    "position_residual_rms": float(res_rms[j]),
+                    "position_residual_max": float(res_max[j]),
+                    "heading_lag_max": float(lag_max[j]),
+                    "t_first_sample": float(t0k[j]),
+                    "t_last_sample": float(t1[i]),
+                    "ghosts_gated": int(n_ghosts[j]),
+                    "gate_resets": int(n_resets[j]),
+                    "gate_released": int(n_released[j]),
+                    "estimate": "causal" if settings.causal else "smoothed",
+                },
+            )
+        )
     n_steps = int(ng.sum())
-    tot_res = float(torch.sqrt((res ** 2).sum() / max(n_steps - S2, 1)))
-    stats = dict(segments=S2, dropped_short=dropped, steps=n_steps, samples=int(seg_k.numel()),
-                 clip_counts={"omega": int(c_clipped[..., 0].sum()), "a": int(c_clipped[..., 1].sum()),
-                              "v": int(v_clipped.sum())},
-                 position_residual_rms=tot_res, position_residual_max=float(res.max()),
-                 reliable_fraction=float(reliable.sum()) / n_steps, causal=settings.causal,
-                 ghosts_gated=int(n_ghosts.sum()), gate_resets=int(n_resets.sum()),
-                 gate_released=int(n_released.sum()), gate_quantile=settings.gate_quantile)
+    tot_res = float(torch.sqrt((res**2).sum() / max(n_steps - S2, 1)))
+    stats = dict(
+        segments=S2,
+        dropped_short=dropped,
+        steps=n_steps,
+        samples=int(seg_k.numel()),
+        clip_counts={
+            "omega": int(c_clipped[..., 0].sum()),
+            "a": int(c_clipped[..., 1].sum()),
+            "v": int(v_clipped.sum()),
+        },
+        position_residual_rms=tot_res,
+        position_residual_max=float(res.max()),
+        reliable_fraction=float(reliable.sum()) / n_steps,
+        causal=settings.causal,
+        ghosts_gated=int(n_ghosts.sum()),
+        gate_resets=int(n_resets.sum()),
+        gate_released=int(n_released.sum()),
+        gate_quantile=settings.gate_quantile,
+    )
     return tracks, stats
 
 
@@ -529,8 +608,9 @@ def segment_durations(seg: np.ndarray, times: np.ndarray, n_seg: int) -> np.ndar
     return times[last] - times[first]
 
 
-def tracks_from_files(parsed: list, names: list[list[str]], settings: TrackSettings, source: str,
-                      progress: bool = False):
+def tracks_from_files(
+    parsed: list, names: list[list[str]], settings: TrackSettings, source: str, progress: bool = False
+):
     """:func:`tracks_from_samples` over the samples of several files, the recording of each
     track being its file's name.
 
@@ -548,7 +628,13 @@ def tracks_from_files(parsed: list, names: list[list[str]], settings: TrackSetti
         segs.append(d["seg"] + offset)
         recs += [f.name] * len(nm)
         offset += len(nm)
-    return tracks_from_samples(torch.from_numpy(np.concatenate(segs)),
-                               torch.from_numpy(np.concatenate([d["times"] for _, d in parsed])),
-                               torch.from_numpy(np.concatenate([d["xy"] for _, d in parsed])),
-                               [n for nm in names for n in nm], settings, source, recs, progress=progress)
+    return tracks_from_samples(
+        torch.from_numpy(np.concatenate(segs)),
+        torch.from_numpy(np.concatenate([d["times"] for _, d in parsed])),
+        torch.from_numpy(np.concatenate([d["xy"] for _, d in parsed])),
+        [n for nm in names for n in nm],
+        settings,
+        source,
+        recs,
+        progress=progress,
+    )

@@ -41,7 +41,18 @@ from ..model.dynamics import V_MAX, check_states, step
 from ..model.value import to_goal_frame
 from ..utils.checkpoints import CheckpointError, atomic_save, read_versioned
 
-__all__ = ['SyntheticBatch', 'SyntheticFileError', 'simulate', 'random_scenarios', 'make_dataset', 'save_synthetic', 'load_synthetic', 'synth_command', 'SYNTH_FORMAT', 'SYNTH_VERSION']
+__all__ = [
+    "SyntheticBatch",
+    "SyntheticFileError",
+    "simulate",
+    "random_scenarios",
+    "make_dataset",
+    "save_synthetic",
+    "load_synthetic",
+    "synth_command",
+    "SYNTH_FORMAT",
+    "SYNTH_VERSION",
+]
 
 
 SYNTH_FORMAT = "navintent-synthetic"
@@ -109,7 +120,7 @@ class SyntheticBatch:
         """``(T+1,)`` time stamps (s) of the states, starting at 0."""
         return torch.arange(self.num_steps + 1, dtype=self.states.dtype, device=self.states.device) * self.h
 
-    def index(self, idx) -> "SyntheticBatch":
+    def index(self, idx) -> SyntheticBatch:
         """The trajectories ``idx`` (anything that indexes the batch dimension), same padding."""
         out = {}
         for f in fields(self):
@@ -124,18 +135,28 @@ class SyntheticBatch:
         standard deviation ``heading_std`` rad, one recording ``name``), for code that takes tracks
         (fitting a model, say)."""
         from .tracks import Track
+
         out = []
         for b in range(len(self)):  # set-up only
             n = int(self.lengths[b]) + 1
             st = self.states[b, :n].clone()
             st[:, 3] = st[:, 3].clamp(0.0, V_MAX)
-            out.append(Track(states=st, controls=self.controls[b, : n - 1].clone(), times=self.times[:n].clone(),
-                             h=self.h, heading_reliable=torch.ones(n, dtype=torch.bool),
-                             heading_std=torch.full((n,), float(heading_std), dtype=st.dtype),
-                             name=f"{name}-{b}", source="synthetic", recording=name))
+            out.append(
+                Track(
+                    states=st,
+                    controls=self.controls[b, : n - 1].clone(),
+                    times=self.times[:n].clone(),
+                    h=self.h,
+                    heading_reliable=torch.ones(n, dtype=torch.bool),
+                    heading_std=torch.full((n,), float(heading_std), dtype=st.dtype),
+                    name=f"{name}-{b}",
+                    source="synthetic",
+                    recording=name,
+                )
+            )
         return out
 
-    def to(self, *args, **kwargs) -> "SyntheticBatch":
+    def to(self, *args, **kwargs) -> SyntheticBatch:
         """A copy moved/cast like ``Tensor.to``; integer and bool tensors only change device."""
         out = {}
         dev = kwargs.get("device", next((a for a in args if isinstance(a, (str, torch.device))), None))
@@ -155,8 +176,16 @@ def _check_batch(b: SyntheticBatch) -> None:
     if B is None or b.states.shape[-1] != 4:
         raise ValueError(f"states must be (B, T+1, 4), got {tuple(b.states.shape)}")
     T = T1 - 1
-    expect = {"control_indices": (B, T), "controls": (B, T, 2), "mask": (B, T), "lengths": (B,),
-              "arrived": (B,), "goals": (B, 3), "betas": (B,), "gammas": (B,)}
+    expect = {
+        "control_indices": (B, T),
+        "controls": (B, T, 2),
+        "mask": (B, T),
+        "lengths": (B,),
+        "arrived": (B,),
+        "goals": (B, 3),
+        "betas": (B,),
+        "gammas": (B,),
+    }
     for name, shape in expect.items():
         v = getattr(b, name)
         if not isinstance(v, torch.Tensor) or tuple(v.shape) != shape:
@@ -193,10 +222,19 @@ def _arrived(states: torch.Tensor, goals: torch.Tensor, arrival: str, radius: fl
     return loc.norm(dim=-1) <= radius  # goal-frame theta is already wrapped to [-pi, pi)
 
 
-def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
-             h: float | None = None, t_max: float = 20.0, generator: torch.Generator | int | None = None,
-             arrival: str = "position", arrive_radius: float | None = None,
-             progress: bool = False) -> SyntheticBatch:
+def simulate(
+    policy,
+    starts: torch.Tensor,
+    goals: torch.Tensor,
+    betas,
+    gammas,
+    h: float | None = None,
+    t_max: float = 20.0,
+    generator: torch.Generator | int | None = None,
+    arrival: str = "position",
+    arrive_radius: float | None = None,
+    progress: bool = False,
+) -> SyntheticBatch:
     """Sample ``B`` trajectories from the Boltzmann policy, batched, looping over time only.
 
     With a habit prior on the policy each control's context is the trajectory's previous control
@@ -225,8 +263,10 @@ def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
     check_states(starts, "starts", 4)
     check_states(goals, "goals", 3)
     if starts.dim() != 2 or goals.dim() != 2 or starts.shape[0] != goals.shape[0]:
-        raise ValueError(f"expected starts (B, 4) and goals (B, 3) with the same B, got "
-                         f"{tuple(starts.shape)} and {tuple(goals.shape)}")
+        raise ValueError(
+            f"expected starts (B, 4) and goals (B, 3) with the same B, got "
+            f"{tuple(starts.shape)} and {tuple(goals.shape)}"
+        )
     B = starts.shape[0]
     dtype, device = starts.dtype, starts.device
     goals = goals.to(dtype)
@@ -240,8 +280,9 @@ def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
     if h is None:
         h = q_h
     if not math.isclose(float(h), q_h, rel_tol=1e-9, abs_tol=1e-12):
-        raise ValueError(f"h = {h} differs from the policy's time step {q_h}: the policy's Q values are "
-                         f"defined for its own step")
+        raise ValueError(
+            f"h = {h} differs from the policy's time step {q_h}: the policy's Q values are defined for its own step"
+        )
     if not (t_max > 0 and math.isfinite(t_max)):
         raise ValueError(f"t_max must be positive and finite, got {t_max}")
     if arrival not in ("position", "ball"):
@@ -264,6 +305,7 @@ def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
     steps = range(n_max)
     if progress:
         from ..utils.progress import progress_bar
+
         steps = progress_bar(steps, desc="simulate", unit="step")
     prev = torch.full((B,), -1, dtype=torch.int64, device=device)  # the habit prior's previous control
     with torch.no_grad():
@@ -294,9 +336,19 @@ def simulate(policy, starts: torch.Tensor, goals: torch.Tensor, betas, gammas,
         control_indices = torch.zeros(B, 0, dtype=torch.int64, device=device)
         controls = torch.zeros(B, 0, 2, dtype=dtype, device=device)
     mask = torch.arange(T, device=device)[None, :] < lengths[:, None]
-    return SyntheticBatch(states=torch.stack(states, 1), control_indices=control_indices, controls=controls,
-                          mask=mask, lengths=lengths, arrived=arrived, goals=goals, betas=betas, gammas=gammas,
-                          control_set=control_set, h=float(h))
+    return SyntheticBatch(
+        states=torch.stack(states, 1),
+        control_indices=control_indices,
+        controls=controls,
+        mask=mask,
+        lengths=lengths,
+        arrived=arrived,
+        goals=goals,
+        betas=betas,
+        gammas=gammas,
+        control_set=control_set,
+        h=float(h),
+    )
 
 
 def _per_traj(x, B: int, name: str, dtype, device) -> torch.Tensor:
@@ -310,9 +362,15 @@ def _per_traj(x, B: int, name: str, dtype, device) -> torch.Tensor:
     return t.clone()
 
 
-def random_scenarios(B: int, generator: torch.Generator | int | None = None, region: float = 8.0,
-                     min_goal_distance: float = 3.0, max_start_speed: float = 1.5,
-                     dtype: torch.dtype = torch.float32, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+def random_scenarios(
+    B: int,
+    generator: torch.Generator | int | None = None,
+    region: float = 8.0,
+    min_goal_distance: float = 3.0,
+    max_start_speed: float = 1.5,
+    dtype: torch.dtype = torch.float32,
+    device=None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Random start states and goal poses in the square ``[0, region]^2``.
 
     Start: position uniform in the square, heading uniform in ``[-pi, pi)``,
@@ -337,8 +395,10 @@ def random_scenarios(B: int, generator: torch.Generator | int | None = None, reg
     if not region > 0:
         raise ValueError(f"region must be positive, got {region}")
     if not 0 <= min_goal_distance < 0.9 * region * math.sqrt(2):
-        raise ValueError(f"min_goal_distance must lie in [0, {0.9 * region * math.sqrt(2):.2f}) m for a "
-                         f"{region} m region, got {min_goal_distance}")
+        raise ValueError(
+            f"min_goal_distance must lie in [0, {0.9 * region * math.sqrt(2):.2f}) m for a "
+            f"{region} m region, got {min_goal_distance}"
+        )
     if not 0 <= max_start_speed:
         raise ValueError(f"max_start_speed must be >= 0, got {max_start_speed}")
     generator = _as_generator(generator)
@@ -370,10 +430,19 @@ def random_scenarios(B: int, generator: torch.Generator | int | None = None, reg
     return starts.to(device=out_dev, dtype=dtype), goals.to(device=out_dev, dtype=dtype)
 
 
-def make_dataset(n: int, seed: int, beta_choices=(0.1, 10.0), gamma_choices=(0.9, 0.99),
-                 fixed: tuple[float, float] | None = None, policy=None, t_max: float = 20.0,
-                 arrival: str = "position", arrive_radius: float | None = None, progress: bool = False,
-                 **scenario_kwargs) -> SyntheticBatch:
+def make_dataset(
+    n: int,
+    seed: int,
+    beta_choices=(0.1, 10.0),
+    gamma_choices=(0.9, 0.99),
+    fixed: tuple[float, float] | None = None,
+    policy=None,
+    t_max: float = 20.0,
+    arrival: str = "position",
+    arrive_radius: float | None = None,
+    progress: bool = False,
+    **scenario_kwargs,
+) -> SyntheticBatch:
     """``n`` random scenarios simulated with random (or fixed) ``(beta, gamma)``.
 
     Args:
@@ -410,23 +479,43 @@ def make_dataset(n: int, seed: int, beta_choices=(0.1, 10.0), gamma_choices=(0.9
         gammas = gc[torch.randint(gc.numel(), (n,), generator=g)]
     # control draws: the same CPU generator on the CPU, else a generator on the policy's device
     sim_gen = g if device.type == "cpu" else torch.Generator(device=device).manual_seed(int(seed) + 1)
-    return simulate(policy, starts.to(device), goals.to(device), betas.to(device), gammas.to(device),
-                    t_max=t_max, generator=sim_gen, arrival=arrival, arrive_radius=arrive_radius,
-                    progress=progress)
+    return simulate(
+        policy,
+        starts.to(device),
+        goals.to(device),
+        betas.to(device),
+        gammas.to(device),
+        t_max=t_max,
+        generator=sim_gen,
+        arrival=arrival,
+        arrive_radius=arrive_radius,
+        progress=progress,
+    )
 
 
 def _default_policy(table, progress: bool):
     from ..model.policy import BoltzmannPolicy
     from ..model.ttr import load_or_build
     from ..model.value import QFunction
+
     if table is None:
         table = load_or_build(progress=progress)
     return BoltzmannPolicy(QFunction(table))
 
 
 # -- persistence -------------------------------------------------------------
-_TENSOR_KEYS = ("states", "control_indices", "controls", "mask", "lengths", "arrived", "goals", "betas",
-                "gammas", "control_set")
+_TENSOR_KEYS = (
+    "states",
+    "control_indices",
+    "controls",
+    "mask",
+    "lengths",
+    "arrived",
+    "goals",
+    "betas",
+    "gammas",
+    "control_set",
+)
 
 
 def save_synthetic(path: str | os.PathLike, batch: SyntheticBatch, info: dict | None = None) -> None:
@@ -457,8 +546,14 @@ def load_synthetic(path: str | os.PathLike, with_info: bool = False):
             of another version, or has missing or inconsistent tensors.
     """
     path = Path(path)
-    payload = read_versioned(path, SYNTH_FORMAT, SYNTH_VERSION, SyntheticFileError, "synthetic-data file",
-                             "generate it again (navintent synth)")
+    payload = read_versioned(
+        path,
+        SYNTH_FORMAT,
+        SYNTH_VERSION,
+        SyntheticFileError,
+        "synthetic-data file",
+        "generate it again (navintent synth)",
+    )
     missing = [k for k in _TENSOR_KEYS + ("h",) if k not in payload]
     if missing:
         raise SyntheticFileError(f"{path} lacks {missing}")
@@ -480,9 +575,17 @@ def load_synthetic(path: str | os.PathLike, with_info: bool = False):
     return (batch, payload.get("info", {})) if with_info else batch
 
 
-def synth_command(out_path: str | os.PathLike, n: int, seed: int, table=None, progress: bool = True,
-                  beta_choices=(0.1, 10.0), gamma_choices=(0.9, 0.99), t_max: float = 20.0,
-                  force: bool = False) -> dict:
+def synth_command(
+    out_path: str | os.PathLike,
+    n: int,
+    seed: int,
+    table=None,
+    progress: bool = True,
+    beta_choices=(0.1, 10.0),
+    gamma_choices=(0.9, 0.99),
+    t_max: float = 20.0,
+    force: bool = False,
+) -> dict:
     """Generate ``n`` synthetic trajectories and save them: the body of ``navintent synth``.
 
     Args:
@@ -500,22 +603,36 @@ def synth_command(out_path: str | os.PathLike, n: int, seed: int, table=None, pr
     """
     from ..utils.outputs import check_output_file
     from ..utils.validation import check_int, check_seed
+
     check_int(n, "--n", 1)
     check_seed(seed, "--seed")
     check_output_file(out_path, force=force, what="--out file")
     t0 = time.perf_counter()
     policy = _default_policy(table, progress)
-    batch = make_dataset(n, seed, beta_choices=beta_choices, gamma_choices=gamma_choices, policy=policy,
-                         t_max=t_max, progress=progress)
+    batch = make_dataset(
+        n, seed, beta_choices=beta_choices, gamma_choices=gamma_choices, policy=policy, t_max=t_max, progress=progress
+    )
     key = policy.q.table.settings.key()
-    info = {"seed": int(seed), "table_key": key, "beta_choices": list(map(float, beta_choices)),
-            "gamma_choices": list(map(float, gamma_choices)), "t_max": float(t_max)}
+    info = {
+        "seed": int(seed),
+        "table_key": key,
+        "beta_choices": list(map(float, beta_choices)),
+        "gamma_choices": list(map(float, gamma_choices)),
+        "t_max": float(t_max),
+    }
     save_synthetic(out_path, batch, info=info)
     pairs = {}
     for b, g in zip(batch.betas.tolist(), batch.gammas.tolist()):
         k = f"beta={b:g},gamma={g:g}"
         pairs[k] = pairs.get(k, 0) + 1
-    return {"path": str(out_path), "n": int(n), "seed": int(seed), "table_key": key,
-            "steps": int(batch.num_steps), "mean_duration_s": float(batch.lengths.double().mean()) * batch.h,
-            "arrived_fraction": float(batch.arrived.double().mean()), "counts": pairs,
-            "seconds": round(time.perf_counter() - t0, 3)}
+    return {
+        "path": str(out_path),
+        "n": int(n),
+        "seed": int(seed),
+        "table_key": key,
+        "steps": int(batch.num_steps),
+        "mean_duration_s": float(batch.lengths.double().mean()) * batch.h,
+        "arrived_fraction": float(batch.arrived.double().mean()),
+        "counts": pairs,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }

@@ -131,21 +131,31 @@ class Track:
         for key in ("times", "heading_std"):
             if tuple(getattr(self, key).shape) != (T,):
                 raise DataError(f"track {n!r}: {key} must have shape ({T},), got {tuple(getattr(self, key).shape)}")
-        if not isinstance(self.heading_reliable, torch.Tensor) or self.heading_reliable.dtype != torch.bool \
-                or tuple(self.heading_reliable.shape) != (T,):
+        if (
+            not isinstance(self.heading_reliable, torch.Tensor)
+            or self.heading_reliable.dtype != torch.bool
+            or tuple(self.heading_reliable.shape) != (T,)
+        ):
             raise DataError(f"track {n!r}: heading_reliable must be a bool tensor of shape ({T},)")
-        if self.control_clipped is not None and (self.control_clipped.dtype != torch.bool
-                                                 or tuple(self.control_clipped.shape) != (T - 1, 2)):
+        if self.control_clipped is not None and (
+            self.control_clipped.dtype != torch.bool or tuple(self.control_clipped.shape) != (T - 1, 2)
+        ):
             raise DataError(f"track {n!r}: control_clipped must be a bool tensor of shape ({T - 1}, 2)")
-        if self.speed_clipped is not None and (self.speed_clipped.dtype != torch.bool
-                                               or tuple(self.speed_clipped.shape) != (T,)):
+        if self.speed_clipped is not None and (
+            self.speed_clipped.dtype != torch.bool or tuple(self.speed_clipped.shape) != (T,)
+        ):
             raise DataError(f"track {n!r}: speed_clipped must be a bool tensor of shape ({T},)")
         if self.measured is not None:
             m = self.measured
-            if not isinstance(m, torch.Tensor) or not m.is_floating_point() or tuple(m.shape) != (T, 2) \
-                    or m.device != self.states.device:
-                raise DataError(f"track {n!r}: measured must be a floating-point tensor of shape ({T}, 2) on the "
-                                f"states' device")
+            if (
+                not isinstance(m, torch.Tensor)
+                or not m.is_floating_point()
+                or tuple(m.shape) != (T, 2)
+                or m.device != self.states.device
+            ):
+                raise DataError(
+                    f"track {n!r}: measured must be a floating-point tensor of shape ({T}, 2) on the states' device"
+                )
             nan = torch.isnan(m)
             if bool(torch.isinf(m).any()) or bool((nan[:, 0] != nan[:, 1]).any()):
                 raise DataError(f"track {n!r}: measured has inf or a row with one coordinate NaN (NaN in both: none)")
@@ -178,7 +188,7 @@ class Track:
         """``(T - 1) h`` (s)."""
         return (len(self) - 1) * self.h
 
-    def slice(self, start: int, stop: int, name: str | None = None) -> "Track":
+    def slice(self, start: int, stop: int, name: str | None = None) -> Track:
         """The sub-track of states ``start:stop`` (and the controls between them).
 
         Clip counts are recomputed from ``control_clipped``/``speed_clipped``
@@ -188,7 +198,7 @@ class Track:
         start, stop, _ = slice(start, stop).indices(T)
         if stop - start < 1:
             raise DataError(f"track {self.name!r}: empty slice {start}:{stop}")
-        cc = None if self.control_clipped is None else self.control_clipped[start:stop - 1]
+        cc = None if self.control_clipped is None else self.control_clipped[start : stop - 1]
         sc = None if self.speed_clipped is None else self.speed_clipped[start:stop]
         counts = {}
         if cc is not None:
@@ -197,11 +207,21 @@ class Track:
         if sc is not None:
             counts["v"] = int(sc.sum())
         return Track(
-            states=self.states[start:stop], controls=self.controls[start:stop - 1], times=self.times[start:stop],
-            h=self.h, heading_reliable=self.heading_reliable[start:stop], heading_std=self.heading_std[start:stop],
-            name=self.name if name is None else name, source=self.source, clip_counts=counts,
-            recording=self.recording, control_clipped=cc, speed_clipped=sc, meta=dict(self.meta),
-            measured=None if self.measured is None else self.measured[start:stop])
+            states=self.states[start:stop],
+            controls=self.controls[start : stop - 1],
+            times=self.times[start:stop],
+            h=self.h,
+            heading_reliable=self.heading_reliable[start:stop],
+            heading_std=self.heading_std[start:stop],
+            name=self.name if name is None else name,
+            source=self.source,
+            clip_counts=counts,
+            recording=self.recording,
+            control_clipped=cc,
+            speed_clipped=sc,
+            meta=dict(self.meta),
+            measured=None if self.measured is None else self.measured[start:stop],
+        )
 
 
 @dataclass
@@ -262,8 +282,9 @@ def pad_tracks(tracks: list[Track]):
     controls = ref.new_zeros(B, max(Tmax - 1, 0), 2)
     if Tmax > 1:
         ctrl = torch.nn.utils.rnn.pad_sequence(
-            [t.controls if len(t) > 1 else ref.new_zeros(0, 2) for t in tracks], batch_first=True)
-        controls[:, :ctrl.shape[1]] = ctrl
+            [t.controls if len(t) > 1 else ref.new_zeros(0, 2) for t in tracks], batch_first=True
+        )
+        controls[:, : ctrl.shape[1]] = ctrl
     ar = torch.arange(Tmax, device=ref.device)
     mask = ar[None, :] < lengths[:, None]
     last = states[torch.arange(B, device=ref.device), lengths - 1]  # (B, 4)
@@ -281,7 +302,7 @@ def pad_measured(tracks: list[Track]) -> torch.Tensor | None:
     out = torch.full((len(tracks), Tmax, 2), math.nan, dtype=ref.dtype, device=ref.device)
     for b, t in enumerate(tracks):  # set-up only
         if t.measured is not None:
-            out[b, :len(t)] = t.measured.to(ref.dtype)
+            out[b, : len(t)] = t.measured.to(ref.dtype)
     return out
 
 
@@ -348,11 +369,17 @@ def save_tracks(path: str | os.PathLike, tracks: list[Track]) -> None:
             if not isinstance(v, _PLAIN_TYPES):
                 raise DataError(f"track {t.name!r}: meta[{k!r}] is a {type(v).__name__}; only plain values are saved")
         d = {k: getattr(t, k).detach().cpu() for k in _TENSOR_FIELDS}
-        d.update(h=float(t.h), name=str(t.name), source=str(t.source), recording=str(t.recording),
-                 clip_counts=dict(t.clip_counts), meta=dict(t.meta),
-                 control_clipped=None if t.control_clipped is None else t.control_clipped.cpu(),
-                 speed_clipped=None if t.speed_clipped is None else t.speed_clipped.cpu(),
-                 measured=None if t.measured is None else t.measured.detach().cpu())
+        d.update(
+            h=float(t.h),
+            name=str(t.name),
+            source=str(t.source),
+            recording=str(t.recording),
+            clip_counts=dict(t.clip_counts),
+            meta=dict(t.meta),
+            control_clipped=None if t.control_clipped is None else t.control_clipped.cpu(),
+            speed_clipped=None if t.speed_clipped is None else t.speed_clipped.cpu(),
+            measured=None if t.measured is None else t.measured.detach().cpu(),
+        )
         items.append(d)
     payload = {"format": TRACKS_FORMAT, "version": TRACKS_VERSION, "tracks": items}
     atomic_save(payload, path)
@@ -373,9 +400,25 @@ def load_tracks(path: str | os.PathLike) -> list[Track]:
     out = []
     for i, d in enumerate(items):
         try:
-            out.append(Track(**{k: d[k] for k in (*_TENSOR_FIELDS, "h", "name", "source", "recording", "clip_counts",
-                                                  "meta", "control_clipped", "speed_clipped")},
-                             measured=d.get("measured")))
+            out.append(
+                Track(
+                    **{
+                        k: d[k]
+                        for k in (
+                            *_TENSOR_FIELDS,
+                            "h",
+                            "name",
+                            "source",
+                            "recording",
+                            "clip_counts",
+                            "meta",
+                            "control_clipped",
+                            "speed_clipped",
+                        )
+                    },
+                    measured=d.get("measured"),
+                )
+            )
         except (KeyError, TypeError) as exc:
             raise DataError(f"{path}: track {i} is corrupt ({exc!r})") from exc
         except DataError as exc:
@@ -426,6 +469,7 @@ def resolve_files(path: str | os.PathLike, dataset: str) -> tuple[list[Path], bo
         raise DataError(f"directory {p} holds no {dataset} files ({kind})")
     return files, False
 
+
 def read_numeric_table(path: Path, ncols: tuple[int, ...], sep: str | None, what: str):
     """Read a headerless table of numbers.
 
@@ -462,8 +506,10 @@ def read_numeric_table(path: Path, ncols: tuple[int, ...], sep: str | None, what
         except ValueError:
             bad = next(f for f in fields if not _is_float(f))
             if not rows:
-                raise DataError(f"{path}:{lineno}: non-numeric field {bad!r} on the first line; the format has no "
-                                f"header (expected {what})") from None
+                raise DataError(
+                    f"{path}:{lineno}: non-numeric field {bad!r} on the first line; the format has no "
+                    f"header (expected {what})"
+                ) from None
             raise DataError(f"{path}:{lineno}: non-numeric field {bad!r} (expected {what})") from None
         if len(vals) not in ncols or (width is not None and len(vals) != width):
             want = width if width is not None else " or ".join(map(str, ncols))

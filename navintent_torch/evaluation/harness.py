@@ -46,7 +46,7 @@ from ..utils.validation import check_int
 from .horizons import default_horizons, horizon_label, horizon_steps
 from .metrics import coverage, nll, per_dimension_error
 
-__all__ = ['EvalData', 'EvalConfig', 'evaluate', 'literature_windows', 'METHODS']
+__all__ = ["EvalData", "EvalConfig", "evaluate", "literature_windows", "METHODS"]
 
 
 METHODS = ("pf", "bf", "waca", "cv")
@@ -94,8 +94,10 @@ class EvalData:
         if self.measured is not None and self.measured.shape != (B, T, 2):
             raise ValueError(f"measured must be (B, T, 2) = ({B}, {T}, 2), got {tuple(self.measured.shape)}")
         if self.states.shape != (B, T, 4) or self.truth.shape != (B, T, 4):
-            raise ValueError(f"states and truth must be (B, T, 4) = ({B}, {T}, 4), got "
-                             f"{tuple(self.states.shape)} and {tuple(self.truth.shape)}")
+            raise ValueError(
+                f"states and truth must be (B, T, 4) = ({B}, {T}, 4), got "
+                f"{tuple(self.states.shape)} and {tuple(self.truth.shape)}"
+            )
         if self.controls.shape != (B, max(T - 1, 0), 2):
             raise ValueError(f"controls must be ({B}, {T - 1}, 2), got {tuple(self.controls.shape)}")
         if len(self.names) != B:
@@ -107,29 +109,55 @@ class EvalData:
     def batch_size(self) -> int:
         return self.mask.shape[0]
 
-    def index(self, idx) -> "EvalData":
-        names = [self.names[i] for i in torch.as_tensor(idx).reshape(-1).tolist()] \
-            if not isinstance(idx, slice) else self.names[idx]
-        return EvalData(self.states[idx], self.controls[idx], self.truth[idx], self.mask[idx], self.h,
-                        names, self.dataset, None if self.state_std is None else self.state_std[idx], self.stats,
-                        None if self.measured is None else self.measured[idx])
+    def index(self, idx) -> EvalData:
+        names = (
+            [self.names[i] for i in torch.as_tensor(idx).reshape(-1).tolist()]
+            if not isinstance(idx, slice)
+            else self.names[idx]
+        )
+        return EvalData(
+            self.states[idx],
+            self.controls[idx],
+            self.truth[idx],
+            self.mask[idx],
+            self.h,
+            names,
+            self.dataset,
+            None if self.state_std is None else self.state_std[idx],
+            self.stats,
+            None if self.measured is None else self.measured[idx],
+        )
 
     @classmethod
-    def from_synthetic(cls, batch) -> "EvalData":
+    def from_synthetic(cls, batch) -> EvalData:
         """From a :class:`~navintent_torch.data.synthetic.SyntheticBatch` (observed = truth, exact controls)."""
         sm = batch.state_mask if not callable(batch.state_mask) else batch.state_mask()
         B = batch.states.shape[0]
-        return cls(states=batch.states, controls=batch.controls, truth=batch.states, mask=sm, h=float(batch.h),
-                   names=[f"synthetic-{i}" for i in range(B)], dataset="synthetic")
+        return cls(
+            states=batch.states,
+            controls=batch.controls,
+            truth=batch.states,
+            mask=sm,
+            h=float(batch.h),
+            names=[f"synthetic-{i}" for i in range(B)],
+            dataset="synthetic",
+        )
 
     @classmethod
-    def from_tracks(cls, observed: list, truth: list | None = None, dataset: str = "",
-                    position_std: float = 0.05, speed_std: float = 0.1) -> "EvalData":
+    def from_tracks(
+        cls,
+        observed: list,
+        truth: list | None = None,
+        dataset: str = "",
+        position_std: float = 0.05,
+        speed_std: float = 0.1,
+    ) -> EvalData:
         """From :class:`~navintent_torch.data.Track` lists; ``truth`` pairs with ``observed`` by position
         (same names and lengths), default the observed tracks themselves. ``state_std`` takes the
         tracks' per-step ``heading_std`` and the given position (m) and speed (m/s) deviations;
         ``measured`` the observed tracks' raw positions where they carry them (the loaders' do)."""
         from ..data import pad_measured, pad_tracks
+
         if not observed:
             raise ValueError("no tracks to evaluate")
         truth = observed if truth is None else truth
@@ -143,10 +171,18 @@ class EvalData:
         std[..., 3] = speed_std
         for b, t in enumerate(observed):  # set-up only
             std[b, : len(t), 2] = t.heading_std.to(s.dtype)
-            std[b, len(t):, 2] = std[b, len(t) - 1, 2]
-        return cls(states=s, controls=c, truth=st, mask=m, h=float(observed[0].h),
-                   names=[t.name for t in observed], dataset=dataset or observed[0].source, state_std=std,
-                   measured=pad_measured(observed))
+            std[b, len(t) :, 2] = std[b, len(t) - 1, 2]
+        return cls(
+            states=s,
+            controls=c,
+            truth=st,
+            mask=m,
+            h=float(observed[0].h),
+            names=[t.name for t in observed],
+            dataset=dataset or observed[0].source,
+            state_std=std,
+            measured=pad_measured(observed),
+        )
 
 
 def literature_windows(data: EvalData, n_obs: int = 8, n_pred: int = 12, stride: int = 1) -> EvalData:
@@ -169,8 +205,9 @@ def literature_windows(data: EvalData, n_obs: int = 8, n_pred: int = 12, stride:
     sd = None if data.state_std is None else data.state_std[rows_t[:, None], idx]
     me = None if data.measured is None else data.measured[rows_t[:, None], idx]
     names = [f"{data.names[b]}@{s0}" for b, s0 in zip(rows, starts)]
-    return EvalData(st, ct, tr, torch.ones(len(rows), L, dtype=torch.bool), data.h, names, data.dataset, sd,
-                    data.stats, me)
+    return EvalData(
+        st, ct, tr, torch.ones(len(rows), L, dtype=torch.bool), data.h, names, data.dataset, sd, data.stats, me
+    )
 
 
 def _recent_xy(d: EvalData, model, active: torch.Tensor, t: int):
@@ -181,11 +218,13 @@ def _recent_xy(d: EvalData, model, active: torch.Tensor, t: int):
     if fc is None or fc.start not in ("last_step", "noise_bank"):
         return None
     if d.measured is None:
-        raise ValueError(f"the model {getattr(model, 'name', '')!r} starts its forecast from the latest measured "
-                         f"positions (start {fc.start!r}), and the {d.dataset!r} data gives none (EvalData.measured)")
+        raise ValueError(
+            f"the model {getattr(model, 'name', '')!r} starts its forecast from the latest measured "
+            f"positions (start {fc.start!r}), and the {d.dataset!r} data gives none (EvalData.measured)"
+        )
     if fc.start == "noise_bank":
-        return d.measured[active, max(t + 1 - fc.noise_bank.window, 0): t + 1]
-    return d.measured[active, max(t - 1, 0): t + 1] if t > 0 else d.measured[active, 0:1].expand(-1, 2, -1)
+        return d.measured[active, max(t + 1 - fc.noise_bank.window, 0) : t + 1]
+    return d.measured[active, max(t - 1, 0) : t + 1] if t > 0 else d.measured[active, 0:1].expand(-1, 2, -1)
 
 
 @dataclass(frozen=True)
@@ -258,8 +297,15 @@ class EvalConfig:
             dup = sorted({m for m in self.methods if list(self.methods).count(m) > 1})
             raise ValueError(f"methods lists {', '.join(dup)} more than once (each would be scored twice)")
         check_int(self.warmup, "warmup", 0)
-        for name in ("stride", "n_particles", "batch_size", "n_train_goals", "goal_headings", "coverage_samples",
-                     "coverage_particles"):
+        for name in (
+            "stride",
+            "n_particles",
+            "batch_size",
+            "n_train_goals",
+            "goal_headings",
+            "coverage_samples",
+            "coverage_particles",
+        ):
             check_int(getattr(self, name), name, 1)
         check_int(self.n_heatmaps, "n_heatmaps", 0)
         if not (isinstance(self.waca_cell, (int, float)) and math.isfinite(self.waca_cell) and self.waca_cell > 0):
@@ -275,8 +321,15 @@ def _hkey(h: float) -> str:
 class _Fitted:
     """What is fitted on training data (or built-in defaults): CV, WA-CA, goal candidates."""
 
-    def __init__(self, train: EvalData | None, config: EvalConfig, steps: list[int], h: float, reference_xy,
-                 goal_train: EvalData | None = None):
+    def __init__(
+        self,
+        train: EvalData | None,
+        config: EvalConfig,
+        steps: list[int],
+        h: float,
+        reference_xy,
+        goal_train: EvalData | None = None,
+    ):
         self.notes = {}
         dtype = reference_xy.dtype
         if train is not None:
@@ -293,29 +346,41 @@ class _Fitted:
             src = goal_train if goal_train is not None else train
             speeds = src.truth[..., 3][src.mask]
             speed = float(WACA.fit_speed(speeds.double()))
-            self.notes.update(cv="fitted on training tracks (closed-form ML per horizon)",
-                              waca_goals=f"{K} k-means clusters of {ends.shape[0]} training end points",
-                              waca_speed=f"{speed:.3f} m/s, median training walking speed")
+            self.notes.update(
+                cv="fitted on training tracks (closed-form ML per horizon)",
+                waca_goals=f"{K} k-means clusters of {ends.shape[0]} training end points",
+                waca_speed=f"{speed:.3f} m/s, median training walking speed",
+            )
         else:
             self.cv = CVBaseline.default()
             c = reference_xy.mean(0)
             g = torch.linspace(-4.0, 4.0, 3, dtype=dtype)
             goals = torch.stack(torch.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2) + c
             speed = 1.2
-            self.notes.update(cv="built-in default (CVBaseline.default())",
-                              waca_goals="built-in default: 3x3 grid, 4 m apart, centred on the mean first observed position",
-                              waca_speed="built-in default 1.2 m/s")
+            self.notes.update(
+                cv="built-in default (CVBaseline.default())",
+                waca_goals="built-in default: 3x3 grid, 4 m apart, centred on the mean first observed position",
+                waca_speed="built-in default 1.2 m/s",
+            )
         self.waca_goals = goals
         self.waca = WACA(goals, speed=max(speed, 0.3), h=h, cell=config.waca_cell)
         heads = torch.arange(config.goal_headings, dtype=dtype) * (2 * math.pi / config.goal_headings) - math.pi
-        cand = torch.cat([goals[:, None, :].expand(-1, heads.numel(), 2),
-                          heads[None, :, None].expand(goals.shape[0], -1, 1)], -1).reshape(-1, 3)
+        cand = torch.cat(
+            [goals[:, None, :].expand(-1, heads.numel(), 2), heads[None, :, None].expand(goals.shape[0], -1, 1)], -1
+        ).reshape(-1, 3)
         self.goal_candidates = cand
 
 
-def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: EvalData | None = None,
-             extra_policies: dict | None = None, progress: bool = True, heatmap_dir: str | Path | None = None,
-             goal_train: EvalData | None = None) -> dict:
+def evaluate(
+    data: EvalData,
+    policy,
+    config: EvalConfig = EvalConfig(),
+    train: EvalData | None = None,
+    extra_policies: dict | None = None,
+    progress: bool = True,
+    heatmap_dir: str | Path | None = None,
+    goal_train: EvalData | None = None,
+) -> dict:
     """Run every method online along every track of ``data`` and score it.
 
     Args:
@@ -361,9 +426,18 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
     fitted = _Fitted(train, config, sorted(hsteps.values()), h, data.states[:, 0, :2], goal_train)
 
     # accumulators: per method, per horizon lists
-    acc = {m: {"err": {H: [] for H in horizons}, "ade": {H: [] for H in horizons},
-               "nll": {H: [] for H in horizons}, "cov": {H: [] for H in horizons},
-               "de": {1: [], 3: []}, "seconds": 0.0, "pairs": 0} for m in methods}
+    acc = {
+        m: {
+            "err": {H: [] for H in horizons},
+            "ade": {H: [] for H in horizons},
+            "nll": {H: [] for H in horizons},
+            "cov": {H: [] for H in horizons},
+            "de": {1: [], 3: []},
+            "seconds": 0.0,
+            "pairs": 0,
+        }
+        for m in methods
+    }
     heat = []
     gen = torch.Generator().manual_seed(config.seed)
     B_all, T = data.mask.shape
@@ -371,6 +445,7 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
     bar = None
     if progress:
         from ..utils.progress import progress_bar
+
         bar = progress_bar(total=n_chunks * T, desc=f"evaluate {data.dataset}", unit="step", leave=False)
     for ci in range(n_chunks):
         sl = slice(ci * config.batch_size, min(B_all, (ci + 1) * config.batch_size))
@@ -392,8 +467,12 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
             if key not in filters:
                 filters[key] = model_of[m]
                 cand = fitted.goal_candidates if (config.goal_seed == "train") else None
-                beliefs[key] = filters[key].init(d.states[:, 0], generator=gen, goal_candidates=cand,
-                                                 state_std=None if sd_all is None else sd_all[:, 0])
+                beliefs[key] = filters[key].init(
+                    d.states[:, 0],
+                    generator=gen,
+                    goal_candidates=cand,
+                    state_std=None if sd_all is None else sd_all[:, 0],
+                )
         fkey = {m: ("ours" if m in ("pf", "bf") else m) for m in methods if m in model_of}
         # the training goals are also the scene prior of re-draws and goal moves (a model without a
         # scene share or moves does not use it)
@@ -406,9 +485,15 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                 valid = d.mask[:, t]
                 for key, flt in filters.items():
                     t0 = time.perf_counter()
-                    beliefs[key] = flt.update(beliefs[key], d.states[:, t - 1], d.controls[:, t - 1], mask=valid,
-                                              generator=gen, state_std=None if sd_all is None else sd_all[:, t - 1],
-                                              scene_goals=scene)
+                    beliefs[key] = flt.update(
+                        beliefs[key],
+                        d.states[:, t - 1],
+                        d.controls[:, t - 1],
+                        mask=valid,
+                        generator=gen,
+                        state_std=None if sd_all is None else sd_all[:, t - 1],
+                        scene_goals=scene,
+                    )
                     t_filter[key] += time.perf_counter() - t0
                 if waca_b is not None:
                     t0 = time.perf_counter()
@@ -423,8 +508,10 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                 continue
             z = d.states[active, t]
             truth = d.truth[active]
-            valid_at = {k: (d.mask[active, t + k] if t + k < T else torch.zeros(active.numel(), dtype=torch.bool))
-                        for k in range(1, k_max + 1)}
+            valid_at = {
+                k: (d.mask[active, t + k] if t + k < T else torch.zeros(active.numel(), dtype=torch.bool))
+                for k in range(1, k_max + 1)
+            }
             for m in methods:
                 t0 = time.perf_counter()
                 if m in fkey:
@@ -434,8 +521,15 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                         preds = predict_bf(model_of[m].policy, z, bel, ks, return_all_steps=True)
                     else:
                         sd = sd_all[active, t] if sd_all is not None else None
-                        preds = model_of[m].predict(z, bel, k_max, generator=gen, state_std=sd, return_all_steps=True,
-                                                    recent_xy=_recent_xy(d, model_of[m], active, t))
+                        preds = model_of[m].predict(
+                            z,
+                            bel,
+                            k_max,
+                            generator=gen,
+                            state_std=sd,
+                            return_all_steps=True,
+                            recent_xy=_recent_xy(d, model_of[m], active, t),
+                        )
                 elif m == "cv":
                     preds = {k: fitted.cv.predict(z, k, h) for k in range(1, k_max + 1)}
                 else:  # waca
@@ -444,10 +538,25 @@ def evaluate(data: EvalData, policy, config: EvalConfig = EvalConfig(), train: E
                 acc[m]["pairs"] += int(active.numel())
                 point = model_of[m].forecast.point if m in fkey and hasattr(model_of[m], "forecast") else "mean"
                 _score(acc[m], preds, truth, t, valid_at, hsteps, config, gen, point)
-                if (heatmap_dir is not None and m == "pf" and ci == 0 and len(heat) < config.n_heatmaps
-                        and t >= config.warmup + config.stride):
-                    heat.extend(_heat_items(d, active, t, preds, beliefs["ours"].index(active), heat_steps, h,
-                                            config.n_heatmaps - len(heat)))
+                if (
+                    heatmap_dir is not None
+                    and m == "pf"
+                    and ci == 0
+                    and len(heat) < config.n_heatmaps
+                    and t >= config.warmup + config.stride
+                ):
+                    heat.extend(
+                        _heat_items(
+                            d,
+                            active,
+                            t,
+                            preds,
+                            beliefs["ours"].index(active),
+                            heat_steps,
+                            h,
+                            config.n_heatmaps - len(heat),
+                        )
+                    )
         for m in methods:
             extra = t_filter.get(fkey.get(m, ""), 0.0)
             acc[m]["seconds"] += t_spent[m] + extra
@@ -464,8 +573,12 @@ def _as_model(policy, config: EvalConfig) -> HumanModel:
     """A :class:`HumanModel` as given, or a policy with the evaluation's filter and forecast settings."""
     if isinstance(policy, HumanModel):
         return policy
-    return HumanModel(policy, config.filter, ForecastConfig(n_particles=config.n_particles,
-                                                            state_noise=config.pf_state_noise), name="pf")
+    return HumanModel(
+        policy,
+        config.filter,
+        ForecastConfig(n_particles=config.n_particles, state_noise=config.pf_state_noise),
+        name="pf",
+    )
 
 
 def _mean_state(pred):
@@ -500,9 +613,15 @@ def _score(a, preds, truth, t, valid_at, hsteps, config, gen, point: str = "mean
         true_xy = truth[:, t + k, :2]
         sub = _subset(pred, ok)
         a["nll"][H].append(nll(sub, true_xy[ok]))
-        a["cov"][H].append(coverage(_thin(sub, config.coverage_particles, gen), true_xy[ok], 0.9,
-                                    n_samples=config.coverage_samples,
-                                    generator=int(torch.randint(0, 2 ** 31 - 1, (1,), generator=gen))).float())
+        a["cov"][H].append(
+            coverage(
+                _thin(sub, config.coverage_particles, gen),
+                true_xy[ok],
+                0.9,
+                n_samples=config.coverage_samples,
+                generator=int(torch.randint(0, 2**31 - 1, (1,), generator=gen)),
+            ).float()
+        )
     for k in (1, 3):
         if k in preds and bool(valid_at[k].any()):
             ms = _mean_state(preds[k])
@@ -544,33 +663,48 @@ def _summarize(acc, data, config, fitted, hsteps) -> dict:
     out_methods = {}
     n_pred = 0
     for m, a in acc.items():
-        def agg(key):
+
+        def agg(key, a=a):
             res = {}
             for H in hsteps:
                 vals = a[key][H]
                 res[_hkey(H)] = float(torch.cat(vals).mean()) if vals else None
             return res
+
         counts = {_hkey(H): int(sum(v.numel() for v in a["err"][H])) for H in hsteps}
         de = {}
         for k in (1, 3):
             if a["de"][k]:
                 e = torch.cat(a["de"][k])
-                de[str(k)] = {name: (None if torch.isnan(e[:, i]).all() else float(e[:, i].mean()))
-                              for i, name in enumerate(("x", "y", "theta", "v"))}
+                de[str(k)] = {
+                    name: (None if torch.isnan(e[:, i]).all() else float(e[:, i].mean()))
+                    for i, name in enumerate(("x", "y", "theta", "v"))
+                }
             else:
                 de[str(k)] = None
         out_methods[m] = {
-            "ade": agg("ade"), "fde": agg("err"), "nll": agg("nll"), "coverage90": agg("cov"), "de": de,
-            "seconds_per_step": a["seconds"] / max(a["pairs"], 1), "n": counts,
+            "ade": agg("ade"),
+            "fde": agg("err"),
+            "nll": agg("nll"),
+            "coverage90": agg("cov"),
+            "de": de,
+            "seconds_per_step": a["seconds"] / max(a["pairs"], 1),
+            "n": counts,
         }
         n_pred = max(n_pred, max(counts.values()) if counts else 0)
     cfg = asdict(config)
     cfg["filter"] = asdict(config.filter)
     return {
-        "dataset": data.dataset, "h": data.h, "n_tracks": data.batch_size, "n_predictions": n_pred,
+        "dataset": data.dataset,
+        "h": data.h,
+        "n_tracks": data.batch_size,
+        "n_predictions": n_pred,
         "horizons": [_hkey(H) for H in hsteps],
         "horizon_steps": {_hkey(H): k for H, k in hsteps.items()},
-        "methods": out_methods, "fitted": fitted.notes, "config": cfg, "hygiene": data.stats,
+        "methods": out_methods,
+        "fitted": fitted.notes,
+        "config": cfg,
+        "hygiene": data.stats,
     }
 
 
@@ -581,17 +715,24 @@ def _heat_items(d, active, t, preds, belief, ks, h, n):
         L = int(d.mask[b].sum())
         if any(k not in preds for k in ks):
             continue
-        items.append({
-            "name": d.names[b], "t": t, "h": h,
-            "particles": {k * h: preds[k].states[i, :, :2].clone() for k in ks},
-            "goals": belief.goals[i].clone(), "goal_w": belief.goal_marginal()[i].clone(),
-            "observed": d.states[b, : t + 1, :2].clone(), "future": d.truth[b, t: L, :2].clone(),
-        })
+        items.append(
+            {
+                "name": d.names[b],
+                "t": t,
+                "h": h,
+                "particles": {k * h: preds[k].states[i, :, :2].clone() for k in ks},
+                "goals": belief.goals[i].clone(),
+                "goal_w": belief.goal_marginal()[i].clone(),
+                "observed": d.states[b, : t + 1, :2].clone(),
+                "future": d.truth[b, t:L, :2].clone(),
+            }
+        )
     return items
 
 
 def _draw_heatmaps(items, out: Path, dataset: str) -> list:
     from ..utils.plotting import make_figure, plot_heatmap, save_figure
+
     paths = []
     for j, it in enumerate(items):
         hs = list(it["particles"])
@@ -605,11 +746,22 @@ def _draw_heatmaps(items, out: Path, dataset: str) -> list:
         ye = torch.linspace(float(c[1]) - span / 2, float(c[1]) + span / 2, 81, dtype=pts.dtype)
         for ax, H in zip(axes, hs):
             p = it["particles"][H]
-            pred = ParticlePrediction(torch.cat([p, torch.zeros_like(p)], -1)[None],
-                                      torch.full((1, p.shape[0]), -math.log(p.shape[0]), dtype=p.dtype))
+            pred = ParticlePrediction(
+                torch.cat([p, torch.zeros_like(p)], -1)[None],
+                torch.full((1, p.shape[0]), -math.log(p.shape[0]), dtype=p.dtype),
+            )
             occ = occupancy_grid(pred, xe, ye, bandwidth=0.1)[0]
-            plot_heatmap(ax, occ, xe, ye, goals=it["goals"], goal_weights=it["goal_w"], true_path=it["future"],
-                         observed_path=it["observed"], title=f"{horizon_label(H)} s ahead")
+            plot_heatmap(
+                ax,
+                occ,
+                xe,
+                ye,
+                goals=it["goals"],
+                goal_weights=it["goal_w"],
+                true_path=it["future"],
+                observed_path=it["observed"],
+                title=f"{horizon_label(H)} s ahead",
+            )
         # the long track name once, over the panels (wrapped), not in every panel's title
         when = f"t = {horizon_label(it['t'] * it['h'])} s (step {it['t']})" if "h" in it else f"step {it['t']}"
         fig.suptitle("\n".join(textwrap.wrap(f"{it['name']}, {when}", width=int(55 * len(hs)))), fontsize=11)

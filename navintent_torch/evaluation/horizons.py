@@ -10,8 +10,7 @@ from __future__ import annotations
 
 import math
 
-__all__ = ["DEFAULT_HORIZONS", "HORIZON_TOL", "default_horizons", "horizon_steps", "horizon_label",
-           "parse_horizons"]
+__all__ = ["DEFAULT_HORIZONS", "HORIZON_TOL", "default_horizons", "horizon_steps", "horizon_label", "parse_horizons"]
 
 DEFAULT_HORIZONS = (0.2, 0.6, 1.2, 2.4, 4.8)
 """Default horizons (s) at the 0.2 s step of SFU-Store-Nav and the synthetic people (1, 3, 6, 12
@@ -68,8 +67,10 @@ def horizon_steps(horizons, h: float) -> dict[float, int]:
         if k < 1 or abs(r - k) > HORIZON_TOL:
             lo, hi = max(1, math.floor(r)), max(1, math.ceil(r))
             near = sorted({horizon_label(lo * h), horizon_label(hi * h)}, key=float)
-            raise ValueError(f"horizon {H:g} s is not a whole number of steps of the data (h = {h:g} s, "
-                             f"{r:.3g} steps); the nearest valid horizons are {' and '.join(s + ' s' for s in near)}")
+            raise ValueError(
+                f"horizon {H:g} s is not a whole number of steps of the data (h = {h:g} s, "
+                f"{r:.3g} steps); the nearest valid horizons are {' and '.join(s + ' s' for s in near)}"
+            )
         if any(v == k for v in out.values()):
             raise ValueError(f"horizon {H:g} s is listed twice ({k} steps of {h:g} s)")
         out[float(H)] = int(k)

@@ -47,7 +47,18 @@ import torch
 from ..inference.predictions import GaussianPrediction, GridPrediction, ParticlePrediction
 from ..model.dynamics import check_states, wrap_angle
 
-__all__ = ['displacement_error', 'ade', 'fde', 'per_dimension_error', 'nll', 'coverage', 'kde_bandwidth', 'kde_log_density', 'chi2_2_quantile', 'MIN_BANDWIDTH']
+__all__ = [
+    "displacement_error",
+    "ade",
+    "fde",
+    "per_dimension_error",
+    "nll",
+    "coverage",
+    "kde_bandwidth",
+    "kde_log_density",
+    "chi2_2_quantile",
+    "MIN_BANDWIDTH",
+]
 
 
 MIN_BANDWIDTH = 0.05
@@ -112,14 +123,16 @@ def _check_gaussian(pred: GaussianPrediction) -> int:
 def _check_particles(pred: ParticlePrediction) -> int:
     check_states(pred.states, "prediction.states", 4)
     if pred.states.dim() != 3 or tuple(pred.log_w.shape) != tuple(pred.states.shape[:2]):
-        raise ValueError(f"expected states (B, M, 4) and log_w (B, M), got {tuple(pred.states.shape)} "
-                         f"and {tuple(pred.log_w.shape)}")
+        raise ValueError(
+            f"expected states (B, M, 4) and log_w (B, M), got {tuple(pred.states.shape)} and {tuple(pred.log_w.shape)}"
+        )
     if torch.isnan(pred.log_w).any() or (pred.log_w == math.inf).any():
         raise ValueError("prediction.log_w contains NaN or +inf")
     total = torch.logsumexp(pred.log_w, -1)
     if not torch.allclose(total, torch.zeros_like(total), atol=1e-4):
-        raise ValueError(f"prediction.log_w must be normalized (logsumexp over M = 0), got up to "
-                         f"{float(total.abs().max()):.3g}")
+        raise ValueError(
+            f"prediction.log_w must be normalized (logsumexp over M = 0), got up to {float(total.abs().max()):.3g}"
+        )
     return pred.states.shape[0]
 
 
@@ -128,8 +141,10 @@ def _check_grid(pred: GridPrediction) -> int:
     if lp.dim() != 3:
         raise ValueError(f"prediction.log_p must be (B, H, W), got {tuple(lp.shape)}")
     if pred.x.dim() != 1 or pred.y.dim() != 1 or pred.x.numel() != lp.shape[1] or pred.y.numel() != lp.shape[2]:
-        raise ValueError(f"grid axes x {tuple(pred.x.shape)} and y {tuple(pred.y.shape)} do not match log_p "
-                         f"{tuple(lp.shape)} (H indexes x, W indexes y)")
+        raise ValueError(
+            f"grid axes x {tuple(pred.x.shape)} and y {tuple(pred.y.shape)} do not match log_p "
+            f"{tuple(lp.shape)} (H indexes x, W indexes y)"
+        )
     if lp.shape[1] < 2 or lp.shape[2] < 2:
         raise ValueError("a GridPrediction needs at least 2 cells along each axis (to know the cell size)")
     if torch.isnan(lp).any() or (lp == math.inf).any():
@@ -140,8 +155,9 @@ def _check_grid(pred: GridPrediction) -> int:
             raise ValueError(f"grid axis {name} must be uniformly spaced and increasing")
     total = torch.logsumexp(lp.flatten(1), -1)
     if not torch.allclose(total, torch.zeros_like(total), atol=1e-4):
-        raise ValueError(f"prediction.log_p must be normalized (logsumexp over cells = 0), got up to "
-                         f"{float(total.abs().max()):.3g}")
+        raise ValueError(
+            f"prediction.log_p must be normalized (logsumexp over cells = 0), got up to {float(total.abs().max()):.3g}"
+        )
     return lp.shape[0]
 
 
@@ -211,8 +227,9 @@ def _check_traj(pred_xy, true_xy, mask):
         raise ValueError(f"expected (B, K, 2) arrays, got {tuple(pred_xy.shape)}")
     if mask is not None:
         if mask.dtype != torch.bool or tuple(mask.shape) != tuple(err.shape):
-            raise ValueError(f"mask must be a bool tensor of shape {tuple(err.shape)}, got "
-                             f"{mask.dtype} {tuple(mask.shape)}")
+            raise ValueError(
+                f"mask must be a bool tensor of shape {tuple(err.shape)}, got {mask.dtype} {tuple(mask.shape)}"
+            )
     return err
 
 
@@ -271,8 +288,9 @@ def per_dimension_error(pred_state: torch.Tensor, true_state: torch.Tensor) -> t
     check_states(pred_state, "pred_state", 4)
     check_states(true_state, "true_state", 4)
     if pred_state.shape != true_state.shape:
-        raise ValueError(f"pred_state {tuple(pred_state.shape)} and true_state {tuple(true_state.shape)} "
-                         "differ in shape")
+        raise ValueError(
+            f"pred_state {tuple(pred_state.shape)} and true_state {tuple(true_state.shape)} differ in shape"
+        )
     d = pred_state - true_state
     th = wrap_angle(d[..., 2]).abs()
     return torch.stack([d[..., 0].abs(), d[..., 1].abs(), th, d[..., 3].abs()], -1)
@@ -304,12 +322,16 @@ def kde_bandwidth(pred: ParticlePrediction, min_bandwidth: float = MIN_BANDWIDTH
     S = 0.5 * (S + S.transpose(-1, -2))
     H = S * n_eff.pow(-1.0 / 3.0)[:, None, None]
     evals, evecs = torch.linalg.eigh(H)
-    evals = evals.clamp_min(min_bandwidth ** 2)
+    evals = evals.clamp_min(min_bandwidth**2)
     return torch.einsum("bij,bj,bkj->bik", evecs, evals, evecs)
 
 
-def kde_log_density(pred: ParticlePrediction, points: torch.Tensor,
-                    min_bandwidth: float = MIN_BANDWIDTH, bandwidth: torch.Tensor | None = None) -> torch.Tensor:
+def kde_log_density(
+    pred: ParticlePrediction,
+    points: torch.Tensor,
+    min_bandwidth: float = MIN_BANDWIDTH,
+    bandwidth: torch.Tensor | None = None,
+) -> torch.Tensor:
     """Log-density (log 1/m^2) of the particle KDE at query points.
 
     Args:
@@ -333,7 +355,7 @@ def kde_log_density(pred: ParticlePrediction, points: torch.Tensor,
     chunk = max(1, _CHUNK_ELEMS // max(1, B * M))
     out = []
     for i in range(0, N, chunk):
-        q = points[:, i:i + chunk]
+        q = points[:, i : i + chunk]
         d = q[:, :, None, :] - xy[:, None, :, :]  # (B, n, M, 2)
         lk = _gauss_log_density(d, H[:, None, None])
         out.append(torch.logsumexp(lk + log_w[:, None, :], -1))
@@ -343,8 +365,14 @@ def kde_log_density(pred: ParticlePrediction, points: torch.Tensor,
 # --------------------------------------------------------------------------- probabilistic scores
 
 
-def nll(prediction, true_xy: torch.Tensor, *, min_bandwidth: float = MIN_BANDWIDTH,
-        grid_floor_weight: float = 1e-3, grid_floor_std: float = 0.5) -> torch.Tensor:
+def nll(
+    prediction,
+    true_xy: torch.Tensor,
+    *,
+    min_bandwidth: float = MIN_BANDWIDTH,
+    grid_floor_weight: float = 1e-3,
+    grid_floor_std: float = 0.5,
+) -> torch.Tensor:
     """Negative log-likelihood (nats) of the true positions under the predicted x-y density.
 
     Args:
@@ -377,7 +405,7 @@ def nll(prediction, true_xy: torch.Tensor, *, min_bandwidth: float = MIN_BANDWID
         log_cell = torch.where(inside, log_cell, torch.full_like(log_cell, -math.inf))
         log_dens = log_cell - math.log(prediction.cell_area)
         mu, cov = _grid_moments(prediction, true_xy)
-        cov = cov + (grid_floor_std ** 2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
+        cov = cov + (grid_floor_std**2) * torch.eye(2, dtype=cov.dtype, device=cov.device)
         log_floor = math.log(grid_floor_weight) + _gauss_log_density(true_xy - mu, cov)
         return -torch.maximum(log_dens, log_floor)
     if isinstance(prediction, ParticlePrediction):
@@ -387,8 +415,15 @@ def nll(prediction, true_xy: torch.Tensor, *, min_bandwidth: float = MIN_BANDWID
     raise TypeError(f"nll needs a Gaussian-, Grid- or ParticlePrediction, got {type(prediction).__name__}")
 
 
-def coverage(prediction, true_xy: torch.Tensor, level: float = 0.9, *, min_bandwidth: float = MIN_BANDWIDTH,
-             n_samples: int = 2000, generator: torch.Generator | int | None = 0) -> torch.Tensor:
+def coverage(
+    prediction,
+    true_xy: torch.Tensor,
+    level: float = 0.9,
+    *,
+    min_bandwidth: float = MIN_BANDWIDTH,
+    n_samples: int = 2000,
+    generator: torch.Generator | int | None = 0,
+) -> torch.Tensor:
     """Whether each true position lies in the predicted ``level`` highest-density region.
 
     * Gaussian (exact): ``maha^2 <= -2 ln(1 - level)``, the chi-square(2) quantile.

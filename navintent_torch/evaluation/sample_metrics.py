@@ -31,8 +31,7 @@ import math
 
 import torch
 
-__all__ = ["best_of_n", "scott_kde_bandwidth", "scott_kde_log_density", "kde_nll", "kde_hdr_coverage",
-           "LOG_PDF_FLOOR"]
+__all__ = ["best_of_n", "scott_kde_bandwidth", "scott_kde_log_density", "kde_nll", "kde_hdr_coverage", "LOG_PDF_FLOOR"]
 
 LOG_PDF_FLOOR = -20.0
 """Trajectron++'s lower bound on a step's KDE log-density (``log_pdf_lower_bound``)."""
@@ -46,10 +45,14 @@ def _all_finite(x: torch.Tensor) -> bool:
     return bool(torch.isfinite(x.sum(dtype=torch.float64)))
 
 
-def _check_samples(samples: torch.Tensor, truth: torch.Tensor | None = None, n: int | None = None) -> tuple[int, int, int]:
+def _check_samples(
+    samples: torch.Tensor, truth: torch.Tensor | None = None, n: int | None = None
+) -> tuple[int, int, int]:
     if not isinstance(samples, torch.Tensor) or samples.dim() != 4 or samples.shape[-1] != 2:
-        raise ValueError(f"samples must be a (B, S, K, 2) tensor, got "
-                         f"{tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples).__name__}")
+        raise ValueError(
+            f"samples must be a (B, S, K, 2) tensor, got "
+            f"{tuple(samples.shape) if isinstance(samples, torch.Tensor) else type(samples).__name__}"
+        )
     B, S, K, _ = samples.shape
     if S < 1 or K < 1:
         raise ValueError(f"samples needs at least one sample and one step, got {tuple(samples.shape)}")
@@ -131,8 +134,9 @@ class _WhitenedKDE:
         l11 = a.sqrt()
         l21 = b / l11
         l22 = (c2 - l21 * l21).clamp_min(1e-300).sqrt()
-        self.linv = torch.stack([torch.stack([1.0 / l11, torch.zeros_like(l11)], -1),
-                                 torch.stack([-l21 / (l11 * l22), 1.0 / l22], -1)], -2)  # (N, 2, 2)
+        self.linv = torch.stack(
+            [torch.stack([1.0 / l11, torch.zeros_like(l11)], -1), torch.stack([-l21 / (l11 * l22), 1.0 / l22], -1)], -2
+        )  # (N, 2, 2)
         self.chol = (l11, l21, l22)
         self.const = -_LOG_2PI - torch.log(l11) - torch.log(l22) - math.log(S)  # (N,)
         self.u_t = self.linv.to(compute_dtype) @ c.transpose(1, 2)  # (N, 2, S) whitened samples
@@ -146,15 +150,16 @@ class _WhitenedKDE:
         step = max(1, _BLOCK_ELEMS // max(1, N * self.S))
         uqc = uq.to(self.dtype)
         for q0 in range(0, Q, step):  # blocks of query points bound the memory
-            A = torch.baddbmm(self.bias, uqc[:, q0:q0 + step], self.u_t)  # (N, q, S)
+            A = torch.baddbmm(self.bias, uqc[:, q0 : q0 + step], self.u_t)  # (N, q, S)
             out.append(torch.logsumexp(A, -1))
         lse = torch.cat(out, 1).double()
         lp = lse - 0.5 * (uq * uq).sum(-1) + self.const[:, None]
         return lp.masked_fill(self.singular[:, None], float("nan"))
 
 
-def scott_kde_log_density(samples: torch.Tensor, queries: torch.Tensor,
-                          compute_dtype: torch.dtype = torch.float64) -> torch.Tensor:
+def scott_kde_log_density(
+    samples: torch.Tensor, queries: torch.Tensor, compute_dtype: torch.dtype = torch.float64
+) -> torch.Tensor:
     """Log-density of the per-step Scott kernel density of the samples at query points.
 
     Args:
@@ -180,8 +185,14 @@ def _step_log_density(samples, queries, compute_dtype):
     return kde.log_density(queries.reshape(B * K, -1, 2)).reshape(B, K, -1)
 
 
-def kde_nll(samples: torch.Tensor, truth: torch.Tensor, log_pdf_floor: float = LOG_PDF_FLOOR,
-            block: int = 256, compute_dtype: torch.dtype = torch.float32, per_step: bool = False):
+def kde_nll(
+    samples: torch.Tensor,
+    truth: torch.Tensor,
+    log_pdf_floor: float = LOG_PDF_FLOOR,
+    block: int = 256,
+    compute_dtype: torch.dtype = torch.float32,
+    per_step: bool = False,
+):
     """Trajectron++'s KDE negative log-likelihood per window (module docstring).
 
     Args:
@@ -204,7 +215,7 @@ def kde_nll(samples: torch.Tensor, truth: torch.Tensor, log_pdf_floor: float = L
         raise ValueError(f"log_pdf_floor must be finite, got {log_pdf_floor}")
     out, sing, steps = [], [], []
     for b0 in range(0, B, block):  # blocks of windows bound the memory
-        s, t = samples[b0:b0 + block], truth[b0:b0 + block]
+        s, t = samples[b0 : b0 + block], truth[b0 : b0 + block]
         lp = _step_log_density(s, t.double()[:, :, None, :], compute_dtype)[..., 0]  # (b, K)
         bad = torch.isnan(lp).any(-1)
         out.append(-lp.clamp_min(log_pdf_floor).mean(-1).masked_fill(bad, float("nan")))
@@ -215,8 +226,13 @@ def kde_nll(samples: torch.Tensor, truth: torch.Tensor, log_pdf_floor: float = L
     return torch.cat(out), torch.cat(sing)
 
 
-def kde_hdr_coverage(samples: torch.Tensor, truth: torch.Tensor, normals: torch.Tensor,
-                     level: float = 0.9, compute_dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def kde_hdr_coverage(
+    samples: torch.Tensor,
+    truth: torch.Tensor,
+    normals: torch.Tensor,
+    level: float = 0.9,
+    compute_dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
     """Whether each true position lies in the ``level`` highest-density region of the Scott KDE.
 
     The threshold is Hyndman's: the ``1 - level`` quantile (linear interpolation) of the density
@@ -247,8 +263,9 @@ def kde_hdr_coverage(samples: torch.Tensor, truth: torch.Tensor, normals: torch.
     D = normals.shape[1]
     l11, l21, l22 = kde.chol
     z = normals.double()
-    draws = samples[:, :D].double() + torch.stack([l11[:, None] * z[..., 0],
-                                                   l21[:, None] * z[..., 0] + l22[:, None] * z[..., 1]], -1)
+    draws = samples[:, :D].double() + torch.stack(
+        [l11[:, None] * z[..., 0], l21[:, None] * z[..., 0] + l22[:, None] * z[..., 1]], -1
+    )
     lp = kde.log_density(torch.cat([truth.double()[:, None, :], draws], 1))
     srt = torch.sort(lp[:, 1:], dim=-1).values
     pos = (1.0 - float(level)) * (D - 1)

@@ -7,7 +7,7 @@ from dataclasses import dataclass, fields, replace
 
 import torch
 
-__all__ = ['Belief', 'select']
+__all__ = ["Belief", "select"]
 
 
 @dataclass
@@ -97,8 +97,12 @@ class Belief:
         if len(given) != len(self.WINDOW):
             raise ValueError(f"the window fields come together: got only {', '.join(given)}")
         W = self.window_valid.shape[1] if self.window_valid.dim() == 2 else -1
-        want = {"window_states": (B, W, 4), "window_controls": (B, W, 4), "window_log_weights": (B, W, 4),
-                "window_valid": (B, W)}
+        want = {
+            "window_states": (B, W, 4),
+            "window_controls": (B, W, 4),
+            "window_log_weights": (B, W, 4),
+            "window_valid": (B, W),
+        }
         for n, shape in want.items():
             if tuple(getattr(self, n).shape) != shape:
                 raise ValueError(f"{n} must be {shape}, got {tuple(getattr(self, n).shape)}")
@@ -117,7 +121,7 @@ class Belief:
     def batch_size(self) -> int:
         return self.goals.shape[0]
 
-    def to(self, *args, **kwargs) -> "Belief":
+    def to(self, *args, **kwargs) -> Belief:
         """A copy with every tensor moved/cast like ``Tensor.to`` (integer tensors keep their dtype)."""
         out = {}
         for f in fields(self):
@@ -129,7 +133,7 @@ class Belief:
                 out[f.name] = t.to(dev) if dev is not None else t
         return Belief(**out)
 
-    def clone(self) -> "Belief":
+    def clone(self) -> Belief:
         return replace(self, **{f.name: getattr(self, f.name).clone() for f in fields(self)})
 
     def probs(self) -> torch.Tensor:
@@ -161,14 +165,15 @@ class Belief:
         """The names of the per-trajectory (batch-first) fields."""
         return tuple(f.name for f in fields(cls) if f.name not in cls.SHARED)
 
-    def index(self, idx) -> "Belief":
+    def index(self, idx) -> Belief:
         """The belief of a subset of trajectories (``idx`` indexes the batch dimension)."""
         return replace(self, **{n: getattr(self, n)[idx] for n in self.per_trajectory()})
 
-    def put(self, rows: torch.Tensor, other: "Belief") -> "Belief":
+    def put(self, rows: torch.Tensor, other: Belief) -> Belief:
         """A copy with the trajectories ``rows (R,)`` replaced by those of ``other`` (``R`` trajectories)."""
-        return replace(self, **{n: getattr(self, n).index_put((rows,), getattr(other, n))
-                                for n in self.per_trajectory()})
+        return replace(
+            self, **{n: getattr(self, n).index_put((rows,), getattr(other, n)) for n in self.per_trajectory()}
+        )
 
 
 def select(cond: torch.Tensor, a: Belief, b: Belief) -> Belief:

@@ -11,13 +11,16 @@ import torch
 
 from ..model.control_grid import control_grid, interpolation_weights
 
-__all__ = ['control_grid', 'interpolation_weights', 'control_log_likelihood']
+__all__ = ["control_grid", "interpolation_weights", "control_log_likelihood"]
 
 
-
-
-def control_log_likelihood(log_probs: torch.Tensor, controls: torch.Tensor, omegas: torch.Tensor | None = None,
-                           accels: torch.Tensor | None = None, tolerance: float = 1e-3) -> torch.Tensor:
+def control_log_likelihood(
+    log_probs: torch.Tensor,
+    controls: torch.Tensor,
+    omegas: torch.Tensor | None = None,
+    accels: torch.Tensor | None = None,
+    tolerance: float = 1e-3,
+) -> torch.Tensor:
     """Log-likelihood of observed controls under discrete log-probabilities.
 
     Args:
@@ -37,8 +40,9 @@ def control_log_likelihood(log_probs: torch.Tensor, controls: torch.Tensor, omeg
         if tuple(controls.shape) != (B,):
             raise ValueError(f"control indices must have shape ({B},), got {tuple(controls.shape)}")
         if ((controls < 0) | (controls >= U)).any():
-            raise ValueError(f"control indices must lie in [0, {U}), got values in "
-                             f"[{int(controls.min())}, {int(controls.max())}]")
+            raise ValueError(
+                f"control indices must lie in [0, {U}), got values in [{int(controls.min())}, {int(controls.max())}]"
+            )
         idx = controls.to(torch.int64).reshape((B,) + (1,) * len(mid) + (1,)).expand(B, *mid, 1)
         return torch.gather(log_probs, -1, idx).squeeze(-1)
     if tuple(controls.shape) != (B, 2):

@@ -108,7 +108,7 @@ from .proposals import ProposalConfig, _cover_index, motion_set, redraw_set
 from .resampling import effective_sample_size, resample_belief
 from .rng import TrajectoryRNG, _check_generator, _normal, _uniform
 
-__all__ = ['FilterConfig', 'IntentFilter', 'FilterRun', 'run_filter', 'check_track_batch']
+__all__ = ["FilterConfig", "IntentFilter", "FilterRun", "run_filter", "check_track_batch"]
 
 
 # -- configuration -------------------------------------------------------------
@@ -178,8 +178,10 @@ class FilterConfig:
             raise ValueError(f"betas must be a non-empty tuple of finite values >= 0, got {self.betas}")
         if len(self.gammas) < 1 or any(not 0 < g <= 1 for g in self.gammas):
             raise ValueError(f"gammas must be a non-empty tuple of values in (0, 1], got {self.gammas}")
-        for name, prior, grid in (("beta_prior", self.beta_prior, self.betas),
-                                  ("gamma_prior", self.gamma_prior, self.gammas)):
+        for name, prior, grid in (
+            ("beta_prior", self.beta_prior, self.betas),
+            ("gamma_prior", self.gamma_prior, self.gammas),
+        ):
             if prior is not None:
                 if len(prior) != len(grid):
                     raise ValueError(f"{name} needs {len(grid)} values, got {len(prior)}")
@@ -207,10 +209,12 @@ class FilterConfig:
 
     def log_prior(self, dtype=torch.float32, device=None) -> torch.Tensor:
         """``(Nb, Ng)`` normalized log prior over ``(beta, gamma)`` (independent factors)."""
-        pb = torch.tensor(self.beta_prior if self.beta_prior is not None else [1.0] * len(self.betas),
-                          dtype=dtype, device=device)
-        pg = torch.tensor(self.gamma_prior if self.gamma_prior is not None else [1.0] * len(self.gammas),
-                          dtype=dtype, device=device)
+        pb = torch.tensor(
+            self.beta_prior if self.beta_prior is not None else [1.0] * len(self.betas), dtype=dtype, device=device
+        )
+        pg = torch.tensor(
+            self.gamma_prior if self.gamma_prior is not None else [1.0] * len(self.gammas), dtype=dtype, device=device
+        )
         lp = torch.log(pb / pb.sum())[:, None] + torch.log(pg / pg.sum())[None, :]
         return lp - torch.logsumexp(lp.reshape(-1), 0)
 
@@ -250,8 +254,14 @@ class IntentFilter(torch.nn.Module):
         lp = self.config.log_prior(dtype, device) - math.log(G)
         return lp.expand(B, G, *lp.shape).clone()
 
-    def spread_goals(self, states: torch.Tensor, G: int, gen, heading_std: torch.Tensor | None = None,
-                     scene_goals: torch.Tensor | None = None) -> torch.Tensor:
+    def spread_goals(
+        self,
+        states: torch.Tensor,
+        G: int,
+        gen,
+        heading_std: torch.Tensor | None = None,
+        scene_goals: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """``(B, G, 3)`` particles proposed around ``states (B, 4)``, with jitter: the motion set
         (``heading_std (B,)`` rad: the tracker's heading uncertainty), the scene prior
         (``scene_goals (K, 3)``, cycled) and the spread-out rings, in the shares of
@@ -261,8 +271,16 @@ class IntentFilter(torch.nn.Module):
         n_m, n_s, n_r = cfg.proposals.counts(G, scene_goals is not None)
         parts = []
         if n_m:
-            parts.append(motion_set(states, n_m, cfg.proposals.distances, cfg.proposals.bearing_std, heading_std,
-                                    cfg.proposals.heading_offsets))
+            parts.append(
+                motion_set(
+                    states,
+                    n_m,
+                    cfg.proposals.distances,
+                    cfg.proposals.bearing_std,
+                    heading_std,
+                    cfg.proposals.heading_offsets,
+                )
+            )
         if n_s:
             sg = scene_goals.to(dtype=states.dtype, device=states.device)
             parts.append(sg[torch.arange(n_s, device=states.device) % sg.shape[0]].expand(B, n_s, 3))
@@ -275,8 +293,14 @@ class IntentFilter(torch.nn.Module):
             goals = goals + _normal(gen, B, (G, 3), states.dtype, states.device) * jit
         return torch.cat([goals[..., :2], wrap_angle(goals[..., 2:])], -1)
 
-    def init(self, states: torch.Tensor, generator=None, goal_candidates: torch.Tensor | None = None,
-             heading_std: torch.Tensor | None = None, scene_goals: torch.Tensor | None = None) -> Belief:
+    def init(
+        self,
+        states: torch.Tensor,
+        generator=None,
+        goal_candidates: torch.Tensor | None = None,
+        heading_std: torch.Tensor | None = None,
+        scene_goals: torch.Tensor | None = None,
+    ) -> Belief:
         """The initial belief of ``B`` people.
 
         Args:
@@ -309,19 +333,28 @@ class IntentFilter(torch.nn.Module):
             G = gc.shape[1]
             goals = torch.cat([gc[..., :2], wrap_angle(gc[..., 2:])], -1).clone()
         cfg = self.config
-        return Belief(goals=goals, log_w=self.prior_log_w(B, G, dtype, device),
-                      betas=torch.tensor(cfg.betas, dtype=dtype, device=device),
-                      gammas=torch.tensor(cfg.gammas, dtype=dtype, device=device),
-                      zeta=torch.zeros(B, dtype=dtype, device=device),
-                      redraws=torch.zeros(B, dtype=torch.int64, device=device),
-                      resamples=torch.zeros(B, dtype=torch.int64, device=device),
-                      **(empty_window(B, cfg.moves.window, self.num_controls, dtype, device)
-                         if cfg.moves.enabled else {}))
+        return Belief(
+            goals=goals,
+            log_w=self.prior_log_w(B, G, dtype, device),
+            betas=torch.tensor(cfg.betas, dtype=dtype, device=device),
+            gammas=torch.tensor(cfg.gammas, dtype=dtype, device=device),
+            zeta=torch.zeros(B, dtype=dtype, device=device),
+            redraws=torch.zeros(B, dtype=torch.int64, device=device),
+            resamples=torch.zeros(B, dtype=torch.int64, device=device),
+            **(empty_window(B, cfg.moves.window, self.num_controls, dtype, device) if cfg.moves.enabled else {}),
+        )
 
     # -- one step ------------------------------------------------------------------
-    def update(self, belief: Belief, states: torch.Tensor, controls: torch.Tensor,
-               mask: torch.Tensor | None = None, generator=None, heading_std: torch.Tensor | None = None,
-               scene_goals: torch.Tensor | None = None) -> Belief:
+    def update(
+        self,
+        belief: Belief,
+        states: torch.Tensor,
+        controls: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        generator=None,
+        heading_std: torch.Tensor | None = None,
+        scene_goals: torch.Tensor | None = None,
+    ) -> Belief:
         """Condition the belief on one observed control and move the goal particles.
 
         Args:
@@ -355,8 +388,10 @@ class IntentFilter(torch.nn.Module):
         if mask is None:
             mask = torch.ones(B, dtype=torch.bool, device=device)
         if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (B,):
-            raise ValueError(f"mask must be a ({B},) bool tensor, got "
-                             f"{tuple(getattr(mask, 'shape', ()))} {getattr(mask, 'dtype', type(mask).__name__)}")
+            raise ValueError(
+                f"mask must be a ({B},) bool tensor, got "
+                f"{tuple(getattr(mask, 'shape', ()))} {getattr(mask, 'dtype', type(mask).__name__)}"
+            )
         mask = mask.to(device)
         if B == 0:  # an empty batch: nothing to update
             return belief
@@ -377,8 +412,9 @@ class IntentFilter(torch.nn.Module):
         betas = belief.betas.to(dtype)
         # the habit prior's row log p0(u | speed, previous control), one per trajectory (None without one)
         lp0 = self.policy.habit_log_prior(states, belief.last_control.to(dtype))
-        terms = filter_terms(self.policy, states, belief.goals, betas, belief.gammas, belief.log_w, idx, wts.log(),
-                             log_prior=lp0)
+        terms = filter_terms(
+            self.policy, states, belief.goals, betas, belief.gammas, belief.log_w, idx, wts.log(), log_prior=lp0
+        )
         log_w, pbar, ess = terms if terms is not None else self._terms(belief, states, betas, idx, wts, lp0)
         pbar_obs = (pbar.gather(-1, idx) * wts).sum(-1)
         zeta_now = (1.0 - pbar_obs / pbar.amax(-1)).clamp(0.0, 1.0)
@@ -399,12 +435,14 @@ class IntentFilter(torch.nn.Module):
         # resample-move: the resampled rows' particles move by Metropolis-Hastings over the window
         if mv.enabled:
             noise = _normal(gen, B, (mv.sweeps, G, 3), dtype, device)  # drawn every step: streams do not
-            unif = _uniform(gen, B, (mv.sweeps, G), dtype, device)    # depend on which rows resampled
+            unif = _uniform(gen, B, (mv.sweeps, G), dtype, device)  # depend on which rows resampled
             go = (need | mv.always) & mask
             if bool(go.any()):
                 rows = go.nonzero().squeeze(1)
-                new = new.put(rows, move_goals(self.policy, new.index(rows), states[rows], mv, noise[rows],
-                                               unif[rows], scene_goals))
+                new = new.put(
+                    rows,
+                    move_goals(self.policy, new.index(rows), states[rows], mv, noise[rows], unif[rows], scene_goals),
+                )
         # renewal: the least probable particles become motion proposals at the current state
         n_ref = int(round(cfg.proposals.refresh_fraction * G))
         if n_ref > 0:
@@ -419,9 +457,13 @@ class IntentFilter(torch.nn.Module):
         if math.isfinite(cfg.zeta_threshold):
             redraw = (zeta > cfg.zeta_threshold) & mask
             if bool(redraw.any()):
-                fresh = replace(new, goals=self.spread_goals(states, G, gen, heading_std, scene_goals),
-                                log_w=self.prior_log_w(B, G, dtype, device),
-                                zeta=torch.zeros_like(zeta), redraws=belief.redraws + 1)
+                fresh = replace(
+                    new,
+                    goals=self.spread_goals(states, G, gen, heading_std, scene_goals),
+                    log_w=self.prior_log_w(B, G, dtype, device),
+                    zeta=torch.zeros_like(zeta),
+                    redraws=belief.redraws + 1,
+                )
                 if mv.enabled:  # the prior holds no evidence, so neither may the window the moves read
                     fresh = replace(fresh, window_valid=torch.zeros_like(fresh.window_valid))
                 new = select(redraw, fresh, new)
@@ -439,8 +481,9 @@ class IntentFilter(torch.nn.Module):
         log_m = torch.logsumexp(belief.log_w, dim=(2, 3))  # (B, G)
         idx = torch.argsort(log_m, dim=1, stable=True)[:, :n]  # the least probable first
         mass = torch.logsumexp(log_m.gather(1, idx), dim=1)  # (B,) their total, in log
-        fresh = motion_set(states, n, cfg.proposals.distances, cfg.proposals.bearing_std, heading_std,
-                           cfg.proposals.heading_offsets)  # (B, n, 3)
+        fresh = motion_set(
+            states, n, cfg.proposals.distances, cfg.proposals.bearing_std, heading_std, cfg.proposals.heading_offsets
+        )  # (B, n, 3)
         goals = belief.goals.scatter(1, idx[..., None].expand(B, n, 3), fresh)
         lp = self.config.log_prior(belief.log_w.dtype, belief.log_w.device)  # (Nb, Ng)
         cond = lp[None, None].expand(B, n, *lp.shape)
@@ -473,8 +516,9 @@ class IntentFilter(torch.nn.Module):
         # everything below runs hypothesis-major, (Nb, Ng, B, G, ...): the per-(beta, gamma)
         # factors broadcast over whole contiguous blocks. Unnormalized probabilities exp(beta A),
         # written into a buffer kept between steps (no fresh pages for the largest tensor):
-        p = torch.mul(adv.unsqueeze(0), betas.reshape(Nb, 1, 1, 1, 1),
-                      out=self._workspace("p", (Nb, Ng, B, G, U), dtype, device))
+        p = torch.mul(
+            adv.unsqueeze(0), betas.reshape(Nb, 1, 1, 1, 1), out=self._workspace("p", (Nb, Ng, B, G, U), dtype, device)
+        )
         if log_prior is not None:  # p0(u) exp(beta A)
             p.add_(log_prior.to(dtype).reshape(1, 1, B, 1, U))
         p.exp_()
@@ -568,7 +612,9 @@ def check_track_batch(states: torch.Tensor, controls: torch.Tensor, min_states: 
         raise ValueError(f"states must be floating point, got {states.dtype}")
     B, T = states.shape[:2]
     if T < min_states:
-        raise ValueError(f"states needs at least {min_states} time step(s)" + (" (one control)" if min_states == 2 else ""))
+        raise ValueError(
+            f"states needs at least {min_states} time step(s)" + (" (one control)" if min_states == 2 else "")
+        )
     if not isinstance(controls, torch.Tensor):
         raise TypeError(f"controls must be a torch.Tensor, got {type(controls).__name__}")
     if controls.dim() < 1 or controls.shape[0] != B:
@@ -576,8 +622,10 @@ def check_track_batch(states: torch.Tensor, controls: torch.Tensor, min_states: 
     cont = controls.is_floating_point()
     expect = (B, T - 1, 2) if cont else (B, T - 1)
     if tuple(controls.shape) != expect:
-        raise ValueError(f"controls must be {expect} for states of shape {tuple(states.shape)} "
-                         f"({'continuous (omega, a)' if cont else 'indices'}), got {tuple(controls.shape)}")
+        raise ValueError(
+            f"controls must be {expect} for states of shape {tuple(states.shape)} "
+            f"({'continuous (omega, a)' if cont else 'indices'}), got {tuple(controls.shape)}"
+        )
     return B, T, cont
 
 
@@ -590,9 +638,15 @@ def _check_batch_states(states, name):
 def _check_scene(scene_goals):
     if scene_goals is None:
         return None
-    if not isinstance(scene_goals, torch.Tensor) or scene_goals.dim() != 2 or scene_goals.shape[-1] != 3 \
-            or scene_goals.shape[0] < 1:
-        raise ValueError(f"scene_goals must be a (K, 3) tensor of goal poses, got {tuple(getattr(scene_goals, 'shape', ()))}")
+    if (
+        not isinstance(scene_goals, torch.Tensor)
+        or scene_goals.dim() != 2
+        or scene_goals.shape[-1] != 3
+        or scene_goals.shape[0] < 1
+    ):
+        raise ValueError(
+            f"scene_goals must be a (K, 3) tensor of goal poses, got {tuple(getattr(scene_goals, 'shape', ()))}"
+        )
     check_states(scene_goals, "scene_goals", 3)
     return scene_goals
 
@@ -635,23 +689,32 @@ def _state_mask(mask, B: int, T: int, device) -> torch.Tensor:
     mask = mask.to(device)
     if mask.dtype == torch.bool:
         if tuple(mask.shape) != (B, T):
-            raise ValueError(f"mask must be ({B}, {T}) bool (valid states) or ({B},) lengths, got "
-                             f"{tuple(mask.shape)}")
+            raise ValueError(f"mask must be ({B}, {T}) bool (valid states) or ({B},) lengths, got {tuple(mask.shape)}")
         if not bool(mask[:, 0].all()):
             raise ValueError("every trajectory's first state must be valid (mask[:, 0] all true)")
         return mask
     if mask.is_floating_point() or tuple(mask.shape) != (B,):
-        raise ValueError(f"lengths must be a ({B},) integer tensor of valid-state counts, got "
-                         f"{tuple(mask.shape)} {mask.dtype}")
+        raise ValueError(
+            f"lengths must be a ({B},) integer tensor of valid-state counts, got {tuple(mask.shape)} {mask.dtype}"
+        )
     if ((mask < 1) | (mask > T)).any():
         raise ValueError(f"lengths (numbers of valid states) must lie in [1, {T}]")
     return torch.arange(T, device=device)[None, :] < mask[:, None]
 
 
-def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None = None,
-               config: FilterConfig = FilterConfig(), generator=None, record: bool = True,
-               record_beliefs: bool = False, goal_candidates: torch.Tensor | None = None,
-               progress: bool = False, scene_goals: torch.Tensor | None = None) -> FilterRun:
+def run_filter(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    config: FilterConfig = FilterConfig(),
+    generator=None,
+    record: bool = True,
+    record_beliefs: bool = False,
+    goal_candidates: torch.Tensor | None = None,
+    progress: bool = False,
+    scene_goals: torch.Tensor | None = None,
+) -> FilterRun:
     """Run the filter over whole trajectories, looping over time only.
 
     Args:
@@ -711,6 +774,7 @@ def run_filter(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch
     steps = range(T - 1)
     if progress:
         from ..utils.progress import progress_bar
+
         steps = progress_bar(steps, desc="filter", unit="step")
     with torch.no_grad():
         for t in steps:

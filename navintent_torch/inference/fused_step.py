@@ -26,12 +26,19 @@ def _fused_table(policy):
     """The TTR table of ``policy`` when the fused Bayes step computes its policy's numbers (the TTR
     policy itself over a product control set, the table's own look-up), else ``None``."""
     cls = type(policy)
-    if (not isinstance(policy, BoltzmannPolicy) or cls.advantages is not BoltzmannPolicy.advantages
-            or cls.advantages_grid is not BoltzmannPolicy.advantages_grid):
+    if (
+        not isinstance(policy, BoltzmannPolicy)
+        or cls.advantages is not BoltzmannPolicy.advantages
+        or cls.advantages_grid is not BoltzmannPolicy.advantages_grid
+    ):
         return None
     q = policy.q
-    if (not isinstance(q, QFunction) or type(q).ttr_next is not QFunction.ttr_next
-            or type(q)._ttr_successors is not QFunction._ttr_successors or not q._product):
+    if (
+        not isinstance(q, QFunction)
+        or type(q).ttr_next is not QFunction.ttr_next
+        or type(q)._ttr_successors is not QFunction._ttr_successors
+        or not q._product
+    ):
         return None
     table = q.table
     if not table.kernel_available():
@@ -45,8 +52,17 @@ def filter_terms_available(policy) -> bool:
     return _fused_table(policy) is not None
 
 
-def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
-                 log_w: torch.Tensor, idx: torch.Tensor, log_wc: torch.Tensor, log_prior: torch.Tensor | None = None):
+def filter_terms(
+    policy,
+    states: torch.Tensor,
+    goals: torch.Tensor,
+    betas: torch.Tensor,
+    gammas: torch.Tensor,
+    log_w: torch.Tensor,
+    idx: torch.Tensor,
+    log_wc: torch.Tensor,
+    log_prior: torch.Tensor | None = None,
+):
     """The Bayes step of one filter update in one fused pass, or ``None`` where the kernel does
     not apply (see the module docstring).
 
@@ -75,8 +91,11 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
     if table is None:
         return None
     tensors = (states, goals, log_w, log_wc) + (() if log_prior is None else (log_prior,))
-    if (any(t.device.type != "cpu" or t.dtype != table.values.dtype for t in tensors) or idx.device.type != "cpu"
-            or (torch.is_grad_enabled() and table.values.requires_grad)):
+    if (
+        any(t.device.type != "cpu" or t.dtype != table.values.dtype for t in tensors)
+        or idx.device.type != "cpu"
+        or (torch.is_grad_enabled() and table.values.requires_grad)
+    ):
         return None
     check_states(states, "states", 4)
     check_states(goals, "goals", 3)
@@ -84,9 +103,21 @@ def filter_terms(policy, states: torch.Tensor, goals: torch.Tensor, betas: torch
     betas = _check_beta(torch.as_tensor(betas).detach().to("cpu", torch.float64).reshape(-1))
     gammas = _check_gamma(torch.as_tensor(gammas).detach().to("cpu", torch.float64).reshape(-1))
     return kernel_ops.filter_terms(
-        table.xy_major(), table.kernel_geometry(), states, goals, q._omegas.detach().to(torch.float64),
-        q._accels.detach().to(torch.float64), betas, gammas, log_w, idx, log_wc, float(q.h), float(V_MAX),
-        log_prior=log_prior)
+        table.xy_major(),
+        table.kernel_geometry(),
+        states,
+        goals,
+        q._omegas.detach().to(torch.float64),
+        q._accels.detach().to(torch.float64),
+        betas,
+        gammas,
+        log_w,
+        idx,
+        log_wc,
+        float(q.h),
+        float(V_MAX),
+        log_prior=log_prior,
+    )
 
 
 def pf_step_table(policy, z: torch.Tensor):
@@ -104,8 +135,17 @@ def pf_step_table(policy, z: torch.Tensor):
     return table
 
 
-def pf_step(policy, table, z: torch.Tensor, gamma: torch.Tensor, beta: torch.Tensor, draws: torch.Tensor,
-            jitter: torch.Tensor | None, lp_rows: torch.Tensor | None, prev: torch.Tensor | None):
+def pf_step(
+    policy,
+    table,
+    z: torch.Tensor,
+    gamma: torch.Tensor,
+    beta: torch.Tensor,
+    draws: torch.Tensor,
+    jitter: torch.Tensor | None,
+    lp_rows: torch.Tensor | None,
+    prev: torch.Tensor | None,
+):
     """One fused forecast step of particles ``z (..., 4)`` (goal frames): ``(z_next (..., 4), u (...))``.
 
     ``gamma``, ``beta``, ``draws`` are ``(...)``; ``jitter`` ``(..., 2)`` or ``None``; the habit
@@ -123,7 +163,21 @@ def pf_step(policy, table, z: torch.Tensor, gamma: torch.Tensor, beta: torch.Ten
             table_lp = habit.log_table.detach().to(torch.float64)
             edges = habit.speed_edges.detach().to(torch.float64)
             pv = prev.reshape(-1)
-    zn, u = kernel_ops.pf_step(table.xy_major(), table.kernel_geometry(), z.reshape(-1, 4), gamma.reshape(-1),
-                               beta.reshape(-1), q._omegas.detach(), q._accels.detach(), draws.reshape(-1), float(q.h),
-                               float(V_MAX), None if jitter is None else jitter.reshape(-1, 2), rows, table_lp, edges, pv)
+    zn, u = kernel_ops.pf_step(
+        table.xy_major(),
+        table.kernel_geometry(),
+        z.reshape(-1, 4),
+        gamma.reshape(-1),
+        beta.reshape(-1),
+        q._omegas.detach(),
+        q._accels.detach(),
+        draws.reshape(-1),
+        float(q.h),
+        float(V_MAX),
+        None if jitter is None else jitter.reshape(-1, 2),
+        rows,
+        table_lp,
+        edges,
+        pv,
+    )
     return zn.reshape(*lead, 4), u.reshape(lead)

@@ -51,8 +51,10 @@ def last_step_states(states: torch.Tensor, recent_xy: torch.Tensor, dt: float) -
         over ``dt``; the tracker's state where either position is a missed measurement (NaN).
     """
     if recent_xy.shape != (states.shape[0], 2, 2):
-        raise ValueError(f"recent_xy must be ({states.shape[0]}, 2, 2): the last two measured positions of "
-                         f"each person, got {tuple(recent_xy.shape)}")
+        raise ValueError(
+            f"recent_xy must be ({states.shape[0]}, 2, 2): the last two measured positions of "
+            f"each person, got {tuple(recent_xy.shape)}"
+        )
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
     if bool(torch.isinf(recent_xy).any()):
@@ -137,8 +139,11 @@ class ForecastConfig:
     def __post_init__(self):
         if not isinstance(self.noise_bank, NoiseBankSettings):
             raise ValueError(f"noise_bank must be a NoiseBankSettings, got {type(self.noise_bank).__name__}")
-        if isinstance(self.bank_accel_scale, bool) or not isinstance(self.bank_accel_scale, (int, float)) \
-                or not (self.bank_accel_scale >= 0 and math.isfinite(self.bank_accel_scale)):
+        if (
+            isinstance(self.bank_accel_scale, bool)
+            or not isinstance(self.bank_accel_scale, (int, float))
+            or not (self.bank_accel_scale >= 0 and math.isfinite(self.bank_accel_scale))
+        ):
             raise ValueError(f"bank_accel_scale must be a finite number >= 0, got {self.bank_accel_scale!r}")
         if not isinstance(self.cell_jitter, bool):
             raise ValueError(f"cell_jitter must be a bool, got {self.cell_jitter!r}")
@@ -151,8 +156,10 @@ class ForecastConfig:
         if len(self.control_jitter) != 2 or any(not (x >= 0 and math.isfinite(x)) for x in self.control_jitter):
             raise ValueError(f"control_jitter must be two finite values >= 0, got {self.control_jitter}")
         if not 0.0 <= self.tail_fraction < 1.0 or not (self.tail_scale > 0 and math.isfinite(self.tail_scale)):
-            raise ValueError(f"tail_fraction must lie in [0, 1) and tail_scale be positive and finite, got "
-                             f"{self.tail_fraction}, {self.tail_scale}")
+            raise ValueError(
+                f"tail_fraction must lie in [0, 1) and tail_scale be positive and finite, got "
+                f"{self.tail_fraction}, {self.tail_scale}"
+            )
         if isinstance(self.n_particles, bool) or not isinstance(self.n_particles, int) or self.n_particles < 1:
             raise ValueError(f"n_particles must be a positive int, got {self.n_particles!r}")
         if not (self.state_noise_scale > 0 and math.isfinite(self.state_noise_scale)):
@@ -172,8 +179,14 @@ class HumanModel(torch.nn.Module):
         info: free-form provenance (what it was fitted on, ...), JSON-serialisable.
     """
 
-    def __init__(self, policy, filter_config: FilterConfig = FilterConfig(),
-                 forecast: ForecastConfig = ForecastConfig(), name: str = "custom", info: dict | None = None):
+    def __init__(
+        self,
+        policy,
+        filter_config: FilterConfig = FilterConfig(),
+        forecast: ForecastConfig = ForecastConfig(),
+        name: str = "custom",
+        info: dict | None = None,
+    ):
         super().__init__()
         if not isinstance(forecast, ForecastConfig):
             raise TypeError(f"forecast must be a ForecastConfig, got {type(forecast).__name__}")
@@ -183,12 +196,13 @@ class HumanModel(torch.nn.Module):
         self.info = dict(info or {})
 
     @classmethod
-    def thesis(cls, table=None, h: float = DEFAULT_H) -> "HumanModel":
+    def thesis(cls, table=None, h: float = DEFAULT_H) -> HumanModel:
         """The thesis's model on ``table`` (default: :func:`~navintent_torch.model.ttr.load_or_build`'s
         default table) with step ``h`` (s)."""
         from ..model.policy import BoltzmannPolicy
         from ..model.ttr import load_or_build
         from ..model.value import QFunction
+
         table = load_or_build() if table is None else table
         return cls(BoltzmannPolicy(QFunction(table, h=h)), FilterConfig(), ForecastConfig(), name="thesis")
 
@@ -212,32 +226,72 @@ class HumanModel(torch.nn.Module):
         """The model's settings as a JSON-serialisable dict (for ``results.json``)."""
         table = getattr(self.policy.q, "table", None)
         settings = getattr(table, "settings", None)
-        return {"name": self.name, "policy": type(self.policy).__name__, "h": self.h,
-                "table_key": settings.key() if settings is not None else None,
-                "filter": asdict(self.config), "forecast": asdict(self.forecast), "info": self.info}
+        return {
+            "name": self.name,
+            "policy": type(self.policy).__name__,
+            "h": self.h,
+            "table_key": settings.key() if settings is not None else None,
+            "filter": asdict(self.config),
+            "forecast": asdict(self.forecast),
+            "info": self.info,
+        }
 
     # -- inference -----------------------------------------------------------------------------
-    def init(self, states: torch.Tensor, generator=None, goal_candidates: torch.Tensor | None = None,
-             state_std: torch.Tensor | None = None, scene_goals: torch.Tensor | None = None) -> Belief:
+    def init(
+        self,
+        states: torch.Tensor,
+        generator=None,
+        goal_candidates: torch.Tensor | None = None,
+        state_std: torch.Tensor | None = None,
+        scene_goals: torch.Tensor | None = None,
+    ) -> Belief:
         """The initial belief of ``B`` people at ``states (B, 4)`` (m, m, rad, m/s); ``state_std (B, 4)``
         the tracker's uncertainty (its heading part spreads the motion proposals), ``scene_goals
         (K, 3)`` an optional user-supplied scene prior; see :meth:`IntentFilter.init
         <navintent_torch.inference.filter.IntentFilter.init>`."""
-        return self.filter.init(states, generator=generator, goal_candidates=goal_candidates,
-                                heading_std=None if state_std is None else state_std[:, 2], scene_goals=scene_goals)
+        return self.filter.init(
+            states,
+            generator=generator,
+            goal_candidates=goal_candidates,
+            heading_std=None if state_std is None else state_std[:, 2],
+            scene_goals=scene_goals,
+        )
 
-    def update(self, belief: Belief, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None = None,
-               generator=None, state_std: torch.Tensor | None = None, scene_goals: torch.Tensor | None = None) -> Belief:
+    def update(
+        self,
+        belief: Belief,
+        states: torch.Tensor,
+        controls: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        generator=None,
+        state_std: torch.Tensor | None = None,
+        scene_goals: torch.Tensor | None = None,
+    ) -> Belief:
         """Condition ``belief`` on the controls ``(B, 2)`` (rad/s, m/s^2) taken from ``states (B, 4)``;
         ``state_std`` and ``scene_goals`` as in :meth:`init` (for re-drawn particles); see
         :meth:`IntentFilter.update <navintent_torch.inference.filter.IntentFilter.update>`."""
-        return self.filter.update(belief, states, controls, mask=mask, generator=generator,
-                                  heading_std=None if state_std is None else state_std[:, 2], scene_goals=scene_goals)
+        return self.filter.update(
+            belief,
+            states,
+            controls,
+            mask=mask,
+            generator=generator,
+            heading_std=None if state_std is None else state_std[:, 2],
+            scene_goals=scene_goals,
+        )
 
-    def predict(self, states: torch.Tensor, belief: Belief, k_steps, generator=None,
-                state_std: torch.Tensor | None = None, n_particles: int | None = None,
-                return_all_steps: bool = True, recent_xy: torch.Tensor | None = None,
-                recent_dt: float | None = None):
+    def predict(
+        self,
+        states: torch.Tensor,
+        belief: Belief,
+        k_steps,
+        generator=None,
+        state_std: torch.Tensor | None = None,
+        n_particles: int | None = None,
+        return_all_steps: bool = True,
+        recent_xy: torch.Tensor | None = None,
+        recent_dt: float | None = None,
+    ):
         """Particle forecast ``k`` steps of ``h`` s ahead of ``states (B, 4)``.
 
         ``state_std (B, 4)`` (m, m, rad, m/s) is the tracker's uncertainty, used (times
@@ -261,14 +315,22 @@ class HumanModel(torch.nn.Module):
         fc = self.forecast
         if fc.start in ("last_step", "noise_bank"):
             if recent_xy is None:
-                raise ValueError(f"this model's forecast starts from the latest measured positions "
-                                 f"(ForecastConfig.start={fc.start!r}): pass recent_xy (B, n, 2), or use a copy "
-                                 f"with start='tracker'")
-            if recent_xy.dim() != 3 or recent_xy.shape[0] != states.shape[0] or recent_xy.shape[2] != 2 \
-                    or recent_xy.shape[1] < (2 if fc.start == "last_step" else 1):
-                raise ValueError(f"recent_xy must be ({states.shape[0]}, n, 2), n >= "
-                                 f"{2 if fc.start == 'last_step' else 1}: the latest measured positions of each "
-                                 f"person, got {tuple(recent_xy.shape)}")
+                raise ValueError(
+                    f"this model's forecast starts from the latest measured positions "
+                    f"(ForecastConfig.start={fc.start!r}): pass recent_xy (B, n, 2), or use a copy "
+                    f"with start='tracker'"
+                )
+            if (
+                recent_xy.dim() != 3
+                or recent_xy.shape[0] != states.shape[0]
+                or recent_xy.shape[2] != 2
+                or recent_xy.shape[1] < (2 if fc.start == "last_step" else 1)
+            ):
+                raise ValueError(
+                    f"recent_xy must be ({states.shape[0]}, n, 2), n >= "
+                    f"{2 if fc.start == 'last_step' else 1}: the latest measured positions of each "
+                    f"person, got {tuple(recent_xy.shape)}"
+                )
         dt = None
         if fc.start != "tracker":
             dt = self.h if recent_dt is None else float(recent_dt)
@@ -280,29 +342,59 @@ class HumanModel(torch.nn.Module):
         sd, starts, accel = None, None, None
         n_seen = None
         if fc.start == "noise_bank":  # measured positions per person in the bank's window (NaN: missed)
-            win = recent_xy[:, -fc.noise_bank.window:]
+            win = recent_xy[:, -fc.noise_bank.window :]
             n_seen = (~torch.isnan(win).any(-1)).sum(1)
             two = n_seen >= 2
             if bool(two.any()) and not bool(two.all()):
-                return self._predict_apart(two, states, belief, k_steps, generator, state_std, n_particles,
-                                           return_all_steps, recent_xy, recent_dt)
+                return self._predict_apart(
+                    two,
+                    states,
+                    belief,
+                    k_steps,
+                    generator,
+                    state_std,
+                    n_particles,
+                    return_all_steps,
+                    recent_xy,
+                    recent_dt,
+                )
         if fc.start == "noise_bank" and bool((n_seen >= 2).all()):  # one position: no velocity, the tracker's start
             generator = _make_generator(generator)  # one stream for the start draws and the forecast
             bank = noise_bank_posterior(recent_xy.to(states.device), dt, fc.noise_bank)
-            starts, j = bank.sample_states(M, generator, scale=fc.state_noise_scale if fc.state_noise else 0.0,
-                                           tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                                           dtype=states.dtype, heading=states[:, 2], return_hypotheses=True)
+            starts, j = bank.sample_states(
+                M,
+                generator,
+                scale=fc.state_noise_scale if fc.state_noise else 0.0,
+                tail_fraction=fc.tail_fraction,
+                tail_scale=fc.tail_scale,
+                dtype=states.dtype,
+                heading=states[:, 2],
+                return_hypotheses=True,
+            )
             if fc.bank_accel_scale > 0:
                 accel = (fc.bank_accel_scale * bank.accel_std[j]).to(states.dtype)  # (B, M)
         elif state_std is not None and fc.state_noise:
             sd = state_std if fc.state_noise_scale == 1.0 else state_std * fc.state_noise_scale
-        return predict_pf(self.policy, states, belief, k_steps, n_particles=M,
-                          generator=generator, return_all_steps=return_all_steps, state_std=sd,
-                          control_jitter=fc.control_jitter, tail_fraction=fc.tail_fraction, tail_scale=fc.tail_scale,
-                          cell_jitter=fc.cell_jitter, start_particles=starts, accel_noise=accel)
+        return predict_pf(
+            self.policy,
+            states,
+            belief,
+            k_steps,
+            n_particles=M,
+            generator=generator,
+            return_all_steps=return_all_steps,
+            state_std=sd,
+            control_jitter=fc.control_jitter,
+            tail_fraction=fc.tail_fraction,
+            tail_scale=fc.tail_scale,
+            cell_jitter=fc.cell_jitter,
+            start_particles=starts,
+            accel_noise=accel,
+        )
 
-    def _predict_apart(self, two, states, belief, k_steps, generator, state_std, n_particles, return_all_steps,
-                       recent_xy, recent_dt):
+    def _predict_apart(
+        self, two, states, belief, k_steps, generator, state_std, n_particles, return_all_steps, recent_xy, recent_dt
+    ):
         """:meth:`predict` of a batch in which only the people ``two (B,)`` have two measured
         positions: those from the bank, the others from the tracker's state, in two calls (each
         group's own streams with a ``TrajectoryRNG``, whose counter then moves on as one call's
@@ -314,10 +406,19 @@ class HumanModel(torch.nn.Module):
         tracker = HumanModel(self.policy, self.config, replace(self.forecast, start="tracker"), name=self.name)
         outs = []
         for g, model, gg in zip(groups, (self, tracker), gens):
-            outs.append(model.predict(states[g], belief.index(g), k_steps, generator=gg,
-                                      state_std=None if state_std is None else state_std[g], n_particles=n_particles,
-                                      return_all_steps=return_all_steps,
-                                      recent_xy=recent_xy[g] if model is self else None, recent_dt=recent_dt))
+            outs.append(
+                model.predict(
+                    states[g],
+                    belief.index(g),
+                    k_steps,
+                    generator=gg,
+                    state_std=None if state_std is None else state_std[g],
+                    n_particles=n_particles,
+                    return_all_steps=return_all_steps,
+                    recent_xy=recent_xy[g] if model is self else None,
+                    recent_dt=recent_dt,
+                )
+            )
         if per and hasattr(gen, "counters"):  # per-row counters (a SlotRNG): each row's own
             for g, gg in zip(groups, gens):
                 gen.counters[g] = gg.counters
@@ -343,4 +444,3 @@ class HumanModel(torch.nn.Module):
 
     def extra_repr(self) -> str:
         return f"name={self.name!r}, h={self.h:g}, n_particles={self.forecast.n_particles}"
-

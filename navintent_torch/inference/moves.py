@@ -47,7 +47,15 @@ import torch
 from ..model.dynamics import wrap_angle
 from .belief import Belief
 
-__all__ = ['MoveConfig', 'CORNERS', 'empty_window', 'push_window', 'window_log_likelihood', 'scene_log_prior', 'move_goals']
+__all__ = [
+    "MoveConfig",
+    "CORNERS",
+    "empty_window",
+    "push_window",
+    "window_log_likelihood",
+    "scene_log_prior",
+    "move_goals",
+]
 
 CORNERS = 4
 """Grid controls kept per observed step: the four bilinear corners of a continuous control."""
@@ -98,15 +106,23 @@ class MoveConfig:
 def empty_window(B: int, window: int, num_controls: int, dtype, device) -> dict:
     """The :class:`~navintent_torch.inference.belief.Belief` window fields of ``B`` trajectories with
     ``window`` empty slots for a policy of ``num_controls`` controls (keyword arguments of ``Belief``)."""
-    return dict(window_states=torch.zeros(B, window, 4, dtype=dtype, device=device),
-                window_controls=torch.zeros(B, window, CORNERS, dtype=torch.int64, device=device),
-                window_log_weights=torch.full((B, window, CORNERS), -math.inf, dtype=dtype, device=device),
-                window_log_prior=torch.zeros(B, window, num_controls, dtype=dtype, device=device),
-                window_valid=torch.zeros(B, window, dtype=torch.bool, device=device))
+    return dict(
+        window_states=torch.zeros(B, window, 4, dtype=dtype, device=device),
+        window_controls=torch.zeros(B, window, CORNERS, dtype=torch.int64, device=device),
+        window_log_weights=torch.full((B, window, CORNERS), -math.inf, dtype=dtype, device=device),
+        window_log_prior=torch.zeros(B, window, num_controls, dtype=dtype, device=device),
+        window_valid=torch.zeros(B, window, dtype=torch.bool, device=device),
+    )
 
 
-def push_window(belief: Belief, states: torch.Tensor, idx: torch.Tensor, log_wts: torch.Tensor,
-                log_prior: torch.Tensor | None, observed: torch.Tensor) -> Belief:
+def push_window(
+    belief: Belief,
+    states: torch.Tensor,
+    idx: torch.Tensor,
+    log_wts: torch.Tensor,
+    log_prior: torch.Tensor | None,
+    observed: torch.Tensor,
+) -> Belief:
     """The belief with one observed step appended to its window (the oldest slot dropped).
 
     Args:
@@ -144,11 +160,14 @@ def push_window(belief: Belief, states: torch.Tensor, idx: torch.Tensor, log_wts
     def shift(old, new):
         return torch.cat([old[:, 1:], new[:, None]], 1)
 
-    return replace(belief, window_states=shift(belief.window_states, states.to(dtype)),
-                   window_controls=shift(belief.window_controls, idx),
-                   window_log_weights=shift(belief.window_log_weights, lw),
-                   window_log_prior=shift(belief.window_log_prior, lp),
-                   window_valid=shift(belief.window_valid, observed.to(torch.bool)))
+    return replace(
+        belief,
+        window_states=shift(belief.window_states, states.to(dtype)),
+        window_controls=shift(belief.window_controls, idx),
+        window_log_weights=shift(belief.window_log_weights, lw),
+        window_log_prior=shift(belief.window_log_prior, lp),
+        window_valid=shift(belief.window_valid, observed.to(torch.bool)),
+    )
 
 
 def window_log_likelihood(policy, belief: Belief, goals: torch.Tensor) -> torch.Tensor:
@@ -182,11 +201,18 @@ def scene_log_prior(goals: torch.Tensor, scene_goals: torch.Tensor | None, bandw
         return goals.new_zeros(goals.shape[:2])
     sg = scene_goals[:, :2].to(goals)
     d2 = ((goals[..., None, :2] - sg) ** 2).sum(-1)  # (B, G, K)
-    return torch.logsumexp(-0.5 * d2 / bandwidth ** 2, -1)
+    return torch.logsumexp(-0.5 * d2 / bandwidth**2, -1)
 
 
-def move_goals(policy, belief: Belief, states: torch.Tensor, config: MoveConfig, noise: torch.Tensor,
-               uniforms: torch.Tensor, scene_goals: torch.Tensor | None = None) -> Belief:
+def move_goals(
+    policy,
+    belief: Belief,
+    states: torch.Tensor,
+    config: MoveConfig,
+    noise: torch.Tensor,
+    uniforms: torch.Tensor,
+    scene_goals: torch.Tensor | None = None,
+) -> Belief:
     """Metropolis-Hastings moves of every goal particle of ``belief`` (see the module docstring).
 
     Args:

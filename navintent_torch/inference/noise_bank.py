@@ -78,8 +78,10 @@ class NoiseBankSettings:
             raise ValueError(f"window must be an int >= 2, got {self.window!r}")
         if self.log_prior is not None:
             if len(self.log_prior) != self.n_hypotheses:
-                raise ValueError(f"log_prior must have {self.n_hypotheses} entries (accel_stds x meas_stds), "
-                                 f"got {len(self.log_prior)}")
+                raise ValueError(
+                    f"log_prior must have {self.n_hypotheses} entries (accel_stds x meas_stds), "
+                    f"got {len(self.log_prior)}"
+                )
             lp = [float(x) for x in self.log_prior]
             if any(math.isnan(x) or x == math.inf for x in lp) or all(x == -math.inf for x in lp):
                 raise ValueError("log_prior must be finite or -inf, and not -inf everywhere")
@@ -138,9 +140,18 @@ class NoiseBankEstimate:
         m = (w * self.mean).sum(1)  # (B, 2 axes, (p, v))
         return m[..., 0], m[..., 1]
 
-    def sample_states(self, n: int, generator=None, scale: float = 1.0, tail_fraction: float = 0.0,
-                      tail_scale: float = 1.0, v_max: float = V_MAX, dtype=None,
-                      heading: torch.Tensor | None = None, return_hypotheses: bool = False):
+    def sample_states(
+        self,
+        n: int,
+        generator=None,
+        scale: float = 1.0,
+        tail_fraction: float = 0.0,
+        tail_scale: float = 1.0,
+        v_max: float = V_MAX,
+        dtype=None,
+        heading: torch.Tensor | None = None,
+        return_hypotheses: bool = False,
+    ):
         """``(B, n, 4)`` start states (x [m], y [m], theta [rad], v [m/s]) drawn from the mixture.
 
         Each draw picks a hypothesis by its posterior (one uniform, inverse CDF), then position and
@@ -160,8 +171,9 @@ class NoiseBankEstimate:
         if not (scale >= 0 and math.isfinite(scale)):
             raise ValueError(f"scale must be finite and >= 0, got {scale}")
         if not 0.0 <= tail_fraction < 1.0 or not (tail_scale > 0 and math.isfinite(tail_scale)):
-            raise ValueError(f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, "
-                             f"{tail_scale}")
+            raise ValueError(
+                f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, {tail_scale}"
+            )
         B, H = self.log_post.shape
         dtype = dtype or self.mean.dtype
         device = self.mean.device
@@ -189,8 +201,9 @@ class NoiseBankEstimate:
         return (out, j) if return_hypotheses else out
 
 
-def noise_bank_posterior(positions: torch.Tensor, dt: float,
-                         settings: NoiseBankSettings = DEFAULT_NOISE_BANK) -> NoiseBankEstimate:
+def noise_bank_posterior(
+    positions: torch.Tensor, dt: float, settings: NoiseBankSettings = DEFAULT_NOISE_BANK
+) -> NoiseBankEstimate:
     """Run the bank over each person's latest positions.
 
     Args:
@@ -218,25 +231,29 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
         raise ValueError(f"dt must be positive and finite, got {dt}")
     if not isinstance(settings, NoiseBankSettings):
         raise TypeError(f"settings must be a NoiseBankSettings, got {type(settings).__name__}")
-    z = positions[:, -settings.window:].double()
+    z = positions[:, -settings.window :].double()
     nan = torch.isnan(z)
     if bool(torch.isinf(z).any()) or bool((nan[..., 0] != nan[..., 1]).any()):
-        raise ValueError("positions has infinite values or a row with only one coordinate NaN (a missed "
-                         "measurement is NaN in both)")
+        raise ValueError(
+            "positions has infinite values or a row with only one coordinate NaN (a missed measurement is NaN in both)"
+        )
     seen = ~nan[..., 0]  # (B, n) measured
     if not bool(seen.any(1).all()):
-        raise ValueError(f"person(s) {(~seen.any(1)).nonzero().squeeze(1).tolist()} have no measured position in the "
-                         f"window of {z.shape[1]}")
+        raise ValueError(
+            f"person(s) {(~seen.any(1)).nonzero().squeeze(1).tolist()} have no measured position in the "
+            f"window of {z.shape[1]}"
+        )
     B, n, _ = z.shape
     dev = z.device
     sa, sr = settings.grid(device=dev)
     H = sa.numel()
     R = sr * sr  # (H,)
     F = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=torch.float64, device=dev)
-    Q = (sa * sa)[:, None, None] * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]],
-                                                dtype=torch.float64, device=dev)  # (H, 2, 2)
+    Q = (sa * sa)[:, None, None] * torch.tensor(
+        [[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]], dtype=torch.float64, device=dev
+    )  # (H, 2, 2)
     P0 = torch.zeros(H, 2, 2, dtype=torch.float64, device=dev)
-    P0[:, 0, 0], P0[:, 1, 1] = R, settings.velocity_std ** 2
+    P0[:, 0, 0], P0[:, 1, 1] = R, settings.velocity_std**2
     zz = torch.where(nan, torch.zeros_like(z), z)
     if bool(seen.all()):
         # every position measured: the covariance and gain do not depend on the person, run once per hypothesis
@@ -264,8 +281,11 @@ def noise_bank_posterior(positions: torch.Tensor, dt: float,
         for k in range(n):  # loop over time
             first = seen[:, k] & ~started
             if bool(first.any()):
-                x = torch.where(first[:, None, None, None], zz[:, None, k, :, None] * torch.tensor(
-                    [1.0, 0.0], dtype=torch.float64, device=dev), x)
+                x = torch.where(
+                    first[:, None, None, None],
+                    zz[:, None, k, :, None] * torch.tensor([1.0, 0.0], dtype=torch.float64, device=dev),
+                    x,
+                )
             go = started  # predict (and update where measured) the people already started
             if bool(go.any()):
                 xp = x @ F.T

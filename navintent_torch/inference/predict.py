@@ -53,8 +53,15 @@ from .fused_step import pf_step, pf_step_table
 from .predictions import ParticlePrediction
 from .rng import TrajectoryRNG
 
-__all__ = ['predict_pf', 'predict_bf', 'occupancy_grid', 'SequencePrediction', 'BF_MAX_STEPS', 'BF_CHUNK_POINTS',
-           'ACCEL_NOISE_MIN_SPEED']
+__all__ = [
+    "predict_pf",
+    "predict_bf",
+    "occupancy_grid",
+    "SequencePrediction",
+    "BF_MAX_STEPS",
+    "BF_CHUNK_POINTS",
+    "ACCEL_NOISE_MIN_SPEED",
+]
 
 
 ACCEL_NOISE_MIN_SPEED = 0.3
@@ -65,7 +72,7 @@ BF_MAX_STEPS = 3
 """Largest horizon (steps) :func:`predict_bf` accepts: ``35^4 = 1.5 M`` sequences per trajectory
 times the hypotheses is past what exact enumeration is for; use :func:`predict_pf`."""
 
-BF_CHUNK_POINTS = 2 ** 19
+BF_CHUNK_POINTS = 2**19
 """TTR look-ups (states x goals x controls) per policy call in :func:`predict_bf`; bounds its memory."""
 
 
@@ -87,6 +94,7 @@ class SequencePrediction(ParticlePrediction):
 # ---------------------------------------------------------------------------
 # input checks
 # ---------------------------------------------------------------------------
+
 
 def _is_int(x) -> bool:
     return isinstance(x, numbers.Integral) and not isinstance(x, bool)
@@ -138,9 +146,11 @@ def _check_inputs(states: torch.Tensor, belief: Belief) -> Belief:
     total = torch.logsumexp(belief.log_w.reshape(B, belief.log_w[0].numel() if B else 1), -1)
     if not (total.abs() <= tol).all():
         bad = int((total.abs() > tol).nonzero()[0])
-        raise ValueError(f"belief.log_w is not normalized: trajectory {bad} has total probability "
-                         f"{float(total[bad].double().exp()):.7g} (log {float(total[bad]):.3g}; the tolerance on the "
-                         f"log is {tol:g})")
+        raise ValueError(
+            f"belief.log_w is not normalized: trajectory {bad} has total probability "
+            f"{float(total[bad].double().exp()):.7g} (log {float(total[bad]):.3g}; the tolerance on the "
+            f"log is {tol:g})"
+        )
     if B and belief.log_w.numel():  # renormalize in log space: the forecasts' weights sum to 1 exactly
         belief = replace(belief, log_w=belief.log_w - total.reshape(B, *([1] * (belief.log_w.dim() - 1))))
     return belief
@@ -151,8 +161,9 @@ def _make_generator(generator) -> torch.Generator | TrajectoryRNG | None:
         return generator
     if _is_int(generator):
         return torch.Generator().manual_seed(int(generator))
-    raise TypeError(f"generator must be a torch.Generator, a TrajectoryRNG, an int seed or None, "
-                    f"got {type(generator).__name__}")
+    raise TypeError(
+        f"generator must be a torch.Generator, a TrajectoryRNG, an int seed or None, got {type(generator).__name__}"
+    )
 
 
 def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -181,13 +192,25 @@ def _inverse_cdf(probs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
 # particle forecast
 # ---------------------------------------------------------------------------
 
+
 @torch.no_grad()
-def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list[int],
-               n_particles: int = 200, generator: torch.Generator | int | None = None,
-               return_all_steps: bool = True, progress: bool = False, state_std: torch.Tensor | None = None,
-               control_jitter: tuple[float, float] | None = None, tail_fraction: float = 0.0,
-               tail_scale: float = 1.0, cell_jitter: bool = False, start_particles: torch.Tensor | None = None,
-               accel_noise: torch.Tensor | None = None):
+def predict_pf(
+    policy,
+    states: torch.Tensor,
+    belief: Belief,
+    k_steps: int | list[int],
+    n_particles: int = 200,
+    generator: torch.Generator | int | None = None,
+    return_all_steps: bool = True,
+    progress: bool = False,
+    state_std: torch.Tensor | None = None,
+    control_jitter: tuple[float, float] | None = None,
+    tail_fraction: float = 0.0,
+    tail_scale: float = 1.0,
+    cell_jitter: bool = False,
+    start_particles: torch.Tensor | None = None,
+    accel_noise: torch.Tensor | None = None,
+):
     """Particle forecast of the states ``k`` steps ahead.
 
     Each of ``M = n_particles`` particles per trajectory draws a joint
@@ -278,14 +301,21 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     if not isinstance(cell_jitter, bool):
         raise ValueError(f"cell_jitter must be a bool, got {cell_jitter!r}")
     if not (0.0 <= tail_fraction < 1.0) or not (tail_scale > 0 and math.isfinite(tail_scale)):
-        raise ValueError(f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, {tail_scale}")
+        raise ValueError(
+            f"tail_fraction must lie in [0, 1) and tail_scale be positive, got {tail_fraction}, {tail_scale}"
+        )
     gen = _make_generator(generator)
     B, M, K = states.shape[0], int(n_particles), steps[-1]
     if accel_noise is not None:
-        if tuple(accel_noise.shape) != (B, M) or not bool(torch.isfinite(accel_noise).all()) \
-                or bool((accel_noise < 0).any()):
-            raise ValueError(f"accel_noise must be a finite, non-negative ({B}, {M}) tensor (m/s^2 per sqrt(s)), "
-                             f"got {tuple(accel_noise.shape)}")
+        if (
+            tuple(accel_noise.shape) != (B, M)
+            or not bool(torch.isfinite(accel_noise).all())
+            or bool((accel_noise < 0).any())
+        ):
+            raise ValueError(
+                f"accel_noise must be a finite, non-negative ({B}, {M}) tensor (m/s^2 per sqrt(s)), "
+                f"got {tuple(accel_noise.shape)}"
+            )
     G, Nb, Ng = belief.log_w.shape[1:]
     dtype, device = states.dtype, states.device
     if B == 0:  # an empty batch: empty forecasts
@@ -316,9 +346,13 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     z = states[:, None, :].expand(B, M, 4)
     if start_particles is not None:
         if state_std is not None:
-            raise ValueError("give state_std or start_particles, not both (the particles' start spread is in their draws)")
+            raise ValueError(
+                "give state_std or start_particles, not both (the particles' start spread is in their draws)"
+            )
         if tuple(start_particles.shape) != (B, M, 4) or not bool(torch.isfinite(start_particles).all()):
-            raise ValueError(f"start_particles must be a finite ({B}, {M}, 4) tensor, got {tuple(start_particles.shape)}")
+            raise ValueError(
+                f"start_particles must be a finite ({B}, {M}, 4) tensor, got {tuple(start_particles.shape)}"
+            )
         sp = start_particles.to(device=device, dtype=dtype)
         z = torch.stack([sp[..., 0], sp[..., 1], wrap_angle(sp[..., 2]), sp[..., 3].clamp(0.0, V_MAX)], -1)
     if state_std is not None:
@@ -344,18 +378,27 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
     draws = noise[:, 1:, :, None].unbind(1)  # K of (B, M, 1)
     jit = None
     if control_jitter is not None:
-        jn = (gen.randn((K, M, 2), dtype=dtype, device=device) if per_trajectory
-              else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device))
+        jn = (
+            gen.randn((K, M, 2), dtype=dtype, device=device)
+            if per_trajectory
+            else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device)
+        )
         jit = (jn * torch.tensor(control_jitter, dtype=dtype, device=device)).unbind(1)  # K of (B, M, 2)
     if cell_jitter:
-        cn = (gen.rand((K, M, 4), dtype=dtype, device=device) if per_trajectory
-              else torch.rand((B, K, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device))
+        cn = (
+            gen.rand((K, M, 4), dtype=dtype, device=device)
+            if per_trajectory
+            else torch.rand((B, K, M, 4), generator=gen, dtype=dtype, device=noise_device).to(device)
+        )
         cj = ((cn[..., 0::2] - cn[..., 1::2]) * grid_spacing(controls)).unbind(1)  # K of (B, M, 2)
         jit = cj if jit is None else tuple(a + b for a, b in zip(jit, cj))
     kick = None
     if accel_noise is not None:
-        an = (gen.randn((K, M, 2), dtype=dtype, device=device) if per_trajectory
-              else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device))
+        an = (
+            gen.randn((K, M, 2), dtype=dtype, device=device)
+            if per_trajectory
+            else torch.randn((B, K, M, 2), generator=gen, dtype=dtype, device=noise_device).to(device)
+        )
         kick = (an * (accel_noise.to(device=device, dtype=dtype) / math.sqrt(h))[:, None, :, None]).unbind(1)
     habit = getattr(policy, "habit", None)
     u = None
@@ -368,8 +411,11 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
             kt = torch.stack([kick[t][..., 0] / z[..., 3].clamp(min=ACCEL_NOISE_MIN_SPEED), kick[t][..., 1]], -1)
             jt = kt if jt is None else jt + kt
         if fused is not None:  # one C++ pass per particle: look-ups, advantages, p0 exp(beta A), draw, step
-            rows = (policy.habit_log_prior(z, belief.last_control.to(dtype)[:, None, :].expand(B, M, 2))
-                    if (habit is not None and u is None) else None)
+            rows = (
+                policy.habit_log_prior(z, belief.last_control.to(dtype)[:, None, :].expand(B, M, 2))
+                if (habit is not None and u is None)
+                else None
+            )
             z, u = pf_step(policy, fused, z.contiguous(), gam64, beta64, draws[t][..., 0], jt, rows, u)
             if t + 1 in steps:
                 kept.append(z)
@@ -377,8 +423,11 @@ def predict_pf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list
         adv = policy.advantages_local(z, gamma) if local else policy.advantages(z, goals, gamma)
         x = torch.mul(adv.to(dtype), beta)  # (B, M, U) log-probabilities up to their normalization
         if habit is not None:  # p0(u | speed, previous control): the belief's last control, then the particle's own
-            lp0 = (policy.habit_log_prior(z, belief.last_control.to(dtype)[:, None, :].expand(B, M, 2)) if u is None
-                   else habit.log_prior_index(z[..., 3], u))
+            lp0 = (
+                policy.habit_log_prior(z, belief.last_control.to(dtype)[:, None, :].expand(B, M, 2))
+                if u is None
+                else habit.log_prior_index(z[..., 3], u)
+            )
             x.add_(lp0.to(dtype))
         p = x.exp_()  # (B, M, U) unnormalized probabilities
         u = _inverse_cdf(p, draws[t]).squeeze(-1)  # (B, M)
@@ -399,15 +448,19 @@ def _has_local_advantages(policy) -> bool:
     overrides only :meth:`~navintent_torch.model.policy.BoltzmannPolicy.advantages` is stepped in
     the world frame)."""
     from ..model.policy import BoltzmannPolicy
+
     cls = type(policy)
     if not isinstance(policy, BoltzmannPolicy):
         return False
-    return (cls.advantages is BoltzmannPolicy.advantages) or (cls.advantages_local is not BoltzmannPolicy.advantages_local)
+    return (cls.advantages is BoltzmannPolicy.advantages) or (
+        cls.advantages_local is not BoltzmannPolicy.advantages_local
+    )
 
 
 # ---------------------------------------------------------------------------
 # brute force
 # ---------------------------------------------------------------------------
+
 
 def _prune(z, lw, marg, seq, log_thresh):
     """Drop the sequences of probability below ``exp(log_thresh)``, keeping the original order.
@@ -431,56 +484,65 @@ def _prune(z, lw, marg, seq, log_thresh):
 
 
 @torch.no_grad()
-def predict_bf(policy, states: torch.Tensor, belief: Belief, k_steps: int | list[int],
-               prune: float = 0.0, return_all_steps: bool = False, chunk_size: int | None = None,
-               progress: bool = False):
+def predict_bf(
+    policy,
+    states: torch.Tensor,
+    belief: Belief,
+    k_steps: int | list[int],
+    prune: float = 0.0,
+    return_all_steps: bool = False,
+    chunk_size: int | None = None,
+    progress: bool = False,
+):
     """Exact prediction by enumerating every control sequence (``k <= 3``).
 
-    Level by level: at level ``t`` each trajectory has ``S_t = U^t`` sequences
-    with deterministic states ``z_t`` and joint log-weights
-    ``log w_h + sum_{s<=t} log P(u_s | z_{s-1}; h)`` for every hypothesis
-    ``h = (goal, beta, gamma)`` (``H = G Nb Ng``). Expanding level ``t`` calls
-    ``policy.log_probs_grid`` on the ``B S_t`` states (in chunks of at most
-    ``BF_CHUNK_POINTS`` TTR look-ups), adds the log-probabilities and steps the
-    dynamics under all ``U`` controls. The probability of a sequence is the
-    ``logsumexp`` over hypotheses; at the last level it is taken chunk by
-    chunk, so the per-hypothesis weights of the ``U^k`` leaves are never stored.
-    See the module docstring for the cost.
+        Level by level: at level ``t`` each trajectory has ``S_t = U^t`` sequences
+        with deterministic states ``z_t`` and joint log-weights
+        ``log w_h + sum_{s<=t} log P(u_s | z_{s-1}; h)`` for every hypothesis
+        ``h = (goal, beta, gamma)`` (``H = G Nb Ng``). Expanding level ``t`` calls
+        ``policy.log_probs_grid`` on the ``B S_t`` states (in chunks of at most
+        ``BF_CHUNK_POINTS`` TTR look-ups), adds the log-probabilities and steps the
+        dynamics under all ``U`` controls. The probability of a sequence is the
+        ``logsumexp`` over hypotheses; at the last level it is taken chunk by
+        chunk, so the per-hypothesis weights of the ``U^k`` leaves are never stored.
+        See the module docstring for the cost.
 
-    Pruning (``prune > 0``): after each level, the sequences of probability
-below ``prune`` are dropped. A prefix's probability bounds those of all its
-extensions, so this is exact: the result at every returned step holds
-exactly the sequences of probability ``>= prune`` (in their original order,
-padded with ``-inf`` weights where trajectories keep different numbers),
-with the weights renormalized to sum to 1. Without pruning the weights are
-not renormalized: they sum to 1 by construction (up to round-off).
+        Pruning (``prune > 0``): after each level, the sequences of probability
+    below ``prune`` are dropped. A prefix's probability bounds those of all its
+    extensions, so this is exact: the result at every returned step holds
+    exactly the sequences of probability ``>= prune`` (in their original order,
+    padded with ``-inf`` weights where trajectories keep different numbers),
+    with the weights renormalized to sum to 1. Without pruning the weights are
+    not renormalized: they sum to 1 by construction (up to round-off).
 
-    Args:
-        policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy`.
-        states: ``(B, 4)`` current states ``(x [m], y [m], theta [rad], v [m/s])``.
-        belief: the joint belief of the ``B`` trajectories.
-        k_steps: a horizon ``1 <= k <= 3`` (steps of ``policy.q.h`` s) or a list of them.
-        prune: probability threshold in ``[0, 1)``; 0 is exact.
-        return_all_steps: return every step ``1..max(k_steps)`` (the tree's levels, no extra cost).
-        chunk_size: states per policy call (default from ``BF_CHUNK_POINTS``).
-        progress: show a progress bar over the policy calls.
+        Args:
+            policy: a :class:`~navintent_torch.model.policy.BoltzmannPolicy`.
+            states: ``(B, 4)`` current states ``(x [m], y [m], theta [rad], v [m/s])``.
+            belief: the joint belief of the ``B`` trajectories.
+            k_steps: a horizon ``1 <= k <= 3`` (steps of ``policy.q.h`` s) or a list of them.
+            prune: probability threshold in ``[0, 1)``; 0 is exact.
+            return_all_steps: return every step ``1..max(k_steps)`` (the tree's levels, no extra cost).
+            chunk_size: states per policy call (default from ``BF_CHUNK_POINTS``).
+            progress: show a progress bar over the policy calls.
 
-    Returns:
-        A :class:`SequencePrediction` (``states (B, M, 4)``, ``log_w (B, M)``,
-        ``sequences (B, M, k)``; ``M = U^k`` without pruning), or a dict of them
-        keyed by step if ``k_steps`` is a list or ``return_all_steps`` is true.
-        Same dtype and device as ``states``.
+        Returns:
+            A :class:`SequencePrediction` (``states (B, M, 4)``, ``log_w (B, M)``,
+            ``sequences (B, M, k)``; ``M = U^k`` without pruning), or a dict of them
+            keyed by step if ``k_steps`` is a list or ``return_all_steps`` is true.
+            Same dtype and device as ``states``.
 
-    Raises:
-        ValueError: ``k > 3``, bad shapes, NaN, or a bad ``prune``.
+        Raises:
+            ValueError: ``k > 3``, bad shapes, NaN, or a bad ``prune``.
     """
     check_policy(policy)
     belief = _check_inputs(states, belief)
     steps, as_dict = _parse_steps(k_steps, return_all_steps)
     K = steps[-1]
     if K > BF_MAX_STEPS:
-        raise ValueError(f"predict_bf enumerates 35^k control sequences and is only for k <= {BF_MAX_STEPS} "
-                         f"steps, got k = {K}; use predict_pf for longer horizons")
+        raise ValueError(
+            f"predict_bf enumerates 35^k control sequences and is only for k <= {BF_MAX_STEPS} "
+            f"steps, got k = {K}; use predict_pf for longer horizons"
+        )
     prune = float(prune)
     if not (0.0 <= prune < 1.0):
         raise ValueError(f"prune must lie in [0, 1), got {prune}")
@@ -493,9 +555,14 @@ not renormalized: they sum to 1 by construction (up to round-off).
     U = controls.shape[0]
     h = policy.q.h
     if B == 0:  # an empty batch: empty forecasts
-        out = {k: SequencePrediction(states=states.new_zeros(0, U ** k, 4), log_w=states.new_zeros(0, U ** k),
-                                     sequences=torch.zeros(0, U ** k, k, dtype=torch.int64, device=device))
-               for k in steps}
+        out = {
+            k: SequencePrediction(
+                states=states.new_zeros(0, U**k, 4),
+                log_w=states.new_zeros(0, U**k),
+                sequences=torch.zeros(0, U**k, k, dtype=torch.int64, device=device),
+            )
+            for k in steps
+        }
         return out if as_dict else out[steps[0]]
     if chunk_size is None:
         chunk_size = max(1, BF_CHUNK_POINTS // (G * U))
@@ -507,7 +574,7 @@ not renormalized: they sum to 1 by construction (up to round-off).
     seq = torch.zeros((B, 1, 0), dtype=torch.int64, device=device)
     u_ids = torch.arange(U, device=device)
     out = {}
-    n_calls = sum(math.ceil(B * U ** t / chunk_size) for t in range(K))  # upper bound with pruning
+    n_calls = sum(math.ceil(B * U**t / chunk_size) for t in range(K))  # upper bound with pruning
     bar = progress_bar(total=n_calls, desc="BF prediction", disable=not progress)
     for t in range(K):
         last = t == K - 1
@@ -517,13 +584,17 @@ not renormalized: they sum to 1 by construction (up to round-off).
         gr = belief.goals[:, None].expand(B, S, G, 3).reshape(rows, G, 3)
         lwr = lw.reshape(rows, H)
         # the habit prior's context: the belief's last control, then each sequence's own last control
-        prev = (belief.last_control.to(dtype)[:, None, :].expand(B, S, 2).reshape(rows, 2) if t == 0
-                else seq[:, :, -1].reshape(rows))
+        prev = (
+            belief.last_control.to(dtype)[:, None, :].expand(B, S, 2).reshape(rows, 2)
+            if t == 0
+            else seq[:, :, -1].reshape(rows)
+        )
         pieces = []
         for c0 in range(0, rows, chunk_size):
             c1 = min(rows, c0 + chunk_size)
-            lp = policy.log_probs_grid(zr[c0:c1], gr[c0:c1], belief.betas, belief.gammas,
-                                       prev_controls=prev[c0:c1])  # (c, G, Nb, Ng, U)
+            lp = policy.log_probs_grid(
+                zr[c0:c1], gr[c0:c1], belief.betas, belief.gammas, prev_controls=prev[c0:c1]
+            )  # (c, G, Nb, Ng, U)
             joint = lwr[c0:c1, :, None] + lp.reshape(c1 - c0, H, U).to(dtype)  # (c, H, U)
             pieces.append(torch.logsumexp(joint, 1) if last else joint.transpose(1, 2))
             bar.update(1)
@@ -549,6 +620,7 @@ not renormalized: they sum to 1 by construction (up to round-off).
 # occupancy heat map
 # ---------------------------------------------------------------------------
 
+
 def _check_edges(edges, name: str, like: torch.Tensor) -> torch.Tensor:
     edges = torch.as_tensor(edges).to(device=like.device, dtype=like.dtype)
     if edges.dim() != 1 or edges.numel() < 2:
@@ -560,8 +632,12 @@ def _check_edges(edges, name: str, like: torch.Tensor) -> torch.Tensor:
     return edges
 
 
-def occupancy_grid(prediction: ParticlePrediction, x_edges: torch.Tensor, y_edges: torch.Tensor,
-                   bandwidth: float | tuple[float, float] | None = None) -> torch.Tensor:
+def occupancy_grid(
+    prediction: ParticlePrediction,
+    x_edges: torch.Tensor,
+    y_edges: torch.Tensor,
+    bandwidth: float | tuple[float, float] | None = None,
+) -> torch.Tensor:
     """Probability of each x-y cell under a particle prediction.
 
     Args:
@@ -582,8 +658,10 @@ def occupancy_grid(prediction: ParticlePrediction, x_edges: torch.Tensor, y_edge
     xy = prediction.xy
     check_states(xy, "prediction.states[..., :2]", 2)
     if xy.dim() != 3 or tuple(prediction.log_w.shape) != tuple(xy.shape[:2]):
-        raise ValueError(f"expected states (B, M, 4) and log_w (B, M), got {tuple(prediction.states.shape)} "
-                         f"and {tuple(prediction.log_w.shape)}")
+        raise ValueError(
+            f"expected states (B, M, 4) and log_w (B, M), got {tuple(prediction.states.shape)} "
+            f"and {tuple(prediction.log_w.shape)}"
+        )
     if torch.isnan(prediction.log_w).any():
         raise ValueError("prediction.log_w contains NaN")
     xe = _check_edges(x_edges, "x_edges", xy)
@@ -598,7 +676,7 @@ def occupancy_grid(prediction: ParticlePrediction, x_edges: torch.Tensor, y_edge
         ix = torch.where(x == xe[-1], Hx - 1, ix)
         iy = torch.where(y == ye[-1], Wy - 1, iy)
         inside = (ix >= 0) & (ix < Hx) & (iy >= 0) & (iy < Wy)
-        flat = (ix.clamp(0, Hx - 1) * Wy + iy.clamp(0, Wy - 1))
+        flat = ix.clamp(0, Hx - 1) * Wy + iy.clamp(0, Wy - 1)
         grid = torch.zeros((B, Hx * Wy), dtype=w.dtype, device=w.device)
         grid.scatter_add_(1, flat, torch.where(inside, w, torch.zeros_like(w)))
         return grid.reshape(B, Hx, Wy)

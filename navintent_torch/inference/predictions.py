@@ -14,8 +14,14 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ['ParticlePrediction', 'GaussianPrediction', 'GridPrediction', 'geometric_median', 'POINT_KINDS',
-           'MEDIAN_ITERATIONS']
+__all__ = [
+    "ParticlePrediction",
+    "GaussianPrediction",
+    "GridPrediction",
+    "geometric_median",
+    "POINT_KINDS",
+    "MEDIAN_ITERATIONS",
+]
 
 POINT_KINDS = ("mean", "median")
 """Point forecasts of a particle set: the weighted mean (minimises the expected *squared* distance)
@@ -26,8 +32,9 @@ MEDIAN_ITERATIONS = 12
 12 bring the median of skewed, heavy-tailed 2000-sample clouds up to 5 m wide within about 1 mm."""
 
 
-def geometric_median(xy: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = MEDIAN_ITERATIONS,
-                     eps: float = 1e-9) -> torch.Tensor:
+def geometric_median(
+    xy: torch.Tensor, weights: torch.Tensor | None = None, iterations: int = MEDIAN_ITERATIONS, eps: float = 1e-9
+) -> torch.Tensor:
     """The weighted geometric (spatial) median of point sets, by Weiszfeld's iteration.
 
     ``argmin_m sum_i w_i ||x_i - m||``: the point that minimises the expected Euclidean distance to

@@ -21,7 +21,7 @@ import torch
 
 from ..model.dynamics import check_states, wrap_angle
 
-__all__ = ['redraw_set', 'motion_set', 'ProposalConfig']
+__all__ = ["redraw_set", "motion_set", "ProposalConfig"]
 
 
 # -- the spread-out goal set -------------------------------------------------------
@@ -109,8 +109,14 @@ class ProposalConfig:
         return n_m, n_s, G - n_m - n_s
 
 
-def motion_set(states: torch.Tensor, n: int, distances=(2.0, 4.0, 6.0, 8.0), bearing_std: float = 0.35,
-               heading_std: torch.Tensor | None = None, heading_offsets=(0.0,)) -> torch.Tensor:
+def motion_set(
+    states: torch.Tensor,
+    n: int,
+    distances=(2.0, 4.0, 6.0, 8.0),
+    bearing_std: float = 0.35,
+    heading_std: torch.Tensor | None = None,
+    heading_offsets=(0.0,),
+) -> torch.Tensor:
     """``n`` goals per person where the observed motion points.
 
     Goal ``i`` lies at distance ``distances[i mod D]`` (m) from the person at bearing
@@ -145,7 +151,7 @@ def motion_set(states: torch.Tensor, n: int, distances=(2.0, 4.0, 6.0, 8.0), bea
         hs = torch.as_tensor(heading_std, dtype=dtype, device=device).reshape(B)
         if not bool(torch.isfinite(hs).all()) or bool((hs < 0).any()):
             raise ValueError("heading_std must be finite and >= 0")
-        sig = torch.sqrt(sig ** 2 + hs ** 2)
+        sig = torch.sqrt(sig**2 + hs**2)
     sig = sig.clamp(max=math.pi)
     phi = states[:, 2, None] + sig[:, None] * q[None, :]  # (B, n)
     x = states[:, 0, None] + dist[None, :] * torch.cos(phi)

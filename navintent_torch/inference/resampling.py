@@ -9,7 +9,7 @@ import torch
 
 from .belief import Belief
 
-__all__ = ['systematic_resample', 'resample_belief', 'effective_sample_size']
+__all__ = ["systematic_resample", "resample_belief", "effective_sample_size"]
 
 
 # -- resampling ------------------------------------------------------------------
@@ -64,6 +64,9 @@ def resample_belief(belief: Belief, u: torch.Tensor) -> Belief:
     new_goals = torch.gather(belief.goals, 1, idx[:, :, None].expand(B, G, 3))
     log_w = new_cond - math.log(G)
     log_w = log_w - torch.logsumexp(log_w, dim=(1, 2, 3), keepdim=True)
-    kept = {name: getattr(belief, name).clone() for name in belief.per_trajectory()
-            if name not in ("goals", "log_w", "resamples")}
+    kept = {
+        name: getattr(belief, name).clone()
+        for name in belief.per_trajectory()
+        if name not in ("goals", "log_w", "resamples")
+    }
     return replace(belief, goals=new_goals, log_w=log_w, resamples=belief.resamples + 1, **kept)

@@ -9,7 +9,7 @@ import math
 
 import torch
 
-__all__ = ['TrajectoryRNG']
+__all__ = ["TrajectoryRNG"]
 
 
 # -- randomness ----------------------------------------------------------------
@@ -73,7 +73,7 @@ class TrajectoryRNG:
         self.counter = int(counter)
 
     @classmethod
-    def from_seed(cls, seed: int, batch_size: int, device=None) -> "TrajectoryRNG":
+    def from_seed(cls, seed: int, batch_size: int, device=None) -> TrajectoryRNG:
         """Streams for ``batch_size`` trajectories derived from one seed (trajectory ``b`` gets ``mix(mix(seed) + b phi)``)."""
         b = torch.arange(batch_size, dtype=torch.int64, device=device)
         return cls(_mix64(b * _signed64(_GOLDEN) + _signed64(_mix64_int(int(seed)))))
@@ -82,7 +82,7 @@ class TrajectoryRNG:
     def batch_size(self) -> int:
         return self.seeds.shape[0]
 
-    def index(self, idx) -> "TrajectoryRNG":
+    def index(self, idx) -> TrajectoryRNG:
         """The streams of the trajectories ``idx`` at the current counter (an independent copy)."""
         s = self.seeds[idx]
         return TrajectoryRNG(s.reshape(-1), self.counter)
@@ -160,5 +160,6 @@ def _check_generator(gen, B: int):
         if gen.batch_size != B:
             raise ValueError(f"the TrajectoryRNG has {gen.batch_size} streams for a batch of {B}")
         return gen
-    raise TypeError(f"generator must be a torch.Generator, a TrajectoryRNG, an int seed or None, "
-                    f"got {type(gen).__name__}")
+    raise TypeError(
+        f"generator must be a torch.Generator, a TrajectoryRNG, an int seed or None, got {type(gen).__name__}"
+    )

@@ -9,5 +9,12 @@ back to their tensor paths elsewhere.
 from .build import fused_enabled, kernel_available, load_kernel
 from .ops import TableGeometry, filter_terms, pf_step, successor_lookup
 
-__all__ = ["fused_enabled", "kernel_available", "load_kernel", "TableGeometry", "filter_terms", "pf_step",
-           "successor_lookup"]
+__all__ = [
+    "fused_enabled",
+    "kernel_available",
+    "load_kernel",
+    "TableGeometry",
+    "filter_terms",
+    "pf_step",
+    "successor_lookup",
+]

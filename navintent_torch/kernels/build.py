@@ -20,7 +20,7 @@ import warnings
 
 import torch
 
-__all__ = ['fused_enabled', 'load_kernel', 'kernel_available']
+__all__ = ["fused_enabled", "load_kernel", "kernel_available"]
 
 
 _SOURCE_FILE = os.path.join(os.path.dirname(os.path.abspath(__file__)), "fused_kernels.cpp")
@@ -37,6 +37,7 @@ def _cpu_flags() -> str:
     except OSError:
         pass
     import platform
+
     return platform.machine() + platform.processor()
 
 
@@ -79,8 +80,12 @@ def load_kernel(verbose: bool = False):
                 source = f.read()
             _KERNEL = _build(source, verbose)
         except Exception as exc:  # noqa: BLE001 - any build problem means: use the tensor paths
-            warnings.warn(f"navintent: the fused kernels could not be built ({exc}); "
-                          "using grid_sample and tensor operations instead", RuntimeWarning, stacklevel=2)
+            warnings.warn(
+                f"navintent: the fused kernels could not be built ({exc}); "
+                "using grid_sample and tensor operations instead",
+                RuntimeWarning,
+                stacklevel=2,
+            )
             _KERNEL = None
         _TRIED = True
     return _KERNEL
@@ -97,6 +102,7 @@ def _build(source: str, verbose: bool):
     the compiler accepts; raises ``RuntimeError`` with each attempt's compiler errors if none does."""
     from torch.utils import cpp_extension
     from torch.utils.cpp_extension import load_inline
+
     errors = []
     announced = False
     for extra in _ATTEMPTS:
@@ -108,12 +114,21 @@ def _build(source: str, verbose: bool):
         except Exception:  # noqa: BLE001
             fresh = False
         if fresh and not announced:
-            print("navintent: building the fused TTR kernels (once, about 30 s; NAVINTENT_FUSED=0 skips them)",
-                  file=sys.stderr, flush=True)
+            print(
+                "navintent: building the fused TTR kernels (once, about 30 s; NAVINTENT_FUSED=0 skips them)",
+                file=sys.stderr,
+                flush=True,
+            )
             announced = True
         try:
-            return load_inline(name=name, cpp_sources=[source], functions=_FUNCTIONS, extra_cflags=flags,
-                               extra_ldflags=["-fopenmp"] if "-fopenmp" in extra else [], verbose=verbose)
+            return load_inline(
+                name=name,
+                cpp_sources=[source],
+                functions=_FUNCTIONS,
+                extra_cflags=flags,
+                extra_ldflags=["-fopenmp"] if "-fopenmp" in extra else [],
+                verbose=verbose,
+            )
         except Exception as exc:  # noqa: BLE001
             errors.append(f"[{' '.join(flags)}] {_build_error(exc)}")
     raise RuntimeError("; ".join(errors))

@@ -61,8 +61,14 @@ def _kernel():
     return kernel
 
 
-def successor_lookup(values_xy: torch.Tensor, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor,
-                     v: torch.Tensor, geometry: TableGeometry) -> torch.Tensor:
+def successor_lookup(
+    values_xy: torch.Tensor,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    theta: torch.Tensor,
+    v: torch.Tensor,
+    geometry: TableGeometry,
+) -> torch.Tensor:
     """TTR (s) of the successors of states under a product control set.
 
     Args:
@@ -86,10 +92,22 @@ def successor_lookup(values_xy: torch.Tensor, x: torch.Tensor, y: torch.Tensor, 
     return out.reshape(lead + (nw, na))
 
 
-def filter_terms(values_xy: torch.Tensor, geometry: TableGeometry, states: torch.Tensor, goals: torch.Tensor,
-                 omegas: torch.Tensor, accels: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor,
-                 log_w: torch.Tensor, idx: torch.Tensor, log_wc: torch.Tensor, h: float, v_max: float,
-                 log_prior: torch.Tensor | None = None):
+def filter_terms(
+    values_xy: torch.Tensor,
+    geometry: TableGeometry,
+    states: torch.Tensor,
+    goals: torch.Tensor,
+    omegas: torch.Tensor,
+    accels: torch.Tensor,
+    betas: torch.Tensor,
+    gammas: torch.Tensor,
+    log_w: torch.Tensor,
+    idx: torch.Tensor,
+    log_wc: torch.Tensor,
+    h: float,
+    v_max: float,
+    log_prior: torch.Tensor | None = None,
+):
     """The Bayes step of one filter update in one fused pass.
 
     Args:
@@ -114,18 +132,42 @@ def filter_terms(values_xy: torch.Tensor, geometry: TableGeometry, states: torch
         sample size ``1 / sum_g m_g^2`` of the posterior's goal marginal ``m``.
     """
     return _kernel().filter_terms(
-        values_xy, states.contiguous(), goals.contiguous(), torch.cos(goals[..., 2]).contiguous(),
-        torch.sin(goals[..., 2]).contiguous(), omegas.contiguous(), accels.contiguous(), gammas.contiguous(),
-        betas.contiguous(), log_w.contiguous(), idx.to(torch.int64).contiguous(), log_wc.contiguous(),
-        log_w.new_empty(0) if log_prior is None else log_prior.to(log_w.dtype).contiguous(), float(h),
-        float(v_max), *map(float, geometry))
+        values_xy,
+        states.contiguous(),
+        goals.contiguous(),
+        torch.cos(goals[..., 2]).contiguous(),
+        torch.sin(goals[..., 2]).contiguous(),
+        omegas.contiguous(),
+        accels.contiguous(),
+        gammas.contiguous(),
+        betas.contiguous(),
+        log_w.contiguous(),
+        idx.to(torch.int64).contiguous(),
+        log_wc.contiguous(),
+        log_w.new_empty(0) if log_prior is None else log_prior.to(log_w.dtype).contiguous(),
+        float(h),
+        float(v_max),
+        *map(float, geometry),
+    )
 
 
-def pf_step(values_xy: torch.Tensor, geometry: TableGeometry, z: torch.Tensor, gammas: torch.Tensor,
-            betas: torch.Tensor, omegas: torch.Tensor, accels: torch.Tensor, draws: torch.Tensor, h: float,
-            v_max: float, jitter: torch.Tensor | None = None, lp_rows: torch.Tensor | None = None,
-            table: torch.Tensor | None = None, edges: torch.Tensor | None = None,
-            prev: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def pf_step(
+    values_xy: torch.Tensor,
+    geometry: TableGeometry,
+    z: torch.Tensor,
+    gammas: torch.Tensor,
+    betas: torch.Tensor,
+    omegas: torch.Tensor,
+    accels: torch.Tensor,
+    draws: torch.Tensor,
+    h: float,
+    v_max: float,
+    jitter: torch.Tensor | None = None,
+    lp_rows: torch.Tensor | None = None,
+    table: torch.Tensor | None = None,
+    edges: torch.Tensor | None = None,
+    prev: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One step of the particle forecast for ``P`` particles in their goals' frames.
 
     Per particle: the TTR of its successors under the product control set, the advantages ``A``
@@ -152,11 +194,20 @@ def pf_step(values_xy: torch.Tensor, geometry: TableGeometry, z: torch.Tensor, g
     """
     e = z.new_empty(0)
     out = _kernel().pf_step(
-        values_xy, z.contiguous(), gammas.to(torch.float64).contiguous(), betas.to(torch.float64).contiguous(),
-        omegas.to(torch.float64).contiguous(), accels.to(torch.float64).contiguous(), draws.to(z.dtype).contiguous(),
-        e if jitter is None else jitter.to(z.dtype).contiguous(), e if lp_rows is None else lp_rows.to(z.dtype).contiguous(),
+        values_xy,
+        z.contiguous(),
+        gammas.to(torch.float64).contiguous(),
+        betas.to(torch.float64).contiguous(),
+        omegas.to(torch.float64).contiguous(),
+        accels.to(torch.float64).contiguous(),
+        draws.to(z.dtype).contiguous(),
+        e if jitter is None else jitter.to(z.dtype).contiguous(),
+        e if lp_rows is None else lp_rows.to(z.dtype).contiguous(),
         z.new_empty(0, dtype=torch.float64) if table is None else table.to(torch.float64).contiguous(),
         z.new_empty(0, dtype=torch.float64) if edges is None else edges.to(torch.float64).contiguous(),
         z.new_empty(0, dtype=torch.int64) if prev is None else prev.to(torch.int64).contiguous(),
-        float(h), float(v_max), *map(float, geometry))
+        float(h),
+        float(v_max),
+        *map(float, geometry),
+    )
     return out[0], out[1]

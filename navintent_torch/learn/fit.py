@@ -22,7 +22,7 @@ from .likelihood import _check_grid_of, _hypothesis_prior, online_control_log_li
 from .residual import _ACTIVATIONS, FEATURES, ResidualMLP, ResidualPolicy, residual_features, save_residual
 from .windows import ControlData, control_windows, filter_windows, hindsight_stops, pool_goals
 
-__all__ = ['FitConfig', 'fit_residual', 'fit_residual_on_model', 'plot_loss_curves', 'fit_residual_command']
+__all__ = ["FitConfig", "fit_residual", "fit_residual_on_model", "plot_loss_curves", "fit_residual_command"]
 
 
 # -- fitting ------------------------------------------------------------------------------------
@@ -106,8 +106,9 @@ def _batch_log_lik(policy, residual, prep: _Prepared, idx, betas, gammas, omegas
     lp = policy.log_probs_from_ttr(ttr, betas, gammas, None if prep.lp0 is None else prep.lp0[idx])
     lp = torch.log_softmax(lp + betas[:, None, None] * r[..., None, None, :], -1)
     Nb, Ng = lp.shape[3:5]
-    ll = control_log_likelihood(lp.reshape(b * Tm, K, Nb, Ng, U), prep.controls[idx].reshape(b * Tm, 2),
-                                omegas, accels, tol).reshape(b, Tm, K, Nb, Ng)
+    ll = control_log_likelihood(
+        lp.reshape(b * Tm, K, Nb, Ng, U), prep.controls[idx].reshape(b * Tm, 2), omegas, accels, tol
+    ).reshape(b, Tm, K, Nb, Ng)
     if prep.per_step:
         step_ll = torch.logsumexp((ll + prep.log_prior[idx]).reshape(b, Tm, -1), -1)  # (b, T-1)
         return torch.where(prep.cmask[idx], step_ll, torch.zeros_like(step_ll)).sum(1)
@@ -120,13 +121,19 @@ def _loss(policy, residual, prep, cfg, idx_all, chunk: int = 64) -> float:
     tot = 0.0
     with torch.no_grad():
         for i0 in range(0, idx_all.numel(), chunk):
-            tot += float(_batch_log_lik(policy, residual, prep, idx_all[i0:i0 + chunk], *cfg).sum())
+            tot += float(_batch_log_lik(policy, residual, prep, idx_all[i0 : i0 + chunk], *cfg).sum())
     return -tot / max(prep.n, 1)
 
 
-def fit_residual(policy, train: ControlData, val: ControlData | None = None, config: FitConfig = FitConfig(),
-                 residual: torch.nn.Module | None = None, online_val: tuple | None = None,
-                 progress: bool = True) -> tuple[torch.nn.Module, dict]:
+def fit_residual(
+    policy,
+    train: ControlData,
+    val: ControlData | None = None,
+    config: FitConfig = FitConfig(),
+    residual: torch.nn.Module | None = None,
+    online_val: tuple | None = None,
+    progress: bool = True,
+) -> tuple[torch.nn.Module, dict]:
     """Fit ``r_phi`` by maximum likelihood of the observed controls (see the module docstring).
 
     Args:
@@ -159,8 +166,9 @@ def fit_residual(policy, train: ControlData, val: ControlData | None = None, con
         raise TypeError("train and val must be ControlData")
     dtype, device = policy.controls.dtype, policy.controls.device
     if residual is None:
-        residual = ResidualMLP(len(FEATURES), config.hidden, config.activation, seed=config.seed, dtype=dtype,
-                               device=device)
+        residual = ResidualMLP(
+            len(FEATURES), config.hidden, config.activation, seed=config.seed, dtype=dtype, device=device
+        )
     fc = config.filter
     omegas, accels = control_grid(policy.controls)
     betas = torch.tensor(fc.betas, dtype=dtype, device=device)
@@ -196,9 +204,15 @@ def fit_residual(policy, train: ControlData, val: ControlData | None = None, con
         return on if on is not None else (va if va is not None else tr)
 
     tr0, va0, on0 = evaluate_losses()
-    hist = {"epoch": [0], "train": [tr0], "val": [va0], "val_online": [on0], "n_train": p_train.n,
-            "n_val": p_val.n if p_val is not None else 0,
-            "criterion": "online" if online_val is not None else ("val" if val is not None else "train")}
+    hist = {
+        "epoch": [0],
+        "train": [tr0],
+        "val": [va0],
+        "val_online": [on0],
+        "n_train": p_train.n,
+        "n_val": p_val.n if p_val is not None else 0,
+        "criterion": "online" if online_val is not None else ("val" if val is not None else "train"),
+    }
     best = criterion(tr0, va0, on0)
     best_epoch, best_state, since = 0, copy.deepcopy(residual.state_dict()), 0
     stopped = "epochs"
@@ -206,15 +220,17 @@ def fit_residual(policy, train: ControlData, val: ControlData | None = None, con
     bar = None
     if progress:
         from ..utils.progress import progress_bar
+
         bar = progress_bar(epochs, desc="fit residual", unit="epoch")
-        bar.set_postfix(train=f"{tr0:.4f}", val="-" if va0 is None else f"{va0:.4f}",
-                        online="-" if on0 is None else f"{on0:.4f}")
+        bar.set_postfix(
+            train=f"{tr0:.4f}", val="-" if va0 is None else f"{va0:.4f}", online="-" if on0 is None else f"{on0:.4f}"
+        )
         epochs = bar
     for ep in epochs:
         residual.train()
         perm = torch.randperm(train.batch_size, generator=gen).to(device)
         for i0 in range(0, perm.numel(), config.batch_size):
-            idx = perm[i0:i0 + config.batch_size]
+            idx = perm[i0 : i0 + config.batch_size]
             n = int(p_train.cmask[idx].sum())
             if n == 0:
                 continue
@@ -230,8 +246,12 @@ def fit_residual(policy, train: ControlData, val: ControlData | None = None, con
         hist["val_online"].append(on)
         crit = criterion(tr, va, on)
         if bar is not None:
-            bar.set_postfix(train=f"{tr:.4f}", val="-" if va is None else f"{va:.4f}",
-                            online="-" if on is None else f"{on:.4f}", best=f"{best:.4f}")
+            bar.set_postfix(
+                train=f"{tr:.4f}",
+                val="-" if va is None else f"{va:.4f}",
+                online="-" if on is None else f"{on:.4f}",
+                best=f"{best:.4f}",
+            )
         if crit < best - config.min_delta:
             best, best_epoch, since = crit, ep, 0
             best_state = copy.deepcopy(residual.state_dict())
@@ -244,8 +264,14 @@ def fit_residual(policy, train: ControlData, val: ControlData | None = None, con
         bar.close()
     residual.load_state_dict(best_state)
     residual.eval()
-    hist.update(best_epoch=best_epoch, best_val=hist["val"][best_epoch], best_train=hist["train"][best_epoch],
-                best_val_online=hist["val_online"][best_epoch], stopped=stopped, seconds=time.perf_counter() - t0)
+    hist.update(
+        best_epoch=best_epoch,
+        best_val=hist["val"][best_epoch],
+        best_train=hist["train"][best_epoch],
+        best_val_online=hist["val_online"][best_epoch],
+        stopped=stopped,
+        seconds=time.perf_counter() - t0,
+    )
     return residual, hist
 
 
@@ -256,6 +282,7 @@ def plot_loss_curves(history: dict, path: str | os.PathLike, title: str = "value
     validation NLL is drawn too when it was computed.
     """
     from ..utils.plotting import make_figure, save_figure
+
     fig, ax = make_figure(1, 1, figsize=(6, 4))
     ep = history["epoch"]
     ax.plot(ep, history["train"], "-", label="train")
@@ -275,23 +302,34 @@ def plot_loss_curves(history: dict, path: str | os.PathLike, title: str = "value
     return save_figure(fig, path)
 
 
-
-
 # -- fitting on tracks (the command's and the experiments' common part) ------------------------------
 def _cut_episodes(tracks: list, episode: int, n_max: int | None, gen: torch.Generator) -> list:
     """Pieces of ``episode`` states of each track (the filter restarts at each), a seeded subsample of at
     most ``n_max`` in their order."""
-    pieces = [t.slice(s0, s0 + episode, f"{t.name}#{s0}") for t in tracks
-              for s0 in range(0, len(t) - episode + 1, episode)]
+    pieces = [
+        t.slice(s0, s0 + episode, f"{t.name}#{s0}") for t in tracks for s0 in range(0, len(t) - episode + 1, episode)
+    ]
     if n_max and len(pieces) > n_max:
         keep = torch.randperm(len(pieces), generator=gen)[:n_max].sort().values.tolist()
         pieces = [pieces[i] for i in keep]
     return pieces
 
 
-def _fit_on_tracks(policy, fcfg: FilterConfig, fit_tracks: tuple, stop_tracks: list, window: int, goals: str,
-                   max_goals: int, episode: int | None, max_windows: int | None, nv_max: int | None, seed: int,
-                   cfg: FitConfig, progress: bool) -> tuple:
+def _fit_on_tracks(
+    policy,
+    fcfg: FilterConfig,
+    fit_tracks: tuple,
+    stop_tracks: list,
+    window: int,
+    goals: str,
+    max_goals: int,
+    episode: int | None,
+    max_windows: int | None,
+    nv_max: int | None,
+    seed: int,
+    cfg: FitConfig,
+    progress: bool,
+) -> tuple:
     """Windows of the fitting and validation tracks, and the fit. ``fit_tracks = (train, val)`` tracks
     (already cut into episodes where wanted), ``stop_tracks`` the smoothed training tracks whose
     hindsight stops are the candidates of ``goals="stops"``. Returns ``(residual, history, train
@@ -303,8 +341,11 @@ def _fit_on_tracks(policy, fcfg: FilterConfig, fit_tracks: tuple, stop_tracks: l
         per_rec: dict = {}
         for t in stop_tracks:
             per_rec.setdefault(t.recording, []).append(hindsight_stops(t.states, t.h))
-        cands = {rec: pool_goals(torch.cat(lst), max_goals, seed).to(dtype) for rec, lst in per_rec.items()
-                 if sum(x.shape[0] for x in lst) > 0}
+        cands = {
+            rec: pool_goals(torch.cat(lst), max_goals, seed).to(dtype)
+            for rec, lst in per_rec.items()
+            if sum(x.shape[0] for x in lst) > 0
+        }
         missing = {t.recording for t in fit_tracks[1]} - set(cands)
         if missing:
             raise ValueError(f"recordings without training stops for their validation windows: {sorted(missing)}")
@@ -322,16 +363,25 @@ def _fit_on_tracks(policy, fcfg: FilterConfig, fit_tracks: tuple, stop_tracks: l
             va = va.index(torch.randperm(va.batch_size, generator=g)[:nv_max].sort().values)
     # early stopping on the online filter's predictive NLL of the whole validation tracks
     from ..data import pad_tracks
+
     vs, vc, vm, _ = pad_tracks(fit_tracks[1])
-    residual, hist = fit_residual(policy, tr, va, cfg, online_val=(vs.to(dtype), vc.to(dtype), vm),
-                                  progress=progress)
+    residual, hist = fit_residual(policy, tr, va, cfg, online_val=(vs.to(dtype), vc.to(dtype), vm), progress=progress)
     return residual, hist, tr, va, n_cand
 
 
-def fit_residual_on_model(base, train_tracks: list, val_tracks: list, *, window: int = 20,
-                          episode: int | None = None, max_windows: int | None = None,
-                          max_val_windows: int | None = None, seed: int = 0, config: FitConfig = FitConfig(),
-                          progress: bool = True) -> tuple:
+def fit_residual_on_model(
+    base,
+    train_tracks: list,
+    val_tracks: list,
+    *,
+    window: int = 20,
+    episode: int | None = None,
+    max_windows: int | None = None,
+    max_val_windows: int | None = None,
+    seed: int = 0,
+    config: FitConfig = FitConfig(),
+    progress: bool = True,
+) -> tuple:
     """Fit a residual on top of a (fitted) human model and return the combined model.
 
     The residual is fitted with the base's policy parts: its ``QFunction`` (TTR table: goal family,
@@ -363,6 +413,7 @@ def fit_residual_on_model(base, train_tracks: list, val_tracks: list, *, window:
 
     from ..data import common_step
     from .residual_model import base_model_record, residual_model
+
     rec = base_model_record(base)  # checks the base's type
     h = common_step(list(train_tracks) + list(val_tracks), "fit_residual_on_model")
     if abs(h - base.h) > 1e-9:
@@ -374,29 +425,75 @@ def fit_residual_on_model(base, train_tracks: list, val_tracks: list, *, window:
         if not tr_t or not va_t:
             raise ValueError(f"no track has {episode} states for the episodes")
     cfg = replace(config, filter=base.config, seed=int(seed))
-    residual, hist, tr, va, _ = _fit_on_tracks(base.policy, base.config, (tr_t, va_t), [], window, "filter", 1,
-                                               episode, max_windows, max_val_windows, int(seed), cfg, progress)
-    info = {"base_model": rec, "n_train_windows": tr.batch_size, "n_val_windows": va.batch_size,
-            "n_train_controls": tr.n_controls, "n_val_controls": va.n_controls, "episode": episode,
-            "window": window, "seed": int(seed),
-            "final_losses": {"train": hist["best_train"], "val": hist["best_val"], "train_base": hist["train"][0],
-                             "val_base": hist["val"][0], "val_online": hist["best_val_online"],
-                             "val_online_base": hist["val_online"][0], "best_epoch": hist["best_epoch"],
-                             "stopped": hist["stopped"], "unit": "nats per control"}}
+    residual, hist, tr, va, _ = _fit_on_tracks(
+        base.policy,
+        base.config,
+        (tr_t, va_t),
+        [],
+        window,
+        "filter",
+        1,
+        episode,
+        max_windows,
+        max_val_windows,
+        int(seed),
+        cfg,
+        progress,
+    )
+    info = {
+        "base_model": rec,
+        "n_train_windows": tr.batch_size,
+        "n_val_windows": va.batch_size,
+        "n_train_controls": tr.n_controls,
+        "n_val_controls": va.n_controls,
+        "episode": episode,
+        "window": window,
+        "seed": int(seed),
+        "final_losses": {
+            "train": hist["best_train"],
+            "val": hist["best_val"],
+            "train_base": hist["train"][0],
+            "val_base": hist["val"][0],
+            "val_online": hist["best_val_online"],
+            "val_online_base": hist["val_online"][0],
+            "best_epoch": hist["best_epoch"],
+            "stopped": hist["stopped"],
+            "unit": "nats per control",
+        },
+    }
     model = residual_model(base, residual)
     model.info["residual_fit"] = info
     return model, hist
 
 
 # -- the command ---------------------------------------------------------------------------------
-def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None,
-                         out: str | None = None, split: float = 0.7, val_fraction: float = 0.2,
-                         holdout: str | None = None, seed: int = 0, epochs: int = 600, preset: str = "default",
-                         window: int = 25, hidden: tuple[int, ...] = (32, 32), lr: float = 3e-3,
-                         weight_decay: float = 1e-3, batch_size: int = 16, patience: int = 40, max_goals: int = 32,
-                         estimate: str = "causal", max_windows: int | None = None, goals: str = "filter",
-                         episode: int | None = None, progress: bool = True, table=None, force: bool = False,
-                         base_model=None, splits: bool = False) -> dict:
+def fit_residual_command(
+    dataset: str = "sfu-store-nav",
+    data: str | None = None,
+    out: str | None = None,
+    split: float = 0.7,
+    val_fraction: float = 0.2,
+    holdout: str | None = None,
+    seed: int = 0,
+    epochs: int = 600,
+    preset: str = "default",
+    window: int = 25,
+    hidden: tuple[int, ...] = (32, 32),
+    lr: float = 3e-3,
+    weight_decay: float = 1e-3,
+    batch_size: int = 16,
+    patience: int = 40,
+    max_goals: int = 32,
+    estimate: str = "causal",
+    max_windows: int | None = None,
+    goals: str = "filter",
+    episode: int | None = None,
+    progress: bool = True,
+    table=None,
+    force: bool = False,
+    base_model=None,
+    splits: bool = False,
+) -> dict:
     """Fit a residual on real data and save it: the body of ``navintent fit-residual``.
 
     Data: ``sfu-store-nav``: the first ``split`` of each recording is the fitting data (the
@@ -441,17 +538,25 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
     """
     from ..utils.outputs import check_output_file
     from ..utils.validation import check_fraction, check_int, check_seed
+
     split = check_fraction(split, "--split")
     val_fraction = check_fraction(val_fraction, "--val-fraction")
     check_seed(seed, "--seed")
-    for name, v, lo in (("--epochs", epochs, 1), ("--window", window, 2), ("--batch-size", batch_size, 1),
-                        ("--patience", patience, 1), ("--max-goals", max_goals, 1)):
+    for name, v, lo in (
+        ("--epochs", epochs, 1),
+        ("--window", window, 2),
+        ("--batch-size", batch_size, 1),
+        ("--patience", patience, 1),
+        ("--max-goals", max_goals, 1),
+    ):
         check_int(v, name, lo)
     max_windows = check_int(max_windows, "--max-windows", 1, allow_none=True)
     episode = check_int(episode, "--episode", 2, allow_none=True)
     if episode is not None and episode < window:
-        raise ValueError(f"--episode ({episode} states) must be at least --window ({window} states): every window "
-                         f"lies inside one episode")
+        raise ValueError(
+            f"--episode ({episode} states) must be at least --window ({window} states): every window "
+            f"lies inside one episode"
+        )
     if not hidden or any(isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in hidden):
         raise ValueError(f"--hidden must be positive layer widths, got {hidden!r}")
     if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
@@ -462,6 +567,7 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
         raise ValueError("--splits (the train/ and val/ files) is for --dataset eth-ucy only")
     if base_model is not None and not isinstance(base_model, (str, os.PathLike)):
         from ..inference.human_model import HumanModel
+
         if not isinstance(base_model, HumanModel):
             raise ValueError(f"--base-model must be a model file (or a HumanModel), got {type(base_model).__name__}")
     elif base_model is not None and not Path(base_model).is_file():
@@ -472,14 +578,14 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
     check_output_file(out.with_name(out.stem + "-loss.png"), force=force, what="the loss plot")
     from ..data import common_step, load_paired, split_tracks_by_time
     from ..model.ttr import PRESETS, load_or_build
+
     if estimate not in ("causal", "smoothed"):
         raise ValueError(f"estimate must be 'causal' or 'smoothed', got {estimate!r}")
     if goals not in ("filter", "stops"):
         raise ValueError(f"goals must be 'filter' or 'stops', got {goals!r}")
     if dataset not in ("sfu-store-nav", "eth-ucy"):
         raise ValueError(f"unknown dataset {dataset!r}; choose sfu-store-nav or eth-ucy")
-    root = Path(data) if data else default_data_dir() / (
-        "sfu_store_nav" if dataset == "sfu-store-nav" else "eth_ucy")
+    root = Path(data) if data else default_data_dir() / ("sfu_store_nav" if dataset == "sfu-store-nav" else "eth_ucy")
     if not root.exists():
         raise FileNotFoundError(f"{dataset} data not found at {root}; pass --data (see shared/data/README.md)")
     split_info: dict = {"val_fraction": val_fraction, "estimate": estimate, "window": window, "goals": goals}
@@ -494,14 +600,19 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
 
     if splits:
         from ..data.eth_ucy import training_files
+
         if not root.is_dir():
             raise ValueError(f"--splits needs the ETH/UCY folder (with train/ and val/), got the file {root}")
         tr_files, va_files = training_files(root, holdout)
         o_tr, t_tr = load_files(tr_files)
         o_va, t_va = load_files(va_files)
-        split_info.update(kind="leave-one-scene-out, train/ and val/ files", holdout=holdout,
-                          train_files=[f"train/{p.name}" for p in tr_files],
-                          val_files=[f"val/{p.name}" for p in va_files], source=str(root))
+        split_info.update(
+            kind="leave-one-scene-out, train/ and val/ files",
+            holdout=holdout,
+            train_files=[f"train/{p.name}" for p in tr_files],
+            val_files=[f"val/{p.name}" for p in va_files],
+            source=str(root),
+        )
         split_info.pop("val_fraction")
     else:
         if dataset == "sfu-store-nav":
@@ -516,8 +627,9 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
                     raise ValueError(f"no scene {holdout!r} in {root} (scenes: {[p.stem for p in files]})")
                 files = [p for p in files if p.stem != holdout]
             o_fit, t_fit = load_files(files)
-            split_info.update(kind="leave-one-scene-out", holdout=holdout, scenes=[p.stem for p in files],
-                              source=str(root))
+            split_info.update(
+                kind="leave-one-scene-out", holdout=holdout, scenes=[p.stem for p in files], source=str(root)
+            )
         o_tr, o_va = split_tracks_by_time(o_fit, 1 - val_fraction)
         t_tr, t_va = split_tracks_by_time(t_fit, 1 - val_fraction)
     if not o_tr or not o_va:
@@ -530,8 +642,10 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
     if episode:
         # the filter restarts at each piece, as in the literature protocol; subsample pieces first
         g = torch.Generator().manual_seed(seed)
-        fit_tracks = (_cut_episodes(fit_tracks[0], episode, max_windows, g),
-                      _cut_episodes(fit_tracks[1], episode, nv_max, g))
+        fit_tracks = (
+            _cut_episodes(fit_tracks[0], episode, max_windows, g),
+            _cut_episodes(fit_tracks[1], episode, nv_max, g),
+        )
         if not fit_tracks[0] or not fit_tracks[1]:
             raise ValueError(f"no track has {episode} states for the episodes")
         split_info.update(episode=episode)
@@ -539,6 +653,7 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
     base, base_rec = None, None
     if base_model is not None:
         from .residual_model import base_model_record, load_base_model
+
         base, base_path = load_base_model(base_model, table=table, progress=progress)
         base_rec = base_model_record(base, base_path)
         if abs(base.h - h) > 1e-9:
@@ -550,30 +665,64 @@ def fit_residual_command(dataset: str = "sfu-store-nav", data: str | None = None
             table = load_or_build(PRESETS[preset], progress=progress)
         policy = BoltzmannPolicy(QFunction(table, h=h))
         fcfg = FilterConfig()
-    cfg = FitConfig(hidden=tuple(hidden), lr=lr, weight_decay=weight_decay, epochs=epochs, batch_size=batch_size,
-                    patience=patience, seed=seed, filter=fcfg)
-    residual, hist, tr, va, n_cand = _fit_on_tracks(policy, fcfg, fit_tracks, t_tr, window, goals, max_goals,
-                                                    episode, max_windows, nv_max, seed, cfg, progress)
+    cfg = FitConfig(
+        hidden=tuple(hidden),
+        lr=lr,
+        weight_decay=weight_decay,
+        epochs=epochs,
+        batch_size=batch_size,
+        patience=patience,
+        seed=seed,
+        filter=fcfg,
+    )
+    residual, hist, tr, va, n_cand = _fit_on_tracks(
+        policy, fcfg, fit_tracks, t_tr, window, goals, max_goals, episode, max_windows, nv_max, seed, cfg, progress
+    )
     on_base, on_res = hist["val_online"][0], hist["best_val_online"]
     out = Path(out)
-    split_info.update(n_train_windows=tr.batch_size, n_val_windows=va.batch_size, n_train_controls=tr.n_controls,
-                      n_val_controls=va.n_controls, goal_candidates=n_cand)
+    split_info.update(
+        n_train_windows=tr.batch_size,
+        n_val_windows=va.batch_size,
+        n_train_controls=tr.n_controls,
+        n_val_controls=va.n_controls,
+        goal_candidates=n_cand,
+    )
     fit = asdict(cfg)
     fit["filter"] = asdict(cfg.filter)
-    meta = {"dataset": dataset, "split": split_info, "seed": seed, "fit": fit,
-            "final_losses": {"train": hist["best_train"], "val": hist["best_val"], "train_ttr_only": hist["train"][0],
-                             "val_ttr_only": hist["val"][0], "val_online": on_res, "val_online_ttr_only": on_base,
-                             "best_epoch": hist["best_epoch"],
-                             "stopped": hist["stopped"], "unit": "nats per control"},
-            "history": {k: hist[k] for k in ("epoch", "train", "val", "val_online")},
-            "preset": preset if base is None else None,
-            "base": "thesis" if base is None else f"model {base.name!r} ({base_rec['fingerprint'][:12]})",
-            "created": time.strftime("%Y-%m-%d %H:%M:%S")}
+    meta = {
+        "dataset": dataset,
+        "split": split_info,
+        "seed": seed,
+        "fit": fit,
+        "final_losses": {
+            "train": hist["best_train"],
+            "val": hist["best_val"],
+            "train_ttr_only": hist["train"][0],
+            "val_ttr_only": hist["val"][0],
+            "val_online": on_res,
+            "val_online_ttr_only": on_base,
+            "best_epoch": hist["best_epoch"],
+            "stopped": hist["stopped"],
+            "unit": "nats per control",
+        },
+        "history": {k: hist[k] for k in ("epoch", "train", "val", "val_online")},
+        "preset": preset if base is None else None,
+        "base": "thesis" if base is None else f"model {base.name!r} ({base_rec['fingerprint'][:12]})",
+        "created": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
     save_residual(out, residual, table, h, policy.controls, meta, base_model=base_rec)
     title = f"value residual on {dataset}" + ("" if base is None else f" (on model {base.name})")
     fig = plot_loss_curves(hist, out.with_name(out.stem + "-loss.png"), title=title)
-    return {"path": str(out), "bytes": out.stat().st_size, "loss_plot": str(fig), "table_key": table.settings.key(),
-            "base_model": None if base_rec is None else {k: base_rec[k] for k in ("name", "fingerprint", "file",
-                                                                                 "file_sha256")},
-            **meta["final_losses"], "epochs_run": hist["epoch"][-1], "seconds": round(hist["seconds"], 1),
-            "split": split_info}
+    return {
+        "path": str(out),
+        "bytes": out.stat().st_size,
+        "loss_plot": str(fig),
+        "table_key": table.settings.key(),
+        "base_model": None
+        if base_rec is None
+        else {k: base_rec[k] for k in ("name", "fingerprint", "file", "file_sha256")},
+        **meta["final_losses"],
+        "epochs_run": hist["epoch"][-1],
+        "seconds": round(hist["seconds"], 1),
+        "split": split_info,
+    }

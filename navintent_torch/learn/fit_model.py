@@ -69,8 +69,21 @@ from .habit import check_quantile_levels, fit_habit, habit_log_likelihood, speed
 # the checkpoints' home is .model_checkpoints; re-exported here (same names from the same places)
 from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, _tuples, load_human_model, save_human_model
 
-__all__ = ["FitModelConfig", "FitData", "fit_data", "fit_human_model", "ablations", "ABLATIONS", "model_control_log_likelihood", "save_human_model", "coverage_bin",
-           "load_human_model", "MODEL_FORMAT", "MODEL_VERSION", "thesis_model"]
+__all__ = [
+    "FitModelConfig",
+    "FitData",
+    "fit_data",
+    "fit_human_model",
+    "ablations",
+    "ABLATIONS",
+    "model_control_log_likelihood",
+    "save_human_model",
+    "coverage_bin",
+    "load_human_model",
+    "MODEL_FORMAT",
+    "MODEL_VERSION",
+    "thesis_model",
+]
 
 
 @dataclass(frozen=True)
@@ -177,8 +190,10 @@ class FitModelConfig:
     motion_fractions: tuple[float, ...] = (0.0, 0.5, 0.9)
     beta_grids: tuple[tuple[float, ...], ...] = ((0.1, 10.0), (0.0, 1.0, 10.0), (0.0, 1.0))
     gamma_grids: tuple[tuple[float, ...], ...] = ((0.9, 0.99),)
-    walks: tuple[tuple[tuple[float, float, float], float], ...] = (((0.2, 0.2, 0.1), 0.8),
-                                                                   ((0.05, 0.05, 0.05), math.inf))
+    walks: tuple[tuple[tuple[float, float, float], float], ...] = (
+        ((0.2, 0.2, 0.1), 0.8),
+        ((0.05, 0.05, 0.05), math.inf),
+    )
     em_iterations: int = 5
     noise_scales: tuple[float, ...] = (0.25, 0.5, 1.0, 2.0)
     control_jitters: tuple[tuple[float, float], ...] = ((0.0, 0.0),)
@@ -209,28 +224,48 @@ class FitModelConfig:
             raise ValueError(f"max_pieces must be a positive int, got {self.max_pieces!r}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {self.preset!r}")
-        for name in ("targets", "v_maxes", "motion_fractions", "beta_grids", "gamma_grids", "walks", "noise_scales",
-                     "control_jitters", "tail_fractions", "habit_kinds", "habit_speed_edges", "pseudo_counts", "starts"):
+        for name in (
+            "targets",
+            "v_maxes",
+            "motion_fractions",
+            "beta_grids",
+            "gamma_grids",
+            "walks",
+            "noise_scales",
+            "control_jitters",
+            "tail_fractions",
+            "habit_kinds",
+            "habit_speed_edges",
+            "pseudo_counts",
+            "starts",
+        ):
             if len(getattr(self, name)) == 0:
                 raise ValueError(f"{name} needs at least one candidate")
         if len(self.habit_pool_chains) == 0 or any(not isinstance(x, bool) for x in self.habit_pool_chains):
-            raise ValueError(f"habit_pool_chains must be a non-empty selection of (False, True), got "
-                             f"{self.habit_pool_chains}")
+            raise ValueError(
+                f"habit_pool_chains must be a non-empty selection of (False, True), got {self.habit_pool_chains}"
+            )
         for qs in self.habit_speed_quantiles:
             check_quantile_levels(qs, "habit_speed_quantiles")
-        if len(self.bank_accel_scales) == 0 or any(isinstance(x, bool) or not (float(x) >= 0 and math.isfinite(float(x)))
-                                                   for x in self.bank_accel_scales):
-            raise ValueError(f"bank_accel_scales must be a non-empty tuple of finite values >= 0, got "
-                             f"{self.bank_accel_scales}")
+        if len(self.bank_accel_scales) == 0 or any(
+            isinstance(x, bool) or not (float(x) >= 0 and math.isfinite(float(x))) for x in self.bank_accel_scales
+        ):
+            raise ValueError(
+                f"bank_accel_scales must be a non-empty tuple of finite values >= 0, got {self.bank_accel_scales}"
+            )
         if any(x not in FORECAST_STARTS for x in self.starts):
             raise ValueError(f"starts must be drawn from {FORECAST_STARTS}, got {self.starts}")
-        if len(self.habit_persistences) == 0 or any(isinstance(x, bool) or not 0.0 <= x <= 1.0
-                                                    for x in self.habit_persistences):
-            raise ValueError(f"habit_persistences must be a non-empty selection of [0, 1], got {self.habit_persistences}")
+        if len(self.habit_persistences) == 0 or any(
+            isinstance(x, bool) or not 0.0 <= x <= 1.0 for x in self.habit_persistences
+        ):
+            raise ValueError(
+                f"habit_persistences must be a non-empty selection of [0, 1], got {self.habit_persistences}"
+            )
         if isinstance(self.spread_passes, bool) or not isinstance(self.spread_passes, int) or self.spread_passes < 1:
             raise ValueError(f"spread_passes must be a whole number >= 1, got {self.spread_passes!r}")
-        if len(self.habit_em_iterations) == 0 or any(isinstance(x, bool) or not isinstance(x, int) or x < 0
-                                                     for x in self.habit_em_iterations):
+        if len(self.habit_em_iterations) == 0 or any(
+            isinstance(x, bool) or not isinstance(x, int) or x < 0 for x in self.habit_em_iterations
+        ):
             raise ValueError(f"habit_em_iterations must be whole numbers >= 0, got {self.habit_em_iterations}")
         if len(self.cell_jitters) == 0 or any(not isinstance(x, bool) for x in self.cell_jitters):
             raise ValueError(f"cell_jitters must be a non-empty selection of (False, True), got {self.cell_jitters}")
@@ -241,17 +276,19 @@ class FitModelConfig:
         if self.coverage_band is not None:
             lo, hi = self.coverage_band
             if not 0.0 <= lo < hi <= 1.0:
-                raise ValueError(f"coverage_band must be (low, high) with 0 <= low < high <= 1, got {self.coverage_band}")
+                raise ValueError(
+                    f"coverage_band must be (low, high) with 0 <= low < high <= 1, got {self.coverage_band}"
+                )
         if not (self.coverage_tolerance > 0 and math.isfinite(self.coverage_tolerance)):
             raise ValueError(f"coverage_tolerance must be finite and > 0, got {self.coverage_tolerance}")
         if self.coverage_selection not in ("sequential", "anchored"):
             raise ValueError(f"coverage_selection must be 'sequential' or 'anchored', got {self.coverage_selection!r}")
         if isinstance(self.coverage_se_factor, bool) or not (
-                isinstance(self.coverage_se_factor, (int, float)) and 0 <= self.coverage_se_factor < math.inf):
+            isinstance(self.coverage_se_factor, (int, float)) and 0 <= self.coverage_se_factor < math.inf
+        ):
             raise ValueError(f"coverage_se_factor must be a finite number >= 0, got {self.coverage_se_factor!r}")
 
-
-    def with_overrides(self, overrides: dict) -> "FitModelConfig":
+    def with_overrides(self, overrides: dict) -> FitModelConfig:
         """A copy with ``overrides`` (``{field: value}``, e.g. parsed JSON: lists are taken as tuples)
         laid over it.
 
@@ -262,6 +299,7 @@ class FitModelConfig:
         if not isinstance(overrides, dict):
             raise ValueError(f"overrides must be an object of FitModelConfig fields, got {overrides!r}")
         from dataclasses import fields
+
         known = {f.name for f in fields(FitModelConfig)}
         bad = sorted(set(overrides) - known)
         if bad:
@@ -310,8 +348,9 @@ class FitData:
         return self.states.shape[0]
 
 
-def fit_data(observed: list, truth: list, episode: int | None = None, max_pieces: int = 400, seed: int = 0,
-             dtype=torch.float32) -> FitData:
+def fit_data(
+    observed: list, truth: list, episode: int | None = None, max_pieces: int = 400, seed: int = 0, dtype=torch.float32
+) -> FitData:
     """:class:`FitData` from paired :class:`~navintent_torch.data.Track` lists: whole tracks, or pieces of
     ``episode`` states; at most ``max_pieces`` (a seeded subsample). ``state_std`` follows
     :meth:`EvalData.from_tracks <navintent_torch.evaluation.harness.EvalData.from_tracks>` (0.05 m,
@@ -338,15 +377,27 @@ def fit_data(observed: list, truth: list, episode: int | None = None, max_pieces
     std[..., 3] = 0.1
     for b, t in enumerate(obs):  # set-up only
         std[b, : len(t), 2] = t.heading_std.to(s.dtype)
-        std[b, len(t):, 2] = std[b, len(t) - 1, 2]
+        std[b, len(t) :, 2] = std[b, len(t) - 1, 2]
     meas = pad_measured(obs)
-    return FitData(s.to(dtype), c.to(dtype), st.to(dtype), m, std.to(dtype), [t.name for t in obs],
-                   measured=None if meas is None else meas.to(dtype))
+    return FitData(
+        s.to(dtype),
+        c.to(dtype),
+        st.to(dtype),
+        m,
+        std.to(dtype),
+        [t.name for t in obs],
+        measured=None if meas is None else meas.to(dtype),
+    )
 
 
-def model_control_log_likelihood(model: HumanModel, states: torch.Tensor, controls: torch.Tensor,
-                                 mask: torch.Tensor | None = None, state_std: torch.Tensor | None = None,
-                                 seed: int = 0) -> torch.Tensor:
+def model_control_log_likelihood(
+    model: HumanModel,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    state_std: torch.Tensor | None = None,
+    seed: int = 0,
+) -> torch.Tensor:
     """One-step predictive log-likelihood (nats) of each observed control under ``model``'s online filter.
 
     At step ``t`` the belief built from the controls before ``t`` gives ``Pbar(u) = sum_h w(h)
@@ -376,13 +427,22 @@ def model_control_log_likelihood(model: HumanModel, states: torch.Tensor, contro
     out = []
     with torch.no_grad():
         for t in range(T - 1):
-            lp = pol.log_probs_grid(states[:, t], belief.goals, belief.betas, belief.gammas,
-                                    prev_controls=belief.last_control)
+            lp = pol.log_probs_grid(
+                states[:, t], belief.goals, belief.betas, belief.gammas, prev_controls=belief.last_control
+            )
             log_pred = torch.logsumexp(belief.log_w[..., None] + lp, dim=(1, 2, 3))  # (B, U)
-            ll = control_log_likelihood(log_pred, controls[:, t], flt.omegas, flt.accels, model.config.control_tolerance)
+            ll = control_log_likelihood(
+                log_pred, controls[:, t], flt.omegas, flt.accels, model.config.control_tolerance
+            )
             out.append(torch.where(cm[:, t], ll, torch.zeros_like(ll)))
-            belief = model.update(belief, states[:, t], controls[:, t], mask=cm[:, t], generator=rng,
-                                  state_std=None if sd is None else sd[:, t])
+            belief = model.update(
+                belief,
+                states[:, t],
+                controls[:, t],
+                mask=cm[:, t],
+                generator=rng,
+                state_std=None if sd is None else sd[:, t],
+            )
     return torch.stack(out, 1) if out else states.new_zeros(B, 0)
 
 
@@ -417,21 +477,37 @@ def _posterior_bg(model: HumanModel, p: FitData, seed: int) -> torch.Tensor:
 def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode: int | None, seed: int) -> dict:
     """The particle forecast's mean NLL and 90 % coverage on the validation pieces (every horizon)."""
     from ..evaluation.harness import EvalConfig, EvalData, evaluate, literature_windows
+
     h = model.h
-    data = EvalData(p.states, p.controls, p.truth, p.mask, h, list(p.names), "fit", p.state_std,
-                    measured=p.measured)
+    data = EvalData(p.states, p.controls, p.truth, p.mask, h, list(p.names), "fit", p.state_std, measured=p.measured)
     if episode:
         n_obs = cfg.observed
         n_pred = episode - n_obs
         data = literature_windows(data, n_obs, n_pred, stride=episode)
-        hs = cfg.horizons or tuple(sorted({round(h * k, 6) for k in (1, max(1, n_pred // 4), max(1, n_pred // 2), n_pred)}))
-        ec = EvalConfig(horizons=hs, methods=("pf",), warmup=n_obs - 1, stride=10_000, seed=seed,
-                        coverage_samples=200, batch_size=256)
+        hs = cfg.horizons or tuple(
+            sorted({round(h * k, 6) for k in (1, max(1, n_pred // 4), max(1, n_pred // 2), n_pred)})
+        )
+        ec = EvalConfig(
+            horizons=hs,
+            methods=("pf",),
+            warmup=n_obs - 1,
+            stride=10_000,
+            seed=seed,
+            coverage_samples=200,
+            batch_size=256,
+        )
     else:
         K = max(1, int(round(4.8 / h)))
         hs = cfg.horizons or tuple(sorted({round(h * k, 6) for k in (1, max(1, K // 4), max(1, K // 2), K)}))
-        ec = EvalConfig(horizons=hs, methods=("pf",), warmup=5, stride=cfg.spread_every, seed=seed,
-                        coverage_samples=200, batch_size=256)
+        ec = EvalConfig(
+            horizons=hs,
+            methods=("pf",),
+            warmup=5,
+            stride=cfg.spread_every,
+            seed=seed,
+            coverage_samples=200,
+            batch_size=256,
+        )
     res = evaluate(data, model, ec, progress=False)
     r = res["methods"]["pf"]
     nll = [v for v in r["nll"].values() if v is not None]
@@ -440,8 +516,14 @@ def _forecast_score(model: HumanModel, p: FitData, cfg: FitModelConfig, episode:
     band = cfg.coverage_band
     miss = 0.0 if band is None or not cov else max(max(0.0, band[0] - c, c - band[1]) for c in cov)
     n = min((k for H, k in r["n"].items() if r["coverage90"].get(H) is not None), default=0)
-    return {"nll": sum(nll) / len(nll), "coverage90": dict(r["coverage90"]), "coverage_mean": sum(cov) / len(cov),
-            "coverage_miss": miss, "ade_last": ade[-1] if ade else None, "n": n}
+    return {
+        "nll": sum(nll) / len(nll),
+        "coverage90": dict(r["coverage90"]),
+        "coverage_mean": sum(cov) / len(cov),
+        "coverage_miss": miss,
+        "ade_last": ade[-1] if ade else None,
+        "n": n,
+    }
 
 
 def coverage_bin(n: int, cfg: FitModelConfig) -> float:
@@ -502,11 +584,23 @@ def _table_for(target: str, v_max: float, cfg: FitModelConfig, tables: dict, pro
     return tables[key]
 
 
-def fit_human_model(train_observed: list, train_truth: list | None = None, *, table: TTRTable | None = None,
-                    val_observed: list | None = None, val_truth: list | None = None,
-                    config: FitModelConfig = FitModelConfig(), seed: int | None = None, progress: bool = True,
-                    log=print, fit: FitData | None = None, val: FitData | None = None, h: float | None = None,
-                    habit_fit: FitData | None = None, habit_val: FitData | None = None) -> HumanModel:
+def fit_human_model(
+    train_observed: list,
+    train_truth: list | None = None,
+    *,
+    table: TTRTable | None = None,
+    val_observed: list | None = None,
+    val_truth: list | None = None,
+    config: FitModelConfig = FitModelConfig(),
+    seed: int | None = None,
+    progress: bool = True,
+    log=print,
+    fit: FitData | None = None,
+    val: FitData | None = None,
+    h: float | None = None,
+    habit_fit: FitData | None = None,
+    habit_val: FitData | None = None,
+) -> HumanModel:
     """Fit a :class:`HumanModel` to training tracks (see the module docstring).
 
     Args:
@@ -569,17 +663,33 @@ def _split_tracks(train_observed, train_truth, val_observed, val_truth, cfg, dty
         raise ValueError("the training data is too short for a validation split")
     fit_p = fit_data(fit_o, fit_t, cfg.episode, cfg.max_pieces, cfg.seed, dtype)
     val_p = fit_data(val_o, val_t, cfg.episode, cfg.max_pieces, cfg.seed + 1, dtype)
-    hab = (fit_data(fit_t, fit_t, None, cfg.max_pieces, cfg.seed, dtype),
-           fit_data(val_t, val_t, None, cfg.max_pieces, cfg.seed + 1, dtype))
+    hab = (
+        fit_data(fit_t, fit_t, None, cfg.max_pieces, cfg.seed, dtype),
+        fit_data(val_t, val_t, None, cfg.max_pieces, cfg.seed + 1, dtype),
+    )
     return fit_p, val_p, h, hab
 
 
-def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: dict, progress: bool, say,
-         t_start: float, habit_pieces: tuple[FitData, FitData]) -> HumanModel:
+def _fit(
+    fit_p: FitData,
+    val_p: FitData,
+    h: float,
+    cfg: FitModelConfig,
+    tables: dict,
+    progress: bool,
+    say,
+    t_start: float,
+    habit_pieces: tuple[FitData, FitData],
+) -> HumanModel:
     base_table = _table_for("pose", 2.2, cfg, tables, progress)
     controls = QFunction(base_table, h=h).controls
-    record: dict = {"config": _jsonable(asdict(cfg)), "h": h, "n_fit_pieces": fit_p.n, "n_val_pieces": val_p.n,
-                    "steps": []}
+    record: dict = {
+        "config": _jsonable(asdict(cfg)),
+        "h": h,
+        "n_fit_pieces": fit_p.n,
+        "n_val_pieces": val_p.n,
+        "steps": [],
+    }
     say(f"[fit-model] {fit_p.n} fitting and {val_p.n} validation pieces, h = {h:g} s")
 
     # 1. the habit prior, by held-out likelihood under p0 alone (on the habit's own pieces)
@@ -594,8 +704,12 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         if all(e != x for x, _ in edge_sets):
             edge_sets.append((e, True))
     record["habit_speed_edge_sets"] = [list(e) for e, _ in edge_sets]
-    combos = [(kind, edges, q, pool) for kind in cfg.habit_kinds for edges, q in edge_sets
-              for pool in (cfg.habit_pool_chains if kind == "markov" and edges else (False,))]
+    combos = [
+        (kind, edges, q, pool)
+        for kind in cfg.habit_kinds
+        for edges, q in edge_sets
+        for pool in (cfg.habit_pool_chains if kind == "markov" and edges else (False,))
+    ]
     for kind, edges, at_quantiles, pool in combos:
         for pc in cfg.pseudo_counts:
             for em in cfg.habit_em_iterations:
@@ -608,14 +722,23 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                     by_kind[key] = (hp, hs, ll, em)
                 if ll > best_ll:
                     best_h, best_hs, best_ll, best_em = hp, hs, ll, em
-    record["steps"].append({"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs)),
-                            "em_iterations": best_em})
-    say(f"[fit-model] habit prior: {best_hs.kind}, speed bins {best_hs.speed_edges}, pseudo-count "
-        f"{best_hs.pseudo_count:g}, {best_em} EM iterations: {best_ll:.4f} nats per validation control under p0 alone")
+    record["steps"].append(
+        {"part": "habit", "candidates": scores, "chosen": _jsonable(asdict(best_hs)), "em_iterations": best_em}
+    )
+    say(
+        f"[fit-model] habit prior: {best_hs.kind}, speed bins {best_hs.speed_edges}, pseudo-count "
+        f"{best_hs.pseudo_count:g}, {best_em} EM iterations: {best_ll:.4f} nats per validation control under p0 alone"
+    )
 
     # 2-3. coordinate ascent on the online filter's validation likelihood
-    state = {"target": "pose", "v_max": 2.2, "motion": cfg.motion_fractions[0], "betas": cfg.beta_grids[0],
-             "gammas": cfg.gamma_grids[0], "walk": cfg.walks[0]}
+    state = {
+        "target": "pose",
+        "v_max": 2.2,
+        "motion": cfg.motion_fractions[0],
+        "betas": cfg.beta_grids[0],
+        "gammas": cfg.gamma_grids[0],
+        "walk": cfg.walks[0],
+    }
 
     def build(st, prior=None, habit_fit=None) -> HumanModel:
         tab = _table_for(st["target"], st["v_max"], cfg, tables, progress)
@@ -623,19 +746,27 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         habit = HabitPrior(hp.chain_log_table.to(tab.values.dtype), controls.to(tab.values.dtype), hs)
         pol = BoltzmannPolicy(QFunction(tab, h=h), habit=habit)
         bp, gp = (None, None) if prior is None else prior
-        fc = FilterConfig(betas=tuple(st["betas"]), gammas=tuple(st["gammas"]), beta_prior=bp, gamma_prior=gp,
-                          walk_sigma=tuple(st["walk"][0]), zeta_threshold=st["walk"][1],
-                          proposals=ProposalConfig(motion_fraction=st["motion"]))
+        fc = FilterConfig(
+            betas=tuple(st["betas"]),
+            gammas=tuple(st["gammas"]),
+            beta_prior=bp,
+            gamma_prior=gp,
+            walk_sigma=tuple(st["walk"][0]),
+            zeta_threshold=st["walk"][1],
+            proposals=ProposalConfig(motion_fraction=st["motion"]),
+        )
         return HumanModel(pol, fc, ForecastConfig(), name="fit")
 
     cur = _mean_ll(build(state), val_p, cfg.seed)
     record["steps"].append({"part": "start", "state": _jsonable(state), "val_ll": cur})
     say(f"[fit-model] start (pose goals, v_max 2.2, thesis grids): {cur:.4f} nats per validation control")
-    choices = [("goal family", "target_vmax", [(t, v) for t in cfg.targets for v in cfg.v_maxes]),
-               ("goal proposals", "motion", list(cfg.motion_fractions)),
-               ("beta grid", "betas", list(cfg.beta_grids)),
-               ("gamma grid", "gammas", list(cfg.gamma_grids)),
-               ("goal walk and re-draws", "walk", list(cfg.walks))]
+    choices = [
+        ("goal family", "target_vmax", [(t, v) for t in cfg.targets for v in cfg.v_maxes]),
+        ("goal proposals", "motion", list(cfg.motion_fractions)),
+        ("beta grid", "betas", list(cfg.beta_grids)),
+        ("gamma grid", "gammas", list(cfg.gamma_grids)),
+        ("goal walk and re-draws", "walk", list(cfg.walks)),
+    ]
     for label, key, cands in choices:
         tried = []
         for cand in cands:
@@ -681,17 +812,32 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     # 5. the forecast's start and spread, by the validation forecast NLL
     starts = cfg.starts if val_p.measured is not None else ("tracker",)
     # the search starts from the tracker's start where it is a candidate (or no positions are measured)
-    spread = {"start": "tracker" if "tracker" in starts else starts[0], "noise": 1.0, "jitter": cfg.control_jitters[0],
-              "tail": cfg.tail_fractions[0], "habit_start": cfg.habit_starts[0], "point": cfg.points[0],
-              "cell": cfg.cell_jitters[0], "bank": 0.0}
+    spread = {
+        "start": "tracker" if "tracker" in starts else starts[0],
+        "noise": 1.0,
+        "jitter": cfg.control_jitters[0],
+        "tail": cfg.tail_fractions[0],
+        "habit_start": cfg.habit_starts[0],
+        "point": cfg.points[0],
+        "cell": cfg.cell_jitters[0],
+        "bank": 0.0,
+    }
 
     def with_spread(sp, base=None) -> HumanModel:
         base = model if base is None else base
-        fc = ForecastConfig(n_particles=cfg.spread_particles, state_noise=True, state_noise_scale=sp["noise"],
-                            control_jitter=tuple(sp["jitter"]), tail_fraction=sp["tail"],
-                            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0, start=sp["start"],
-                            point=sp["point"], habit_start=sp["habit_start"], cell_jitter=bool(sp["cell"]),
-                            bank_accel_scale=float(sp["bank"]) if sp["start"] == "noise_bank" else 0.0)
+        fc = ForecastConfig(
+            n_particles=cfg.spread_particles,
+            state_noise=True,
+            state_noise_scale=sp["noise"],
+            control_jitter=tuple(sp["jitter"]),
+            tail_fraction=sp["tail"],
+            tail_scale=cfg.tail_scale if sp["tail"] > 0 else 1.0,
+            start=sp["start"],
+            point=sp["point"],
+            habit_start=sp["habit_start"],
+            cell_jitter=bool(sp["cell"]),
+            bank_accel_scale=float(sp["bank"]) if sp["start"] == "noise_bank" else 0.0,
+        )
         return HumanModel(base.policy, base.config, fc, name="fit")
 
     sc = _forecast_score(with_spread(spread), val_p, cfg, cfg.episode, cfg.seed)
@@ -702,13 +848,15 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         markov = hab is not None and hab.settings.kind == "markov"
         if not markov:  # no effect without a Markov habit: recorded as the default, not a leftover
             spread = dict(spread, habit_start=HABIT_STARTS[0])
-        coords = (("forecast start", "start", starts),
-                  ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
-                  ("start spread", "noise", cfg.noise_scales),
-                  ("bank's process noise", "bank", cfg.bank_accel_scales),
-                  ("cell jitter", "cell", cfg.cell_jitters),
-                  ("control jitter", "jitter", cfg.control_jitters),
-                  ("heavy tail", "tail", cfg.tail_fractions))
+        coords = (
+            ("forecast start", "start", starts),
+            ("habit's first context", "habit_start", cfg.habit_starts if markov else ()),
+            ("start spread", "noise", cfg.noise_scales),
+            ("bank's process noise", "bank", cfg.bank_accel_scales),
+            ("cell jitter", "cell", cfg.cell_jitters),
+            ("control jitter", "jitter", cfg.control_jitters),
+            ("heavy tail", "tail", cfg.tail_fractions),
+        )
         scored = {}  # candidates already scored (a later pass re-visits them)
         for n_pass in range(cfg.spread_passes):  # coordinate ascent until a pass changes nothing
             at_start = dict(spread)
@@ -738,10 +886,13 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
                 if not log:
                     continue
                 ptag = f" (pass {n_pass + 1})" if n_pass else ""
-                record["steps"].append({"part": label + tag + ptag, "candidates": tried, "chosen": _jsonable(spread),
-                                        **_jsonable(sc)})
-                say(f"[fit-model] {label}{tag}{ptag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
-                    f"{sc['coverage_mean']:.3f} (miss of the band {sc['coverage_miss']:.3f})")
+                record["steps"].append(
+                    {"part": label + tag + ptag, "candidates": tried, "chosen": _jsonable(spread), **_jsonable(sc)}
+                )
+                say(
+                    f"[fit-model] {label}{tag}{ptag}: {spread[key]} -> forecast NLL {sc['nll']:.3f}, mean coverage90 "
+                    f"{sc['coverage_mean']:.3f} (miss of the band {sc['coverage_miss']:.3f})"
+                )
             if spread == at_start:
                 break
         return spread, sc
@@ -758,13 +909,27 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         for lam in cfg.habit_persistences:
             if lam != mhs.persistence:
                 hs_l = replace(mhs, persistence=float(lam))
-                by_kind[f"{key} {lam:g}"] = (fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls,
-                                                       hs_l, em_iterations=mem), hs_l, None, mem)
-    tried = [{"habit": _jsonable(asdict(best_hs)), "em_iterations": best_em, "betas": _jsonable(state["betas"]),
-              "spread": _jsonable(spread),
-              **_jsonable(sc)}]
-    cands = [(k, tuple(b)) for k in by_kind for b in cfg.beta_grids
-             if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))]
+                by_kind[f"{key} {lam:g}"] = (
+                    fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs_l, em_iterations=mem),
+                    hs_l,
+                    None,
+                    mem,
+                )
+    tried = [
+        {
+            "habit": _jsonable(asdict(best_hs)),
+            "em_iterations": best_em,
+            "betas": _jsonable(state["betas"]),
+            "spread": _jsonable(spread),
+            **_jsonable(sc),
+        }
+    ]
+    cands = [
+        (k, tuple(b))
+        for k in by_kind
+        for b in cfg.beta_grids
+        if not (by_kind[k][1] == best_hs and tuple(b) == tuple(state["betas"]))
+    ]
     best_kind = None
     pool = [(model, sc, None)]  # the current pair and each other (for "anchored")
     for kind, betas in cands:  # every pair: one coordinate at a time misses a better pair
@@ -773,8 +938,15 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         alt = build(st, prior if tuple(betas) == tuple(state["betas"]) else None, hfit)
         s0 = _forecast_score(with_spread(spread, alt), val_p, cfg, cfg.episode, cfg.seed)
         sp2, s2 = tune_spread(spread, s0, base=alt, log=False)
-        tried.append({"habit": _jsonable(asdict(hfit[1])), "em_iterations": em_k, "betas": _jsonable(st["betas"]),
-                      "spread": _jsonable(sp2), **_jsonable(s2)})
+        tried.append(
+            {
+                "habit": _jsonable(asdict(hfit[1])),
+                "em_iterations": em_k,
+                "betas": _jsonable(st["betas"]),
+                "spread": _jsonable(sp2),
+                **_jsonable(s2),
+            }
+        )
         kept = (hfit, st, prior if tuple(betas) == tuple(state["betas"]) else None, sp2, em_k)
         pool.append((alt, s2, kept))
         if cfg.coverage_selection == "sequential" and _forecast_better(s2, sc, cfg):
@@ -783,14 +955,24 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
         model, sc, best_kind = pool[_select_forecast([x[1] for x in pool], cfg)]
     if best_kind is not None:
         (best_h, best_hs), state, prior, spread, best_em = best_kind
-    record["steps"].append({"part": "habit and beta grid by forecast", "candidates": tried,
-                            "chosen": {"habit": _jsonable(asdict(best_hs)), "betas": _jsonable(state["betas"]),
-                                       "spread": _jsonable(spread)}})
-    say(f"[fit-model] habit and beta grid by forecast: {best_hs.kind}"
+    record["steps"].append(
+        {
+            "part": "habit and beta grid by forecast",
+            "candidates": tried,
+            "chosen": {
+                "habit": _jsonable(asdict(best_hs)),
+                "betas": _jsonable(state["betas"]),
+                "spread": _jsonable(spread),
+            },
+        }
+    )
+    say(
+        f"[fit-model] habit and beta grid by forecast: {best_hs.kind}"
         f"{f' (persistence {best_hs.persistence:g})' if best_hs.kind == 'markov' else ''}"
         f"{f', speed bins {best_hs.speed_edges}' if best_hs.speed_edges else ''}, betas {tuple(state['betas'])}, spread "
         f"{spread} -> forecast NLL {sc['nll']:.3f}, mean coverage90 {sc['coverage_mean']:.3f} (miss of the band "
-        f"{sc['coverage_miss']:.3f})")
+        f"{sc['coverage_miss']:.3f})"
+    )
 
     # 7. the point forecast, by the validation ADE over the whole predicted path (the spread,
     # and so every other score, does not depend on it)
@@ -807,8 +989,13 @@ def _fit(fit_p: FitData, val_p: FitData, h: float, cfg: FitModelConfig, tables: 
     say(f"[fit-model] point forecast: {spread['point']} -> validation ADE {sc['ade_last']:.3f} m")
     final = with_spread(spread)
     final.forecast = replace(final.forecast, n_particles=ForecastConfig().n_particles)
-    record["chosen"] = {"model": _jsonable(state), "prior": _jsonable(prior), "habit": _jsonable(asdict(best_hs)),
-                        "habit_em_iterations": best_em, "spread": _jsonable(spread)}
+    record["chosen"] = {
+        "model": _jsonable(state),
+        "prior": _jsonable(prior),
+        "habit": _jsonable(asdict(best_hs)),
+        "habit_em_iterations": best_em,
+        "spread": _jsonable(spread),
+    }
     record["validation"] = {"control_ll": cur, "forecast": _jsonable(sc)}
     record["seconds"] = time.perf_counter() - t_start
     final.info = {"fit": record}
@@ -848,40 +1035,71 @@ def ablations(model: HumanModel, thesis: HumanModel) -> dict:
     out = {"fit": model}
     tcfg = thesis.config
     # 1. habit prior off
-    out["no habit prior"] = HumanModel(BoltzmannPolicy(pol.q, habit=None), model.config, model.forecast, name="no habit prior")
+    out["no habit prior"] = HumanModel(
+        BoltzmannPolicy(pol.q, habit=None), model.config, model.forecast, name="no habit prior"
+    )
     chain = None if pol.habit is None else pol.habit.plain_chain()
-    out["no habit persistence"] = (model if chain is pol.habit else
-                                   HumanModel(BoltzmannPolicy(pol.q, habit=chain), model.config, model.forecast,
-                                              name="no habit persistence"))
+    out["no habit persistence"] = (
+        model
+        if chain is pol.habit
+        else HumanModel(BoltzmannPolicy(pol.q, habit=chain), model.config, model.forecast, name="no habit persistence")
+    )
     # 2. the thesis's goal family and top speed
     q_thesis = QFunction(thesis.policy.q.table, pol.q.controls, h=pol.q.h)
-    out["no pass-through goals / preferred speed"] = HumanModel(BoltzmannPolicy(q_thesis, habit=pol.habit), model.config,
-                                                                model.forecast, name="no goal family")
+    out["no pass-through goals / preferred speed"] = HumanModel(
+        BoltzmannPolicy(q_thesis, habit=pol.habit), model.config, model.forecast, name="no goal family"
+    )
     # 3. rings only
-    out["no motion proposals"] = HumanModel(pol, replace(model.config, proposals=tcfg.proposals), model.forecast,
-                                            name="no motion proposals")
+    out["no motion proposals"] = HumanModel(
+        pol, replace(model.config, proposals=tcfg.proposals), model.forecast, name="no motion proposals"
+    )
     # 4. the thesis's grids, priors, walk and re-draws
     out["no fitted grids / priors / walk"] = HumanModel(
-        pol, replace(model.config, betas=tcfg.betas, gammas=tcfg.gammas, beta_prior=tcfg.beta_prior,
-                     gamma_prior=tcfg.gamma_prior, walk_sigma=tcfg.walk_sigma, zeta_threshold=tcfg.zeta_threshold),
-        model.forecast, name="no fitted grids")
+        pol,
+        replace(
+            model.config,
+            betas=tcfg.betas,
+            gammas=tcfg.gammas,
+            beta_prior=tcfg.beta_prior,
+            gamma_prior=tcfg.gamma_prior,
+            walk_sigma=tcfg.walk_sigma,
+            zeta_threshold=tcfg.zeta_threshold,
+        ),
+        model.forecast,
+        name="no fitted grids",
+    )
     # 5. the tracker's own start and spread
-    out["no calibrated spread"] = HumanModel(pol, model.config, replace(model.forecast, state_noise_scale=1.0,
-                                                                        control_jitter=(0.0, 0.0), tail_fraction=0.0,
-                                                                        tail_scale=1.0, start="tracker",
-                                                                        habit_start="tracker", cell_jitter=False,
-                                                                        bank_accel_scale=0.0),
-                                             name="no calibrated spread")
+    out["no calibrated spread"] = HumanModel(
+        pol,
+        model.config,
+        replace(
+            model.forecast,
+            state_noise_scale=1.0,
+            control_jitter=(0.0, 0.0),
+            tail_fraction=0.0,
+            tail_scale=1.0,
+            start="tracker",
+            habit_start="tracker",
+            cell_jitter=False,
+            bank_accel_scale=0.0,
+        ),
+        name="no calibrated spread",
+    )
     # the noise bank's start alone: the last step's instead, the rest of the spread kept
-    out["no noise bank"] = (HumanModel(pol, model.config, replace(model.forecast, start="last_step"), name="no noise bank")
-                            if model.forecast.start == "noise_bank" else model)
+    out["no noise bank"] = (
+        HumanModel(pol, model.config, replace(model.forecast, start="last_step"), name="no noise bank")
+        if model.forecast.start == "noise_bank"
+        else model
+    )
     # the bank's process noise alone: none, the rest kept
-    out["no bank process noise"] = (HumanModel(pol, model.config, replace(model.forecast, bank_accel_scale=0.0),
-                                               name="no bank process noise")
-                                    if model.forecast.bank_accel_scale > 0 and model.forecast.start == "noise_bank"
-                                    else model)
+    out["no bank process noise"] = (
+        HumanModel(pol, model.config, replace(model.forecast, bank_accel_scale=0.0), name="no bank process noise")
+        if model.forecast.bank_accel_scale > 0 and model.forecast.start == "noise_bank"
+        else model
+    )
     # the point forecast: the particles' mean (the thesis's)
-    out["mean point forecast"] = HumanModel(pol, model.config, replace(model.forecast, point="mean"),
-                                            name="mean point forecast")
+    out["mean point forecast"] = HumanModel(
+        pol, model.config, replace(model.forecast, point="mean"), name="mean point forecast"
+    )
     out["thesis"] = thesis
     return out

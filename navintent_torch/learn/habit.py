@@ -32,9 +32,15 @@ def _valid_controls(states: torch.Tensor, controls: torch.Tensor, mask: torch.Te
     return cm & torch.isfinite(controls).all(-1) & torch.isfinite(states[:, :-1]).all(-1)
 
 
-def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
-                      control_set: torch.Tensor, settings: HabitSettings, tolerance: float = 1e-3,
-                      log_table: torch.Tensor | None = None) -> torch.Tensor:
+def transition_counts(
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None,
+    control_set: torch.Tensor,
+    settings: HabitSettings,
+    tolerance: float = 1e-3,
+    log_table: torch.Tensor | None = None,
+) -> torch.Tensor:
     """``(S, C, U)`` fractional transition counts of the controls of padded tracks.
 
     Args:
@@ -68,16 +74,21 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
     w = w * ok[..., None]
     edges = torch.tensor(settings.speed_edges, dtype=torch.float64)
     speeds = states[:, :-1, 3].double()
-    sbin = (torch.bucketize(speeds.contiguous(), edges, right=True) if edges.numel()
-            else torch.zeros(speeds.shape, dtype=torch.int64))
+    sbin = (
+        torch.bucketize(speeds.contiguous(), edges, right=True)
+        if edges.numel()
+        else torch.zeros(speeds.shape, dtype=torch.int64)
+    )
     none_row = C - 1
     if log_table is not None:
         if tuple(log_table.shape) != (S, C, U):
             raise ValueError(f"log_table must be {(S, C, U)} for {settings}, got {tuple(log_table.shape)}")
         lt = log_table.detach().double()
         if not bool(torch.isfinite(lt).all()) or bool((torch.logsumexp(lt, -1).abs() > 1e-6).any()):
-            raise ValueError("log_table must hold finite log-probabilities with rows normalized over the controls "
-                             "(a prior's chain_log_table)")
+            raise ValueError(
+                "log_table must hold finite log-probabilities with rows normalized over the controls "
+                "(a prior's chain_log_table)"
+            )
         lt = lt.to(w.device).reshape(-1)
     # the marginal ("no previous control") row
     flat = (sbin[..., None] * C + none_row) * U + idx
@@ -88,7 +99,7 @@ def transition_counts(states: torch.Tensor, controls: torch.Tensor, mask: torch.
         pi, pw = idx[:, :-1], w[:, :-1] * prev_ok[..., None]  # previous control's corners
         ci, cw = idx[:, 1:], w[:, 1:] * prev_ok[..., None]
         sb = sbin[:, 1:]
-        flat = ((sb[..., None, None] * C + pi[..., :, None]) * U + ci[..., None, :])  # (B, T-2, 4, 4)
+        flat = (sb[..., None, None] * C + pi[..., :, None]) * U + ci[..., None, :]  # (B, T-2, 4, 4)
         pair = pw[..., :, None] * cw[..., None, :]
         if log_table is not None:
             n = pair.shape[:-2]
@@ -109,8 +120,14 @@ def _responsibilities(w: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
     return torch.where(w.sum(-1, keepdim=True) > 0, r * w.sum(-1, keepdim=True), torch.zeros_like(w))
 
 
-def fit_habit(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None, control_set: torch.Tensor,
-              settings: HabitSettings, em_iterations: int = 0) -> HabitPrior:
+def fit_habit(
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None,
+    control_set: torch.Tensor,
+    settings: HabitSettings,
+    em_iterations: int = 0,
+) -> HabitPrior:
     """The :class:`~navintent_torch.model.habit.HabitPrior` of ``settings`` estimated from the
     controls of padded tracks (arguments as :func:`transition_counts`), in ``control_set``'s dtype.
 
@@ -137,14 +154,18 @@ def check_quantile_levels(levels, what: str = "quantiles") -> list[float]:
         q = list(levels)
     except TypeError:
         q = None
-    if not q or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not 0.0 < x < 1.0 for x in q) \
-            or any(b <= a for a, b in zip(q, q[1:])):
+    if (
+        not q
+        or any(isinstance(x, bool) or not isinstance(x, (int, float)) or not 0.0 < x < 1.0 for x in q)
+        or any(b <= a for a, b in zip(q, q[1:]))
+    ):
         raise ValueError(f"{what} must be increasing levels in (0, 1), got {levels!r}")
     return [float(x) for x in q]
 
 
-def speed_quantile_edges(states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
-                         quantiles, resolution: float = 0.01) -> tuple[float, ...]:
+def speed_quantile_edges(
+    states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None, quantiles, resolution: float = 0.01
+) -> tuple[float, ...]:
     """Speed bin edges (m/s) at ``quantiles`` of the speeds at which the valid controls were taken.
 
     Args:
@@ -178,8 +199,9 @@ def speed_quantile_edges(states: torch.Tensor, controls: torch.Tensor, mask: tor
     return tuple(edges)
 
 
-def habit_log_likelihood(habit: HabitPrior, states: torch.Tensor, controls: torch.Tensor,
-                         mask: torch.Tensor | None = None) -> float:
+def habit_log_likelihood(
+    habit: HabitPrior, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None = None
+) -> float:
     """Mean log-likelihood (nats per control) of continuous controls under ``p0`` alone (the
     ``beta -> 0`` policy), each in the context of the previous observed control as the filter
     keeps it (none at a track's first control)."""

@@ -13,7 +13,7 @@ from ..inference.controls import control_grid, control_log_likelihood
 from ..inference.filter import FilterConfig, IntentFilter
 from .windows import ControlData
 
-__all__ = ['marginal_control_log_likelihood', 'online_control_log_likelihood']
+__all__ = ["marginal_control_log_likelihood", "online_control_log_likelihood"]
 
 
 # -- likelihoods ----------------------------------------------------------------------------
@@ -24,8 +24,9 @@ def _hypothesis_prior(config: FilterConfig, goal_mask: torch.Tensor, dtype, devi
     return lk[:, :, None, None] + config.log_prior(dtype, device)[None, None]
 
 
-def marginal_control_log_likelihood(policy, data: ControlData, config: FilterConfig = FilterConfig(),
-                                    progress: bool = False) -> torch.Tensor:
+def marginal_control_log_likelihood(
+    policy, data: ControlData, config: FilterConfig = FilterConfig(), progress: bool = False
+) -> torch.Tensor:
     """Log-likelihood of each window's controls, goal and ``(beta, gamma)`` unknown.
 
     Window mixture (``data.log_w is None``): ``log p(w) = logsumexp_h [log prior(h) + sum_t
@@ -63,11 +64,17 @@ def marginal_control_log_likelihood(policy, data: ControlData, config: FilterCon
     steps = range(states.shape[1] - 1)
     if progress:
         from ..utils.progress import progress_bar
+
         steps = progress_bar(steps, desc="control log-likelihood", unit="step")
     with torch.no_grad():
         for t in steps:
-            lp = policy.log_probs_grid(states[:, t], goals[:, t] if data.per_step else goals, betas, gammas,
-                                       prev_controls=None if prev is None else prev[:, t])
+            lp = policy.log_probs_grid(
+                states[:, t],
+                goals[:, t] if data.per_step else goals,
+                betas,
+                gammas,
+                prev_controls=None if prev is None else prev[:, t],
+            )
             ll = control_log_likelihood(lp, controls[:, t], omegas, accels, config.control_tolerance)
             if data.per_step:
                 step_ll = torch.logsumexp((log_w[:, t] + ll).reshape(B, -1), -1)
@@ -82,14 +89,22 @@ def marginal_control_log_likelihood(policy, data: ControlData, config: FilterCon
 def _check_grid_of(data: ControlData, config: FilterConfig) -> None:
     nb, ng = data.log_w.shape[-2:]
     if (nb, ng) != (len(config.betas), len(config.gammas)):
-        raise ValueError(f"the per-step weights are over {nb} betas x {ng} gammas, the config has "
-                         f"{len(config.betas)} x {len(config.gammas)}")
+        raise ValueError(
+            f"the per-step weights are over {nb} betas x {ng} gammas, the config has "
+            f"{len(config.betas)} x {len(config.gammas)}"
+        )
 
 
-def online_control_log_likelihood(policy, states: torch.Tensor, controls: torch.Tensor,
-                                  mask: torch.Tensor | None = None, config: FilterConfig = FilterConfig(),
-                                  generator=0, goal_candidates: torch.Tensor | None = None,
-                                  progress: bool = False) -> torch.Tensor:
+def online_control_log_likelihood(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    config: FilterConfig = FilterConfig(),
+    generator=0,
+    goal_candidates: torch.Tensor | None = None,
+    progress: bool = False,
+) -> torch.Tensor:
     """One-step predictive log-likelihood of each observed control under the online filter.
 
     At step ``t`` the filter's belief (built from the controls ``0..t-1`` only) gives the
@@ -111,9 +126,11 @@ def online_control_log_likelihood(policy, states: torch.Tensor, controls: torch.
         ``(B, T-1)`` log-likelihoods (nats), 0 where a control does not count (an end state invalid).
     """
     from ..inference.rng import _check_generator
+
     if states.dim() != 3 or states.shape[-1] != 4 or tuple(controls.shape) != (states.shape[0], states.shape[1] - 1, 2):
-        raise ValueError(f"expected states (B, T, 4) and controls (B, T-1, 2), got {tuple(states.shape)} and "
-                         f"{tuple(controls.shape)}")
+        raise ValueError(
+            f"expected states (B, T, 4) and controls (B, T-1, 2), got {tuple(states.shape)} and {tuple(controls.shape)}"
+        )
     B, T = states.shape[:2]
     dtype, device = policy.controls.dtype, policy.controls.device
     mask = torch.ones(B, T, dtype=torch.bool, device=device) if mask is None else mask.to(device)
@@ -129,11 +146,13 @@ def online_control_log_likelihood(policy, states: torch.Tensor, controls: torch.
     steps = range(T - 1)
     if progress:
         from ..utils.progress import progress_bar
+
         steps = progress_bar(steps, desc="online control log-likelihood", unit="step")
     with torch.no_grad():
         for t in steps:
-            lp = policy.log_probs_grid(states[:, t], belief.goals, belief.betas, belief.gammas,
-                                       prev_controls=belief.last_control)
+            lp = policy.log_probs_grid(
+                states[:, t], belief.goals, belief.betas, belief.gammas, prev_controls=belief.last_control
+            )
             log_pred = torch.logsumexp(belief.log_w[..., None] + lp, dim=(1, 2, 3))  # (B, U)
             ll = control_log_likelihood(log_pred, controls[:, t], filt.omegas, filt.accels, config.control_tolerance)
             out.append(torch.where(cm[:, t], ll, torch.zeros_like(ll)))

@@ -86,18 +86,26 @@ def save_human_model(path: str | os.PathLike, model: HumanModel) -> Path:
     (:func:`~navintent_torch.utils.checkpoints.write_versioned`); atomic replace."""
     pol = model.policy
     if type(pol) is not BoltzmannPolicy:
-        raise TypeError(f"save_human_model saves models on the TTR policy (with or without a habit prior), "
-                        f"got {type(pol).__name__}")
+        raise TypeError(
+            f"save_human_model saves models on the TTR policy (with or without a habit prior), got {type(pol).__name__}"
+        )
     table = pol.q.table
     habit = None
     if pol.habit is not None:
-        habit = {"settings": _config_dict(pol.habit.settings),  # the chain: the prior mixes it by its persistence
-                 "log_table": pol.habit.chain_log_table.detach().cpu().double()}
+        habit = {
+            "settings": _config_dict(pol.habit.settings),  # the chain: the prior mixes it by its persistence
+            "log_table": pol.habit.chain_log_table.detach().cpu().double(),
+        }
     payload = {
-        "format": MODEL_FORMAT, "version": MODEL_VERSION, "name": model.name,
+        "format": MODEL_FORMAT,
+        "version": MODEL_VERSION,
+        "name": model.name,
         "table": {"key": table.settings.key(), "settings": table.settings.to_dict()},
-        "h": float(model.h), "controls": pol.controls.detach().cpu().double(),
-        "habit": habit, "filter": _config_dict(model.config), "forecast": _config_dict(model.forecast),
+        "h": float(model.h),
+        "controls": pol.controls.detach().cpu().double(),
+        "habit": habit,
+        "filter": _config_dict(model.config),
+        "forecast": _config_dict(model.forecast),
         "info": _jsonable(model.info),
     }
     return write_versioned(path, payload)
@@ -117,8 +125,16 @@ def load_human_model(path: str | os.PathLike, table: TTRTable | None = None, pro
             numbers, or a table of other settings.
         FileNotFoundError: no file at ``path``.
     """
-    payload = read_versioned(path, MODEL_FORMAT, MODEL_VERSION, CheckpointError, "human model file",
-                             remedy="refit it with navintent fit-model", checksum=True, finite=True)
+    payload = read_versioned(
+        path,
+        MODEL_FORMAT,
+        MODEL_VERSION,
+        CheckpointError,
+        "human model file",
+        remedy="refit it with navintent fit-model",
+        checksum=True,
+        finite=True,
+    )
     try:
         settings = TTRSettings.from_dict(payload["table"]["settings"])
         if settings.key() != payload["table"]["key"]:
@@ -126,8 +142,9 @@ def load_human_model(path: str | os.PathLike, table: TTRTable | None = None, pro
         if table is None:
             table = load_or_build(settings, progress=progress)
         elif table.settings.key() != payload["table"]["key"]:
-            raise CheckpointError(f"{path} was fitted with TTR table {payload['table']['key']}, the table given is "
-                                  f"{table.settings.key()}")
+            raise CheckpointError(
+                f"{path} was fitted with TTR table {payload['table']['key']}, the table given is {table.settings.key()}"
+            )
         controls = payload["controls"]
         if not isinstance(controls, torch.Tensor) or not bool(torch.isfinite(controls).all()):
             raise CheckpointError(f"{path}: the control set is not a finite tensor")

@@ -119,11 +119,31 @@ from ..model.policy import BoltzmannPolicy
 from ..model.value import QFunction, to_goal_frame
 from ..utils.checkpoints import CheckpointError, read_versioned, write_versioned
 
-__all__ = ['FEATURES', 'FEATURE_VERSION', 'residual_features', 'ResidualMLP', 'ResidualPolicy', 'save_residual', 'load_residual', 'RESIDUAL_FORMAT', 'RESIDUAL_VERSION']
+__all__ = [
+    "FEATURES",
+    "FEATURE_VERSION",
+    "residual_features",
+    "ResidualMLP",
+    "ResidualPolicy",
+    "save_residual",
+    "load_residual",
+    "RESIDUAL_FORMAT",
+    "RESIDUAL_VERSION",
+]
 
 
-FEATURES = ("x/(1+d)", "y/(1+d)", "log1p(d)", "sin(theta)", "cos(theta)", "sin(bearing)", "cos(bearing)",
-            "v/v_max", "omega/omega_max", "a/a_max")
+FEATURES = (
+    "x/(1+d)",
+    "y/(1+d)",
+    "log1p(d)",
+    "sin(theta)",
+    "cos(theta)",
+    "sin(bearing)",
+    "cos(bearing)",
+    "v/v_max",
+    "omega/omega_max",
+    "a/a_max",
+)
 """Names of the residual's input features, in order (see the module docstring)."""
 
 FEATURE_VERSION = 1
@@ -150,7 +170,7 @@ def residual_features(next_states: torch.Tensor, controls: torch.Tensor) -> torc
     check_states(controls, "controls", 2)
     x, y, th, v = next_states.unbind(-1)
     d = torch.sqrt(x * x + y * y)
-    ds = torch.sqrt(x * x + y * y + _BEARING_SOFTENING ** 2)
+    ds = torch.sqrt(x * x + y * y + _BEARING_SOFTENING**2)
     c, s = torch.cos(th), torch.sin(th)
     ux, uy = -x / ds, -y / ds  # towards the goal
     cos_b = c * ux + s * uy
@@ -175,8 +195,15 @@ class ResidualMLP(torch.nn.Module):
     Inputs are cast to the parameters' dtype and the output is returned in it.
     """
 
-    def __init__(self, n_features: int = len(FEATURES), hidden: tuple[int, ...] = (32, 32),
-                 activation: str = "tanh", seed: int = 0, dtype: torch.dtype = torch.float32, device=None):
+    def __init__(
+        self,
+        n_features: int = len(FEATURES),
+        hidden: tuple[int, ...] = (32, 32),
+        activation: str = "tanh",
+        seed: int = 0,
+        dtype: torch.dtype = torch.float32,
+        device=None,
+    ):
         super().__init__()
         hidden = tuple(int(n) for n in hidden)
         if int(n_features) < 1 or any(n < 1 for n in hidden):
@@ -207,8 +234,12 @@ class ResidualMLP(torch.nn.Module):
 
     def architecture(self) -> dict:
         """The constructor arguments that fix the parameter shapes (stored in checkpoints)."""
-        return {"class": "ResidualMLP", "n_features": self.n_features, "hidden": list(self.hidden),
-                "activation": self.activation}
+        return {
+            "class": "ResidualMLP",
+            "n_features": self.n_features,
+            "hidden": list(self.hidden),
+            "activation": self.activation,
+        }
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         """``(..., F)`` features -> ``(...)`` residual (s)."""
@@ -233,8 +264,7 @@ class ResidualPolicy(BoltzmannPolicy):
         info: metadata (e.g. the checkpoint's), kept as ``self.info``.
     """
 
-    def __init__(self, q: QFunction, residual: torch.nn.Module | None = None, info: dict | None = None,
-                 habit=None):
+    def __init__(self, q: QFunction, residual: torch.nn.Module | None = None, info: dict | None = None, habit=None):
         super().__init__(q, habit)
         if residual is None:
             residual = ResidualMLP(dtype=q.controls.dtype, device=q.controls.device)
@@ -245,14 +275,16 @@ class ResidualPolicy(BoltzmannPolicy):
         self.info = dict(info or {})
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike, q: QFunction) -> "ResidualPolicy":
+    def from_checkpoint(cls, path: str | os.PathLike, q: QFunction) -> ResidualPolicy:
         """Load a residual saved by :func:`save_residual`, checked against ``q``'s table, step and controls."""
         residual, info = load_residual(path, q.table, h=q.h, controls=q.controls)
         base = info.get("base_model")
         if base is not None:
-            raise CheckpointError(f"{path} was fitted on top of the human model {base.get('name')!r} (with its habit "
-                                  f"prior and filter settings; fingerprint {str(base.get('fingerprint'))[:12]}); "
-                                  f"load it with navintent_torch.learn.residual_model.load_residual_model(path, base)")
+            raise CheckpointError(
+                f"{path} was fitted on top of the human model {base.get('name')!r} (with its habit "
+                f"prior and filter settings; fingerprint {str(base.get('fingerprint'))[:12]}); "
+                f"load it with navintent_torch.learn.residual_model.load_residual_model(path, base)"
+            )
         residual = residual.to(device=q.controls.device)
         return cls(q, residual, info=info)
 
@@ -289,8 +321,9 @@ class ResidualPolicy(BoltzmannPolicy):
         feats = residual_features(self.q.next_states(states), self.q.controls)  # goal-frame successors
         return _recentre(adv + self.residual(feats).to(adv.dtype))
 
-    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor,
-                        out: torch.Tensor | None = None) -> torch.Tensor:
+    def advantages_grid(
+        self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """:meth:`advantages` over a grid, ``(B, G, Ng, U)`` (s); see :meth:`BoltzmannPolicy.advantages_grid`.
         The TTR look-ups and the residual are computed once per (trajectory, goal, control)."""
         adv = super().advantages_grid(states, goals, gammas)  # checks the shapes; a fresh tensor
@@ -325,8 +358,15 @@ def _jsonable(x):
     return json.loads(json.dumps(x, default=lambda o: o.tolist() if isinstance(o, torch.Tensor) else str(o)))
 
 
-def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: float, controls: torch.Tensor,
-                  meta: dict | None = None, base_model: dict | None = None) -> Path:
+def save_residual(
+    path: str | os.PathLike,
+    residual: ResidualMLP,
+    table,
+    h: float,
+    controls: torch.Tensor,
+    meta: dict | None = None,
+    base_model: dict | None = None,
+) -> Path:
     """Write a fitted residual with its metadata (atomic replace).
 
     Args:
@@ -347,12 +387,17 @@ def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: floa
         raise TypeError(f"only a ResidualMLP can be saved, got {type(residual).__name__}")
     state = {k: v.detach().cpu().clone() for k, v in residual.state_dict().items()}
     payload = {
-        "format": RESIDUAL_FORMAT, "version": RESIDUAL_VERSION,
-        "architecture": residual.architecture(), "features": list(FEATURES), "feature_version": FEATURE_VERSION,
+        "format": RESIDUAL_FORMAT,
+        "version": RESIDUAL_VERSION,
+        "architecture": residual.architecture(),
+        "features": list(FEATURES),
+        "feature_version": FEATURE_VERSION,
         "table": {"key": table.settings.key(), "settings": table.settings.to_dict()},
-        "h": float(h), "controls": controls.detach().cpu().double().tolist(),
+        "h": float(h),
+        "controls": controls.detach().cpu().double().tolist(),
         "dtype": str(next(residual.parameters()).dtype).replace("torch.", ""),
-        "state_dict": state, "meta": _jsonable(dict(meta or {})),
+        "state_dict": state,
+        "meta": _jsonable(dict(meta or {})),
     }
     if base_model is not None:
         if not isinstance(base_model, dict) or not isinstance(base_model.get("fingerprint"), str):
@@ -363,8 +408,9 @@ def save_residual(path: str | os.PathLike, residual: ResidualMLP, table, h: floa
     return write_versioned(path, payload)  # the checksum of the whole payload, atomically
 
 
-def load_residual(path: str | os.PathLike, table=None, h: float | None = None,
-                  controls: torch.Tensor | None = None) -> tuple[ResidualMLP, dict]:
+def load_residual(
+    path: str | os.PathLike, table=None, h: float | None = None, controls: torch.Tensor | None = None
+) -> tuple[ResidualMLP, dict]:
     """Read a residual written by :func:`save_residual`, checked against the model in use.
 
     Args:
@@ -389,15 +435,28 @@ def load_residual(path: str | os.PathLike, table=None, h: float | None = None,
             set than the ones in use.
     """
     path = Path(path)
-    p = read_versioned(path, RESIDUAL_FORMAT, RESIDUAL_VERSION, CheckpointError, "value-residual checkpoint",
-                       "fit it again (navintent fit-residual)", checksum=True, finite=True)
-    missing = [k for k in ("architecture", "features", "feature_version", "table", "h", "controls", "state_dict",
-                           "sha256") if k not in p]
+    p = read_versioned(
+        path,
+        RESIDUAL_FORMAT,
+        RESIDUAL_VERSION,
+        CheckpointError,
+        "value-residual checkpoint",
+        "fit it again (navintent fit-residual)",
+        checksum=True,
+        finite=True,
+    )
+    missing = [
+        k
+        for k in ("architecture", "features", "feature_version", "table", "h", "controls", "state_dict", "sha256")
+        if k not in p
+    ]
     if missing:
         raise CheckpointError(f"{path} lacks {missing}")
     if list(p["features"]) != list(FEATURES) or p["feature_version"] != FEATURE_VERSION:
-        raise CheckpointError(f"{path} was fitted on the features {p['features']} (version {p['feature_version']}); "
-                              f"this code computes {list(FEATURES)} (version {FEATURE_VERSION})")
+        raise CheckpointError(
+            f"{path} was fitted on the features {p['features']} (version {p['feature_version']}); "
+            f"this code computes {list(FEATURES)} (version {FEATURE_VERSION})"
+        )
     state = p["state_dict"]
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise CheckpointError(f"{path} is corrupt: its weights are not a dict of tensors")
@@ -413,9 +472,11 @@ def load_residual(path: str | os.PathLike, table=None, h: float | None = None,
     if table is not None:
         key = table.settings.key()
         if p["table"].get("key") != key:
-            raise CheckpointError(f"{path} was fitted with the TTR table {p['table'].get('key')} "
-                                  f"({_settings_summary(p['table'].get('settings'))}); the table in use is {key} "
-                                  f"({_settings_summary(table.settings.to_dict())}): fit a residual for this table")
+            raise CheckpointError(
+                f"{path} was fitted with the TTR table {p['table'].get('key')} "
+                f"({_settings_summary(p['table'].get('settings'))}); the table in use is {key} "
+                f"({_settings_summary(table.settings.to_dict())}): fit a residual for this table"
+            )
     if h is not None and not math.isclose(float(p["h"]), float(h), rel_tol=0, abs_tol=1e-9):
         raise CheckpointError(f"{path} was fitted with the time step h = {p['h']} s; the model in use has h = {h} s")
     if controls is not None:

@@ -43,8 +43,14 @@ from ..utils.checkpoints import CheckpointError, payload_checksum
 from .model_checkpoints import MODEL_FORMAT, MODEL_VERSION, _jsonable, load_human_model
 from .residual import ResidualMLP, ResidualPolicy, load_residual
 
-__all__ = ["model_fingerprint", "base_model_record", "residual_model", "load_residual_model", "load_base_model",
-           "BASE_RECORD_KEYS"]
+__all__ = [
+    "model_fingerprint",
+    "base_model_record",
+    "residual_model",
+    "load_residual_model",
+    "load_base_model",
+    "BASE_RECORD_KEYS",
+]
 
 BASE_RECORD_KEYS = ("fingerprint", "name", "table_key", "h", "habit", "filter", "forecast", "file", "file_sha256")
 """The entries of a checkpoint's ``base_model`` record (:func:`base_model_record`)."""
@@ -59,8 +65,10 @@ def _base_policy(model: HumanModel) -> BoltzmannPolicy:
         raise TypeError(f"the base must be a HumanModel, got {type(model).__name__}")
     pol = model.policy
     if type(pol) is not BoltzmannPolicy:
-        raise TypeError(f"a residual is fitted on a model with the TTR policy (with or without a habit prior); "
-                        f"this model's policy is a {type(pol).__name__}")
+        raise TypeError(
+            f"a residual is fitted on a model with the TTR policy (with or without a habit prior); "
+            f"this model's policy is a {type(pol).__name__}"
+        )
     return pol
 
 
@@ -74,8 +82,13 @@ def _parts(model: HumanModel) -> dict:
         if hs.get("persistence") == 1.0:
             del hs["persistence"]
         habit = {"settings": _jsonable(hs), "log_table": _f32(pol.habit.chain_log_table)}
-    return {"table_key": pol.q.table.settings.key(), "h": float(pol.q.h), "controls": _f32(pol.controls),
-            "habit": habit, "filter": _jsonable(asdict(model.config))}
+    return {
+        "table_key": pol.q.table.settings.key(),
+        "h": float(pol.q.h),
+        "controls": _f32(pol.controls),
+        "habit": habit,
+        "filter": _jsonable(asdict(model.config)),
+    }
 
 
 def model_fingerprint(model: HumanModel) -> str:
@@ -102,17 +115,33 @@ def base_model_record(model: HumanModel, path: str | os.PathLike | None = None) 
     file_sha = None
     if path is not None:
         from ..utils.checkpoints import read_versioned
-        p = read_versioned(path, MODEL_FORMAT, MODEL_VERSION, CheckpointError, "human model file",
-                           remedy="refit it with navintent fit-model", checksum=True)
+
+        p = read_versioned(
+            path,
+            MODEL_FORMAT,
+            MODEL_VERSION,
+            CheckpointError,
+            "human model file",
+            remedy="refit it with navintent fit-model",
+            checksum=True,
+        )
         file_sha = p.get("sha256")
-    return {"fingerprint": model_fingerprint(model), "name": model.name, "table_key": parts["table_key"],
-            "h": parts["h"], "habit": None if parts["habit"] is None else parts["habit"]["settings"],
-            "filter": parts["filter"], "forecast": _jsonable(asdict(model.forecast)),
-            "file": None if path is None else str(path), "file_sha256": file_sha}
+    return {
+        "fingerprint": model_fingerprint(model),
+        "name": model.name,
+        "table_key": parts["table_key"],
+        "h": parts["h"],
+        "habit": None if parts["habit"] is None else parts["habit"]["settings"],
+        "filter": parts["filter"],
+        "forecast": _jsonable(asdict(model.forecast)),
+        "file": None if path is None else str(path),
+        "file_sha256": file_sha,
+    }
 
 
-def residual_model(base: HumanModel, residual: torch.nn.Module | None = None, info: dict | None = None,
-                   name: str | None = None) -> HumanModel:
+def residual_model(
+    base: HumanModel, residual: torch.nn.Module | None = None, info: dict | None = None, name: str | None = None
+) -> HumanModel:
     """``base`` with its policy replaced by a :class:`ResidualPolicy` on the same ``QFunction`` and habit prior.
 
     Args:
@@ -171,9 +200,11 @@ def load_residual_model(path: str | os.PathLike, base, table=None, progress: boo
     residual, info = load_residual(path, pol.q.table, h=pol.q.h, controls=pol.controls)
     rec = info.get("base_model")
     if rec is None:
-        raise CheckpointError(f"{path} was fitted on the thesis policy (it records no base model); it cannot be "
-                              f"used on the model {base.name!r}: load it with ResidualPolicy.from_checkpoint, or "
-                              f"fit one on this model (navintent fit-residual --base-model FILE)")
+        raise CheckpointError(
+            f"{path} was fitted on the thesis policy (it records no base model); it cannot be "
+            f"used on the model {base.name!r}: load it with ResidualPolicy.from_checkpoint, or "
+            f"fit one on this model (navintent fit-residual --base-model FILE)"
+        )
     if not isinstance(rec, dict) or not isinstance(rec.get("fingerprint"), str):
         raise CheckpointError(f"{path} is corrupt: its base_model record has no fingerprint")
     fp = model_fingerprint(base)
@@ -181,9 +212,11 @@ def load_residual_model(path: str | os.PathLike, base, table=None, progress: boo
         now = base_model_record(base)
         differ = [k for k in ("table_key", "h", "habit", "filter") if rec.get(k) != now.get(k)]
         what = ", ".join(differ) if differ else "the habit prior's table or the control set"
-        raise CheckpointError(f"{path} was fitted on the base model {rec.get('name')!r} (fingerprint "
-                              f"{rec['fingerprint'][:12]}, file {rec.get('file')}); the base given"
-                              f"{'' if base_path is None else ' (' + base_path + ')'} is another model "
-                              f"(fingerprint {fp[:12]}; differs in: {what}): fit a residual on this model")
+        raise CheckpointError(
+            f"{path} was fitted on the base model {rec.get('name')!r} (fingerprint "
+            f"{rec['fingerprint'][:12]}, file {rec.get('file')}); the base given"
+            f"{'' if base_path is None else ' (' + base_path + ')'} is another model "
+            f"(fingerprint {fp[:12]}; differs in: {what}): fit a residual on this model"
+        )
     residual = residual.to(device=pol.controls.device)
     return residual_model(base, residual, info=info)

@@ -12,7 +12,7 @@ import torch
 from ..inference.filter import FilterConfig
 from ..model.dynamics import check_states
 
-__all__ = ['ControlData', 'hindsight_stops', 'pool_goals', 'control_windows', 'filter_windows']
+__all__ = ["ControlData", "hindsight_stops", "pool_goals", "control_windows", "filter_windows"]
 
 
 # -- data ----------------------------------------------------------------------------------
@@ -75,8 +75,9 @@ class ControlData:
             if g.dim() != 4 or tuple(g.shape[:2]) != (B, T - 1) or g.shape[-1] != 3 or g.shape[2] < 1:
                 raise ValueError(f"per-step goals must be ({B}, {T - 1}, K, 3), got {tuple(g.shape)}")
             if not isinstance(lw, torch.Tensor) or lw.dim() != 5 or tuple(lw.shape[:3]) != tuple(g.shape[:3]):
-                raise ValueError(f"log_w must be ({B}, {T - 1}, {g.shape[2]}, Nb, Ng), got "
-                                 f"{tuple(getattr(lw, 'shape', ()))}")
+                raise ValueError(
+                    f"log_w must be ({B}, {T - 1}, {g.shape[2]}, Nb, Ng), got {tuple(getattr(lw, 'shape', ()))}"
+                )
             if torch.isnan(lw).any() or (lw == math.inf).any():
                 raise ValueError("log_w contains NaN or +inf")
         K = g.shape[-2]
@@ -102,8 +103,10 @@ class ControlData:
         pc = self.prev_controls
         if pc is not None:
             if not isinstance(pc, torch.Tensor) or not pc.is_floating_point() or tuple(pc.shape) != (B, T - 1, 2):
-                raise ValueError(f"prev_controls must be a floating-point ({B}, {T - 1}, 2) tensor, got "
-                                 f"{tuple(getattr(pc, 'shape', ()))}")
+                raise ValueError(
+                    f"prev_controls must be a floating-point ({B}, {T - 1}, 2) tensor, got "
+                    f"{tuple(getattr(pc, 'shape', ()))}"
+                )
             if bool((pc == math.inf).any() | (pc == -math.inf).any()):
                 raise ValueError("prev_controls contains inf (NaN marks 'no previous control')")
 
@@ -125,22 +128,39 @@ class ControlData:
         """True for per-step belief hypotheses (``log_w`` given)."""
         return self.log_w is not None
 
-    def index(self, idx) -> "ControlData":
+    def index(self, idx) -> ControlData:
         """The windows ``idx`` (a slice or index tensor)."""
         names = None
         if self.names is not None:
             sel = range(self.batch_size)[idx] if isinstance(idx, slice) else torch.as_tensor(idx).reshape(-1).tolist()
             names = [self.names[i] for i in sel]
-        return ControlData(self.states[idx], self.controls[idx], self.mask[idx], self.goals[idx], self.goal_mask[idx],
-                           names, None if self.log_w is None else self.log_w[idx],
-                           None if self.prev_controls is None else self.prev_controls[idx])
+        return ControlData(
+            self.states[idx],
+            self.controls[idx],
+            self.mask[idx],
+            self.goals[idx],
+            self.goal_mask[idx],
+            names,
+            None if self.log_w is None else self.log_w[idx],
+            None if self.prev_controls is None else self.prev_controls[idx],
+        )
 
-    def to(self, dtype=None, device=None) -> "ControlData":
+    def to(self, dtype=None, device=None) -> ControlData:
         """A copy with the floating-point tensors in ``dtype`` on ``device``."""
+
         def f(t):
             return None if t is None else t.to(dtype=dtype or t.dtype, device=device)
-        return ControlData(f(self.states), f(self.controls), self.mask.to(device), f(self.goals),
-                           self.goal_mask.to(device), self.names, f(self.log_w), f(self.prev_controls))
+
+        return ControlData(
+            f(self.states),
+            f(self.controls),
+            self.mask.to(device),
+            f(self.goals),
+            self.goal_mask.to(device),
+            self.names,
+            f(self.log_w),
+            f(self.prev_controls),
+        )
 
     def previous_controls(self) -> torch.Tensor:
         """``(B, T-1, 2)`` the previous control before each control (NaN for none): ``prev_controls``
@@ -161,8 +181,9 @@ class ControlData:
         return s, c
 
 
-def hindsight_stops(states: torch.Tensor, h: float, speed_threshold: float = 0.15, min_duration: float = 1.0,
-                    include_end: bool = True) -> torch.Tensor:
+def hindsight_stops(
+    states: torch.Tensor, h: float, speed_threshold: float = 0.15, min_duration: float = 1.0, include_end: bool = True
+) -> torch.Tensor:
     """Where a person stops along a (training) track: hindsight goal poses.
 
     A stop is a maximal run of states with speed below ``speed_threshold`` that lasts at least
@@ -234,6 +255,7 @@ def pool_goals(poses: torch.Tensor, max_goals: int = 32, seed: int = 0) -> torch
     if poses.shape[0] <= max_goals:
         return poses.clone()
     from ..baselines import WACA
+
     xy = WACA.fit_goals(poses[:, :2].double(), int(max_goals), seed=seed).to(poses.dtype)
     near = torch.cdist(poses[:, :2], xy).argmin(1)  # (N,)
     onehot = torch.nn.functional.one_hot(near, xy.shape[0]).to(poses.dtype)  # (N, K)
@@ -242,9 +264,16 @@ def pool_goals(poses: torch.Tensor, max_goals: int = 32, seed: int = 0) -> torch
     return torch.cat([xy, torch.atan2(s, c)[:, None]], 1)
 
 
-def control_windows(tracks: list, window: int = 25, goals: dict | torch.Tensor | None = None,
-                    truth: list | None = None, max_goals: int = 32, speed_threshold: float = 0.15,
-                    min_stop: float = 1.0, seed: int = 0) -> ControlData:
+def control_windows(
+    tracks: list,
+    window: int = 25,
+    goals: dict | torch.Tensor | None = None,
+    truth: list | None = None,
+    max_goals: int = 32,
+    speed_threshold: float = 0.15,
+    min_stop: float = 1.0,
+    seed: int = 0,
+) -> ControlData:
     """Cut tracks into windows of ``window`` states, each with its goal candidates.
 
     Consecutive windows share their boundary state (``window - 1`` controls each), so every
@@ -267,6 +296,7 @@ def control_windows(tracks: list, window: int = 25, goals: dict | torch.Tensor |
         ``K`` with ``goal_mask``.
     """
     from ..data import pad_tracks
+
     if window < 2:
         raise ValueError(f"window must be >= 2 states, got {window}")
     if not tracks:
@@ -304,8 +334,9 @@ def control_windows(tracks: list, window: int = 25, goals: dict | torch.Tensor |
     return ControlData(s, c, m, gt, gm, [p.name for p in parts])
 
 
-def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig = FilterConfig(),
-                   seed: int = 0, progress: bool = False) -> ControlData:
+def filter_windows(
+    policy, tracks: list, window: int = 25, config: FilterConfig = FilterConfig(), seed: int = 0, progress: bool = False
+) -> ControlData:
     """Per-step belief hypotheses: the online filter's goal particles and weights before each control.
 
     The filter (:func:`~navintent_torch.inference.filter.run_filter` with ``policy``, ``config`` and
@@ -329,6 +360,7 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
     """
     from ..data import pad_tracks
     from ..inference.filter import run_filter
+
     if window < 2:
         raise ValueError(f"window must be >= 2 states, got {window}")
     if not tracks:
@@ -352,17 +384,18 @@ def filter_windows(policy, tracks: list, window: int = 25, config: FilterConfig 
     wc = c.new_zeros(n, W - 1, 2)
     wm = torch.zeros(n, W, dtype=torch.bool, device=device)
     wg = goals.new_zeros(n, W - 1, G, 3)
-    wl = torch.full((n, W - 1) + tuple(log_w.shape[2:]), -math.log(log_w[0, 0].numel()), dtype=log_w.dtype,
-                    device=device)
+    wl = torch.full(
+        (n, W - 1) + tuple(log_w.shape[2:]), -math.log(log_w[0, 0].numel()), dtype=log_w.dtype, device=device
+    )
     wp = torch.full((n, W - 1, 2), math.nan, dtype=last.dtype, device=device)
     for i, (b, s0, e) in enumerate(rows):
         L = e - s0
         ws[i, :L] = s[b, s0:e]
         ws[i, L:] = s[b, e - 1]
         wm[i, :L] = True
-        wc[i, :L - 1] = c[b, s0:e - 1]
-        wg[i, :L - 1] = goals[b, s0:e - 1]
-        wg[i, L - 1:] = goals[b, e - 2]
-        wl[i, :L - 1] = log_w[b, s0:e - 1]
-        wp[i, :L - 1] = last[b, s0:e - 1]
+        wc[i, : L - 1] = c[b, s0 : e - 1]
+        wg[i, : L - 1] = goals[b, s0 : e - 1]
+        wg[i, L - 1 :] = goals[b, e - 2]
+        wl[i, : L - 1] = log_w[b, s0 : e - 1]
+        wp[i, : L - 1] = last[b, s0 : e - 1]
     return ControlData(ws, wc, wm, wg, None, names, wl, wp)

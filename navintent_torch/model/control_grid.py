@@ -33,8 +33,10 @@ def control_grid(controls: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """
     axes = product_axes(controls)
     if axes is None:
-        raise ValueError("the policy's controls are not an omega-major product grid of increasing values; "
-                         "continuous controls cannot be interpolated (pass control indices instead)")
+        raise ValueError(
+            "the policy's controls are not an omega-major product grid of increasing values; "
+            "continuous controls cannot be interpolated (pass control indices instead)"
+        )
     return axes
 
 
@@ -53,8 +55,10 @@ def grid_spacing(controls: torch.Tensor, rtol: float = 1e-4) -> torch.Tensor:
             out.append(ax.new_zeros(()))
             continue
         if bool(((d - d[0]).abs() > rtol * d[0].abs().clamp_min(1e-12)).any()):
-            raise ValueError(f"the {name} axis of the control grid is not evenly spaced ({ax.tolist()}): a cell "
-                             "jitter needs one spacing per axis")
+            raise ValueError(
+                f"the {name} axis of the control grid is not evenly spaced ({ax.tolist()}): a cell "
+                "jitter needs one spacing per axis"
+            )
         out.append(d.mean().to(ax.dtype))
     return torch.stack(out)
 
@@ -70,8 +74,9 @@ def _axis_weights(x: torch.Tensor, nodes: torch.Tensor):
     return i0, i0 + 1, frac
 
 
-def interpolation_weights(controls: torch.Tensor, omegas: torch.Tensor, accels: torch.Tensor,
-                          tolerance: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+def interpolation_weights(
+    controls: torch.Tensor, omegas: torch.Tensor, accels: torch.Tensor, tolerance: float = 1e-3
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Bilinear weights of continuous controls on the product grid ``omegas x accels``.
 
     Args:
@@ -96,8 +101,10 @@ def interpolation_weights(controls: torch.Tensor, omegas: torch.Tensor, accels: 
         bad = (v < lo - tolerance) | (v > hi + tolerance)
         if bool(bad.any()):
             first = bad.nonzero()[0].tolist()
-            raise ValueError(f"control {name} {float(v[tuple(first)]):.4g} {unit} at index {first} is outside "
-                             f"the control bounds [{lo:g}, {hi:g}] (tolerance {tolerance:g})")
+            raise ValueError(
+                f"control {name} {float(v[tuple(first)]):.4g} {unit} at index {first} is outside "
+                f"the control bounds [{lo:g}, {hi:g}] (tolerance {tolerance:g})"
+            )
     w = w.clamp(float(omegas[0]), float(omegas[-1]))
     a = a.clamp(float(accels[0]), float(accels[-1]))
     i0, i1, fw = _axis_weights(w, omegas)

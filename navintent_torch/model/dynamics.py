@@ -29,7 +29,18 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ['V_MAX', 'A_MAX', 'OMEGA_MAX', 'DEFAULT_H', 'ControlSet', 'default_controls', 'wrap_angle', 'step', 'check_states', 'product_axes']
+__all__ = [
+    "V_MAX",
+    "A_MAX",
+    "OMEGA_MAX",
+    "DEFAULT_H",
+    "ControlSet",
+    "default_controls",
+    "wrap_angle",
+    "step",
+    "check_states",
+    "product_axes",
+]
 
 
 V_MAX = 2.2
@@ -104,8 +115,7 @@ def default_controls(dtype: torch.dtype = torch.float32, device=None) -> torch.T
     return ControlSet().tensor(dtype=dtype, device=device)
 
 
-def step(states: torch.Tensor, controls: torch.Tensor, h: float = DEFAULT_H,
-         v_max: float = V_MAX) -> torch.Tensor:
+def step(states: torch.Tensor, controls: torch.Tensor, h: float = DEFAULT_H, v_max: float = V_MAX) -> torch.Tensor:
     """One Euler step of the extended Dubins car.
 
     Args:

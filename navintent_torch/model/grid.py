@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-__all__ = ['SinhAxis', 'ExpAxis', 'PeriodicAxis']
+__all__ = ["SinhAxis", "ExpAxis", "PeriodicAxis"]
 
 
 @dataclass(frozen=True)

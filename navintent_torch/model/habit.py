@@ -90,11 +90,15 @@ class HabitSettings:
         if not isinstance(self.pool_chain, bool):
             raise ValueError(f"pool_chain must be a bool, got {self.pool_chain!r}")
         if self.pool_chain and (self.kind != "markov" or not self.speed_edges):
-            raise ValueError("pool_chain applies to a markov habit with speed bins only (it pools the "
-                             "previous-control rows over the bins)")
+            raise ValueError(
+                "pool_chain applies to a markov habit with speed bins only (it pools the "
+                "previous-control rows over the bins)"
+            )
         if self.kind != "markov" and self.persistence != 1.0:
-            raise ValueError(f"persistence applies to a markov habit only (kind {self.kind!r} has no previous "
-                             f"control to persist), got {self.persistence}")
+            raise ValueError(
+                f"persistence applies to a markov habit only (kind {self.kind!r} has no previous "
+                f"control to persist), got {self.persistence}"
+            )
 
     @property
     def n_speed_bins(self) -> int:
@@ -124,12 +128,16 @@ class HabitPrior(torch.nn.Module):
         U = controls.shape[0]
         expect = (settings.n_speed_bins, settings.n_contexts(U), U)
         if tuple(log_table.shape) != expect:
-            raise ValueError(f"log_table must be {expect} for {U} controls and {settings}, got {tuple(log_table.shape)}")
+            raise ValueError(
+                f"log_table must be {expect} for {U} controls and {settings}, got {tuple(log_table.shape)}"
+            )
         if not bool(torch.isfinite(log_table).all()):
             raise ValueError("log_table must be finite (every control keeps the floor probability)")
         norm = torch.logsumexp(log_table.double(), -1)
         if not bool((norm.abs() < 1e-6).all()):
-            raise ValueError(f"the rows of log_table must be normalized (largest |log sum| {float(norm.abs().max()):.3g})")
+            raise ValueError(
+                f"the rows of log_table must be normalized (largest |log sum| {float(norm.abs().max()):.3g})"
+            )
         omegas, accels = control_grid(controls)
         self.settings = settings
         self.register_buffer("chain_log_table", log_table.clone())
@@ -146,7 +154,7 @@ class HabitPrior(torch.nn.Module):
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
-    def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitSettings) -> "HabitPrior":
+    def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitSettings) -> HabitPrior:
         """The prior from transition counts ``(S, C, U)`` (non-negative; fractional counts of
         interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, floored,
         then (a Markov prior) each previous-control row mixed with its speed bin's "no previous
@@ -160,13 +168,13 @@ class HabitPrior(torch.nn.Module):
         return cls(p.log().to(counts.dtype if counts.is_floating_point() else torch.float64), controls, settings)
 
     @classmethod
-    def uniform(cls, controls: torch.Tensor, settings: HabitSettings = HabitSettings("state_free")) -> "HabitPrior":
+    def uniform(cls, controls: torch.Tensor, settings: HabitSettings = HabitSettings("state_free")) -> HabitPrior:
         """The uniform prior (the thesis's policy, for tests)."""
         U = controls.shape[0]
         shape = (settings.n_speed_bins, settings.n_contexts(U), U)
         return cls(torch.full(shape, -math.log(U), dtype=controls.dtype), controls, settings)
 
-    def plain_chain(self) -> "HabitPrior":
+    def plain_chain(self) -> HabitPrior:
         """This prior at persistence 1 (the first-order chain it was mixed from; itself where it is
         already one or not Markov): the ablation of the persistence."""
         if self.settings.kind != "markov" or self.settings.persistence == 1.0:
@@ -184,8 +192,9 @@ class HabitPrior(torch.nn.Module):
             return torch.zeros(speeds.shape, dtype=torch.int64, device=speeds.device)
         return torch.bucketize(speeds.contiguous(), self.speed_edges.to(speeds), right=True)
 
-    def context_weights(self, prev_controls: torch.Tensor | None, batch_shape, dtype, device,
-                        tolerance: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    def context_weights(
+        self, prev_controls: torch.Tensor | None, batch_shape, dtype, device, tolerance: float = 1e-3
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """The contexts of previous controls and their weights.
 
         Args:
@@ -201,8 +210,10 @@ class HabitPrior(torch.nn.Module):
         none_ctx = 0 if self.settings.kind == "state_free" else U
         if self.settings.kind == "state_free" or prev_controls is None:
             shape = tuple(batch_shape) + (1,)
-            return (torch.full(shape, none_ctx, dtype=torch.int64, device=device),
-                    torch.ones(shape, dtype=dtype, device=device))
+            return (
+                torch.full(shape, none_ctx, dtype=torch.int64, device=device),
+                torch.ones(shape, dtype=dtype, device=device),
+            )
         if not prev_controls.is_floating_point():
             idx = prev_controls.to(torch.int64)
             if bool(((idx < -1) | (idx >= U)).any()):
@@ -216,8 +227,9 @@ class HabitPrior(torch.nn.Module):
         w = torch.where(missing[..., None], torch.tensor([1.0, 0.0, 0.0, 0.0], dtype=w.dtype, device=w.device), w)
         return idx, w.to(dtype)
 
-    def log_prior(self, speeds: torch.Tensor, prev_controls: torch.Tensor | None = None,
-                  tolerance: float = 1e-3) -> torch.Tensor:
+    def log_prior(
+        self, speeds: torch.Tensor, prev_controls: torch.Tensor | None = None, tolerance: float = 1e-3
+    ) -> torch.Tensor:
         """``log p0(u | context)`` for every control.
 
         Args:
@@ -251,4 +263,6 @@ class HabitPrior(torch.nn.Module):
     def extra_repr(self) -> str:
         s = self.settings
         pool = ", pool_chain=True" if s.pool_chain else ""
-        return f"kind={s.kind!r}, speed_edges={s.speed_edges}, persistence={s.persistence:g}{pool}, U={self.num_controls}"
+        return (
+            f"kind={s.kind!r}, speed_edges={s.speed_edges}, persistence={s.persistence:g}{pool}, U={self.num_controls}"
+        )

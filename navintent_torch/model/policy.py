@@ -33,7 +33,7 @@ from .dynamics import check_states
 from .habit import HabitPrior
 from .value import QFunction
 
-__all__ = ['BoltzmannPolicy', 'check_policy']
+__all__ = ["BoltzmannPolicy", "check_policy"]
 
 
 class BoltzmannPolicy(torch.nn.Module):
@@ -55,7 +55,8 @@ class BoltzmannPolicy(torch.nn.Module):
             if not isinstance(habit, HabitPrior):
                 raise TypeError(f"habit must be a HabitPrior or None, got {type(habit).__name__}")
             if habit.controls.shape != self.q.controls.shape or not torch.allclose(
-                    habit.controls.to(self.q.controls), self.q.controls, atol=1e-9):
+                habit.controls.to(self.q.controls), self.q.controls, atol=1e-9
+            ):
                 raise ValueError("the habit prior's controls differ from the policy's")
         self.habit = habit
 
@@ -101,15 +102,21 @@ class BoltzmannPolicy(torch.nn.Module):
             world-frame state and goal of this relative pose.
         """
         cls = type(self)
-        if cls.advantages is not BoltzmannPolicy.advantages and cls.advantages_local is BoltzmannPolicy.advantages_local:
-            raise TypeError(f"{type(self).__name__} overrides advantages() but not advantages_local(): "
-                            "override both (the particle forecast then steps in the goals' frames) or neither")
+        if (
+            cls.advantages is not BoltzmannPolicy.advantages
+            and cls.advantages_local is BoltzmannPolicy.advantages_local
+        ):
+            raise TypeError(
+                f"{type(self).__name__} overrides advantages() but not advantages_local(): "
+                "override both (the particle forecast then steps in the goals' frames) or neither"
+            )
         ttr = self.q.ttr_next_local(states)
         gamma = _check_gamma(torch.as_tensor(gamma, dtype=ttr.dtype, device=ttr.device))
         return _advantages_from_ttr(ttr, gamma.unsqueeze(-1) if gamma.dim() else gamma, self.q.h)
 
-    def advantages_grid(self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor,
-                        out: torch.Tensor | None = None) -> torch.Tensor:
+    def advantages_grid(
+        self, states: torch.Tensor, goals: torch.Tensor, gammas: torch.Tensor, out: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Advantages over a grid of goals and discounts.
 
         Args:
@@ -126,8 +133,9 @@ class BoltzmannPolicy(torch.nn.Module):
         check_states(states, "states", 4)
         check_states(goals, "goals", 3)
         if states.dim() != 2 or goals.dim() != 3 or goals.shape[0] != states.shape[0]:
-            raise ValueError(f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} "
-                             f"and {tuple(goals.shape)}")
+            raise ValueError(
+                f"expected states (B, 4) and goals (B, G, 3), got {tuple(states.shape)} and {tuple(goals.shape)}"
+            )
         cls = type(self)
         if cls.advantages is not BoltzmannPolicy.advantages and cls.advantages_grid is BoltzmannPolicy.advantages_grid:
             # a subclass with its own value and no grid method of its own: use its advantages
@@ -140,8 +148,13 @@ class BoltzmannPolicy(torch.nn.Module):
             out = None
         # computed gamma-major, (Ng, B, G, U), where the per-gamma factors broadcast over whole
         # contiguous blocks; returned as the (B, G, Ng, U) view of it
-        adv = _advantages_from_ttr(ttr.unsqueeze(0), gammas.reshape(-1, 1, 1, 1), self.q.h,
-                                   out=None if out is None else out.permute(2, 0, 1, 3), inplace=True)
+        adv = _advantages_from_ttr(
+            ttr.unsqueeze(0),
+            gammas.reshape(-1, 1, 1, 1),
+            self.q.h,
+            out=None if out is None else out.permute(2, 0, 1, 3),
+            inplace=True,
+        )
         return adv.permute(1, 2, 0, 3)
 
     def advantages_from_ttr(self, ttr: torch.Tensor, gammas: torch.Tensor) -> torch.Tensor:
@@ -149,9 +162,14 @@ class BoltzmannPolicy(torch.nn.Module):
         gammas = _check_gamma(torch.as_tensor(gammas, dtype=ttr.dtype, device=ttr.device).reshape(-1))
         return _advantages_from_ttr(ttr.unsqueeze(-2), gammas[:, None], self.q.h)
 
-    def forward(self, states: torch.Tensor, goals: torch.Tensor,
-                beta: torch.Tensor | float, gamma: torch.Tensor | float,
-                prev_controls: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        states: torch.Tensor,
+        goals: torch.Tensor,
+        beta: torch.Tensor | float,
+        gamma: torch.Tensor | float,
+        prev_controls: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Log-probabilities for broadcastable hypotheses.
 
         Args:
@@ -169,8 +187,9 @@ class BoltzmannPolicy(torch.nn.Module):
         lp0 = self.habit_log_prior(states, prev_controls)
         return torch.log_softmax(x if lp0 is None else x + lp0.to(x.dtype), -1)
 
-    def scaled_advantages(self, states: torch.Tensor, goals: torch.Tensor,
-                          beta: torch.Tensor | float, gamma: torch.Tensor | float) -> torch.Tensor:
+    def scaled_advantages(
+        self, states: torch.Tensor, goals: torch.Tensor, beta: torch.Tensor | float, gamma: torch.Tensor | float
+    ) -> torch.Tensor:
         """``beta A``: the log-probabilities up to their normalization.
 
         Same arguments as :meth:`forward`. Returns ``(..., U)`` values ``<= 0``
@@ -180,9 +199,14 @@ class BoltzmannPolicy(torch.nn.Module):
         beta = _check_beta(torch.as_tensor(beta, dtype=adv.dtype, device=adv.device))
         return (beta.unsqueeze(-1) if beta.dim() else beta) * adv
 
-    def log_probs_grid(self, states: torch.Tensor, goals: torch.Tensor,
-                       betas: torch.Tensor, gammas: torch.Tensor,
-                       prev_controls: torch.Tensor | None = None) -> torch.Tensor:
+    def log_probs_grid(
+        self,
+        states: torch.Tensor,
+        goals: torch.Tensor,
+        betas: torch.Tensor,
+        gammas: torch.Tensor,
+        prev_controls: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """Log-probabilities over the joint hypothesis grid, sharing work across it.
 
         Args:
@@ -199,15 +223,20 @@ class BoltzmannPolicy(torch.nn.Module):
             serve every (beta, gamma).
         """
         lp0 = self.habit_log_prior(states, prev_controls)
-        return _log_softmax_betas(self.advantages_grid(states, goals, gammas), betas,
-                                  None if lp0 is None else lp0[:, None, None, None, :])
+        return _log_softmax_betas(
+            self.advantages_grid(states, goals, gammas), betas, None if lp0 is None else lp0[:, None, None, None, :]
+        )
 
-    def log_probs_from_ttr(self, ttr: torch.Tensor, betas: torch.Tensor,
-                           gammas: torch.Tensor, log_prior: torch.Tensor | None = None) -> torch.Tensor:
+    def log_probs_from_ttr(
+        self, ttr: torch.Tensor, betas: torch.Tensor, gammas: torch.Tensor, log_prior: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """``(..., U)`` next-state TTR (s) -> ``(..., Nb, Ng, U)`` log-probabilities of the TTR value;
         ``log_prior`` an optional ``(..., U)`` habit row (:meth:`habit_log_prior`)."""
-        return _log_softmax_betas(BoltzmannPolicy.advantages_from_ttr(self, ttr, gammas), betas,
-                                  None if log_prior is None else log_prior[..., None, None, :])
+        return _log_softmax_betas(
+            BoltzmannPolicy.advantages_from_ttr(self, ttr, gammas),
+            betas,
+            None if log_prior is None else log_prior[..., None, None, :],
+        )
 
 
 def check_policy(policy) -> None:
@@ -226,12 +255,17 @@ def check_policy(policy) -> None:
     cls = type(policy)
     if cls.advantages is not BoltzmannPolicy.advantages:
         return
-    other = [m for m in ("forward", "log_probs_grid", "log_probs_from_ttr", "scaled_advantages")
-             if getattr(cls, m) is not getattr(BoltzmannPolicy, m)]
+    other = [
+        m
+        for m in ("forward", "log_probs_grid", "log_probs_from_ttr", "scaled_advantages")
+        if getattr(cls, m) is not getattr(BoltzmannPolicy, m)
+    ]
     if other:
-        raise TypeError(f"{cls.__name__} overrides {', '.join(other)} but not advantages(): the filter and the "
-                        "predictors use the advantages; override advantages (and advantages_grid, "
-                        "advantages_local for speed) instead")
+        raise TypeError(
+            f"{cls.__name__} overrides {', '.join(other)} but not advantages(): the filter and the "
+            "predictors use the advantages; override advantages (and advantages_grid, "
+            "advantages_local for speed) instead"
+        )
 
 
 def _check_beta(beta: torch.Tensor) -> torch.Tensor:
@@ -254,8 +288,9 @@ def _log_softmax_betas(adv: torch.Tensor, betas: torch.Tensor, log_prior: torch.
     return torch.log_softmax(x if log_prior is None else x + log_prior.to(x.dtype), -1)
 
 
-def _advantages_from_ttr(ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: torch.Tensor | None = None,
-                         inplace: bool = False) -> torch.Tensor:
+def _advantages_from_ttr(
+    ttr: torch.Tensor, gamma: torch.Tensor, h: float, out: torch.Tensor | None = None, inplace: bool = False
+) -> torch.Tensor:
     """``Q - max_u Q`` (s) from the next-state TTR ``ttr (..., U)`` (s) and ``gamma`` broadcast
     against ``(..., 1)``; checked by the callers.
 

@@ -34,7 +34,18 @@ from . import ttr_solver
 from .dynamics import check_states, wrap_angle
 from .ttr_solver import SOLVER_VERSION, TTRSettings, solve_ttr
 
-__all__ = ["successor_lookup_available", 'TTRTable', 'default_cache_dir', 'cache_key', 'cache_path', 'load_or_build', 'SMALL_SETTINGS', 'PRESETS', 'FILE_FORMAT', 'FILE_VERSION']
+__all__ = [
+    "successor_lookup_available",
+    "TTRTable",
+    "default_cache_dir",
+    "cache_key",
+    "cache_path",
+    "load_or_build",
+    "SMALL_SETTINGS",
+    "PRESETS",
+    "FILE_FORMAT",
+    "FILE_VERSION",
+]
 
 
 FILE_FORMAT = "navintent-ttr-table"
@@ -71,18 +82,21 @@ class TTRTable(torch.nn.Module):
         if not isinstance(settings, TTRSettings):
             raise TypeError(f"settings must be a TTRSettings, got {type(settings).__name__}")
         if not isinstance(values, torch.Tensor) or not values.is_floating_point():
-            raise TypeError(f"TTR values must be a floating-point tensor, got "
-                            f"{getattr(values, 'dtype', type(values).__name__)}")
+            raise TypeError(
+                f"TTR values must be a floating-point tensor, got {getattr(values, 'dtype', type(values).__name__)}"
+            )
         if tuple(values.shape) != settings.shape:
-            raise ValueError(f"TTR values have shape {tuple(values.shape)}, the settings need (n_theta, n_v, n_xy, "
-                             f"n_xy) = {settings.shape}")
+            raise ValueError(
+                f"TTR values have shape {tuple(values.shape)}, the settings need (n_theta, n_v, n_xy, "
+                f"n_xy) = {settings.shape}"
+            )
         if not torch.isfinite(values).all():
             raise ValueError("TTR values contain NaN or inf")
         self.settings = settings
         self.register_buffer("values", values)
 
     @classmethod
-    def build(cls, settings: TTRSettings = TTRSettings(), progress: bool = True) -> "TTRTable":
+    def build(cls, settings: TTRSettings = TTRSettings(), progress: bool = True) -> TTRTable:
         """Solve a new table (see :func:`solve_ttr`); no caching."""
         values, info = solve_ttr(settings, progress=progress)
         table = cls(values, settings)
@@ -107,8 +121,9 @@ class TTRTable(torch.nn.Module):
         x, y, th, v = states.to(self.values.dtype).unbind(-1)
         return self.lookup(x, y, th, v)
 
-    def lookup(self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor, *,
-               speed_in_range: bool = False) -> torch.Tensor:
+    def lookup(
+        self, x: torch.Tensor, y: torch.Tensor, theta: torch.Tensor, v: torch.Tensor, *, speed_in_range: bool = False
+    ) -> torch.Tensor:
         """TTR (s) of goal-frame states given by their components, which broadcast together.
 
         The same numbers as :meth:`forward` on ``stack(broadcast(x, y, theta, v), -1)``,
@@ -153,15 +168,27 @@ class TTRTable(torch.nn.Module):
         """
         if self._kernel_serves((x, y, theta, v)):
             return kernel_ops.successor_lookup(self.xy_major(), x, y, theta, v, self.kernel_geometry())
-        return self.lookup(x[..., None, None], y[..., None, None], theta.unsqueeze(-1), v.unsqueeze(-2),
-                           speed_in_range=bool(((v >= 0) & (v <= self.settings.v_max)).all()))
+        return self.lookup(
+            x[..., None, None],
+            y[..., None, None],
+            theta.unsqueeze(-1),
+            v.unsqueeze(-2),
+            speed_in_range=bool(((v >= 0) & (v <= self.settings.v_max)).all()),
+        )
 
     # -- the fused kernels ---------------------------------------------------------------
     def kernel_geometry(self) -> TableGeometry:
         """The table's geometry as :mod:`navintent_torch.kernels` takes it."""
         s = self.settings
-        return TableGeometry(float(s.extent), float(s.xy_warp), float(s.v_max), float(s.v_warp), float(s.a_max),
-                             float(s.target_radius), 1.0 if s.target == "position" else 0.0)
+        return TableGeometry(
+            float(s.extent),
+            float(s.xy_warp),
+            float(s.v_max),
+            float(s.v_warp),
+            float(s.a_max),
+            float(s.target_radius),
+            1.0 if s.target == "position" else 0.0,
+        )
 
     def xy_major(self) -> torch.Tensor:
         """``(N, N, J, L)`` contiguous copy of the values (x, y, heading, speed), the kernels' layout;
@@ -182,10 +209,13 @@ class TTRTable(torch.nn.Module):
         float64 values on the CPU, and the kernels enabled and built (builds them if needed)."""
         vals = self.values
         cls = type(self)
-        plain = all(getattr(cls, m) is getattr(TTRTable, m) for m in
-                    ("lookup_product", "lookup", "_lookup_fast", "forward", "kernel_available"))
-        return (plain and vals.device.type == "cpu" and vals.dtype in (torch.float32, torch.float64)
-                and kernel_available())
+        plain = all(
+            getattr(cls, m) is getattr(TTRTable, m)
+            for m in ("lookup_product", "lookup", "_lookup_fast", "forward", "kernel_available")
+        )
+        return (
+            plain and vals.device.type == "cpu" and vals.dtype in (torch.float32, torch.float64) and kernel_available()
+        )
 
     def _kernel_serves(self, inputs) -> bool:
         """Whether the fused look-up applies to ``inputs`` (CPU tensors, no autograd) on this table."""
@@ -219,14 +249,19 @@ class TTRTable(torch.nn.Module):
         gd0 = 2.0 * (j0 * L + vidx) / (D - 1) - 1.0
         gd1 = 2.0 * (j1 * L + vidx) / (D - 1) - 1.0
         grid = torch.stack([torch.cat([gy, gy]), torch.cat([gx, gx]), torch.cat([gd0, gd1])], -1)
-        out = F.grid_sample(vals.reshape(1, 1, D, N, N), grid.reshape(1, 1, 1, -1, 3),
-                            mode="bilinear", padding_mode="border", align_corners=True).reshape(2, -1)
+        out = F.grid_sample(
+            vals.reshape(1, 1, D, N, N),
+            grid.reshape(1, 1, 1, -1, 3),
+            mode="bilinear",
+            padding_mode="border",
+            align_corners=True,
+        ).reshape(2, -1)
         ttr = (1.0 - frac) * out[0] + frac * out[1]
         ttr = ttr + extra_d.clamp(min=0.0) / s.v_max + extra_v
         if s.target == "position":
-            on_target = (x ** 2 + y ** 2) <= s.target_radius ** 2
+            on_target = (x**2 + y**2) <= s.target_radius**2
         else:
-            on_target = (x ** 2 + y ** 2 + wrap_angle(th) ** 2 + v ** 2) <= s.target_radius ** 2
+            on_target = (x**2 + y**2 + wrap_angle(th) ** 2 + v**2) <= s.target_radius**2
         ttr = torch.where(on_target, torch.zeros_like(ttr), ttr)
         return ttr.reshape(lead)
 
@@ -284,13 +319,15 @@ class TTRTable(torch.nn.Module):
         frac = ti - j0
         # planar sample grid (coordinate, point): width the (heading, speed) node, height y,
         # depth x; read through a strided (P, 3) view
-        grid = torch.stack([torch.add(vs, j0.mul_(2.0 * L / (D - 1))).expand(shape),
-                            gxy[1].expand(shape), gxy[0].expand(shape)])
+        grid = torch.stack(
+            [torch.add(vs, j0.mul_(2.0 * L / (D - 1))).expand(shape), gxy[1].expand(shape), gxy[0].expand(shape)]
+        )
         del j0
         nb = _grid_batches(P) if vol.device.type == "cpu" else 1
         pts = grid.reshape(3, nb, 1, 1, P // nb).permute(1, 2, 3, 4, 0)  # (nb, 1, 1, P / nb, 3) view
-        out = F.grid_sample(vol.expand(nb, 2, N, N, D), pts, mode="bilinear", padding_mode="border",
-                            align_corners=True).reshape(nb, 2, P // nb)
+        out = F.grid_sample(
+            vol.expand(nb, 2, N, N, D), pts, mode="bilinear", padding_mode="border", align_corners=True
+        ).reshape(nb, 2, P // nb)
         if nb == 1:  # the heading weight broadcasts from the shape of theta
             out = out.reshape((2,) + tuple(shape))
             ttr = torch.lerp(out[0], out[1], frac)
@@ -300,7 +337,7 @@ class TTRTable(torch.nn.Module):
         if extra_v is not None:
             ttr.add_(extra_v)
         # the target ball: only where the position is within it
-        r2 = s.target_radius ** 2
+        r2 = s.target_radius**2
         pos2 = xy.mul_(xy).sum(0)
         near = pos2 <= r2
         if s.target == "position" and bool(near.any()):  # the disc: the position alone decides
@@ -330,8 +367,7 @@ class TTRTable(torch.nn.Module):
         write_versioned(path, payload)  # with the checksum of the whole payload, atomically
 
     @classmethod
-    def load(cls, path: str | os.PathLike, settings: TTRSettings | None = None,
-             check_solver: bool = True) -> "TTRTable":
+    def load(cls, path: str | os.PathLike, settings: TTRSettings | None = None, check_solver: bool = True) -> TTRTable:
         """Read a table file, checking format, versions, the checksum of everything in it, that its
         values are finite and (if given) its settings.
 
@@ -350,25 +386,37 @@ class TTRTable(torch.nn.Module):
                 another file or solver version.
         """
         path = Path(path)
-        payload = read_versioned(path, FILE_FORMAT, FILE_VERSION, CheckpointError, "TTR table",
-                                 "rebuild it (navintent ttr build --rebuild)", missing=CheckpointError, checksum=True,
-                                 finite=True, version_error=CheckpointVersionError)
+        payload = read_versioned(
+            path,
+            FILE_FORMAT,
+            FILE_VERSION,
+            CheckpointError,
+            "TTR table",
+            "rebuild it (navintent ttr build --rebuild)",
+            missing=CheckpointError,
+            checksum=True,
+            finite=True,
+            version_error=CheckpointVersionError,
+        )
         if payload.get("solver_version") != SOLVER_VERSION:
             raise CheckpointVersionError(
                 f"{path} has file version {payload.get('version')} / solver {payload.get('solver_version')}, "
-                f"this code needs {FILE_VERSION} / {SOLVER_VERSION}: rebuild it (navintent ttr build --rebuild)")
+                f"this code needs {FILE_VERSION} / {SOLVER_VERSION}: rebuild it (navintent ttr build --rebuild)"
+            )
         if check_solver and payload.get("solver_fingerprint") != ttr_solver.solver_fingerprint():
             found = payload.get("solver_fingerprint")
             raise CheckpointError(
                 f"{path} was built by other TTR solver code (fingerprint {str(found)[:10] if found else 'not recorded'}, "
-                f"this code's {ttr_solver.solver_fingerprint()[:10]}): rebuild it (navintent ttr build --rebuild)")
+                f"this code's {ttr_solver.solver_fingerprint()[:10]}): rebuild it (navintent ttr build --rebuild)"
+            )
         try:
             file_settings = TTRSettings.from_dict(payload["settings"])
         except Exception as exc:  # noqa: BLE001
             raise CheckpointError(f"{path} has unreadable settings: {exc}") from exc
         if settings is not None and file_settings != settings:
-            diff = {k: (v, settings.to_dict()[k]) for k, v in file_settings.to_dict().items()
-                    if settings.to_dict()[k] != v}
+            diff = {
+                k: (v, settings.to_dict()[k]) for k, v in file_settings.to_dict().items() if settings.to_dict()[k] != v
+            }
             raise CheckpointError(f"{path} was built with other settings (file, asked): {diff}")
         values = payload.get("values")
         if payload.get("key") != file_settings.key():
@@ -421,8 +469,12 @@ def cache_path(settings: TTRSettings, cache_dir: str | os.PathLike | None = None
     return Path(cache_dir or default_cache_dir()) / f"ttr-{cache_key(settings)}.pt"
 
 
-def load_or_build(settings: TTRSettings = TTRSettings(), cache_dir: str | os.PathLike | None = None,
-                  rebuild: bool = False, progress: bool = True) -> TTRTable:
+def load_or_build(
+    settings: TTRSettings = TTRSettings(),
+    cache_dir: str | os.PathLike | None = None,
+    rebuild: bool = False,
+    progress: bool = True,
+) -> TTRTable:
     """The cached table for ``settings``, built (and cached) on first use.
 
     The file is :func:`cache_path`: keyed by the settings and by the solver's code
@@ -439,6 +491,7 @@ def load_or_build(settings: TTRSettings = TTRSettings(), cache_dir: str | os.Pat
             :func:`~navintent_torch.utils.outputs.check_output_dir`).
     """
     from ..utils.outputs import check_output_dir
+
     path = cache_path(settings, cache_dir)
     if path.exists() and not rebuild:
         try:

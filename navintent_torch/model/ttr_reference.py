@@ -24,8 +24,17 @@ import torch
 from ..utils.paths import default_reference_path as _shared_reference_path
 from .dynamics import A_MAX, OMEGA_MAX, V_MAX, wrap_angle
 
-__all__ = ['pure_rotation_ttr', 'ray_ttr', 'lower_bound', 'default_reference_path', 'load_reference', 'reference_errors',
-           'position_ray_ttr', 'position_lower_bound', 'position_reference_errors']
+__all__ = [
+    "pure_rotation_ttr",
+    "ray_ttr",
+    "lower_bound",
+    "default_reference_path",
+    "load_reference",
+    "reference_errors",
+    "position_ray_ttr",
+    "position_lower_bound",
+    "position_reference_errors",
+]
 
 
 R_TARGET = 0.2
@@ -36,8 +45,9 @@ def pure_rotation_ttr(theta: torch.Tensor, r: float = R_TARGET, omega_max: float
     return ((wrap_angle(theta).abs() - r) / omega_max).clamp(min=0.0)
 
 
-def ray_ttr(d: torch.Tensor, v: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX,
-            n_phi: int = 2001, chunk: int = 4096) -> torch.Tensor:
+def ray_ttr(
+    d: torch.Tensor, v: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX, n_phi: int = 2001, chunk: int = 4096
+) -> torch.Tensor:
     """TTR (s) on the ray ``x = -d, y = 0, theta = 0`` with speed ``v`` (m/s), ``d`` (m).
 
     Valid where ``v^2 / 2 <= d - r`` (the person can stop before the target's far side);
@@ -51,14 +61,14 @@ def ray_ttr(d: torch.Tensor, v: torch.Tensor, r: float = R_TARGET, v_max: float 
     flat_d, flat_v = d.reshape(-1), v.reshape(-1)
     parts = []
     for i in range(0, flat_d.numel(), chunk):  # chunks bound the (points x phi) memory
-        dd, vv = flat_d[i:i + chunk, None], flat_v[i:i + chunk, None]
+        dd, vv = flat_d[i : i + chunk, None], flat_v[i : i + chunk, None]
         D = dd - r * torch.cos(phi)
-        vp = torch.sqrt((D + (vv ** 2 + vf ** 2) / 2).clamp(min=0.0))
+        vp = torch.sqrt((D + (vv**2 + vf**2) / 2).clamp(min=0.0))
         t_free = (vp - vv) + (vp - vf)
-        t_cap = (v_max - vv) + (v_max - vf) + (D - (v_max ** 2 - vv ** 2) / 2 - (v_max ** 2 - vf ** 2) / 2) / v_max
+        t_cap = (v_max - vv) + (v_max - vf) + (D - (v_max**2 - vv**2) / 2 - (v_max**2 - vf**2) / 2) / v_max
         parts.append(torch.where(vp > v_max, t_cap, t_free).min(-1).values)
     t = (torch.cat(parts) if parts else flat_d.clone()).reshape(d.shape)
-    valid = v ** 2 / 2 <= d - r + 1e-12
+    valid = v**2 / 2 <= d - r + 1e-12
     return torch.where(valid, t, torch.full_like(t, float("nan")))
 
 
@@ -69,7 +79,7 @@ def lower_bound(states: torch.Tensor, r: float = R_TARGET) -> torch.Tensor:
     (``v^2/2 <= rho - r``), the ray formula at ``d = rho = sqrt(x^2 + y^2)``.
     """
     x, y, th, v = states.to(torch.float64).unbind(-1)
-    rho = torch.sqrt(x ** 2 + y ** 2)
+    rho = torch.sqrt(x**2 + y**2)
     lb = torch.stack([(rho - r) / V_MAX, (v - r) / A_MAX, (wrap_angle(th).abs() - r) / OMEGA_MAX], -1).max(-1).values
     ray = ray_ttr(rho, v, r, n_phi=257)  # errs by < 1e-6 s against n_phi=2001
     lb = torch.where(torch.isnan(ray), lb, torch.maximum(lb, ray))
@@ -95,7 +105,8 @@ def load_reference(path: str | os.PathLike | None = None) -> dict:
     if not path.exists():
         raise FileNotFoundError(
             f"TTR reference file not found at {path}; it ships in shared/reference next to the project "
-            f"(or set NAVINTENT_REFERENCE)")
+            f"(or set NAVINTENT_REFERENCE)"
+        )
     raw = json.loads(path.read_text())
     states = torch.tensor([s["state"] for s in raw["states"]], dtype=torch.float64)
     ttr = torch.tensor([s["ttr"] for s in raw["states"]], dtype=torch.float64)
@@ -135,34 +146,37 @@ def reference_errors(table, reference: dict | None = None) -> dict:
         "mae": float(err.abs().mean()),
         "max_abs": float(err.abs().max()),
         "mean_signed": float(err.mean()),
-        "per_state": [{"state": p.tolist(), "reference": float(t), "table": float(g)}
-                      for p, t, g in zip(pts.double(), truth, got)],
+        "per_state": [
+            {"state": p.tolist(), "reference": float(t), "table": float(g)} for p, t, g in zip(pts.double(), truth, got)
+        ],
         "rotation_max_abs": float(rot_err),
         "lower_bound_violation": float(lb_viol),
         "mirror_symmetry_max": float(sym),
     }
 
 
-def position_ray_ttr(d: torch.Tensor, v: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX,
-                     a_max: float = A_MAX) -> torch.Tensor:
+def position_ray_ttr(
+    d: torch.Tensor, v: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX, a_max: float = A_MAX
+) -> torch.Tensor:
     """TTR (s) to the disc of radius ``r`` from distance ``d`` (m) heading straight at its centre
     with speed ``v`` (m/s, ``0 <= v <= v_max``): accelerate at ``a_max`` up to ``v_max`` over the
     distance ``D = d - r`` (0 inside the disc). ``d`` and ``v`` broadcast; float64."""
     d, v = torch.broadcast_tensors(torch.as_tensor(d, dtype=torch.float64), torch.as_tensor(v, dtype=torch.float64))
     D = (d - r).clamp(min=0.0)
-    d_acc = (v_max ** 2 - v ** 2) / (2 * a_max)  # distance to reach v_max
-    t_short = (torch.sqrt(v ** 2 + 2 * a_max * D) - v) / a_max
+    d_acc = (v_max**2 - v**2) / (2 * a_max)  # distance to reach v_max
+    t_short = (torch.sqrt(v**2 + 2 * a_max * D) - v) / a_max
     t_long = (v_max - v) / a_max + (D - d_acc) / v_max
     return torch.where(D <= d_acc, t_short, t_long)
 
 
-def position_lower_bound(states: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX,
-                         a_max: float = A_MAX) -> torch.Tensor:
+def position_lower_bound(
+    states: torch.Tensor, r: float = R_TARGET, v_max: float = V_MAX, a_max: float = A_MAX
+) -> torch.Tensor:
     """A lower bound on the pass-through TTR (s) of goal-frame ``states (..., 4)``: the straight run
     (:func:`position_ray_ttr`) at the distance ``rho = sqrt(x^2 + y^2)``, whatever the heading (no
     path to the disc is shorter than ``rho - r``, and no speed profile is faster)."""
     x, y, _, v = states.to(torch.float64).unbind(-1)
-    return position_ray_ttr(torch.sqrt(x ** 2 + y ** 2), v.clamp(0.0, v_max), r, v_max, a_max)
+    return position_ray_ttr(torch.sqrt(x**2 + y**2), v.clamp(0.0, v_max), r, v_max, a_max)
 
 
 def position_reference_errors(table, n_rays: int = 64, seed: int = 0) -> dict:
@@ -203,6 +217,12 @@ def position_reference_errors(table, n_rays: int = 64, seed: int = 0) -> dict:
         a = torch.stack([rad * torch.cos(ang), rad * torch.sin(ang), th, vv], -1)
         b = torch.stack([rad * torch.cos(ang + psi), rad * torch.sin(ang + psi), wrap_angle(th + psi), vv], -1)
         rot = (table(a.to(dtype)).double() - table(b.to(dtype)).double()).abs().max()
-    return {"mae": float(err.abs().mean()), "max_abs": float(err.abs().max()), "mean_signed": float(err.mean()),
-            "lower_bound_violation": float(lb_viol), "mirror_symmetry_max": float(sym),
-            "rotation_invariance_max": float(rot), "n_rays": n_rays}
+    return {
+        "mae": float(err.abs().mean()),
+        "max_abs": float(err.abs().max()),
+        "mean_signed": float(err.mean()),
+        "lower_bound_violation": float(lb_viol),
+        "mirror_symmetry_max": float(sym),
+        "rotation_invariance_max": float(rot),
+        "n_rays": n_rays,
+    }

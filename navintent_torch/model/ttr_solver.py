@@ -60,7 +60,15 @@ import torch.nn.functional as F
 
 from .grid import ExpAxis, PeriodicAxis, SinhAxis
 
-__all__ = ['TTRSettings', 'solve_ttr', 'UNREACHED', 'TARGETS', 'SOLVER_VERSION', 'solver_fingerprint', 'normalized_source']
+__all__ = [
+    "TTRSettings",
+    "solve_ttr",
+    "UNREACHED",
+    "TARGETS",
+    "SOLVER_VERSION",
+    "solver_fingerprint",
+    "normalized_source",
+]
 
 
 UNREACHED = 1.0e4
@@ -88,13 +96,18 @@ def normalized_source(source: str) -> str:
         for name in ("body", "orelse", "finalbody"):  # docstrings, and strings after assignments
             stmts = getattr(node, name, None)
             if isinstance(stmts, list) and stmts and all(isinstance(x, ast.stmt) for x in stmts):
-                kept = [x for x in stmts if not (isinstance(x, ast.Expr) and isinstance(x.value, ast.Constant)
-                                                 and isinstance(x.value.value, str))]
+                kept = [
+                    x
+                    for x in stmts
+                    if not (
+                        isinstance(x, ast.Expr) and isinstance(x.value, ast.Constant) and isinstance(x.value.value, str)
+                    )
+                ]
                 setattr(node, name, kept or [ast.Pass()])
     return ast.unparse(tree)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=None)  # noqa: UP033 (kept: part of the solver fingerprint)
 def solver_fingerprint() -> str:
     """SHA-256 (hex) of the code that determines a TTR table's values: :data:`SOLVER_VERSION` and the
     normalized source (:func:`normalized_source`) of the solver (this module) and of the grid axes
@@ -120,10 +133,12 @@ def _fingerprint(directory: Path) -> str:
         except OSError:  # no source beside the compiled package: hash the module's compiled code
             import importlib.util
             import marshal
+
             mod = f"{__package__}.{name[:-3]}"
             text = marshal.dumps(importlib.util.find_spec(mod).loader.get_code(mod)).hex()
         h.update(f"{name}\n{text}\n".encode())
     return h.hexdigest()
+
 
 TARGETS = ("pose", "position")
 """The target families: the goal pose at rest, or the goal position passed at any heading and speed."""
@@ -215,7 +230,7 @@ class TTRSettings:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TTRSettings":
+    def from_dict(cls, d: dict) -> "TTRSettings":  # noqa: UP037 (kept: part of the solver fingerprint)
         d = dict(d)
         d["durations"] = tuple(d["durations"])
         d["accels"] = tuple(d["accels"])
@@ -255,8 +270,9 @@ def _segment_paths(th0, v0, omega, accel, tau, n_sub, v_max):
     return dx[..., idx], dy[..., idx], th_s, v_s, ts
 
 
-def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
-              dtype: torch.dtype = torch.float32, device=None) -> tuple[torch.Tensor, dict]:
+def solve_ttr(
+    settings: TTRSettings = TTRSettings(), progress: bool = True, dtype: torch.dtype = torch.float32, device=None
+) -> tuple[torch.Tensor, dict]:
     """Solve for the TTR on the grid of ``settings``.
 
     Returns:
@@ -285,9 +301,9 @@ def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
     full_v = vs[None, :, None, None]
     position = s.target == "position"
     if position:
-        inside = (X ** 2 + Y ** 2 + 0.0 * full_th + 0.0 * full_v) <= r * r
+        inside = (X**2 + Y**2 + 0.0 * full_th + 0.0 * full_v) <= r * r
     else:
-        inside = (X ** 2 + Y ** 2 + _wrap(full_th) ** 2 + full_v ** 2) <= r * r
+        inside = (X**2 + Y**2 + _wrap(full_th) ** 2 + full_v**2) <= r * r
     inside = inside.expand(J, L, N, N)
 
     # Candidates: (theta shift, unit-coordinate successor tensors, near-node hit times)
@@ -298,10 +314,9 @@ def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
         tau = m * dt
         # a node can enter the target within tau only if it is close in every coordinate
         reach_xy = r + tau * (full_v + 0.5 * s.a_max * tau).clamp(max=s.v_max)
-        near = (X ** 2 + Y ** 2).sqrt() <= reach_xy + 1e-9
+        near = (X**2 + Y**2).sqrt() <= reach_xy + 1e-9
         if not position:  # the ball also needs the heading and the speed close to 0
-            near = (near & (full_v <= r + s.a_max * tau + 1e-9)
-                    & (_wrap(full_th).abs() <= r + s.omega_max * tau + 1e-9))
+            near = near & (full_v <= r + s.a_max * tau + 1e-9) & (_wrap(full_th).abs() <= r + s.omega_max * tau + 1e-9)
         near = near.expand(J, L, N, N)
         near_idx = near.nonzero() if m <= s.hit_multiple_max else near_idx_empty
         for jw in omega_idx:
@@ -313,8 +328,7 @@ def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
                 hit = None
                 if near_idx.shape[0] > 0:
                     hit = _hit_times(near_idx, xs, dxs, dys, thp, vp, ts, r, position=position)
-                candidates.append(dict(shift=jw * m, tau=tau, dx=dx, dy=dy, v_end=v_end,
-                                       near_idx=near_idx, hit=hit))
+                candidates.append(dict(shift=jw * m, tau=tau, dx=dx, dy=dy, v_end=v_end, near_idx=near_idx, hit=hit))
 
     info_setup = time.perf_counter() - t_start
     T = torch.full((J, L, N, N), UNREACHED, dtype=dtype, device=device)
@@ -323,6 +337,7 @@ def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
     bar = None
     if progress:
         from ..utils.progress import progress_bar
+
         bar = progress_bar(total=s.max_sweeps, desc="TTR sweeps", unit="sweep", leave=False)
     flat_strides = torch.tensor([L * N * N, N * N, N, 1], device=device)
     for sweep in range(s.max_sweeps):
@@ -332,11 +347,9 @@ def solve_ttr(settings: TTRSettings = TTRSettings(), progress: bool = True,
             gx = xa.to_unit(X + c["dx"][:, :, None, None])  # (J, L, N, 1)
             gy = xa.to_unit(Y + c["dy"][:, :, None, None])  # (J, L, 1, N)
             gv = 2.0 * va.to_unit(c["v_end"]) - 1.0  # (J, L)
-            grid = torch.stack(torch.broadcast_tensors(
-                gy.to(dtype), gx.to(dtype), gv[:, :, None, None].to(dtype)), -1)
+            grid = torch.stack(torch.broadcast_tensors(gy.to(dtype), gx.to(dtype), gv[:, :, None, None].to(dtype)), -1)
             src = torch.roll(inp, shifts=-c["shift"], dims=0)
-            val = F.grid_sample(src, grid, mode="bilinear", padding_mode="border",
-                                align_corners=True)[:, 0]
+            val = F.grid_sample(src, grid, mode="bilinear", padding_mode="border", align_corners=True)[:, 0]
             val = val + c["tau"]
             if c["hit"] is not None:
                 flat = (c["near_idx"] * flat_strides).sum(-1)
@@ -367,11 +380,11 @@ def _hit_times(near_idx, xs, dxs, dys, thp, vp, ts, r, chunk=200_000, position=F
     (x, y) with ``position``; UNREACHED if never)."""
     out = []
     for start in range(0, near_idx.shape[0], chunk):
-        idx = near_idx[start:start + chunk]
-        j, l, ix, iy = idx.unbind(-1)
+        idx = near_idx[start : start + chunk]
+        j, l, ix, iy = idx.unbind(-1)  # noqa: E741
         px = xs[ix][:, None] + dxs[j, l]
         py = xs[iy][:, None] + dys[j, l]
-        nrm2 = px ** 2 + py ** 2 if position else px ** 2 + py ** 2 + _wrap(thp[j, l]) ** 2 + vp[j, l] ** 2
+        nrm2 = px**2 + py**2 if position else px**2 + py**2 + _wrap(thp[j, l]) ** 2 + vp[j, l] ** 2
         ins = nrm2 <= r * r
         anyin = ins.any(-1)
         first = ins.to(torch.int8).argmax(-1)

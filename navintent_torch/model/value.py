@@ -12,7 +12,7 @@ import torch
 from .dynamics import DEFAULT_H, V_MAX, check_states, default_controls, product_axes, step, wrap_angle
 from .ttr import TTRTable
 
-__all__ = ['to_goal_frame', 'from_goal_frame', 'discounted_cost', 'QFunction']
+__all__ = ["to_goal_frame", "from_goal_frame", "discounted_cost", "QFunction"]
 
 
 def to_goal_frame(states: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
@@ -168,11 +168,11 @@ class QFunction(torch.nn.Module):
         w, a = self.controls.unbind(-1)  # (U,)
         nth = lth.unsqueeze(-1) + h * w  # unwrapped: the table wraps headings
         nv = (v.unsqueeze(-1) + h * a).clamp(0.0, V_MAX)
-        return self.table.lookup(lx.unsqueeze(-1), ly.unsqueeze(-1), nth, nv,
-                                 speed_in_range=self.table.settings.v_max >= V_MAX)
+        return self.table.lookup(
+            lx.unsqueeze(-1), ly.unsqueeze(-1), nth, nv, speed_in_range=self.table.settings.v_max >= V_MAX
+        )
 
-    def forward(self, states: torch.Tensor, goals: torch.Tensor,
-                gamma: torch.Tensor | float) -> torch.Tensor:
+    def forward(self, states: torch.Tensor, goals: torch.Tensor, gamma: torch.Tensor | float) -> torch.Tensor:
         """``Q`` (s, negative) of every control.
 
         Args:

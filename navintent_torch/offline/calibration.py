@@ -11,15 +11,26 @@ import torch
 from .exact import direct_log_posterior, joint_marginals, sample_posterior
 from .model import _check_grid, _prior, make_problem
 
-__all__ = ['randomized_ranks', 'randomized_pit', 'hpd_statistic', 'rank_chi2_pvalue', 'ks_uniform_pvalue', 'coverage_pvalue', 'SBCResult', 'simulation_based_calibration']
+__all__ = [
+    "randomized_ranks",
+    "randomized_pit",
+    "hpd_statistic",
+    "rank_chi2_pvalue",
+    "ks_uniform_pvalue",
+    "coverage_pvalue",
+    "SBCResult",
+    "simulation_based_calibration",
+]
 
 
 def _scipy_stats():
     try:
         import scipy.stats as st
     except ImportError as exc:  # pragma: no cover - scipy is in the dev extra
-        raise ImportError("the posterior checks' statistical tests need scipy: pip install scipy "
-                          "(or the package's dev extra: pip install -e .[dev])") from exc
+        raise ImportError(
+            "the posterior checks' statistical tests need scipy: pip install scipy "
+            "(or the package's dev extra: pip install -e .[dev])"
+        ) from exc
     return st
 
 
@@ -28,8 +39,9 @@ def _uniform(shape, generator, dtype=torch.float64):
     return torch.rand(shape, generator=generator, dtype=dtype)
 
 
-def randomized_ranks(truth: torch.Tensor, draws: torch.Tensor,
-                     generator: torch.Generator | None = None) -> torch.Tensor:
+def randomized_ranks(
+    truth: torch.Tensor, draws: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """SBC rank of the truth among posterior draws, ties broken uniformly at random.
 
     ``rank = #{l: f_l < f*} + U{0, ..., #{l: f_l = f*}}``. When the truth and
@@ -52,8 +64,9 @@ def randomized_ranks(truth: torch.Tensor, draws: torch.Tensor,
     return less + torch.floor(u * (ties + 1).to(u.dtype)).to(torch.int64).clamp(max=ties)
 
 
-def randomized_pit(values: torch.Tensor, probs: torch.Tensor, truth_index: torch.Tensor,
-                   generator: torch.Generator | None = None) -> torch.Tensor:
+def randomized_pit(
+    values: torch.Tensor, probs: torch.Tensor, truth_index: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Randomized probability integral transform of discrete posteriors.
 
     ``u = P(f < f*) + V P(f = f*)`` with ``V ~ U(0, 1)``, where ``f`` takes
@@ -76,8 +89,9 @@ def randomized_pit(values: torch.Tensor, probs: torch.Tensor, truth_index: torch
     return (lt + v * eq).clamp(0.0, 1.0)
 
 
-def hpd_statistic(log_post: torch.Tensor, truth_index: torch.Tensor,
-                  generator: torch.Generator | None = None) -> torch.Tensor:
+def hpd_statistic(
+    log_post: torch.Tensor, truth_index: torch.Tensor, generator: torch.Generator | None = None
+) -> torch.Tensor:
     """Where the truth falls in the highest-posterior ordering of the hypotheses.
 
     ``s = P(p(h) > p(h*)) + V P(p(h) = p(h*))``, ``V ~ U(0, 1)``: the posterior
@@ -171,18 +185,28 @@ class SBCResult:
     @property
     def min_pvalue(self) -> float:
         """Smallest p-value of all the tests."""
-        return min(list(self.rank_pvalues.values()) + list(self.pit_pvalues.values())
-                   + list(self.coverage_pvalues.values()))
+        return min(
+            list(self.rank_pvalues.values()) + list(self.pit_pvalues.values()) + list(self.coverage_pvalues.values())
+        )
 
     def summary(self) -> dict:
         """JSON-serializable summary (p-values, coverages, sizes)."""
-        return {"rank_chi2_pvalues": self.rank_pvalues, "pit_ks_pvalues": self.pit_pvalues,
-                "coverage50": self.coverage50, "coverage90": self.coverage90,
-                "coverage_binomial_pvalues": self.coverage_pvalues,
-                "hpd_coverage50": self.hpd_coverage50, "hpd_coverage90": self.hpd_coverage90,
-                "hpd_mean_mass50": self.hpd_mass50, "hpd_mean_mass90": self.hpd_mass90,
-                "min_pvalue": self.min_pvalue, "num_draws": self.num_draws, "n_bins": self.n_bins,
-                "arrived": self.arrived, **self.settings}
+        return {
+            "rank_chi2_pvalues": self.rank_pvalues,
+            "pit_ks_pvalues": self.pit_pvalues,
+            "coverage50": self.coverage50,
+            "coverage90": self.coverage90,
+            "coverage_binomial_pvalues": self.coverage_pvalues,
+            "hpd_coverage50": self.hpd_coverage50,
+            "hpd_coverage90": self.hpd_coverage90,
+            "hpd_mean_mass50": self.hpd_mass50,
+            "hpd_mean_mass90": self.hpd_mass90,
+            "min_pvalue": self.min_pvalue,
+            "num_draws": self.num_draws,
+            "n_bins": self.n_bins,
+            "arrived": self.arrived,
+            **self.settings,
+        }
 
 
 def _plain_hpd(log_post: torch.Tensor, truth_index: torch.Tensor, level: float):
@@ -196,12 +220,26 @@ def _plain_hpd(log_post: torch.Tensor, truth_index: torch.Tensor, level: float):
     return (rank_true < n_in).double(), mass
 
 
-def simulation_based_calibration(policy, goal_grid: torch.Tensor, n_sims: int = 40, n_steps: int = 12,
-                                 betas=(0.1, 10.0), gammas=(0.9, 0.99), goal_prior=None, beta_prior=None,
-                                 gamma_prior=None, num_draws: int = 19, n_bins: int = 5, seed: int = 0,
-                                 infer_beta_prior=None, infer_gamma_prior=None, infer_likelihood_scale: float = 1.0,
-                                 region: float = 8.0, max_start_speed: float = 1.5,
-                                 progress: bool = False) -> SBCResult:
+def simulation_based_calibration(
+    policy,
+    goal_grid: torch.Tensor,
+    n_sims: int = 40,
+    n_steps: int = 12,
+    betas=(0.1, 10.0),
+    gammas=(0.9, 0.99),
+    goal_prior=None,
+    beta_prior=None,
+    gamma_prior=None,
+    num_draws: int = 19,
+    n_bins: int = 5,
+    seed: int = 0,
+    infer_beta_prior=None,
+    infer_gamma_prior=None,
+    infer_likelihood_scale: float = 1.0,
+    region: float = 8.0,
+    max_start_speed: float = 1.5,
+    progress: bool = False,
+) -> SBCResult:
     """Simulation-based calibration of the exact posterior on synthetic data.
 
     For each of ``n_sims`` simulations: a start from
@@ -242,6 +280,7 @@ def simulation_based_calibration(policy, goal_grid: torch.Tensor, n_sims: int = 
         :class:`SBCResult`.
     """
     from ..data.synthetic import random_scenarios, simulate
+
     if n_sims < 2 or n_steps < 1:
         raise ValueError(f"need n_sims >= 2 and n_steps >= 1, got {n_sims}, {n_steps}")
     dtype = policy.controls.dtype
@@ -252,25 +291,49 @@ def simulation_based_calibration(policy, goal_grid: torch.Tensor, n_sims: int = 
     bp = _prior(beta_prior, Nb, "beta_prior", dtype, device)
     cp = _prior(gamma_prior, Ng, "gamma_prior", dtype, device)
     gen = torch.Generator().manual_seed(int(seed))
-    starts, _ = random_scenarios(n_sims, gen, region=region, min_goal_distance=0.0, max_start_speed=max_start_speed,
-                                 dtype=dtype)
+    starts, _ = random_scenarios(
+        n_sims, gen, region=region, min_goal_distance=0.0, max_start_speed=max_start_speed, dtype=dtype
+    )
     k_true = torch.multinomial(gp.cpu(), n_sims, replacement=True, generator=gen).to(device)
     b_true = torch.multinomial(bp.cpu(), n_sims, replacement=True, generator=gen).to(device)
     c_true = torch.multinomial(cp.cpu(), n_sims, replacement=True, generator=gen).to(device)
     h = float(policy.q.h)
-    batch = simulate(policy, starts.to(device), grid[k_true], bt[b_true], gm[c_true], t_max=n_steps * h,
-                     generator=gen if device.type == "cpu" else int(seed) + 1, arrival="position",
-                     arrive_radius=1e-9, progress=progress)
-    prob = make_problem(policy, batch.states, batch.control_indices, batch.mask, grid, bt, gm, goal_prior=gp,
-                        beta_prior=bp if infer_beta_prior is None else infer_beta_prior,
-                        gamma_prior=cp if infer_gamma_prior is None else infer_gamma_prior,
-                        likelihood_scale=infer_likelihood_scale, progress=progress)
+    batch = simulate(
+        policy,
+        starts.to(device),
+        grid[k_true],
+        bt[b_true],
+        gm[c_true],
+        t_max=n_steps * h,
+        generator=gen if device.type == "cpu" else int(seed) + 1,
+        arrival="position",
+        arrive_radius=1e-9,
+        progress=progress,
+    )
+    prob = make_problem(
+        policy,
+        batch.states,
+        batch.control_indices,
+        batch.mask,
+        grid,
+        bt,
+        gm,
+        goal_prior=gp,
+        beta_prior=bp if infer_beta_prior is None else infer_beta_prior,
+        gamma_prior=cp if infer_gamma_prior is None else infer_gamma_prior,
+        likelihood_scale=infer_likelihood_scale,
+        progress=progress,
+    )
     log_post = direct_log_posterior(prob)  # (N, K, Nb, Ng)
     draws = sample_posterior(prob, num_draws, seed=int(seed) + 7)
     marg = joint_marginals(log_post)
-    quantities = {"goal_x": ("goal", grid[:, 0], k_true), "goal_y": ("goal", grid[:, 1], k_true),
-                  "goal_theta": ("goal", grid[:, 2], k_true), "beta": ("beta", bt, b_true),
-                  "gamma": ("gamma", gm, c_true)}
+    quantities = {
+        "goal_x": ("goal", grid[:, 0], k_true),
+        "goal_y": ("goal", grid[:, 1], k_true),
+        "goal_theta": ("goal", grid[:, 2], k_true),
+        "beta": ("beta", bt, b_true),
+        "gamma": ("gamma", gm, c_true),
+    }
     ranks, pit, rank_p, pit_p = {}, {}, {}, {}
     for q, (site, vals, truth) in quantities.items():
         ranks[q] = randomized_ranks(vals[truth], vals[draws[site]], gen)
@@ -283,15 +346,35 @@ def simulation_based_calibration(policy, goal_grid: torch.Tensor, n_sims: int = 
     cov = {a: int((hpd < a).sum()) for a in (0.5, 0.9)}
     c50, m50 = _plain_hpd(log_post, flat_true, 0.5)
     c90, m90 = _plain_hpd(log_post, flat_true, 0.9)
-    settings = {"n_sims": int(n_sims), "n_steps": int(n_steps), "goals": int(K), "betas": bt.tolist(),
-                "gammas": gm.tolist(), "seed": int(seed), "infer_likelihood_scale": float(infer_likelihood_scale),
-                "infer_beta_prior": None if infer_beta_prior is None else [float(v) for v in infer_beta_prior],
-                "infer_gamma_prior": None if infer_gamma_prior is None else [float(v) for v in infer_gamma_prior]}
-    return SBCResult(ranks=ranks, pit=pit, hpd=hpd, num_draws=int(num_draws), n_bins=int(n_bins),
-                     rank_pvalues=rank_p, pit_pvalues=pit_p, coverage50=cov[0.5] / n_sims,
-                     coverage90=cov[0.9] / n_sims,
-                     coverage_pvalues={"coverage50": coverage_pvalue(cov[0.5], n_sims, 0.5),
-                                       "coverage90": coverage_pvalue(cov[0.9], n_sims, 0.9)},
-                     hpd_coverage50=float(c50.mean()), hpd_coverage90=float(c90.mean()),
-                     hpd_mass50=float(m50.mean()), hpd_mass90=float(m90.mean()),
-                     arrived=int(batch.arrived.sum()), settings=settings)
+    settings = {
+        "n_sims": int(n_sims),
+        "n_steps": int(n_steps),
+        "goals": int(K),
+        "betas": bt.tolist(),
+        "gammas": gm.tolist(),
+        "seed": int(seed),
+        "infer_likelihood_scale": float(infer_likelihood_scale),
+        "infer_beta_prior": None if infer_beta_prior is None else [float(v) for v in infer_beta_prior],
+        "infer_gamma_prior": None if infer_gamma_prior is None else [float(v) for v in infer_gamma_prior],
+    }
+    return SBCResult(
+        ranks=ranks,
+        pit=pit,
+        hpd=hpd,
+        num_draws=int(num_draws),
+        n_bins=int(n_bins),
+        rank_pvalues=rank_p,
+        pit_pvalues=pit_p,
+        coverage50=cov[0.5] / n_sims,
+        coverage90=cov[0.9] / n_sims,
+        coverage_pvalues={
+            "coverage50": coverage_pvalue(cov[0.5], n_sims, 0.5),
+            "coverage90": coverage_pvalue(cov[0.9], n_sims, 0.9),
+        },
+        hpd_coverage50=float(c50.mean()),
+        hpd_coverage90=float(c90.mean()),
+        hpd_mass50=float(m50.mean()),
+        hpd_mass90=float(m90.mean()),
+        arrived=int(batch.arrived.sum()),
+        settings=settings,
+    )

@@ -1,6 +1,7 @@
 """The posterior check run (``navintent posterior-check``): the filter against the exact posterior,
 simulation-based calibration, posterior predictive checks on SFU-Store-Nav, plots and ``report.json``.
 """
+
 from __future__ import annotations
 
 import copy
@@ -19,12 +20,13 @@ from .exact import agreement_check, direct_log_posterior, joint_marginals
 from .model import area_goal_grid, make_goal_grid, make_problem, track_windows
 from .predictive import online_vs_offline, posterior_predictive_check
 
-__all__ = ['PosteriorCheckSettings', 'posterior_check_command', 'default_data_path']
+__all__ = ["PosteriorCheckSettings", "posterior_check_command", "default_data_path"]
 
 
 # -- plots ---------------------------------------------------------------------------------
 def _plot_sbc(res: SBCResult, path):
     from ..utils.plotting import make_figure, save_figure
+
     names = list(res.ranks)
     fig, axes = make_figure(1, len(names) + 1, figsize=(2.6 * (len(names) + 1), 2.8))
     n = res.hpd.numel()
@@ -44,6 +46,7 @@ def _plot_sbc(res: SBCResult, path):
 
 def _plot_ppc(ppc: dict, path):
     from ..utils.plotting import make_figure, save_figure
+
     s = ppc["samples"]
     fig, axes = make_figure(1, 4, figsize=(16, 3.4))
     import numpy as np
@@ -53,33 +56,38 @@ def _plot_ppc(ppc: dict, path):
         mid = 0.5 * (nodes[1:] + nodes[:-1])
         return np.r_[nodes[0] - (mid[0] - nodes[0]), mid, nodes[-1] + (nodes[-1] - mid[-1])]
 
-    specs = (("speed", "speed (m/s)", np.linspace(0.0, 2.2, 23)),
-             ("turn_rate", "turn rate (rad/s)", grid_edges(ppc["omegas"])),
-             ("accel", "acceleration (m/s^2)", grid_edges(ppc["accels"])))
+    specs = (
+        ("speed", "speed (m/s)", np.linspace(0.0, 2.2, 23)),
+        ("turn_rate", "turn rate (rad/s)", grid_edges(ppc["omegas"])),
+        ("accel", "acceleration (m/s^2)", grid_edges(ppc["accels"])),
+    )
     for ax, (key, label, edges) in zip(axes[:3], specs):
         for name, col in (("observed", "k"), ("posterior", "tab:blue"), ("prior", "tab:gray")):
-            ax.hist(s[name][key].cpu().numpy(), bins=edges, density=True, histtype="step", color=col,
-                    lw=1.5, label=name)
+            ax.hist(
+                s[name][key].cpu().numpy(), bins=edges, density=True, histtype="step", color=col, lw=1.5, label=name
+            )
         ax.set_xlabel(label)
-        ax.set_title(f"W1 post {ppc['posterior'][key + '_w1']:.3f}, prior {ppc['prior'][key + '_w1']:.3f}",
-                     fontsize=9)
+        ax.set_title(f"W1 post {ppc['posterior'][key + '_w1']:.3f}, prior {ppc['prior'][key + '_w1']:.3f}", fontsize=9)
     ax = axes[3]
     for name, col in (("observed", "k"), ("posterior", "tab:blue"), ("prior", "tab:gray")):
         hst = s[name]["control_hist"]
         ax.step(range(hst.numel()), (hst / hst.sum()).numpy(), where="mid", color=col, label=name)
     ax.set_xlabel("control index (omega-major)")
-    ax.set_title(f"TV post {ppc['posterior']['control_tv']:.3f}, prior {ppc['prior']['control_tv']:.3f}",
-                 fontsize=9)
+    ax.set_title(f"TV post {ppc['posterior']['control_tv']:.3f}, prior {ppc['prior']['control_tv']:.3f}", fontsize=9)
     axes[0].legend(fontsize=8)
     return save_figure(fig, path)
 
 
 def _plot_online(ovo: dict, path):
     from ..utils.plotting import make_figure, save_figure
+
     fig, axes = make_figure(1, 3, figsize=(12, 3.2))
     t = ovo["times"].numpy()
-    for ax, key, label in zip(axes, ("beta_tv", "gamma_tv", "goal_distance_m"),
-                              ("TV of beta marginal", "TV of gamma marginal", "mean-goal distance (m)")):
+    for ax, key, label in zip(
+        axes,
+        ("beta_tv", "gamma_tv", "goal_distance_m"),
+        ("TV of beta marginal", "TV of gamma marginal", "mean-goal distance (m)"),
+    ):
         x = ovo[key].detach().cpu().double()
         for row in x:
             ax.plot(t, row.numpy(), color="tab:gray", lw=0.5, alpha=0.5)
@@ -150,21 +158,35 @@ class PosteriorCheckSettings:
 
     def __post_init__(self):
         from ..utils.validation import check_int
-        for name, flag, lo in (("n_sbc", "--sbc-sims", 1), ("sbc_steps", "--sbc-steps", 1),
-                               ("sbc_draws", "--sbc-draws", 1), ("sbc_bins", "--sbc-bins", 2),
-                               ("n_agree", "n_agree", 1), ("window", "--window", 2), ("ppc_draws", "--ppc-draws", 1),
-                               ("grid_headings", "grid_headings", 1)):
+
+        for name, flag, lo in (
+            ("n_sbc", "--sbc-sims", 1),
+            ("sbc_steps", "--sbc-steps", 1),
+            ("sbc_draws", "--sbc-draws", 1),
+            ("sbc_bins", "--sbc-bins", 2),
+            ("n_agree", "n_agree", 1),
+            ("window", "--window", 2),
+            ("ppc_draws", "--ppc-draws", 1),
+            ("grid_headings", "grid_headings", 1),
+        ):
             check_int(getattr(self, name), flag, lo)
         check_int(self.max_windows, "--max-windows", 1, allow_none=True)
         if (self.sbc_draws + 1) % self.sbc_bins:
-            raise ValueError(f"--sbc-draws + 1 ({self.sbc_draws + 1}) must be a multiple of --sbc-bins "
-                             f"({self.sbc_bins})")
+            raise ValueError(
+                f"--sbc-draws + 1 ({self.sbc_draws + 1}) must be a multiple of --sbc-bins ({self.sbc_bins})"
+            )
         for name in ("agree_t_max", "grid_step", "grid_margin", "min_mean_speed"):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 \
-                    or (v == 0 and name in ("agree_t_max", "grid_step")):
-                raise ValueError(f"{name} must be a finite number > 0 (>= 0 for grid_margin, min_mean_speed), "
-                                 f"got {v!r}")
+            if (
+                isinstance(v, bool)
+                or not isinstance(v, (int, float))
+                or not math.isfinite(v)
+                or v < 0
+                or (v == 0 and name in ("agree_t_max", "grid_step"))
+            ):
+                raise ValueError(
+                    f"{name} must be a finite number > 0 (>= 0 for grid_margin, min_mean_speed), got {v!r}"
+                )
 
 
 def _jsonable(x):
@@ -179,9 +201,16 @@ def _jsonable(x):
     return x
 
 
-def posterior_check_command(out_dir, data=None, n_sbc: int | None = None, seed: int = 0, table=None,
-                            progress: bool = True, settings: PosteriorCheckSettings | None = None,
-                            force: bool = False) -> dict:
+def posterior_check_command(
+    out_dir,
+    data=None,
+    n_sbc: int | None = None,
+    seed: int = 0,
+    table=None,
+    progress: bool = True,
+    settings: PosteriorCheckSettings | None = None,
+    force: bool = False,
+) -> dict:
     """Run all offline posterior checks and write ``out_dir/report.json`` and the plots.
 
     1. Agreement: the static-grid filter against the exact Pyro posterior on
@@ -223,13 +252,15 @@ def posterior_check_command(out_dir, data=None, n_sbc: int | None = None, seed: 
     from ..model.value import QFunction
     from ..utils.outputs import check_output_dir, write_text_atomic
     from ..utils.validation import check_seed
+
     s = settings or PosteriorCheckSettings()
     if n_sbc is not None:
         s = PosteriorCheckSettings(**{**asdict(s), "n_sbc": n_sbc})
     check_seed(seed, "--seed")
     if data is not None and data is not False and not Path(data).exists():
-        raise FileNotFoundError(f"--data {data} does not exist (leave it out for the default "
-                                f"{default_data_path()}, or pass --no-data)")
+        raise FileNotFoundError(
+            f"--data {data} does not exist (leave it out for the default {default_data_path()}, or pass --no-data)"
+        )
     out_dir = check_output_dir(out_dir, force=force, what="--out folder", writes=REPORT_FILES)
     out_dir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -242,29 +273,47 @@ def posterior_check_command(out_dir, data=None, n_sbc: int | None = None, seed: 
 
     # 1. agreement on synthetic data (variable lengths: the usual arrival rule)
     tt = time.perf_counter()
-    syn = make_dataset(s.n_agree, seed, beta_choices=s.betas, gamma_choices=s.gammas, policy=policy,
-                       t_max=s.agree_t_max)
+    syn = make_dataset(
+        s.n_agree, seed, beta_choices=s.betas, gamma_choices=s.gammas, policy=policy, t_max=s.agree_t_max
+    )
     grid = make_goal_grid(s.goal_axis, s.goal_axis, s.goal_headings)
     agree = agreement_check(policy, syn.states, syn.control_indices, syn.state_mask, grid, s.betas, s.gammas)
-    report["agreement_synthetic"] = {"trajectories": len(syn), "goals": grid.shape[0], "tv_max": agree["tv_max"],
-                                     "tv_direct_max": agree["tv_direct_max"],
-                                     "pyro_vs_direct_logp_max": agree["pyro_vs_direct_max"]}
+    report["agreement_synthetic"] = {
+        "trajectories": len(syn),
+        "goals": grid.shape[0],
+        "tv_max": agree["tv_max"],
+        "tv_direct_max": agree["tv_direct_max"],
+        "pyro_vs_direct_logp_max": agree["pyro_vs_direct_max"],
+    }
     tv_max = agree["tv_max"]
     # the same with a habit prior on (a Markov prior that favours keeping the previous control)
     hpol = BoltzmannPolicy(policy.q, habit=agreement_habit(policy.controls))
-    syn_h = make_dataset(s.n_agree, seed + 1, beta_choices=s.betas, gamma_choices=s.gammas, policy=hpol,
-                         t_max=s.agree_t_max)
+    syn_h = make_dataset(
+        s.n_agree, seed + 1, beta_choices=s.betas, gamma_choices=s.gammas, policy=hpol, t_max=s.agree_t_max
+    )
     agree_h = agreement_check(hpol, syn_h.states, syn_h.control_indices, syn_h.state_mask, grid, s.betas, s.gammas)
-    report["agreement_synthetic_habit"] = {"trajectories": len(syn_h), "tv_max": agree_h["tv_max"],
-                                           "tv_direct_max": agree_h["tv_direct_max"]}
+    report["agreement_synthetic_habit"] = {
+        "trajectories": len(syn_h),
+        "tv_max": agree_h["tv_max"],
+        "tv_direct_max": agree_h["tv_direct_max"],
+    }
     tv_max = max(tv_max, agree_h["tv_max"])
     timings["agreement_synthetic"] = time.perf_counter() - tt
 
     # 2. SBC
     tt = time.perf_counter()
-    sbc = simulation_based_calibration(policy, grid, n_sims=s.n_sbc, n_steps=s.sbc_steps, betas=s.betas,
-                                       gammas=s.gammas, num_draws=s.sbc_draws, n_bins=s.sbc_bins, seed=seed,
-                                       progress=progress)
+    sbc = simulation_based_calibration(
+        policy,
+        grid,
+        n_sims=s.n_sbc,
+        n_steps=s.sbc_steps,
+        betas=s.betas,
+        gammas=s.gammas,
+        num_draws=s.sbc_draws,
+        n_bins=s.sbc_bins,
+        seed=seed,
+        progress=progress,
+    )
     report["sbc"] = sbc.summary()
     report["sbc_pvalues"] = sbc.rank_pvalues
     report["sbc_pit_pvalues"] = sbc.pit_pvalues
@@ -285,12 +334,14 @@ def posterior_check_command(out_dir, data=None, n_sbc: int | None = None, seed: 
             report["real_data"] = f"absent: no SFU-Store-Nav data at {path}"
         else:
             from ..data import load_sfu_store_nav
+
             tt = time.perf_counter()
             res = load_sfu_store_nav(path)
             states, controls, info = track_windows(res.tracks, s.window, s.min_mean_speed, s.max_windows)
             states, controls = states.double(), controls.double()
-            rgrid = area_goal_grid(torch.cat([t.states[:, :2] for t in res.tracks]).double(), s.grid_margin,
-                                   s.grid_step, s.grid_headings)
+            rgrid = area_goal_grid(
+                torch.cat([t.states[:, :2] for t in res.tracks]).double(), s.grid_margin, s.grid_step, s.grid_headings
+            )
             agree_r = agreement_check(policy, states, controls, None, rgrid, s.betas, s.gammas)
             agree_rh = agreement_check(hpol, states, controls, None, rgrid, s.betas, s.gammas)
             tv_max = max(tv_max, agree_r["tv_max"], agree_rh["tv_max"])
@@ -299,13 +350,17 @@ def posterior_check_command(out_dir, data=None, n_sbc: int | None = None, seed: 
             ovo = online_vs_offline(prob, seed=seed)
             marg = joint_marginals(direct_log_posterior(prob))
             report["real_data"] = "ok"
-            report["real_data_info"] = {"path": str(path), "windows_total": info["total"],
-                                        "windows_used": info["kept"], "window_steps": s.window,
-                                        "goals": rgrid.shape[0],
-                                        "agreement_tv_max": agree_r["tv_max"],
-                                        "agreement_habit_tv_max": agree_rh["tv_max"],
-                                        "posterior_beta10_mean": float(marg["beta"][:, -1].mean()),
-                                        "posterior_gamma099_mean": float(marg["gamma"][:, -1].mean())}
+            report["real_data_info"] = {
+                "path": str(path),
+                "windows_total": info["total"],
+                "windows_used": info["kept"],
+                "window_steps": s.window,
+                "goals": rgrid.shape[0],
+                "agreement_tv_max": agree_r["tv_max"],
+                "agreement_habit_tv_max": agree_rh["tv_max"],
+                "posterior_beta10_mean": float(marg["beta"][:, -1].mean()),
+                "posterior_gamma099_mean": float(marg["gamma"][:, -1].mean()),
+            }
             report["ppc_distances"] = ppc["posterior"]
             report["prior_predictive_distances"] = ppc["prior"]
             report["online_vs_offline"] = ovo["summary"]

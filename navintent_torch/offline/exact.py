@@ -11,7 +11,19 @@ import torch
 from ..inference.filter import FilterConfig, run_filter
 from .model import _SITES, PosteriorProblem, _guide, make_problem, trajectory_model
 
-__all__ = ['direct_log_posterior', 'direct_log_evidence', 'enumerated_log_posterior', 'pyro_marginals', 'pyro_log_evidence', 'sample_posterior', 'posterior_over_time', 'joint_marginals', 'total_variation', 'filter_joint_posterior', 'agreement_check']
+__all__ = [
+    "direct_log_posterior",
+    "direct_log_evidence",
+    "enumerated_log_posterior",
+    "pyro_marginals",
+    "pyro_log_evidence",
+    "sample_posterior",
+    "posterior_over_time",
+    "joint_marginals",
+    "total_variation",
+    "filter_joint_posterior",
+    "agreement_check",
+]
 
 
 # -- exact inference ---------------------------------------------------------------
@@ -42,10 +54,10 @@ def enumerated_log_posterior(problem: PosteriorProblem) -> torch.Tensor:
         ``(B, K, Nb, Ng)`` normalized log-probabilities of ``(goal, beta, gamma)``.
     """
     from pyro import poutine
+
     B, K, Nb, Ng = problem.shape
     with torch.no_grad():
-        tr = poutine.trace(poutine.enum(trajectory_model, first_available_dim=-3)).get_trace(
-            **problem.model_kwargs())
+        tr = poutine.trace(poutine.enum(trajectory_model, first_available_dim=-3)).get_trace(**problem.model_kwargs())
         tr.compute_log_prob()
     total = None
     dims = {}
@@ -74,6 +86,7 @@ def pyro_marginals(problem: PosteriorProblem) -> dict:
         dict ``goal (B, K)``, ``beta (B, Nb)``, ``gamma (B, Ng)`` probabilities.
     """
     from pyro.infer import TraceEnum_ELBO
+
     with torch.no_grad():
         m = TraceEnum_ELBO(max_plate_nesting=2).compute_marginals(trajectory_model, _guide, **problem.model_kwargs())
     return {s: torch.softmax(m[s].logits, -1) for s in _SITES}
@@ -85,12 +98,12 @@ def pyro_log_evidence(problem: PosteriorProblem) -> float:
     With every latent site enumerated and an empty guide the ELBO is exact.
     """
     from pyro.infer import TraceEnum_ELBO
+
     with torch.no_grad():
         return -float(TraceEnum_ELBO(max_plate_nesting=2).loss(trajectory_model, _guide, **problem.model_kwargs()))
 
 
-def sample_posterior(problem: PosteriorProblem, num_draws: int, seed: int = 0,
-                     max_elements: int = 2 ** 23) -> dict:
+def sample_posterior(problem: PosteriorProblem, num_draws: int, seed: int = 0, max_elements: int = 2**23) -> dict:
     """Exact joint posterior draws of ``(goal, beta, gamma)`` by ``infer_discrete``.
 
     :func:`trajectory_model` runs inside a ``pyro.plate("draws", n, dim=-3)``
@@ -115,6 +128,7 @@ def sample_posterior(problem: PosteriorProblem, num_draws: int, seed: int = 0,
     import pyro
     from pyro import poutine
     from pyro.infer import infer_discrete
+
     if num_draws < 1:
         raise ValueError(f"num_draws must be positive, got {num_draws}")
     B, K, Nb, Ng = problem.shape
@@ -173,9 +187,18 @@ def _float_tuple(x):
     return None if x is None else tuple(float(v) for v in torch.as_tensor(x, dtype=torch.float64).reshape(-1))
 
 
-def filter_joint_posterior(policy, states: torch.Tensor, controls: torch.Tensor, state_mask, goal_grid,
-                           betas, gammas, beta_prior=None, gamma_prior=None,
-                           control_tolerance: float = 1e-3) -> torch.Tensor:
+def filter_joint_posterior(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    state_mask,
+    goal_grid,
+    betas,
+    gammas,
+    beta_prior=None,
+    gamma_prior=None,
+    control_tolerance: float = 1e-3,
+) -> torch.Tensor:
     """The online filter run with ``goal_grid`` as a static particle set.
 
     :func:`~navintent_torch.inference.filter.run_filter` with
@@ -192,9 +215,16 @@ def filter_joint_posterior(policy, states: torch.Tensor, controls: torch.Tensor,
         ``(B, K, Nb, Ng)`` the filter's final joint log-weights.
     """
     bt = _float_tuple
-    cfg = FilterConfig(betas=bt(betas), gammas=bt(gammas), beta_prior=bt(beta_prior), gamma_prior=bt(gamma_prior),
-                       walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=float("inf"), ess_fraction=0.0,
-                       control_tolerance=control_tolerance)
+    cfg = FilterConfig(
+        betas=bt(betas),
+        gammas=bt(gammas),
+        beta_prior=bt(beta_prior),
+        gamma_prior=bt(gamma_prior),
+        walk_sigma=(0.0, 0.0, 0.0),
+        zeta_threshold=float("inf"),
+        ess_fraction=0.0,
+        control_tolerance=control_tolerance,
+    )
     run = run_filter(policy, states, controls, mask=state_mask, config=cfg, record=False, goal_candidates=goal_grid)
     return run.belief.log_w
 
@@ -209,8 +239,17 @@ def _control_mask(state_mask, B: int, T: int, device) -> torch.Tensor:
     return sm[:, :-1] & sm[:, 1:]
 
 
-def agreement_check(policy, states: torch.Tensor, controls: torch.Tensor, state_mask, goal_grid, betas, gammas,
-                    beta_prior=None, gamma_prior=None) -> dict:
+def agreement_check(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    state_mask,
+    goal_grid,
+    betas,
+    gammas,
+    beta_prior=None,
+    gamma_prior=None,
+) -> dict:
     """Online filter (static grid) versus the exact Pyro posterior, per trajectory.
 
     Args: as :func:`filter_joint_posterior` (uniform goal prior: the filter's).
@@ -224,15 +263,22 @@ def agreement_check(policy, states: torch.Tensor, controls: torch.Tensor, state_
     """
     B, T = states.shape[:2]
     cmask = _control_mask(state_mask, B, T, states.device)
-    prob = make_problem(policy, states, controls, cmask, goal_grid, betas, gammas, beta_prior=beta_prior,
-                        gamma_prior=gamma_prior)
-    lp_filter = filter_joint_posterior(policy, states, controls, state_mask, prob.goal_grid, betas, gammas,
-                                       beta_prior, gamma_prior)
+    prob = make_problem(
+        policy, states, controls, cmask, goal_grid, betas, gammas, beta_prior=beta_prior, gamma_prior=gamma_prior
+    )
+    lp_filter = filter_joint_posterior(
+        policy, states, controls, state_mask, prob.goal_grid, betas, gammas, beta_prior, gamma_prior
+    )
     lp_pyro = enumerated_log_posterior(prob)
     lp_direct = direct_log_posterior(prob)
     tv = total_variation(lp_filter.to(lp_pyro), lp_pyro)
     sig = lp_direct > math.log(1e-12)
-    return {"tv": tv, "tv_max": float(tv.max()), "tv_direct_max": float(total_variation(lp_filter.to(lp_pyro),
-                                                                                      lp_direct).max()),
-            "pyro_vs_direct_max": float((lp_pyro - lp_direct)[sig].abs().max()),
-            "log_post_filter": lp_filter, "log_post_pyro": lp_pyro, "log_post_direct": lp_direct}
+    return {
+        "tv": tv,
+        "tv_max": float(tv.max()),
+        "tv_direct_max": float(total_variation(lp_filter.to(lp_pyro), lp_direct).max()),
+        "pyro_vs_direct_max": float((lp_pyro - lp_direct)[sig].abs().max()),
+        "log_post_filter": lp_filter,
+        "log_post_pyro": lp_pyro,
+        "log_post_direct": lp_direct,
+    }

@@ -15,7 +15,16 @@ from ..inference.controls import control_grid, control_log_likelihood, interpola
 from ..inference.filter import check_track_batch
 from ..model.dynamics import check_states, wrap_angle
 
-__all__ = ['make_goal_grid', 'area_goal_grid', 'track_windows', 'ObservationTerms', 'observation_terms', 'trajectory_model', 'PosteriorProblem', 'make_problem']
+__all__ = [
+    "make_goal_grid",
+    "area_goal_grid",
+    "track_windows",
+    "ObservationTerms",
+    "observation_terms",
+    "trajectory_model",
+    "PosteriorProblem",
+    "make_problem",
+]
 
 
 _ENUM = {"enumerate": "parallel"}
@@ -157,9 +166,18 @@ def _check_grid(goal_grid, betas, gammas, dtype, device):
     return goal_grid, betas, gammas
 
 
-def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
-                      goal_grid: torch.Tensor, betas, gammas, control_tolerance: float = 1e-3,
-                      keep_log_probs: bool | None = None, progress: bool = False) -> ObservationTerms:
+def observation_terms(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None,
+    goal_grid: torch.Tensor,
+    betas,
+    gammas,
+    control_tolerance: float = 1e-3,
+    keep_log_probs: bool | None = None,
+    progress: bool = False,
+) -> ObservationTerms:
     """Policy log-likelihood of every observed control under every hypothesis (loops over time only).
 
     Args:
@@ -186,8 +204,10 @@ def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask
     if mask is None:
         mask = torch.ones(B, T - 1, dtype=torch.bool, device=device)
     if not isinstance(mask, torch.Tensor) or mask.dtype != torch.bool or tuple(mask.shape) != (B, T - 1):
-        raise ValueError(f"mask must be a ({B}, {T - 1}) bool tensor (observed controls), got "
-                         f"{tuple(getattr(mask, 'shape', ()))} {getattr(mask, 'dtype', type(mask).__name__)}")
+        raise ValueError(
+            f"mask must be a ({B}, {T - 1}) bool tensor (observed controls), got "
+            f"{tuple(getattr(mask, 'shape', ()))} {getattr(mask, 'dtype', type(mask).__name__)}"
+        )
     mask = mask.to(device)
     goal_grid, betas, gammas = _check_grid(goal_grid, betas, gammas, dtype, device)
     bad = mask & ~torch.isfinite(states[:, :-1]).all(-1)
@@ -201,8 +221,7 @@ def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask
         out = (controls < 0) | (controls >= U)
         if bool(out.any()):
             b, t = out.nonzero()[0].tolist()
-            raise ValueError(f"control index {int(controls[b, t])} (trajectory {b}, time step {t}) is outside "
-                             f"[0, {U})")
+            raise ValueError(f"control index {int(controls[b, t])} (trajectory {b}, time step {t}) is outside [0, {U})")
         omegas = accels = None
         used = controls
     else:
@@ -221,10 +240,14 @@ def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask
     steps = range(T - 1)
     if progress:
         from ..utils.progress import progress_bar
+
         steps = progress_bar(steps, desc="policy log-probs", unit="step")
     # the habit prior's context: the latest observed control before step t (none at first), as the filter keeps it
-    prev = (torch.full((B,), -1, dtype=torch.int64, device=device) if discrete
-            else torch.full((B, 2), float("nan"), dtype=dtype, device=device))
+    prev = (
+        torch.full((B,), -1, dtype=torch.int64, device=device)
+        if discrete
+        else torch.full((B, 2), float("nan"), dtype=dtype, device=device)
+    )
     with torch.no_grad():
         for t in steps:
             lp = policy.log_probs_grid(z[:, t], goals, betas, gammas, prev_controls=prev).to(dtype)  # (B, K, Nb, Ng, U)
@@ -233,8 +256,13 @@ def observation_terms(policy, states: torch.Tensor, controls: torch.Tensor, mask
             lls.append(torch.where(mask[:, t, None, None, None], ll, torch.zeros_like(ll)))
             if keep_log_probs:
                 lps.append(lp)
-    return ObservationTerms(log_lik=torch.stack(lls, 1), log_probs=torch.stack(lps, 1) if keep_log_probs else None,
-                            controls=used, mask=mask, discrete=discrete)
+    return ObservationTerms(
+        log_lik=torch.stack(lls, 1),
+        log_probs=torch.stack(lps, 1) if keep_log_probs else None,
+        controls=used,
+        mask=mask,
+        discrete=discrete,
+    )
 
 
 def _prior(p, n: int, name: str, dtype, device, B: int | None = None) -> torch.Tensor:
@@ -251,9 +279,20 @@ def _prior(p, n: int, name: str, dtype, device, B: int | None = None) -> torch.T
 
 
 # -- the model ---------------------------------------------------------------------
-def trajectory_model(policy, states: torch.Tensor, controls: torch.Tensor, mask: torch.Tensor | None,
-                     goal_grid: torch.Tensor, betas, gammas, goal_prior=None, beta_prior=None, gamma_prior=None,
-                     likelihood_scale: float = 1.0, terms: ObservationTerms | None = None):
+def trajectory_model(
+    policy,
+    states: torch.Tensor,
+    controls: torch.Tensor,
+    mask: torch.Tensor | None,
+    goal_grid: torch.Tensor,
+    betas,
+    gammas,
+    goal_prior=None,
+    beta_prior=None,
+    gamma_prior=None,
+    likelihood_scale: float = 1.0,
+    terms: ObservationTerms | None = None,
+):
     """Pyro model of ``B`` whole observed trajectories (see the module docstring).
 
     Args:
@@ -332,10 +371,20 @@ class PosteriorProblem:
 
     def model_kwargs(self) -> dict:
         """Keyword arguments for :func:`trajectory_model`."""
-        return dict(policy=self.policy, states=self.states, controls=self.controls, mask=self.mask,
-                    goal_grid=self.goal_grid, betas=self.betas, gammas=self.gammas, goal_prior=self.goal_prior,
-                    beta_prior=self.beta_prior, gamma_prior=self.gamma_prior,
-                    likelihood_scale=self.likelihood_scale, terms=self.terms)
+        return dict(
+            policy=self.policy,
+            states=self.states,
+            controls=self.controls,
+            mask=self.mask,
+            goal_grid=self.goal_grid,
+            betas=self.betas,
+            gammas=self.gammas,
+            goal_prior=self.goal_prior,
+            beta_prior=self.beta_prior,
+            gamma_prior=self.gamma_prior,
+            likelihood_scale=self.likelihood_scale,
+            terms=self.terms,
+        )
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
@@ -347,27 +396,51 @@ class PosteriorProblem:
         """``(B, K, Nb, Ng)`` joint log prior."""
         B, K, Nb, Ng = self.shape
         gp = self.goal_prior.expand(B, K)
-        return (torch.log(gp)[:, :, None, None] + torch.log(self.beta_prior)[None, None, :, None]
-                + torch.log(self.gamma_prior)[None, None, None, :])
+        return (
+            torch.log(gp)[:, :, None, None]
+            + torch.log(self.beta_prior)[None, None, :, None]
+            + torch.log(self.gamma_prior)[None, None, None, :]
+        )
 
 
-def make_problem(policy, states, controls, mask, goal_grid, betas, gammas, goal_prior=None, beta_prior=None,
-                 gamma_prior=None, likelihood_scale: float = 1.0, control_tolerance: float = 1e-3,
-                 progress: bool = False) -> PosteriorProblem:
+def make_problem(
+    policy,
+    states,
+    controls,
+    mask,
+    goal_grid,
+    betas,
+    gammas,
+    goal_prior=None,
+    beta_prior=None,
+    gamma_prior=None,
+    likelihood_scale: float = 1.0,
+    control_tolerance: float = 1e-3,
+    progress: bool = False,
+) -> PosteriorProblem:
     """Check the inputs of :func:`trajectory_model` and compute their :class:`ObservationTerms`.
 
     Arguments as :func:`trajectory_model` (and :func:`observation_terms`).
     """
     if not (math.isfinite(likelihood_scale) and likelihood_scale > 0):
         raise ValueError(f"likelihood_scale must be positive and finite, got {likelihood_scale}")
-    terms = observation_terms(policy, states, controls, mask, goal_grid, betas, gammas, control_tolerance,
-                              progress=progress)
+    terms = observation_terms(
+        policy, states, controls, mask, goal_grid, betas, gammas, control_tolerance, progress=progress
+    )
     dtype, device = states.dtype, states.device
     grid, betas, gammas = _check_grid(goal_grid, betas, gammas, dtype, device)
     B, K = states.shape[0], grid.shape[0]
-    return PosteriorProblem(policy=policy, states=states, controls=controls, mask=terms.mask, goal_grid=grid,
-                            betas=betas, gammas=gammas,
-                            goal_prior=_prior(goal_prior, K, "goal_prior", dtype, device, B),
-                            beta_prior=_prior(beta_prior, betas.numel(), "beta_prior", dtype, device),
-                            gamma_prior=_prior(gamma_prior, gammas.numel(), "gamma_prior", dtype, device),
-                            likelihood_scale=float(likelihood_scale), terms=terms)
+    return PosteriorProblem(
+        policy=policy,
+        states=states,
+        controls=controls,
+        mask=terms.mask,
+        goal_grid=grid,
+        betas=betas,
+        gammas=gammas,
+        goal_prior=_prior(goal_prior, K, "goal_prior", dtype, device, B),
+        beta_prior=_prior(beta_prior, betas.numel(), "beta_prior", dtype, device),
+        gamma_prior=_prior(gamma_prior, gammas.numel(), "gamma_prior", dtype, device),
+        likelihood_scale=float(likelihood_scale),
+        terms=terms,
+    )

@@ -11,12 +11,13 @@ from ..inference.filter import FilterConfig, run_filter
 from .exact import joint_marginals, posterior_over_time, sample_posterior
 from .model import _SITES, PosteriorProblem
 
-__all__ = ['wasserstein1', 'histogram_tv', 'posterior_predictive_check', 'online_vs_offline']
+__all__ = ["wasserstein1", "histogram_tv", "posterior_predictive_check", "online_vs_offline"]
 
 
 # -- distances between samples ----------------------------------------------------------
-def wasserstein1(x: torch.Tensor, y: torch.Tensor, x_weights: torch.Tensor | None = None,
-                 y_weights: torch.Tensor | None = None) -> float:
+def wasserstein1(
+    x: torch.Tensor, y: torch.Tensor, x_weights: torch.Tensor | None = None, y_weights: torch.Tensor | None = None
+) -> float:
     """Wasserstein-1 distance between two weighted 1D samples, ``int |F_x - F_y|`` (units of the samples).
 
     Args:
@@ -57,11 +58,20 @@ def histogram_tv(p: torch.Tensor, q: torch.Tensor) -> float:
 # -- real data: posterior predictive and online versus offline ---------------------------------
 def _simulate_hypotheses(policy, starts, problem, k, b, c, n_steps, seed):
     from ..data.synthetic import simulate
+
     h = float(policy.q.h)
     dev = starts.device
-    return simulate(policy, starts, problem.goal_grid[k], problem.betas[b], problem.gammas[c], t_max=n_steps * h,
-                    generator=torch.Generator().manual_seed(int(seed)) if dev.type == "cpu" else int(seed),
-                    arrival="position", arrive_radius=1e-9)
+    return simulate(
+        policy,
+        starts,
+        problem.goal_grid[k],
+        problem.betas[b],
+        problem.gammas[c],
+        t_max=n_steps * h,
+        generator=torch.Generator().manual_seed(int(seed)) if dev.type == "cpu" else int(seed),
+        arrival="position",
+        arrive_radius=1e-9,
+    )
 
 
 def _sample_summaries(states, controls):
@@ -122,8 +132,12 @@ def posterior_predictive_check(problem: PosteriorProblem, num_draws: int = 20, s
         sim = _simulate_hypotheses(policy, starts, problem, k, b, c, T - 1, int(seed) + 101 + j)
         v, w, a = _sample_summaries(sim.states, sim.controls)
         hist = torch.bincount(sim.control_indices.reshape(-1).cpu().clamp(min=0), minlength=U).double()
-        out[name] = {"speed_w1": wasserstein1(v, obs_v), "turn_rate_w1": wasserstein1(w, obs_w),
-                     "accel_w1": wasserstein1(a, obs_a), "control_tv": histogram_tv(hist, obs_hist)}
+        out[name] = {
+            "speed_w1": wasserstein1(v, obs_v),
+            "turn_rate_w1": wasserstein1(w, obs_w),
+            "accel_w1": wasserstein1(a, obs_a),
+            "control_tv": histogram_tv(hist, obs_hist),
+        }
         samples[name] = {"speed": v, "turn_rate": w, "accel": a, "control_hist": hist}
     out["samples"] = samples
     out["num_draws"] = S
@@ -131,8 +145,12 @@ def posterior_predictive_check(problem: PosteriorProblem, num_draws: int = 20, s
     return out
 
 
-def online_vs_offline(problem: PosteriorProblem, config: FilterConfig | None = None, seed: int = 0,
-                      goal_candidates: torch.Tensor | None = None) -> dict:
+def online_vs_offline(
+    problem: PosteriorProblem,
+    config: FilterConfig | None = None,
+    seed: int = 0,
+    goal_candidates: torch.Tensor | None = None,
+) -> dict:
     """How far the online filter (evolving particles) is from the exact posterior over time.
 
     The filter (:func:`~navintent_torch.inference.filter.run_filter` with ``config``,
@@ -158,18 +176,31 @@ def online_vs_offline(problem: PosteriorProblem, config: FilterConfig | None = N
         step, and their maxima; ``times`` ``(T,)`` s.
     """
     if config is None:
-        config = FilterConfig(betas=tuple(problem.betas.tolist()), gammas=tuple(problem.gammas.tolist()),
-                              beta_prior=tuple(problem.beta_prior.tolist()),
-                              gamma_prior=tuple(problem.gamma_prior.tolist()))
-    if len(config.betas) != problem.betas.numel() or len(config.gammas) != problem.gammas.numel() or \
-            not torch.allclose(torch.tensor(config.betas, dtype=torch.float64), problem.betas.double().cpu()) or \
-            not torch.allclose(torch.tensor(config.gammas, dtype=torch.float64), problem.gammas.double().cpu()):
+        config = FilterConfig(
+            betas=tuple(problem.betas.tolist()),
+            gammas=tuple(problem.gammas.tolist()),
+            beta_prior=tuple(problem.beta_prior.tolist()),
+            gamma_prior=tuple(problem.gamma_prior.tolist()),
+        )
+    if (
+        len(config.betas) != problem.betas.numel()
+        or len(config.gammas) != problem.gammas.numel()
+        or not torch.allclose(torch.tensor(config.betas, dtype=torch.float64), problem.betas.double().cpu())
+        or not torch.allclose(torch.tensor(config.gammas, dtype=torch.float64), problem.gammas.double().cpu())
+    ):
         raise ValueError("the filter's betas/gammas must be the problem's")
     B, T = problem.states.shape[:2]
     smask = torch.ones(B, T, dtype=torch.bool, device=problem.states.device)
     smask[:, 1:] = problem.mask
-    run = run_filter(problem.policy, problem.states, problem.controls, mask=smask, config=config, generator=int(seed),
-                     goal_candidates=goal_candidates)
+    run = run_filter(
+        problem.policy,
+        problem.states,
+        problem.controls,
+        mask=smask,
+        config=config,
+        generator=int(seed),
+        goal_candidates=goal_candidates,
+    )
     exact = joint_marginals(posterior_over_time(problem))  # (B, T, .)
     beta_tv = 0.5 * (run.beta.to(exact["beta"]) - exact["beta"]).abs().sum(-1)
     gamma_tv = 0.5 * (run.gamma.to(exact["gamma"]) - exact["gamma"]).abs().sum(-1)
@@ -179,9 +210,18 @@ def online_vs_offline(problem: PosteriorProblem, config: FilterConfig | None = N
     def stats(x):
         return {"mean": float(x.mean()), "final_mean": float(x[:, -1].mean()), "max": float(x.max())}
 
-    return {"beta_tv": beta_tv, "gamma_tv": gamma_tv, "goal_distance_m": gdist,
-            "times": torch.arange(T, dtype=torch.float64) * float(problem.policy.q.h),
-            "redraws": int(run.redraws[:, -1].sum()), "resamples": int(run.resamples[:, -1].sum()),
-            "summary": {"beta_tv": stats(beta_tv), "gamma_tv": stats(gamma_tv),
-                        "goal_distance_m": stats(gdist), "filter_redraws_total": int(run.redraws[:, -1].sum()),
-                        "filter_resamples_total": int(run.resamples[:, -1].sum())}}
+    return {
+        "beta_tv": beta_tv,
+        "gamma_tv": gamma_tv,
+        "goal_distance_m": gdist,
+        "times": torch.arange(T, dtype=torch.float64) * float(problem.policy.q.h),
+        "redraws": int(run.redraws[:, -1].sum()),
+        "resamples": int(run.resamples[:, -1].sum()),
+        "summary": {
+            "beta_tv": stats(beta_tv),
+            "gamma_tv": stats(gamma_tv),
+            "goal_distance_m": stats(gdist),
+            "filter_redraws_total": int(run.redraws[:, -1].sum()),
+            "filter_resamples_total": int(run.resamples[:, -1].sum()),
+        },
+    }

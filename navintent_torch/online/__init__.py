@@ -15,5 +15,15 @@ from .predictor import OnlineConfig, OnlinePrediction, OnlinePredictor
 from .rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
 from .tracker import StreamingTracker, TrackerSettings
 
-__all__ = ["OnlinePredictor", "OnlineConfig", "OnlinePrediction", "StreamingTracker", "TrackerSettings",
-           "SlotRNG", "person_seed", "forecast_seed", "FORECAST_COUNTER_STRIDE", "synthetic_crowd"]
+__all__ = [
+    "OnlinePredictor",
+    "OnlineConfig",
+    "OnlinePrediction",
+    "StreamingTracker",
+    "TrackerSettings",
+    "SlotRNG",
+    "person_seed",
+    "forecast_seed",
+    "FORECAST_COUNTER_STRIDE",
+    "synthetic_crowd",
+]

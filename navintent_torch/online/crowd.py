@@ -19,10 +19,21 @@ import numpy as np
 __all__ = ["synthetic_crowd"]
 
 
-def synthetic_crowd(n_people: int = 10, duration: float = 60.0, frame_dt: float = 0.2, stay: float = math.inf,
-                    jitter: float = 0.0, dropout: float = 0.0, noise: float = 0.03, area: float = 20.0,
-                    speed: tuple[float, float] = (0.6, 1.6), turn_std: float = 0.4, start: float = 0.0,
-                    reuse_ids: bool = False, seed: int = 0):
+def synthetic_crowd(
+    n_people: int = 10,
+    duration: float = 60.0,
+    frame_dt: float = 0.2,
+    stay: float = math.inf,
+    jitter: float = 0.0,
+    dropout: float = 0.0,
+    noise: float = 0.03,
+    area: float = 20.0,
+    speed: tuple[float, float] = (0.6, 1.6),
+    turn_std: float = 0.4,
+    start: float = 0.0,
+    reuse_ids: bool = False,
+    seed: int = 0,
+):
     """Frames of detections of a synthetic crowd.
 
     Args:
@@ -51,8 +62,12 @@ def synthetic_crowd(n_people: int = 10, duration: float = 60.0, frame_dt: float 
     half = area / 2
 
     def spawn(n):
-        return dict(xy=rng.uniform(-0.8 * half, 0.8 * half, (n, 2)), th=rng.uniform(-math.pi, math.pi, n),
-                    pref=rng.uniform(speed[0], speed[1], n), v=rng.uniform(speed[0], speed[1], n))
+        return dict(
+            xy=rng.uniform(-0.8 * half, 0.8 * half, (n, 2)),
+            th=rng.uniform(-math.pi, math.pi, n),
+            pref=rng.uniform(speed[0], speed[1], n),
+            v=rng.uniform(speed[0], speed[1], n),
+        )
 
     ppl = spawn(n_people)
     ids = np.arange(n_people, dtype=np.int64)
@@ -88,10 +103,14 @@ def synthetic_crowd(n_people: int = 10, duration: float = 60.0, frame_dt: float 
             toward = np.arctan2(-ppl["xy"][:, 1], -ppl["xy"][:, 0])
             out = np.abs(ppl["xy"]).max(1) > 0.9 * half
             turn = np.angle(np.exp(1j * (toward - ppl["th"])))
-            ppl["th"] = ppl["th"] + np.where(out, np.clip(turn, -1.0 * dt, 1.0 * dt), 0.0) \
+            ppl["th"] = (
+                ppl["th"]
+                + np.where(out, np.clip(turn, -1.0 * dt, 1.0 * dt), 0.0)
                 + turn_std * math.sqrt(dt) * rng.standard_normal(n)
-            ppl["v"] = np.clip(ppl["v"] + 0.5 * (ppl["pref"] - ppl["v"]) * dt
-                               + 0.2 * math.sqrt(dt) * rng.standard_normal(n), 0.0, 2.0)
+            )
+            ppl["v"] = np.clip(
+                ppl["v"] + 0.5 * (ppl["pref"] - ppl["v"]) * dt + 0.2 * math.sqrt(dt) * rng.standard_normal(n), 0.0, 2.0
+            )
             ppl["xy"] = ppl["xy"] + dt * ppl["v"][:, None] * np.stack([np.cos(ppl["th"]), np.sin(ppl["th"])], -1)
         t_prev = t
         seen = rng.random(ids.size) >= dropout

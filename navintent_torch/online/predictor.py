@@ -87,10 +87,29 @@ __all__ = ["OnlineConfig", "OnlinePredictor", "OnlinePrediction", "STATE_VERSION
 STATE_VERSION = 2
 """Version of :meth:`OnlinePredictor.state_dict`'s layout (2: with the noise bank's positions)."""
 
-_STAT_KEYS = ("frames", "detections", "late_frames", "late_detections", "nan_detections", "empty_frames",
-              "clock_jumps", "people_created", "people_dropped", "ids_reused", "ticks", "ticks_skipped_empty",
-              "model_updates", "controls", "omega_clipped", "a_clipped", "v_clipped", "capacity_changes",
-              "detections_held_back", "gate_resets", "gate_retractions")
+_STAT_KEYS = (
+    "frames",
+    "detections",
+    "late_frames",
+    "late_detections",
+    "nan_detections",
+    "empty_frames",
+    "clock_jumps",
+    "people_created",
+    "people_dropped",
+    "ids_reused",
+    "ticks",
+    "ticks_skipped_empty",
+    "model_updates",
+    "controls",
+    "omega_clipped",
+    "a_clipped",
+    "v_clipped",
+    "capacity_changes",
+    "detections_held_back",
+    "gate_resets",
+    "gate_retractions",
+)
 
 
 @dataclass(frozen=True)
@@ -160,23 +179,32 @@ class OnlineConfig:
 
     def tracker_settings(self, h: float) -> TrackerSettings:
         """The front end's :class:`~navintent_torch.online.tracker.TrackerSettings` for the model step ``h`` (s)."""
-        return TrackerSettings(h=h, accel_std=self.accel_std, meas_std=self.meas_std,
-                               speed_threshold=self.speed_threshold, detected_heading_std=self.detected_heading_std,
-                               gate_quantile=self.gate_quantile, gate_max_rejections=self.gate_max_rejections,
-                               gate_std=self.gate_std)
+        return TrackerSettings(
+            h=h,
+            accel_std=self.accel_std,
+            meas_std=self.meas_std,
+            speed_threshold=self.speed_threshold,
+            detected_heading_std=self.detected_heading_std,
+            gate_quantile=self.gate_quantile,
+            gate_max_rejections=self.gate_max_rejections,
+            gate_std=self.gate_std,
+        )
 
     @classmethod
-    def for_dataset(cls, name: str, **kw) -> "OnlineConfig":
+    def for_dataset(cls, name: str, **kw) -> OnlineConfig:
         """The front-end settings of a data set's loader (``"eth-ucy"`` or ``"sfu-store-nav"``), plus ``kw``."""
         from ..data.eth_ucy import ETH_UCY_DEFAULTS
         from ..data.sfu_store_nav import SFU_DEFAULTS
+
         key = str(name).strip().lower().replace("_", "-")
         table = {"eth-ucy": ETH_UCY_DEFAULTS, "sfu-store-nav": SFU_DEFAULTS}
         if key not in table:
             raise ValueError(f"unknown data set {name!r}; choose from {sorted(table)}")
         d = table[key]
-        base = {k: d[k] for k in ("accel_std", "meas_std", "speed_threshold", "gate_quantile", "gate_max_rejections",
-                                  "gate_std")}
+        base = {
+            k: d[k]
+            for k in ("accel_std", "meas_std", "speed_threshold", "gate_quantile", "gate_max_rejections", "gate_std")
+        }
         base.update(kw)
         return cls(**base)
 
@@ -231,9 +259,15 @@ class OnlinePrediction:
         """One person's forecast: ``{"state" (4,), "particles" (K, M, 4), "log_w" (K, M), "mean" (K, 2),
         "point" (K, 2), "cov" (K, 2, 2), "occupancy" (K, Hx, Wy) or None}``, keyed by field."""
         i = self.row(person_id)
-        return {"state": self.states[i], "particles": self.particles[i], "log_w": self.log_w[i],
-                "mean": self.mean[i], "point": None if self.point is None else self.point[i], "cov": self.cov[i],
-                "occupancy": None if self.occupancy is None else self.occupancy[i]}
+        return {
+            "state": self.states[i],
+            "particles": self.particles[i],
+            "log_w": self.log_w[i],
+            "mean": self.mean[i],
+            "point": None if self.point is None else self.point[i],
+            "cov": self.cov[i],
+            "occupancy": None if self.occupancy is None else self.occupancy[i],
+        }
 
 
 def _batched_fields(belief: Belief) -> list[str]:
@@ -285,8 +319,17 @@ class OnlinePredictor:
         forecast = predictor.predict()       # everyone present: forecast[pid]["occupancy"], ...
     """
 
-    def __init__(self, model: HumanModel, horizons, config: OnlineConfig = OnlineConfig(), x_edges=None,
-                 y_edges=None, dtype: torch.dtype = torch.float32, device=None, scene_goals=None):
+    def __init__(
+        self,
+        model: HumanModel,
+        horizons,
+        config: OnlineConfig = OnlineConfig(),
+        x_edges=None,
+        y_edges=None,
+        dtype: torch.dtype = torch.float32,
+        device=None,
+        scene_goals=None,
+    ):
         if not isinstance(model, HumanModel):
             raise TypeError(f"model must be a navintent_torch.HumanModel, got {type(model).__name__}")
         if not isinstance(config, OnlineConfig):
@@ -304,8 +347,7 @@ class OnlinePredictor:
         if scene_goals is not None:
             sg = torch.as_tensor(scene_goals, dtype=dtype).to(self.device)
             if sg.dim() != 2 or sg.shape[1] != 3 or sg.shape[0] < 1 or not bool(torch.isfinite(sg).all()):
-                raise ValueError(f"scene_goals must be a finite (K, 3) tensor of goal poses, got "
-                                 f"{tuple(sg.shape)}")
+                raise ValueError(f"scene_goals must be a finite (K, 3) tensor of goal poses, got {tuple(sg.shape)}")
             self.scene_goals = sg
         self._tracker = StreamingTracker(config.tracker_settings(self.h), config.capacity, self.device)
         self._reset_slots(config.capacity)
@@ -362,8 +404,9 @@ class OnlinePredictor:
         self._last_seen = torch.zeros(capacity, dtype=torch.float64, device=dev)
         # the noise bank's positions at the last ticks (NaN: none measured), and each person's latest
         # accepted detection since the last tick (t, x, y; NaN: none)
-        self._recent = torch.full((capacity, self.model.forecast.noise_bank.window, 2), math.nan, dtype=torch.float64,
-                                  device=dev)
+        self._recent = torch.full(
+            (capacity, self.model.forecast.noise_bank.window, 2), math.nan, dtype=torch.float64, device=dev
+        )
         self._det = torch.full((capacity, 3), math.nan, dtype=torch.float64, device=dev)
 
     _SLOT_FIELDS = ("_ids", "_occupied", "_birth", "_seeds", "_fseeds", "_counters", "_last_seen", "_recent", "_det")
@@ -385,8 +428,9 @@ class OnlinePredictor:
     def _filler(self, n: int) -> dict:
         """Belief fields of ``n`` placeholder rows (a valid prior at the origin)."""
         z = torch.zeros(n, 4, dtype=self.dtype, device=self.device)
-        rng = SlotRNG(torch.zeros(n, dtype=torch.int64, device=self.device), torch.zeros(n, dtype=torch.int64,
-                                                                                            device=self.device))
+        rng = SlotRNG(
+            torch.zeros(n, dtype=torch.int64, device=self.device), torch.zeros(n, dtype=torch.int64, device=self.device)
+        )
         b = self.model.init(z, generator=rng)
         if self._bfields is None:
             self._bfields = _batched_fields(b)
@@ -454,7 +498,11 @@ class OnlinePredictor:
             self._tick(self._next_tick)
 
     def _count_gate(self, flags: dict) -> None:
-        for key, stat in (("gated", "detections_held_back"), ("reset", "gate_resets"), ("retracted", "gate_retractions")):
+        for key, stat in (
+            ("gated", "detections_held_back"),
+            ("reset", "gate_resets"),
+            ("retracted", "gate_retractions"),
+        ):
             if key in flags:
                 self.stats[stat] += int(flags[key].sum())
 
@@ -494,25 +542,37 @@ class OnlinePredictor:
         if bool(upd.any()):
             tr = self._tracker.t
             rng = SlotRNG(self._seeds, self._counters, active=upd)
-            self._belief = self.model.update(self._belief, tr["prev_state"].to(self.dtype),
-                                             tr["control"].to(self.dtype), mask=upd, generator=rng,
-                                             state_std=self._state_std(tr["prev_heading_std"]),
-                                             scene_goals=self.scene_goals)
+            self._belief = self.model.update(
+                self._belief,
+                tr["prev_state"].to(self.dtype),
+                tr["control"].to(self.dtype),
+                mask=upd,
+                generator=rng,
+                state_std=self._state_std(tr["prev_heading_std"]),
+                scene_goals=self.scene_goals,
+            )
             self._counters = rng.counters
             self.stats["model_updates"] += 1
             self.stats["controls"] += int(upd.sum())
         new = rows[first]
         if new.numel():
             self._birth[new] = n
-            seeds = torch.tensor([person_seed(cfg.seed, pid, n) for pid in self._ids[new].tolist()],
-                                 dtype=torch.int64, device=self.device)
+            seeds = torch.tensor(
+                [person_seed(cfg.seed, pid, n) for pid in self._ids[new].tolist()],
+                dtype=torch.int64,
+                device=self.device,
+            )
             self._seeds[new] = seeds
-            self._fseeds[new] = torch.tensor([forecast_seed(x) for x in seeds.tolist()], dtype=torch.int64,
-                                             device=self.device)
+            self._fseeds[new] = torch.tensor(
+                [forecast_seed(x) for x in seeds.tolist()], dtype=torch.int64, device=self.device
+            )
             rng = SlotRNG(seeds, torch.zeros_like(seeds))
-            b = self.model.init(self._tracker.t["state"][new].to(self.dtype), generator=rng,
-                                state_std=self._state_std(self._tracker.t["heading_std"][new]),
-                                scene_goals=self.scene_goals)
+            b = self.model.init(
+                self._tracker.t["state"][new].to(self.dtype),
+                generator=rng,
+                state_std=self._state_std(self._tracker.t["heading_std"][new]),
+                scene_goals=self.scene_goals,
+            )
             self._counters[new] = rng.counters
             self._belief = self._belief.put(new, b)
         self.last_tick = n
@@ -535,8 +595,9 @@ class OnlinePredictor:
         ok = ~flags["gated"] if "gated" in flags else torch.ones(rows.numel(), dtype=torch.bool, device=self.device)
         r = rows[ok]
         if r.numel():
-            self._det[r] = torch.cat([torch.full((r.numel(), 1), t, dtype=torch.float64, device=self.device),
-                                      xy[ok].to(torch.float64)], 1)
+            self._det[r] = torch.cat(
+                [torch.full((r.numel(), 1), t, dtype=torch.float64, device=self.device), xy[ok].to(torch.float64)], 1
+            )
 
     # -- the public loop --------------------------------------------------------------------------
     def observe(self, t, ids, xy, heading=None, xy_std=None) -> None:
@@ -694,8 +755,9 @@ class OnlinePredictor:
         Raises:
             KeyError: an id that is not present or has no state yet.
         """
-        xe, ye = (self.x_edges, self.y_edges) if x_edges is None and y_edges is None else \
-            self._check_edges(x_edges, y_edges)
+        xe, ye = (
+            (self.x_edges, self.y_edges) if x_edges is None and y_edges is None else self._check_edges(x_edges, y_edges)
+        )
         self.flush()
         rows = self._rows(ids)
         P, K, M = int(rows.numel()), len(self.steps), self.model.forecast.n_particles
@@ -704,10 +766,22 @@ class OnlinePredictor:
         dt, dev = self.dtype, self.device
         if P == 0:
             occ = None if xe is None else torch.zeros(0, K, xe.numel() - 1, ye.numel() - 1, dtype=dt, device=dev)
-            return OnlinePrediction([], t0, self.horizons, self.steps, torch.zeros(0, 4, dtype=dt, device=dev),
-                                    torch.zeros(0, K, M, 4, dtype=dt, device=dev), torch.zeros(0, K, M, dtype=dt, device=dev),
-                                    torch.zeros(0, K, 2, dtype=dt, device=dev), torch.zeros(0, K, 2, 2, dtype=dt, device=dev),
-                                    occ, xe, ye, pending, torch.zeros(0, K, 2, dtype=dt, device=dev))
+            return OnlinePrediction(
+                [],
+                t0,
+                self.horizons,
+                self.steps,
+                torch.zeros(0, 4, dtype=dt, device=dev),
+                torch.zeros(0, K, M, 4, dtype=dt, device=dev),
+                torch.zeros(0, K, M, dtype=dt, device=dev),
+                torch.zeros(0, K, 2, dtype=dt, device=dev),
+                torch.zeros(0, K, 2, 2, dtype=dt, device=dev),
+                occ,
+                xe,
+                ye,
+                pending,
+                torch.zeros(0, K, 2, dtype=dt, device=dev),
+            )
         tr = self._tracker.t
         z = tr["state"][rows].to(dt)
         std = self._state_std(tr["heading_std"][rows])
@@ -721,8 +795,16 @@ class OnlinePredictor:
             first = (tr["steps"][rows] == 1)[:, None]
             recent = torch.stack([torch.where(first, w[:, -1], w[:, -2]), w[:, -1]], 1).to(dt)
         with torch.no_grad():
-            preds = self.model.predict(z, bel, list(self.steps), generator=SlotRNG(self._fseeds[rows], counters),
-                                       state_std=std, return_all_steps=False, recent_xy=recent, recent_dt=self.h)
+            preds = self.model.predict(
+                z,
+                bel,
+                list(self.steps),
+                generator=SlotRNG(self._fseeds[rows], counters),
+                state_std=std,
+                return_all_steps=False,
+                recent_xy=recent,
+                recent_dt=self.h,
+            )
             parts = torch.stack([preds[k].states for k in self.steps], 1)  # (P, K, M, 4)
             log_w = torch.stack([preds[k].log_w for k in self.steps], 1)
             flat = ParticlePrediction(parts.reshape(P * K, M, 4), log_w.reshape(P * K, M))
@@ -733,8 +815,22 @@ class OnlinePredictor:
             if xe is not None:
                 occ = occupancy_grid(flat, xe.to(dt), ye.to(dt), bandwidth=self.config.bandwidth)
                 occ = occ.reshape(P, K, xe.numel() - 1, ye.numel() - 1)
-        return OnlinePrediction(self._ids[rows].tolist(), t0, self.horizons, self.steps, z, parts, log_w, mean, cov,
-                                occ, xe, ye, pending, point)
+        return OnlinePrediction(
+            self._ids[rows].tolist(),
+            t0,
+            self.horizons,
+            self.steps,
+            z,
+            parts,
+            log_w,
+            mean,
+            cov,
+            occ,
+            xe,
+            ye,
+            pending,
+            point,
+        )
 
     # -- inspection ---------------------------------------------------------------------------------
     def belief(self, ids=None) -> Belief:
@@ -753,9 +849,15 @@ class OnlinePredictor:
             raise KeyError(f"person {person_id!r} not present; present: {self.present_ids()}")
         r = int(rows.nonzero()[0])
         tr = self._tracker.t
-        return {"id": int(person_id), "seed": int(self._seeds[r]), "birth_tick": int(self._birth[r]),
-                "steps": int(tr["steps"][r]), "state": tr["state"][r].clone(), "heading_std": float(tr["heading_std"][r]),
-                "last_seen": float(self._last_seen[r])}
+        return {
+            "id": int(person_id),
+            "seed": int(self._seeds[r]),
+            "birth_tick": int(self._birth[r]),
+            "steps": int(tr["steps"][r]),
+            "state": tr["state"][r].clone(),
+            "heading_std": float(tr["heading_std"][r]),
+            "last_seen": float(self._last_seen[r]),
+        }
 
     # -- persistence ---------------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -765,14 +867,26 @@ class OnlinePredictor:
         b = None
         if self._belief is not None:
             b = {fl.name: getattr(self._belief, fl.name).clone() for fl in fields(self._belief)}
-        return {"version": STATE_VERSION, "model": self.model.describe(), "config": asdict(self.config),
-                "horizons": list(self.horizons), "dtype": str(self.dtype),
-                "clock": {"t_origin": self.t_origin, "last_t": self.last_t, "next_tick": self._next_tick,
-                          "last_tick": self.last_tick},
-                "slots": {name.lstrip("_"): getattr(self, name).clone() for name in self._SLOT_FIELDS},
-                "tracker": self._tracker.state_dict(), "belief": b, "belief_fields": self._bfields,
-                "stats": dict(self.stats), "dropped_ids": list(self._dropped),
-                "scene_goals": None if self.scene_goals is None else self.scene_goals.clone()}
+        return {
+            "version": STATE_VERSION,
+            "model": self.model.describe(),
+            "config": asdict(self.config),
+            "horizons": list(self.horizons),
+            "dtype": str(self.dtype),
+            "clock": {
+                "t_origin": self.t_origin,
+                "last_t": self.last_t,
+                "next_tick": self._next_tick,
+                "last_tick": self.last_tick,
+            },
+            "slots": {name.lstrip("_"): getattr(self, name).clone() for name in self._SLOT_FIELDS},
+            "tracker": self._tracker.state_dict(),
+            "belief": b,
+            "belief_fields": self._bfields,
+            "stats": dict(self.stats),
+            "dropped_ids": list(self._dropped),
+            "scene_goals": None if self.scene_goals is None else self.scene_goals.clone(),
+        }
 
     def load_state_dict(self, sd: dict) -> None:
         """Restore a :meth:`state_dict` of a predictor with the same model, settings, horizons and dtype.
@@ -781,13 +895,20 @@ class OnlinePredictor:
             ValueError: another version, model, configuration, horizons or dtype, or a malformed state.
         """
         if not isinstance(sd, dict) or sd.get("version") != STATE_VERSION:
-            raise ValueError(f"not an OnlinePredictor state of version {STATE_VERSION} "
-                             f"(got version {sd.get('version') if isinstance(sd, dict) else type(sd).__name__})")
-        for key, mine in (("model", self.model.describe()), ("config", asdict(self.config)),
-                          ("horizons", list(self.horizons)), ("dtype", str(self.dtype))):
+            raise ValueError(
+                f"not an OnlinePredictor state of version {STATE_VERSION} "
+                f"(got version {sd.get('version') if isinstance(sd, dict) else type(sd).__name__})"
+            )
+        for key, mine in (
+            ("model", self.model.describe()),
+            ("config", asdict(self.config)),
+            ("horizons", list(self.horizons)),
+            ("dtype", str(self.dtype)),
+        ):
             if sd[key] != mine:
-                raise ValueError(f"the saved predictor's {key} differs from this one's: saved {sd[key]!r}, "
-                                 f"here {mine!r}")
+                raise ValueError(
+                    f"the saved predictor's {key} differs from this one's: saved {sd[key]!r}, here {mine!r}"
+                )
         mine, saved = self.scene_goals, sd.get("scene_goals")
         if (mine is None) != (saved is None) or (mine is not None and not torch.equal(mine.cpu(), saved.cpu())):
             raise ValueError("the saved predictor's scene_goals differ from this one's")
@@ -797,8 +918,9 @@ class OnlinePredictor:
             v = slots[name.lstrip("_")]
             want = tuple(getattr(self, name).shape[1:])
             if v.shape[0] != cap or tuple(v.shape[1:]) != want:
-                raise ValueError(f"slot field {name.lstrip('_')} is {tuple(v.shape)}, expected {(cap, *want)} for "
-                                 f"capacity {cap}")
+                raise ValueError(
+                    f"slot field {name.lstrip('_')} is {tuple(v.shape)}, expected {(cap, *want)} for capacity {cap}"
+                )
         self._tracker.load_state_dict(sd["tracker"])
         for name in self._SLOT_FIELDS:
             setattr(self, name, slots[name.lstrip("_")].clone().to(self.device))

@@ -98,15 +98,18 @@ def read_frames(dataset: str, path, start: float = 0.0, duration: float | None =
     hi = math.inf if duration is None else lo + duration
     keep = (times >= lo - 1e-9) & (times <= hi + 1e-9)
     if not keep.any():
-        raise ValueError(f"{path}: no detection between {start:g} s and "
-                         f"{'the end' if duration is None else f'{start + duration:g} s'} (the file spans "
-                         f"{float(times.max()) - t0:.1f} s)")
+        raise ValueError(
+            f"{path}: no detection between {start:g} s and "
+            f"{'the end' if duration is None else f'{start + duration:g} s'} (the file spans "
+            f"{float(times.max()) - t0:.1f} s)"
+        )
     times, ids, xy = times[keep], ids[keep], xy[keep]
     order = np.lexsort((ids, times))
     times, ids, xy = times[order], ids[order], xy[order]
     cuts = np.nonzero(np.diff(times) > 0)[0] + 1
-    return [(float(tt[0]), ii, pp) for tt, ii, pp in zip(np.split(times, cuts), np.split(ids, cuts),
-                                                          np.split(xy, cuts))]
+    return [
+        (float(tt[0]), ii, pp) for tt, ii, pp in zip(np.split(times, cuts), np.split(ids, cuts), np.split(xy, cuts))
+    ]
 
 
 @dataclass
@@ -141,8 +144,10 @@ def _map_grid(frames, cell: float, margin: float = 2.0):
     lo, hi = xy.min(0) - margin, xy.max(0) + margin
     nx = max(2, int(math.ceil((hi[0] - lo[0]) / cell)))
     ny = max(2, int(math.ceil((hi[1] - lo[1]) / cell)))
-    return (torch.linspace(float(lo[0]), float(lo[0]) + nx * cell, nx + 1, dtype=torch.float64),
-            torch.linspace(float(lo[1]), float(lo[1]) + ny * cell, ny + 1, dtype=torch.float64))
+    return (
+        torch.linspace(float(lo[0]), float(lo[0]) + nx * cell, nx + 1, dtype=torch.float64),
+        torch.linspace(float(lo[1]), float(lo[1]) + ny * cell, ny + 1, dtype=torch.float64),
+    )
 
 
 def _most_seen(frames) -> int | None:
@@ -166,10 +171,14 @@ def run_replay(frames: list, predictor: OnlinePredictor, person: int | None = No
         :class:`ReplayRun`.
     """
     from ..utils.progress import progress_bar
+
     if predictor.x_edges is None:
         raise ValueError("run_replay needs a predictor with a map grid (x_edges, y_edges)")
-    run = ReplayRun(x_edges=predictor.x_edges, y_edges=predictor.y_edges,
-                    person=_most_seen(frames) if person is None else int(person))
+    run = ReplayRun(
+        x_edges=predictor.x_edges,
+        y_edges=predictor.y_edges,
+        person=_most_seen(frames) if person is None else int(person),
+    )
     cell = float((predictor.x_edges[1] - predictor.x_edges[0]) * (predictor.y_edges[1] - predictor.y_edges[0]))
     for t, ids, xy in progress_bar(frames, desc="replay", unit="frame", disable=not progress):
         tick = predictor.last_tick
@@ -184,17 +193,29 @@ def run_replay(frames: list, predictor: OnlinePredictor, person: int | None = No
             fc = predictor.predict()
             rec["predict_ms"] = 1e3 * (time.perf_counter() - t1)
             rec["latency_ms"] = rec["observe_ms"] + rec["predict_ms"]
-            occ = fc.occupancy.sum(0).mean(0) if len(fc) else torch.zeros(predictor.x_edges.numel() - 1,
-                                                                          predictor.y_edges.numel() - 1)
-            shot = {"t": fc.t, "ids": list(fc.ids), "xy": fc.states[:, :2].double().numpy(),
-                    "mean": fc.mean.double().numpy(), "density": (occ.double() / cell).numpy(),
-                    "latency_ms": rec["latency_ms"], "person": None}
+            occ = (
+                fc.occupancy.sum(0).mean(0)
+                if len(fc)
+                else torch.zeros(predictor.x_edges.numel() - 1, predictor.y_edges.numel() - 1)
+            )
+            shot = {
+                "t": fc.t,
+                "ids": list(fc.ids),
+                "xy": fc.states[:, :2].double().numpy(),
+                "mean": fc.mean.double().numpy(),
+                "density": (occ.double() / cell).numpy(),
+                "latency_ms": rec["latency_ms"],
+                "person": None,
+            }
             if run.person in fc.ids:
                 b = predictor.belief([run.person])
-                shot["person"] = {"id": run.person, "goals": b.goals[0].double().numpy(),
-                                  "goal_w": b.goal_marginal()[0].double().numpy(),
-                                  "beta": dict(zip(b.betas.tolist(), b.beta_marginal()[0].tolist())),
-                                  "gamma": dict(zip(b.gammas.tolist(), b.gamma_marginal()[0].tolist()))}
+                shot["person"] = {
+                    "id": run.person,
+                    "goals": b.goals[0].double().numpy(),
+                    "goal_w": b.goal_marginal()[0].double().numpy(),
+                    "beta": dict(zip(b.betas.tolist(), b.beta_marginal()[0].tolist())),
+                    "gamma": dict(zip(b.gammas.tolist(), b.gamma_marginal()[0].tolist())),
+                }
             run.shots.append(shot)
         rec["people"] = predictor.num_present
         run.records.append(rec)
@@ -202,28 +223,43 @@ def run_replay(frames: list, predictor: OnlinePredictor, person: int | None = No
     return run
 
 
-_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22",
-           "#7f7f7f")
+_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22", "#7f7f7f")
 
 
-def draw_frame(ax, run: ReplayRun, i: int, vmax: float, trail: float = 4.0, t_start: float = 0.0,
-               title: str = ""):
+def draw_frame(ax, run: ReplayRun, i: int, vmax: float, trail: float = 4.0, t_start: float = 0.0, title: str = ""):
     """Draw video frame ``i`` of ``run`` on ``ax`` (cleared first); ``vmax`` tops the density scale
     (people per m^2), ``trail`` is the length (s) of the drawn paths, ``t_start`` the clock's zero.
     Returns the density's ``AxesImage`` (the map grid's cells must be uniform)."""
     from matplotlib.colors import PowerNorm
+
     s = run.shots[i]
     ax.cla()
     xe, ye = run.x_edges.numpy(), run.y_edges.numpy()
     dens = np.ma.masked_less(s["density"].T, 0.02 * vmax)  # near-empty cells stay white
-    mesh = ax.imshow(dens, cmap="YlOrRd", norm=PowerNorm(0.6, vmin=0.0, vmax=vmax), origin="lower",
-                     extent=(xe[0], xe[-1], ye[0], ye[-1]), interpolation="nearest", aspect="equal", zorder=1)
+    mesh = ax.imshow(
+        dens,
+        cmap="YlOrRd",
+        norm=PowerNorm(0.6, vmin=0.0, vmax=vmax),
+        origin="lower",
+        extent=(xe[0], xe[-1], ye[0], ye[-1]),
+        interpolation="nearest",
+        aspect="equal",
+        zorder=1,
+    )
     t = s["t"]
     p = s["person"]
     if p is not None:  # goal particles of the chosen person, under the people
         g, w = p["goals"], p["goal_w"]
-        ax.scatter(g[:, 0], g[:, 1], s=2.0 + 50.0 * w / max(w.max(), 1e-12), c="#3b3b3b", alpha=0.5,
-                   marker="D", linewidths=0, zorder=2)
+        ax.scatter(
+            g[:, 0],
+            g[:, 1],
+            s=2.0 + 50.0 * w / max(w.max(), 1e-12),
+            c="#3b3b3b",
+            alpha=0.5,
+            marker="D",
+            linewidths=0,
+            zorder=2,
+        )
     for j, pid in enumerate(s["ids"]):
         c = _COLORS[pid % len(_COLORS)]
         tr = [q for q in run.trails.get(pid, []) if t - trail <= q[0] <= t + 1e-9]
@@ -234,16 +270,25 @@ def draw_frame(ax, run: ReplayRun, i: int, vmax: float, trail: float = 4.0, t_st
         ax.plot(np.r_[s["xy"][j, 0], m[:, 0]], np.r_[s["xy"][j, 1], m[:, 1]], "--", color=c, lw=1.1, zorder=3)
         ax.plot(m[:, 0], m[:, 1], ".", color=c, ms=4, zorder=3)
         ax.plot(s["xy"][j, 0], s["xy"][j, 1], "o", color=c, ms=6.5, mec="black", mew=0.7, zorder=5)
-        ax.annotate(str(pid), (s["xy"][j, 0], s["xy"][j, 1]), xytext=(5, 5), textcoords="offset points",
-                    fontsize=6.5, color="0.15", zorder=6)
+        ax.annotate(
+            str(pid),
+            (s["xy"][j, 0], s["xy"][j, 1]),
+            xytext=(5, 5),
+            textcoords="offset points",
+            fontsize=6.5,
+            color="0.15",
+            zorder=6,
+        )
     info = ""
     if p is not None:
         j = s["ids"].index(p["id"])
         ax.plot(s["xy"][j, 0], s["xy"][j, 1], "o", ms=12, mfc="none", mec="black", mew=1.4, zorder=5)
         bh = max(p["beta"], key=float)
         gh = max(p["gamma"], key=float)
-        info = (f"person {p['id']} (ringed), grey diamonds: its goal particles (area ~ weight); "
-                f"P(beta={bh:g}) = {p['beta'][bh]:.2f}, P(gamma={gh:g}) = {p['gamma'][gh]:.2f}")
+        info = (
+            f"person {p['id']} (ringed), grey diamonds: its goal particles (area ~ weight); "
+            f"P(beta={bh:g}) = {p['beta'][bh]:.2f}, P(gamma={gh:g}) = {p['gamma'][gh]:.2f}"
+        )
     ax.set_xlim(xe[0], xe[-1])
     ax.set_ylim(ye[0], ye[-1])
     ax.set_aspect("equal")
@@ -251,15 +296,34 @@ def draw_frame(ax, run: ReplayRun, i: int, vmax: float, trail: float = 4.0, t_st
     ax.set_ylabel("y (m)", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(True, alpha=0.15, lw=0.5)
-    ax.text(0.01, 0.99, f"t = {t - t_start:5.1f} s   people: {len(s['ids'])}   latency: {s['latency_ms']:.0f} ms",
-            transform=ax.transAxes, ha="left", va="top", fontsize=8, family="monospace",
-            bbox=dict(boxstyle="round,pad=0.25", fc="white", ec="0.6", alpha=0.9), zorder=7)
+    ax.text(
+        0.01,
+        0.99,
+        f"t = {t - t_start:5.1f} s   people: {len(s['ids'])}   latency: {s['latency_ms']:.0f} ms",
+        transform=ax.transAxes,
+        ha="left",
+        va="top",
+        fontsize=8,
+        family="monospace",
+        bbox=dict(boxstyle="round,pad=0.25", fc="white", ec="0.6", alpha=0.9),
+        zorder=7,
+    )
     legend = f"solid: last {trail:g} s; dashed with dots: mean forecast at the horizons"
     ax.set_title("\n".join(x for x in (title, legend, info) if x), fontsize=7, loc="left")
     return mesh
 
-def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start: float = 0.0, snapshots: int = 3,
-                  dpi: int = 90, mp4: bool = True, progress: bool = True) -> list:
+
+def render_replay(
+    run: ReplayRun,
+    out,
+    frame_s: float,
+    title: str = "",
+    t_start: float = 0.0,
+    snapshots: int = 3,
+    dpi: int = 90,
+    mp4: bool = True,
+    progress: bool = True,
+) -> list:
     """Draw every shot of ``run`` into ``out/replay.gif`` (and ``replay.mp4`` where ffmpeg is found),
     ``frame_s`` seconds per frame, plus ``snapshots`` evenly spaced frames as ``frame_<i>.png``.
     Returns the names of the files written."""
@@ -267,6 +331,7 @@ def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start:
 
     from ..utils.plotting import make_figure
     from ..utils.progress import progress_bar
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     dens = np.concatenate([s["density"].ravel() for s in run.shots])
@@ -310,14 +375,32 @@ def render_replay(run: ReplayRun, out, frame_s: float, title: str = "", t_start:
 
 def _ffmpeg_available() -> bool:
     from matplotlib.animation import FFMpegWriter
+
     return shutil.which("ffmpeg") is not None and FFMpegWriter.isAvailable()
 
 
-def replay(dataset: str, data, out, start: float = 0.0, duration: float | None = 30.0, person: int | None = None,
-           model: HumanModel | None = None, preset: str = "default", horizons=None, particles: int | None = None,
-           config: OnlineConfig | None = None, cell: float = 0.25, seed: int = 0, speed: float = 1.0,
-           snapshots: int = 3, dpi: int = 90, mp4: bool = True, overwrite: bool = False, progress: bool = True,
-           threads: int | None = None) -> dict:
+def replay(
+    dataset: str,
+    data,
+    out,
+    start: float = 0.0,
+    duration: float | None = 30.0,
+    person: int | None = None,
+    model: HumanModel | None = None,
+    preset: str = "default",
+    horizons=None,
+    particles: int | None = None,
+    config: OnlineConfig | None = None,
+    cell: float = 0.25,
+    seed: int = 0,
+    speed: float = 1.0,
+    snapshots: int = 3,
+    dpi: int = 90,
+    mp4: bool = True,
+    overwrite: bool = False,
+    progress: bool = True,
+    threads: int | None = None,
+) -> dict:
     """Replay a recorded file through :class:`OnlinePredictor` and write the animation and ``replay.json``.
 
     Args:
@@ -351,12 +434,15 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
     """
     from ..model.ttr import PRESETS, load_or_build
     from ..utils.outputs import check_output_dir
+
     key = _dataset_key(dataset)
     out = check_output_dir(out, force=overwrite, what="replay output folder", writes=REPLAY_FILES)
     targets = [out / "replay.json", out / "replay.gif", out / "replay.mp4"]
     if not overwrite and any(p.exists() for p in targets):
-        raise ValueError(f"{out} already holds a replay ({', '.join(p.name for p in targets if p.exists())}); "
-                         f"pass --overwrite or choose another --out")
+        raise ValueError(
+            f"{out} already holds a replay ({', '.join(p.name for p in targets if p.exists())}); "
+            f"pass --overwrite or choose another --out"
+        )
     if not (math.isfinite(speed) and speed > 0):
         raise ValueError(f"speed must be positive, got {speed}")
     if not (math.isfinite(cell) and cell > 0):
@@ -376,8 +462,14 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
             raise ValueError(f"the model's step h = {model.h:g} s differs from {key}'s {h:g} s")
         if particles is not None:
             from dataclasses import replace as dc_replace
-            model = HumanModel(model.policy, model.config, dc_replace(model.forecast, n_particles=int(particles)),
-                               name=model.name, info=model.info)
+
+            model = HumanModel(
+                model.policy,
+                model.config,
+                dc_replace(model.forecast, n_particles=int(particles)),
+                name=model.name,
+                info=model.info,
+            )
         if horizons is None:
             k = max(1, int(round(1.2 / h)))
             horizons = tuple(round(k * j * h, 6) for j in (1, 2, 3))
@@ -396,23 +488,42 @@ def replay(dataset: str, data, out, start: float = 0.0, duration: float | None =
     if not run.shots:
         raise ValueError("the cut holds no model step with anyone present: nothing to draw")
 
-    title = (f"{Path(data).name} ({key}): forecasts {', '.join(f'{x:g}' for x in predictor.horizons)} s ahead, "
-             f"M = {model.forecast.n_particles}")
-    outputs = render_replay(run, out, h / speed, title=title, t_start=frames[0][0], snapshots=snapshots, dpi=dpi,
-                            mp4=mp4, progress=progress)
+    title = (
+        f"{Path(data).name} ({key}): forecasts {', '.join(f'{x:g}' for x in predictor.horizons)} s ahead, "
+        f"M = {model.forecast.n_particles}"
+    )
+    outputs = render_replay(
+        run, out, h / speed, title=title, t_start=frames[0][0], snapshots=snapshots, dpi=dpi, mp4=mp4, progress=progress
+    )
     fps = speed / h
     lat = [r["latency_ms"] for r in run.records if "latency_ms" in r]
     obs = [r["observe_ms"] for r in run.records]
     result = {
-        "dataset": key, "data": str(data), "start": start, "duration": duration, "h": h,
-        "horizons": list(predictor.horizons), "person": run.person, "threads": threads or old_threads,
-        "model": model.describe(), "config": asdict(config),
-        "latency_ms": {"median": float(np.median(lat)), "p95": float(np.percentile(lat, 95)), "max": float(max(lat)),
-                       "what": "observe + predict (everyone present, occupancy grid included) per model step"},
+        "dataset": key,
+        "data": str(data),
+        "start": start,
+        "duration": duration,
+        "h": h,
+        "horizons": list(predictor.horizons),
+        "person": run.person,
+        "threads": threads or old_threads,
+        "model": model.describe(),
+        "config": asdict(config),
+        "latency_ms": {
+            "median": float(np.median(lat)),
+            "p95": float(np.percentile(lat, 95)),
+            "max": float(max(lat)),
+            "what": "observe + predict (everyone present, occupancy grid included) per model step",
+        },
         "observe_ms": {"median": float(np.median(obs)), "p95": float(np.percentile(obs, 95))},
-        "people": {"max": max(r["people"] for r in run.records),
-                   "mean": float(np.mean([r["people"] for r in run.records]))},
-        "frames": run.records, "video_frames": len(run.shots), "fps": fps, "stats": run.stats,
+        "people": {
+            "max": max(r["people"] for r in run.records),
+            "mean": float(np.mean([r["people"] for r in run.records])),
+        },
+        "frames": run.records,
+        "video_frames": len(run.shots),
+        "fps": fps,
+        "stats": run.stats,
         "grid": {"cell_m": cell, "x": [float(xe[0]), float(xe[-1])], "y": [float(ye[0]), float(ye[-1])]},
         "outputs": outputs,
     }

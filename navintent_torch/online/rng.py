@@ -64,8 +64,10 @@ class SlotRNG(TrajectoryRNG):
         super().__init__(seeds, 0)
         counters = torch.as_tensor(counters, device=self.seeds.device)
         if counters.dtype != torch.int64 or tuple(counters.shape) != tuple(self.seeds.shape):
-            raise ValueError(f"counters must be an int64 tensor of shape {tuple(self.seeds.shape)}, got "
-                             f"{tuple(counters.shape)} {counters.dtype}")
+            raise ValueError(
+                f"counters must be an int64 tensor of shape {tuple(self.seeds.shape)}, got "
+                f"{tuple(counters.shape)} {counters.dtype}"
+            )
         if active is None:
             active = torch.ones_like(self.seeds, dtype=torch.bool)
         if active.dtype != torch.bool or tuple(active.shape) != tuple(self.seeds.shape):
@@ -81,7 +83,7 @@ class SlotRNG(TrajectoryRNG):
     def counter(self, value) -> None:  # the base class's __init__ sets it
         pass
 
-    def index(self, idx) -> "SlotRNG":
+    def index(self, idx) -> SlotRNG:
         return SlotRNG(self.seeds[idx].reshape(-1), self.counters[idx].reshape(-1), self.active[idx].reshape(-1))
 
     def skip(self, calls: int = 1) -> None:

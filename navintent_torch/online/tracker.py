@@ -86,23 +86,24 @@ class TrackerSettings:
         r = self.gate_max_rejections
         if isinstance(r, bool) or not isinstance(r, int) or r < 1:
             raise ValueError(f"gate_max_rejections must be an integer >= 1, got {r!r}")
-        if isinstance(self.gate_std, bool) or not (isinstance(self.gate_std, (int, float)) and
-                                                   math.isfinite(self.gate_std) and self.gate_std >= 0):
+        if isinstance(self.gate_std, bool) or not (
+            isinstance(self.gate_std, (int, float)) and math.isfinite(self.gate_std) and self.gate_std >= 0
+        ):
             raise ValueError(f"gate_std must be a finite number >= 0 (m), got {self.gate_std!r}")
 
 
 _OWN_FIELDS = {  # name: (trailing shape, dtype, fill); the KalmanState's fields come as "kf_<name>"
-    "t_kf": ((), _F64, 0.0),             # time (s) of the Kalman state
-    "mem_vel": ((2,), _F64, 0.0),        # velocity the heading is held from
+    "t_kf": ((), _F64, 0.0),  # time (s) of the Kalman state
+    "mem_vel": ((2,), _F64, 0.0),  # velocity the heading is held from
     "has_mem": ((), torch.bool, False),  # a previous step exists (mem_vel is meaningful)
     "has_reliable": ((), torch.bool, False),  # some step so far had a reliable heading
     "det_heading": ((), _F64, math.nan),  # detected heading since the last step (NaN: none)
-    "state": ((4,), _F64, 0.0),          # state at the last step (x, y, theta, v)
-    "prev_state": ((4,), _F64, 0.0),     # state at the step before
+    "state": ((4,), _F64, 0.0),  # state at the last step (x, y, theta, v)
+    "prev_state": ((4,), _F64, 0.0),  # state at the step before
     "heading_std": ((), _F64, UNRELIABLE_HEADING_STD),
     "prev_heading_std": ((), _F64, UNRELIABLE_HEADING_STD),  # at prev_state
-    "control": ((2,), _F64, 0.0),        # control from prev_state to state (omega, a)
-    "steps": ((), torch.int64, 0),       # states made so far
+    "control": ((2,), _F64, 0.0),  # control from prev_state to state (omega, a)
+    "steps": ((), torch.int64, 0),  # states made so far
 }
 
 
@@ -179,33 +180,47 @@ class StreamingTracker:
             sel = (meas_std == sd).nonzero().squeeze(1)
             whole = sel.numel() == n
             sub = st if whole else KalmanState(**{k: getattr(st, k)[sel] for k in self._kf_names}, quiet=None)
-            new, step = kalman_gate_step(sub, xy if whole else xy[sel], observed if whole else observed[sel],
-                                         dt if whole else dt[sel], s.accel_std, float(sd), s.gate_quantile,
-                                         s.gate_max_rejections, s.gate_std)
+            new, step = kalman_gate_step(
+                sub,
+                xy if whole else xy[sel],
+                observed if whole else observed[sel],
+                dt if whole else dt[sel],
+                s.accel_std,
+                float(sd),
+                s.gate_quantile,
+                s.gate_max_rejections,
+                s.gate_std,
+            )
             self._put_kalman(rows[sel], new)
             for k in out:
                 out[k][sel] = getattr(step, k)
         return out
 
     # -- detections ------------------------------------------------------------------------
-    def start(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor,
-              heading: torch.Tensor) -> dict:
+    def start(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor, heading: torch.Tensor) -> dict:
         """New people in ``rows (n,)`` first detected at time ``t`` (s) at ``xy (n, 2)`` (m), position
         standard deviation ``std (n,)`` (m), detected heading ``heading (n,)`` (rad, NaN: none): the prior
         and the first step (``dt = 0``), as at a track's first sample. Returns the gate's flags."""
         n = rows.numel()
         if n == 0:
             return {}
-        fresh = {name: torch.full((n, *shape), fill, dtype=dtype, device=self.device)
-                 for name, (shape, dtype, fill) in _OWN_FIELDS.items()}
+        fresh = {
+            name: torch.full((n, *shape), fill, dtype=dtype, device=self.device)
+            for name, (shape, dtype, fill) in _OWN_FIELDS.items()
+        }
         fresh.update(t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device), det_heading=heading)
         self._put(rows, **fresh)
         st = KalmanState.start(xy, self.settings.gate_max_rejections)
-        return self._gate_steps(rows, st, xy, torch.ones(n, dtype=torch.bool, device=self.device),
-                                torch.zeros(n, dtype=_F64, device=self.device), std)
+        return self._gate_steps(
+            rows,
+            st,
+            xy,
+            torch.ones(n, dtype=torch.bool, device=self.device),
+            torch.zeros(n, dtype=_F64, device=self.device),
+            std,
+        )
 
-    def measure(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor,
-                heading: torch.Tensor) -> dict:
+    def measure(self, rows: torch.Tensor, t: float, xy: torch.Tensor, std: torch.Tensor, heading: torch.Tensor) -> dict:
         """Detections at time ``t`` (s, not before any row's last estimate) of the people in ``rows``:
         one gated Kalman step each (predict to ``t``, gate ``xy (n, 2)`` with position standard
         deviations ``std (n,)`` (m), update). Returns the gate's flags (``gated``: held back as a possible ghost)."""
@@ -213,11 +228,15 @@ class StreamingTracker:
         if n == 0:
             return {}
         dt = float(t) - self.t["t_kf"][rows]
-        flags = self._gate_steps(rows, self._kalman(rows), xy, torch.ones(n, dtype=torch.bool, device=self.device),
-                                 dt, std)
+        flags = self._gate_steps(
+            rows, self._kalman(rows), xy, torch.ones(n, dtype=torch.bool, device=self.device), dt, std
+        )
         old = self.t["det_heading"][rows]
-        self._put(rows, t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device),
-                  det_heading=torch.where(torch.isfinite(heading), heading, old))
+        self._put(
+            rows,
+            t_kf=torch.full((n,), float(t), dtype=_F64, device=self.device),
+            det_heading=torch.where(torch.isfinite(heading), heading, old),
+        )
         return flags
 
     # -- model steps -------------------------------------------------------------------------
@@ -242,9 +261,14 @@ class StreamingTracker:
         coast = rows[~hit]
         if coast.numel():
             m = coast.numel()
-            self._gate_steps(coast, self._kalman(coast), torch.zeros(m, 2, dtype=_F64, device=self.device),
-                             torch.zeros(m, dtype=torch.bool, device=self.device), dt[~hit],
-                             torch.full((m,), s.meas_std, dtype=_F64, device=self.device))
+            self._gate_steps(
+                coast,
+                self._kalman(coast),
+                torch.zeros(m, 2, dtype=_F64, device=self.device),
+                torch.zeros(m, dtype=torch.bool, device=self.device),
+                dt[~hit],
+                torch.full((m,), s.meas_std, dtype=_F64, device=self.device),
+            )
             self._put(coast, t_kf=torch.full((m,), float(T), dtype=_F64, device=self.device))
         g = {name: self.t[name][rows] for name in self._fields}
         x, P = g["kf_x"], g["kf_P"]
@@ -287,14 +311,22 @@ class StreamingTracker:
         control = torch.where(first[:, None], torch.zeros_like(ctrl[:, 0]), ctrl[:, 0])
         clipped = clipped[:, 0] & ~first[:, None]
         lag = wrap_angle(theta - theta_obs).abs()
-        hstd = torch.sqrt(hstd ** 2 + lag ** 2).clamp(max=UNRELIABLE_HEADING_STD)
+        hstd = torch.sqrt(hstd**2 + lag**2).clamp(max=UNRELIABLE_HEADING_STD)
         hstd = torch.where(reliable, hstd, torch.full_like(hstd, UNRELIABLE_HEADING_STD))
         state = torch.cat([pos, theta[:, None], v[:, None]], -1)
-        self._put(rows, mem_vel=mem_vel, has_mem=torch.ones_like(hit),
-                  has_reliable=has_reliable, det_heading=torch.full_like(det, math.nan), state=state,
-                  prev_state=torch.where(first[:, None], state, prev), heading_std=hstd,
-                  prev_heading_std=torch.where(first, hstd, g["heading_std"]), control=control,
-                  steps=g["steps"] + 1)
+        self._put(
+            rows,
+            mem_vel=mem_vel,
+            has_mem=torch.ones_like(hit),
+            has_reliable=has_reliable,
+            det_heading=torch.full_like(det, math.nan),
+            state=state,
+            prev_state=torch.where(first[:, None], state, prev),
+            heading_std=hstd,
+            prev_heading_std=torch.where(first, hstd, g["heading_std"]),
+            control=control,
+            steps=g["steps"] + 1,
+        )
         return {"first": first, "omega_clipped": clipped[:, 0], "a_clipped": clipped[:, 1], "v_clipped": v_clipped}
 
     # -- persistence -------------------------------------------------------------------------
@@ -311,7 +343,8 @@ class StreamingTracker:
         for name, (shape, dtype, _) in self._fields.items():
             t = tensors[name]
             if tuple(t.shape) != (cap, *shape) or t.dtype != dtype:
-                raise ValueError(f"tracker state {name!r} is {tuple(t.shape)} {t.dtype}, expected "
-                                 f"{(cap, *shape)} {dtype}")
+                raise ValueError(
+                    f"tracker state {name!r} is {tuple(t.shape)} {t.dtype}, expected {(cap, *shape)} {dtype}"
+                )
         self.t = {k: v.clone().to(self.device) for k, v in tensors.items()}
         self.capacity = cap

@@ -21,8 +21,15 @@ from pathlib import Path
 
 import torch
 
-__all__ = ['CheckpointError', 'CheckpointVersionError', 'read_versioned', 'write_versioned', 'payload_checksum', 'check_finite_tensors',
-           'atomic_save']
+__all__ = [
+    "CheckpointError",
+    "CheckpointVersionError",
+    "read_versioned",
+    "write_versioned",
+    "payload_checksum",
+    "check_finite_tensors",
+    "atomic_save",
+]
 
 
 class CheckpointError(RuntimeError):
@@ -130,9 +137,18 @@ def write_versioned(path: str | os.PathLike, payload: dict) -> Path:
     return atomic_save(payload, path)
 
 
-def read_versioned(path: str | os.PathLike, fmt: str, version: int, error: type[Exception], what: str,
-                   remedy: str = "", missing: type[Exception] = FileNotFoundError, checksum: bool = False,
-                   finite: bool = False, version_error: type[Exception] | None = None) -> dict:
+def read_versioned(
+    path: str | os.PathLike,
+    fmt: str,
+    version: int,
+    error: type[Exception],
+    what: str,
+    remedy: str = "",
+    missing: type[Exception] = FileNotFoundError,
+    checksum: bool = False,
+    finite: bool = False,
+    version_error: type[Exception] | None = None,
+) -> dict:
     """The payload dict of a versioned file, after checking that it is one.
 
     Args:

@@ -56,8 +56,12 @@ def tracked_files(folder: str | os.PathLike, patterns: tuple[str, ...] = ("*",))
     if not names:
         return []
     try:
-        proc = subprocess.run(["git", "ls-files", "-z", "--", *[n.name for n in sorted(names)]], cwd=folder,
-                              capture_output=True, timeout=30)
+        proc = subprocess.run(
+            ["git", "ls-files", "-z", "--", *[n.name for n in sorted(names)]],
+            cwd=folder,
+            capture_output=True,
+            timeout=30,
+        )
     except (OSError, subprocess.SubprocessError):
         return []
     if proc.returncode != 0:
@@ -68,12 +72,19 @@ def tracked_files(folder: str | os.PathLike, patterns: tuple[str, ...] = ("*",))
 def _refuse_tracked(files: list[Path], force: bool, what: str) -> None:
     if files and not force:
         names = ", ".join(str(f) for f in files[:3]) + (" ..." if len(files) > 3 else "")
-        raise OutputPathError(f"{what} would overwrite {names}, tracked by git; choose another output (--out) "
-                              f"or pass --force to overwrite")
+        raise OutputPathError(
+            f"{what} would overwrite {names}, tracked by git; choose another output (--out) "
+            f"or pass --force to overwrite"
+        )
 
 
-def check_output_file(path: str | os.PathLike, force: bool = False, what: str = "output file",
-                      suffix: str | None = None, tracked_ok: bool = False) -> Path:
+def check_output_file(
+    path: str | os.PathLike,
+    force: bool = False,
+    what: str = "output file",
+    suffix: str | None = None,
+    tracked_ok: bool = False,
+) -> Path:
     """Check that ``path`` can be written as a file (see the module docstring).
 
     Args:
@@ -103,8 +114,13 @@ def check_output_file(path: str | os.PathLike, force: bool = False, what: str = 
     return path
 
 
-def check_output_dir(path: str | os.PathLike, force: bool = False, what: str = "output folder",
-                     writes: tuple[str, ...] = ("*",), tracked_ok: bool = False) -> Path:
+def check_output_dir(
+    path: str | os.PathLike,
+    force: bool = False,
+    what: str = "output folder",
+    writes: tuple[str, ...] = ("*",),
+    tracked_ok: bool = False,
+) -> Path:
     """Check that ``path`` can be (or is) a folder to write into (see the module docstring).
 
     Args:

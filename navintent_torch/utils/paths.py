@@ -16,8 +16,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["PACKAGE_DIR", "PROJECT_ROOT", "shared_dir", "default_data_dir", "default_reference_path",
-           "repo_checkpoint_dir"]
+__all__ = [
+    "PACKAGE_DIR",
+    "PROJECT_ROOT",
+    "shared_dir",
+    "default_data_dir",
+    "default_reference_path",
+    "repo_checkpoint_dir",
+]
 
 PACKAGE_DIR = Path(__file__).resolve().parents[1]
 """The ``navintent_torch`` package folder."""

@@ -26,7 +26,7 @@ import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-__all__ = ['make_figure', 'plot_heatmap', 'plot_belief_over_time', 'plot_error_vs_horizon', 'save_figure']
+__all__ = ["make_figure", "plot_heatmap", "plot_belief_over_time", "plot_error_vs_horizon", "save_figure"]
 
 
 def _np(x, name: str, ndim: int | None = None, last: int | None = None, allow_nan: bool = False) -> np.ndarray:
@@ -47,8 +47,9 @@ def _np(x, name: str, ndim: int | None = None, last: int | None = None, allow_na
     return a
 
 
-def make_figure(nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] | None = None,
-                **subplot_kw) -> tuple[Figure, np.ndarray | object]:
+def make_figure(
+    nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] | None = None, **subplot_kw
+) -> tuple[Figure, np.ndarray | object]:
     """A headless figure (Agg canvas) and its axes, like ``plt.subplots`` (``figsize`` in inches)."""
     if figsize is None:
         figsize = (4.0 * ncols, 3.5 * nrows)
@@ -58,9 +59,20 @@ def make_figure(nrows: int = 1, ncols: int = 1, figsize: tuple[float, float] | N
     return fig, axes
 
 
-def plot_heatmap(ax, probs, x_edges, y_edges, goals=None, goal_weights=None, true_path=None,
-                 observed_path=None, title: str | None = None, cmap: str = "viridis", vmax: float | None = None,
-                 colorbar: bool = True):
+def plot_heatmap(
+    ax,
+    probs,
+    x_edges,
+    y_edges,
+    goals=None,
+    goal_weights=None,
+    true_path=None,
+    observed_path=None,
+    title: str | None = None,
+    cmap: str = "viridis",
+    vmax: float | None = None,
+    colorbar: bool = True,
+):
     """Predicted occupancy heat map with goal particles and paths.
 
     Args:
@@ -106,12 +118,30 @@ def plot_heatmap(ax, probs, x_edges, y_edges, goals=None, goal_weights=None, tru
             if w.shape[0] != g.shape[0] or (w < 0).any():
                 raise ValueError(f"goal_weights must be {g.shape[0]} non-negative numbers, got shape {w.shape}")
         top = w.max() if w.size and w.max() > 0 else 1.0
-        ax.scatter(g[:, 0], g[:, 1], s=8.0 + 160.0 * w / top, c="orange", edgecolors="black", linewidths=0.5,
-                   zorder=3, label="goal particles")
+        ax.scatter(
+            g[:, 0],
+            g[:, 1],
+            s=8.0 + 160.0 * w / top,
+            c="orange",
+            edgecolors="black",
+            linewidths=0.5,
+            zorder=3,
+            label="goal particles",
+        )
         if g.shape[1] == 3:
             span = max(xe[-1] - xe[0], ye[-1] - ye[0])
-            ax.quiver(g[:, 0], g[:, 1], np.cos(g[:, 2]), np.sin(g[:, 2]), angles="xy", scale_units="xy",
-                      scale=1.0 / (0.08 * span), color="orange", width=0.004, zorder=3)
+            ax.quiver(
+                g[:, 0],
+                g[:, 1],
+                np.cos(g[:, 2]),
+                np.sin(g[:, 2]),
+                angles="xy",
+                scale_units="xy",
+                scale=1.0 / (0.08 * span),
+                color="orange",
+                width=0.004,
+                zorder=3,
+            )
     if observed_path is not None:
         o = _np(observed_path, "observed_path", ndim=2, last=2)
         ax.plot(o[:, 0], o[:, 1], "-", color="red", lw=1.5, label="observed", zorder=4)
@@ -129,8 +159,15 @@ def plot_heatmap(ax, probs, x_edges, y_edges, goals=None, goal_weights=None, tru
     return mesh
 
 
-def plot_belief_over_time(ax, times, marginals, labels=None, title: str | None = None,
-                          xlabel: str = "time (s)", ylabel: str = "posterior probability"):
+def plot_belief_over_time(
+    ax,
+    times,
+    marginals,
+    labels=None,
+    title: str | None = None,
+    xlabel: str = "time (s)",
+    ylabel: str = "posterior probability",
+):
     """Posterior marginals against time, one line per value.
 
     Args:
@@ -162,8 +199,9 @@ def plot_belief_over_time(ax, times, marginals, labels=None, title: str | None =
     return lines
 
 
-def plot_error_vs_horizon(ax, horizons, errors: dict, title: str | None = None, xlabel: str = "horizon (s)",
-                          ylabel: str = "error (m)"):
+def plot_error_vs_horizon(
+    ax, horizons, errors: dict, title: str | None = None, xlabel: str = "horizon (s)", ylabel: str = "error (m)"
+):
     """Error of each method against the prediction horizon.
 
     Args:

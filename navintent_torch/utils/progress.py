@@ -89,8 +89,17 @@ def progress_mode(file=None) -> str:
     return "tty" if tty or _in_notebook_with_widgets() else "log"
 
 
-def progress_bar(iterable=None, *, total=None, desc: str | None = None, unit: str = "it", disable: bool = False,
-                 leave: bool = True, file=None, **kwargs):
+def progress_bar(
+    iterable=None,
+    *,
+    total=None,
+    desc: str | None = None,
+    unit: str = "it",
+    disable: bool = False,
+    leave: bool = True,
+    file=None,
+    **kwargs,
+):
     """A tqdm bar over ``iterable`` (or a manual one of ``total`` steps) that stays readable in logs.
 
     Args:
@@ -109,12 +118,15 @@ def progress_bar(iterable=None, *, total=None, desc: str | None = None, unit: st
     mode = "off" if disable else progress_mode(file)
     if mode == "tty":
         from tqdm.auto import tqdm
+
         return tqdm(iterable, total=total, desc=desc, unit=unit, leave=leave, file=file, **kwargs)
     from tqdm.std import tqdm
+
     if mode == "off":
         return tqdm(iterable, total=total, desc=desc, unit=unit, disable=True, **kwargs)
     stream = sys.stderr if file is None else file
-    settings = dict(mininterval=LOG_INTERVAL, maxinterval=max(LOG_INTERVAL, 10.0), ncols=LOG_WIDTH, ascii=True,
-                    dynamic_ncols=False)
+    settings = dict(
+        mininterval=LOG_INTERVAL, maxinterval=max(LOG_INTERVAL, 10.0), ncols=LOG_WIDTH, ascii=True, dynamic_ncols=False
+    )
     settings.update(kwargs)
     return tqdm(iterable, total=total, desc=desc, unit=unit, leave=True, file=_LineStream(stream), **settings)

@@ -11,7 +11,7 @@ import numbers
 
 __all__ = ["check_fraction", "check_int", "check_seed", "parse_names"]
 
-SEED_MAX = 2 ** 63 - 1
+SEED_MAX = 2**63 - 1
 """Largest seed (torch generators take 64-bit seeds; the package's streams need non-negative int64)."""
 
 

@@ -48,8 +48,23 @@ from ..evaluation.benchmark.runner import (
 )
 from ..evaluation.benchmark.sharding import DaskExecutor, InProcessExecutor, require_dask
 
-__all__ = ["run_benchmark", "benchmark_habit_data", "benchmark_fit_windows", "PLACES", "place_of", "QUICK_SETTINGS", "QUICK_MAX_WINDOWS", "POINT_FORECAST", "aggregate", "check_output",
-           "MODEL_SPECS", "ModelUnavailable", "check_model_spec", "scene_model", "model_is_per_scene"]
+__all__ = [
+    "run_benchmark",
+    "benchmark_habit_data",
+    "benchmark_fit_windows",
+    "PLACES",
+    "place_of",
+    "QUICK_SETTINGS",
+    "QUICK_MAX_WINDOWS",
+    "POINT_FORECAST",
+    "aggregate",
+    "check_output",
+    "MODEL_SPECS",
+    "ModelUnavailable",
+    "check_model_spec",
+    "scene_model",
+    "model_is_per_scene",
+]
 
 MODEL_SPECS = ("fit", "thesis")
 """The named model choices; anything else is a path to a saved model."""
@@ -63,9 +78,11 @@ def _fit_module(what: str):
     try:
         mod = importlib.import_module("navintent_torch.learn.fit_model")
     except ImportError as exc:
-        raise ModelUnavailable(f"--model {what} needs navintent_torch.learn.fit_model (fit_human_model, "
-                               f"load_human_model), which this installation does not have ({exc}); "
-                               f"use --model thesis") from exc
+        raise ModelUnavailable(
+            f"--model {what} needs navintent_torch.learn.fit_model (fit_human_model, "
+            f"load_human_model), which this installation does not have ({exc}); "
+            f"use --model thesis"
+        ) from exc
     return mod
 
 
@@ -79,15 +96,19 @@ def check_model_spec(spec: str) -> str:
     spec = str(spec).strip()
     if spec in MODEL_SPECS:
         if spec == "fit" and not hasattr(_fit_module("fit"), "fit_human_model"):
-            raise ModelUnavailable("--model fit needs navintent_torch.learn.fit_model.fit_human_model, which "
-                                   "this installation's fit_model module does not define; use --model thesis")
+            raise ModelUnavailable(
+                "--model fit needs navintent_torch.learn.fit_model.fit_human_model, which "
+                "this installation's fit_model module does not define; use --model thesis"
+            )
         return spec
     path = Path(spec)
     if not path.is_file():
         raise ModelUnavailable(f"--model {spec}: not 'fit', 'thesis' or an existing model file")
     if not hasattr(_fit_module(spec), "load_human_model"):
-        raise ModelUnavailable(f"--model {spec} needs navintent_torch.learn.fit_model.load_human_model, which this "
-                               f"installation's fit_model module does not define")
+        raise ModelUnavailable(
+            f"--model {spec} needs navintent_torch.learn.fit_model.load_human_model, which this "
+            f"installation's fit_model module does not define"
+        )
     return spec
 
 
@@ -96,9 +117,12 @@ def model_is_per_scene(spec: str) -> bool:
     return spec == "fit"
 
 
-PLACES: dict[str, tuple[str, ...]] = {"eth": ("biwi_eth",), "hotel": ("biwi_hotel",),
-                                      "univ": ("students001", "students003", "uni_examples"),
-                                      "zara": ("crowds_zara01", "crowds_zara02", "crowds_zara03")}
+PLACES: dict[str, tuple[str, ...]] = {
+    "eth": ("biwi_eth",),
+    "hotel": ("biwi_hotel",),
+    "univ": ("students001", "students003", "uni_examples"),
+    "zara": ("crowds_zara01", "crowds_zara02", "crowds_zara03"),
+}
 """The recording places of the ETH/UCY files (stems; a file ``<stem>_train.txt`` / ``<stem>_val.txt``
 is of its stem's place): what ``balance=True`` draws evenly from."""
 
@@ -142,8 +166,9 @@ def _place_subsample(groups: list[str], n_max: int, seed: int, balance: bool) ->
     return torch.tensor(sorted(keep), dtype=torch.int64)
 
 
-def benchmark_fit_windows(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(),
-                          balance: bool = False):
+def benchmark_fit_windows(
+    files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(), balance: bool = False
+):
     """The :class:`~navintent_torch.evaluation.benchmark.protocol.Windows` that
     :func:`benchmark_fit_data` makes its pieces of: every window of the protocol in ``files`` (m,
     ``(C, window_len, 2)``), a seeded subsample of at most ``max_windows`` (with ``balance``, as even
@@ -159,8 +184,9 @@ def benchmark_fit_windows(files, max_windows: int, seed: int, protocol: Benchmar
     return w
 
 
-def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(),
-                       balance: bool = False):
+def benchmark_fit_data(
+    files, max_windows: int, seed: int, protocol: BenchmarkProtocol = BenchmarkProtocol(), balance: bool = False
+):
     """:class:`~navintent_torch.learn.fit_model.FitData` of training files cut and estimated exactly as
     the scored windows are: every window of the protocol (a seeded subsample of at most
     ``max_windows``; with ``balance``, as even a share of each place's windows as their numbers
@@ -168,6 +194,7 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
     observed positions only, the raw future positions as the truth (``n_obs`` observed states)."""
     from ..evaluation.benchmark.runner import observe_windows
     from ..learn.fit_model import FitData
+
     w = benchmark_fit_windows(files, max_windows, seed, protocol, balance)
     n_obs, L = protocol.n_obs, protocol.window_len
     states, controls, hstd = observe_windows(w.observed, protocol)
@@ -188,8 +215,16 @@ def benchmark_fit_data(files, max_windows: int, seed: int, protocol: BenchmarkPr
     std[:, n_obs:, 2] = hstd[:, -1:]
     measured = w.xy.clone().double()
     measured[:, n_obs:] = math.nan  # the future is never a measurement the model sees
-    return FitData(full.float(), ctrl.float(), truth.float(), torch.ones(C, L, dtype=torch.bool), std.float(),
-                   w.names(), n_obs=n_obs, measured=measured.float())
+    return FitData(
+        full.float(),
+        ctrl.float(),
+        truth.float(),
+        torch.ones(C, L, dtype=torch.bool),
+        std.float(),
+        w.names(),
+        n_obs=n_obs,
+        measured=measured.float(),
+    )
 
 
 def benchmark_habit_data(files, max_tracks: int, seed: int, balance: bool = False):
@@ -199,6 +234,7 @@ def benchmark_habit_data(files, max_tracks: int, seed: int, balance: bool = Fals
     ``max_tracks`` (with ``balance``, as even a share of each place's tracks as they allow)."""
     from ..data import load_dataset
     from ..learn.fit_model import fit_data
+
     tracks, places = [], []
     for path in files:
         got = load_dataset("eth-ucy", str(path), causal=False).tracks
@@ -212,8 +248,17 @@ def benchmark_habit_data(files, max_tracks: int, seed: int, balance: bool = Fals
     return fit_data(tracks, tracks, None, max_tracks, seed)
 
 
-def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0, progress: bool = True,
-                fit_windows: int = 800, fit_overrides: dict | None = None, balance: bool = False):
+def scene_model(
+    spec: str,
+    plan=None,
+    table=None,
+    h: float = 0.4,
+    seed: int = 0,
+    progress: bool = True,
+    fit_windows: int = 800,
+    fit_overrides: dict | None = None,
+    balance: bool = False,
+):
     """The :class:`~navintent_torch.inference.human_model.HumanModel` for one scene.
 
     Args:
@@ -236,6 +281,7 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
     if spec == "thesis":
         from ..inference.human_model import HumanModel
         from ..model.ttr import load_or_build
+
         return HumanModel.thesis(load_or_build(progress=progress) if table is None else table, h=h)
     mod = _fit_module(spec)
     if spec == "fit":
@@ -245,18 +291,35 @@ def scene_model(spec: str, plan=None, table=None, h: float = 0.4, seed: int = 0,
         val = [p for p in plan.train_files if p.parent.name == "val"]
         if not val:
             raise ValueError(f"--model fit for {plan.scene}: no val/ files of the other scenes to validate on")
-        cfg = mod.FitModelConfig(**{**dict(episode=20, observed=8, seed=seed, max_pieces=fit_windows), **(fit_overrides or {})})
+        cfg = mod.FitModelConfig(
+            **{**dict(episode=20, observed=8, seed=seed, max_pieces=fit_windows), **(fit_overrides or {})}
+        )
         fit_d = benchmark_fit_data(train, cfg.max_pieces, seed, balance=balance)
         val_d = benchmark_fit_data(val, cfg.max_pieces, seed + 1, balance=balance)
         hab_f = benchmark_habit_data(train, 10 * cfg.max_pieces, seed, balance=balance)
         hab_v = benchmark_habit_data(val, 10 * cfg.max_pieces, seed + 1, balance=balance)
-        model = mod.fit_human_model([], table=table, config=cfg, progress=progress, fit=fit_d, val=val_d, h=h,
-                                    log=print if progress else None, habit_fit=hab_f, habit_val=hab_v)
+        model = mod.fit_human_model(
+            [],
+            table=table,
+            config=cfg,
+            progress=progress,
+            fit=fit_d,
+            val=val_d,
+            h=h,
+            log=print if progress else None,
+            habit_fit=hab_f,
+            habit_val=hab_v,
+        )
         info = dict(getattr(model, "info", {}) or {})
-        info.setdefault("benchmark_fit", {"scene_held_out": plan.scene,
-                                          "train_files": [f"train/{p.name}" for p in train],
-                                          "val_files": [f"val/{p.name}" for p in val],
-                                          "balanced_by_place": bool(balance)})
+        info.setdefault(
+            "benchmark_fit",
+            {
+                "scene_held_out": plan.scene,
+                "train_files": [f"train/{p.name}" for p in train],
+                "val_files": [f"val/{p.name}" for p in val],
+                "balanced_by_place": bool(balance),
+            },
+        )
         model.info = info
     else:
         model = mod.load_human_model(spec, table=table)
@@ -271,19 +334,24 @@ QUICK_SETTINGS = BenchmarkSettings(n_samples=300, best_of=20, coverage_draws=64,
 QUICK_MAX_WINDOWS = 60
 """``--quick``: windows per scene (evenly spread)."""
 
-POINT_FORECAST = {"cv": "the constant-velocity line (velocity from the last two observed positions)",
-                  "cv-bank": "the constant-velocity line from the noise bank's position and velocity over the observed "
-                             "positions (navintent_torch.inference.noise_bank)",
-                  "pf": "the mean of the particles at each step, or their geometric median where the model's "
-                        "forecast.point is 'median' (recorded per scene under scenes.<scene>.model.forecast)"}
+POINT_FORECAST = {
+    "cv": "the constant-velocity line (velocity from the last two observed positions)",
+    "cv-bank": "the constant-velocity line from the noise bank's position and velocity over the observed "
+    "positions (navintent_torch.inference.noise_bank)",
+    "pf": "the mean of the particles at each step, or their geometric median where the model's "
+    "forecast.point is 'median' (recorded per scene under scenes.<scene>.model.forecast)",
+}
 
 
 def _spread_record(cv) -> dict | None:
     """A fitted CV spread's per-horizon standard deviations (m) for ``benchmark.json``."""
     if cv is None:
         return None
-    return {"horizons_s": list(cv.horizons_s), "std_along": [math.sqrt(v) for v in cv.var_par],
-            "std_across": [math.sqrt(v) for v in cv.var_perp]}
+    return {
+        "horizons_s": list(cv.horizons_s),
+        "std_along": [math.sqrt(v) for v in cv.var_par],
+        "std_across": [math.sqrt(v) for v in cv.var_perp],
+    }
 
 
 def check_output(out, overwrite: bool) -> Path:
@@ -314,9 +382,15 @@ def _machine() -> dict:
         cpu = names[0] if names else cpu
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "torch": torch.__version__, "torch_threads": torch.get_num_threads(),
-            "python": platform.python_version(), "platform": platform.platform(),
-            "load_average_at_start": None if load is None else [round(x, 2) for x in load]}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "load_average_at_start": None if load is None else [round(x, 2) for x in load],
+    }
 
 
 def _finite_mean(x):
@@ -329,13 +403,17 @@ def aggregate(merged: dict, best_of: int) -> dict:
     a finite value)."""
     out = {}
     for m, s in merged.items():
-        out[m] = {"ade": float(s["ade"].mean()), "fde": float(s["fde"].mean()),
-                  f"ade_best{best_of}": float(s["ade_best"].mean()), f"fde_best{best_of}": float(s["fde_best"].mean()),
-                  "kde_nll": _finite_mean(s["kde_nll"]),
-                  "nll_final": _finite_mean(s["nll_final"]),
-                  "coverage90": float(s["coverage90"].mean()),
-                  "kde_singular": int(s["kde_singular"].sum()),
-                  "step_error": [float(x) for x in s["step_err"].mean(0)]}
+        out[m] = {
+            "ade": float(s["ade"].mean()),
+            "fde": float(s["fde"].mean()),
+            f"ade_best{best_of}": float(s["ade_best"].mean()),
+            f"fde_best{best_of}": float(s["fde_best"].mean()),
+            "kde_nll": _finite_mean(s["kde_nll"]),
+            "nll_final": _finite_mean(s["nll_final"]),
+            "coverage90": float(s["coverage90"].mean()),
+            "kde_singular": int(s["kde_singular"].sum()),
+            "step_error": [float(x) for x in s["step_err"].mean(0)],
+        }
     return out
 
 
@@ -347,29 +425,51 @@ def _variants(methods, model, table, h: float, progress: bool) -> dict:
         return {}
     from ..inference.human_model import HumanModel
     from ..model.ttr import load_or_build
+
     thesis = HumanModel.thesis(load_or_build(progress=progress) if table is None else table, h=h)
     out = {"pf-thesis": thesis}
     if any(m != "pf-thesis" for m in wanted):
         if model is None:
             raise ValueError("the ablation methods need the pf model")
         from ..learn.fit_model import ablations
+
         ab = ablations(model, thesis)
-        names = {"pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
-                 "pf-no-goal-family": "no pass-through goals / preferred speed",
-                 "pf-no-proposals": "no motion proposals", "pf-no-grids": "no fitted grids / priors / walk",
-                 "pf-no-spread": "no calibrated spread", "pf-no-bank": "no noise bank",
-                 "pf-no-bank-noise": "no bank process noise",
-                 "pf-mean-point": "mean point forecast"}
+        names = {
+            "pf-no-habit": "no habit prior",
+            "pf-no-persistence": "no habit persistence",
+            "pf-no-goal-family": "no pass-through goals / preferred speed",
+            "pf-no-proposals": "no motion proposals",
+            "pf-no-grids": "no fitted grids / priors / walk",
+            "pf-no-spread": "no calibrated spread",
+            "pf-no-bank": "no noise bank",
+            "pf-no-bank-noise": "no bank process noise",
+            "pf-mean-point": "mean point forecast",
+        }
         out.update({m: ab[k] for m, k in names.items()})
     return {m: out[m] for m in wanted}
 
 
-def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str = "fit", workers: int | None = None,
-                  scheduler: str | None = None, quick: bool = False, settings: BenchmarkSettings | None = None,
-                  protocol: BenchmarkProtocol = BenchmarkProtocol(), max_windows: int | None = None,
-                  progress: bool = True, overwrite: bool = False, table=None, chunk_fn=score_chunk,
-                  figures: bool = True, command: str | None = None, fit_overrides: dict | None = None,
-                  fit_balance: bool = False) -> dict:
+def run_benchmark(
+    data_dir,
+    out=None,
+    scenes=None,
+    methods=METHODS,
+    model: str = "fit",
+    workers: int | None = None,
+    scheduler: str | None = None,
+    quick: bool = False,
+    settings: BenchmarkSettings | None = None,
+    protocol: BenchmarkProtocol = BenchmarkProtocol(),
+    max_windows: int | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+    table=None,
+    chunk_fn=score_chunk,
+    figures: bool = True,
+    command: str | None = None,
+    fit_overrides: dict | None = None,
+    fit_balance: bool = False,
+) -> dict:
     """Run the standard ETH/UCY benchmark (see :mod:`navintent_torch.evaluation.benchmark`).
 
     Args:
@@ -405,8 +505,10 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
     methods = tuple(dict.fromkeys(str(m).strip() for m in methods))
     bad = [m for m in methods if m not in METHODS and m not in PF_VARIANTS]
     if bad or not methods:
-        raise ValueError(f"unknown or no methods {list(bad) or list(methods)}; choose from {', '.join(METHODS + PF_VARIANTS)} "
-                         f"(waca needs known goals and bf cannot forecast 12 steps: not part of the benchmark)")
+        raise ValueError(
+            f"unknown or no methods {list(bad) or list(methods)}; choose from {', '.join(METHODS + PF_VARIANTS)} "
+            f"(waca needs known goals and bf cannot forecast 12 steps: not part of the benchmark)"
+        )
     if workers is not None and scheduler is not None:
         raise ValueError("give --workers or --scheduler, not both")
     if workers is not None or scheduler is not None:
@@ -419,7 +521,9 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         settings = QUICK_SETTINGS if quick else BenchmarkSettings()
     if quick and max_windows is None:
         max_windows = QUICK_MAX_WINDOWS
-    if max_windows is not None and (isinstance(max_windows, bool) or not isinstance(max_windows, int) or max_windows < 1):
+    if max_windows is not None and (
+        isinstance(max_windows, bool) or not isinstance(max_windows, int) or max_windows < 1
+    ):
         raise ValueError(f"max_windows must be a positive int, got {max_windows!r}")
     plans, skipped = plan_scenes(data_dir, scenes)
     for scene, why in skipped:
@@ -431,8 +535,9 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
     t0 = time.perf_counter()
     shared_model = None
     if any(is_pf(m) for m in methods if m != "pf-thesis") and not model_is_per_scene(model):
-        shared_model = scene_model(model, None, table=table, h=protocol.annotation_step, seed=settings.seed,
-                                   progress=progress)
+        shared_model = scene_model(
+            model, None, table=table, h=protocol.annotation_step, seed=settings.seed, progress=progress
+        )
     contexts, tasks, info = {}, [], {}
     t_fit = 0.0
     for plan in plans:
@@ -450,8 +555,16 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
             cv_bank = fit_cv_spread(train, protocol, velocity="noise_bank")
         mdl = shared_model
         if any(is_pf(m) for m in methods if m != "pf-thesis") and mdl is None:
-            mdl = scene_model(model, plan, table=table, h=protocol.annotation_step, seed=settings.seed,
-                              progress=progress, fit_overrides=fit_overrides, balance=fit_balance)
+            mdl = scene_model(
+                model,
+                plan,
+                table=table,
+                h=protocol.annotation_step,
+                seed=settings.seed,
+                progress=progress,
+                fit_overrides=fit_overrides,
+                balance=fit_balance,
+            )
         variants = _variants(methods, mdl, table, protocol.annotation_step, progress)
         t_fit += time.perf_counter() - tf
         contexts[plan.scene] = SceneContext(plan.scene, protocol, settings, methods, cv, mdl, variants, cv_bank)
@@ -459,8 +572,16 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         for c0 in range(0, len(win), settings.chunk_size):
             sl = slice(c0, min(len(win), c0 + settings.chunk_size))
             tasks.append((plan.scene, win.xy[sl].clone(), win.seeds[sl].clone()))
-        info[plan.scene] = {"plan": plan, "windows": win, "n_all": n_all, "tasks": (first, len(tasks)),
-                            "train_windows": len(train), "cv": cv, "cv_bank": cv_bank, "model": mdl}
+        info[plan.scene] = {
+            "plan": plan,
+            "windows": win,
+            "n_all": n_all,
+            "tasks": (first, len(tasks)),
+            "train_windows": len(train),
+            "cv": cv,
+            "cv_bank": cv_bank,
+            "model": mdl,
+        }
     t_setup = time.perf_counter() - t0
 
     # scoring
@@ -470,6 +591,7 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
     bar = None
     if progress:
         from ..utils.progress import progress_bar
+
         bar = progress_bar(total=n_total, desc="benchmark", unit="window")
     t1 = time.perf_counter()
     with executor:
@@ -497,17 +619,28 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         merged = merge_chunks(results[a:b], methods)
         plan, win = i["plan"], i["windows"]
         scenes_out[scene] = {
-            "n_windows": len(win), "n_windows_protocol": i["n_all"], "subsampled": len(win) != i["n_all"],
-            "files": [p.name for p in plan.test_files], "windows_per_file": win_stats(i),
+            "n_windows": len(win),
+            "n_windows_protocol": i["n_all"],
+            "subsampled": len(win) != i["n_all"],
+            "files": [p.name for p in plan.test_files],
+            "windows_per_file": win_stats(i),
             "train_files": [f"{p.parent.name}/{p.name}" for p in plan.train_files],
-            "missing_train_files": list(plan.missing_train), "train_windows": i["train_windows"],
+            "missing_train_files": list(plan.missing_train),
+            "train_windows": i["train_windows"],
             "methods": aggregate(merged, settings.best_of),
             "cv_spread": _spread_record(i["cv"]),
             "cv_bank_spread": _spread_record(i["cv_bank"]),
             "model": None if i["model"] is None else i["model"].describe(),
         }
-    keys = ["ade", "fde", f"ade_best{settings.best_of}", f"fde_best{settings.best_of}", "kde_nll", "nll_final",
-            "coverage90"]
+    keys = [
+        "ade",
+        "fde",
+        f"ade_best{settings.best_of}",
+        f"fde_best{settings.best_of}",
+        "kde_nll",
+        "nll_final",
+        "coverage90",
+    ]
     average = {}
     for m in methods:
         average[m] = {}
@@ -529,20 +662,29 @@ def run_benchmark(data_dir, out=None, scenes=None, methods=METHODS, model: str =
         "average": average,
         "average_over": list(scenes_out),
         "skipped_scenes": [{"scene": s, "reason": w} for s, w in skipped],
-        "quick": bool(quick), "max_windows": max_windows,
+        "quick": bool(quick),
+        "max_windows": max_windows,
         "seconds": total,
-        "timing": {"setup_s": t_setup, "fit_s": t_fit, "cluster_start_s": t_cluster, "scoring_wall_s": t_score,
-                   "windows": n_total, "windows_per_s": n_total / t_score if t_score > 0 else None,
-                   "chunks": len(tasks), "chunk_size": settings.chunk_size,
-                   "worker_seconds_by_phase": phases,
-                   "worker_cpu_s": sum(r.get("cpu_seconds", 0.0) for r in results),
-                   "cpu_s_per_window": sum(r.get("cpu_seconds", 0.0) for r in results) / max(n_total, 1)},
+        "timing": {
+            "setup_s": t_setup,
+            "fit_s": t_fit,
+            "cluster_start_s": t_cluster,
+            "scoring_wall_s": t_score,
+            "windows": n_total,
+            "windows_per_s": n_total / t_score if t_score > 0 else None,
+            "chunks": len(tasks),
+            "chunk_size": settings.chunk_size,
+            "worker_seconds_by_phase": phases,
+            "worker_cpu_s": sum(r.get("cpu_seconds", 0.0) for r in results),
+            "cpu_s_per_window": sum(r.get("cpu_seconds", 0.0) for r in results) / max(n_total, 1),
+        },
         "executor": exec_info,
         "machine": machine,
         "command": command,
     }
     if out is not None:
         from ..evaluation.benchmark.report import write_benchmark
+
         res = write_benchmark(res, out, figures=figures, command=command)
     return res
 

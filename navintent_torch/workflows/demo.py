@@ -7,14 +7,20 @@ from pathlib import Path
 from ..utils.outputs import check_output_dir
 from .evaluate import REPORT_FILES, default_data_dir, evaluate_command
 
-__all__ = ['demo_command', 'SFU_MODEL']
+__all__ = ["demo_command", "SFU_MODEL"]
 
 SFU_MODEL = Path(__file__).resolve().parents[2] / "checkpoints" / "model-sfu.pt"
 """The human model fitted on the first 70 % of SFU-Store-Nav (``navintent fit-model``, see README)."""
 
 
-def demo_command(out: str = "results/demo", preset: str = "default", data: str | None = None, quick: bool = False,
-                 progress: bool = True, force: bool = False) -> dict:
+def demo_command(
+    out: str = "results/demo",
+    preset: str = "default",
+    data: str | None = None,
+    quick: bool = False,
+    progress: bool = True,
+    force: bool = False,
+) -> dict:
     """The main job on built-in synthetic data, plus real data where it is found (``data``: the
     folder holding ``sfu_store_nav/``; one given that does not exist is an error). The output
     folders are checked before any work; ``force`` allows overwriting files tracked by git there.
@@ -30,8 +36,9 @@ def demo_command(out: str = "results/demo", preset: str = "default", data: str |
     summary = {}
     n = 6 if quick else 24
     print(f"[demo] synthetic evaluation of pf, bf, waca, cv on {n} simulated people ...", flush=True)
-    res = evaluate_command("synthetic", out=str(Path(out) / "synthetic"), preset=preset, n=n, stride=10,
-                           progress=progress, force=force)
+    res = evaluate_command(
+        "synthetic", out=str(Path(out) / "synthetic"), preset=preset, n=n, stride=10, progress=progress, force=force
+    )
     _print_tables(res, Path(out) / "synthetic")
     summary["synthetic"] = str(Path(out) / "synthetic")
     root = Path(data) if data else default_data_dir()
@@ -40,11 +47,25 @@ def demo_command(out: str = "results/demo", preset: str = "default", data: str |
         # the fitted human model: the committed fit of the first 70 % where it matches the table
         # preset (fitted by the command in README), else fitted here (the smaller search)
         model = str(SFU_MODEL) if (preset == "default" and SFU_MODEL.is_file()) else "fit"
-        print(f"[demo] SFU-Store-Nav from {sfu}: fit on the first 70 %, score the last 30 % (the fitted model "
-              f"{'from ' + model if model != 'fit' else 'fitted now'}, the thesis model beside it) ...", flush=True)
-        res = evaluate_command("sfu-store-nav", data=str(sfu), out=str(Path(out) / "sfu"), split=0.7,
-                               methods="pf,pf-thesis,waca,cv", preset=preset, stride=10 if quick else 5,
-                               goal_seed="train", progress=progress, force=force, model=model, quick_fit=True)
+        print(
+            f"[demo] SFU-Store-Nav from {sfu}: fit on the first 70 %, score the last 30 % (the fitted model "
+            f"{'from ' + model if model != 'fit' else 'fitted now'}, the thesis model beside it) ...",
+            flush=True,
+        )
+        res = evaluate_command(
+            "sfu-store-nav",
+            data=str(sfu),
+            out=str(Path(out) / "sfu"),
+            split=0.7,
+            methods="pf,pf-thesis,waca,cv",
+            preset=preset,
+            stride=10 if quick else 5,
+            goal_seed="train",
+            progress=progress,
+            force=force,
+            model=model,
+            quick_fit=True,
+        )
         _print_tables(res, Path(out) / "sfu")
         summary["sfu-store-nav"] = str(Path(out) / "sfu")
     else:
@@ -54,5 +75,8 @@ def demo_command(out: str = "results/demo", preset: str = "default", data: str |
 
 def _print_tables(res, where: Path):
     from ..evaluation.report import markdown_tables
+
     print(markdown_tables(res))
-    print(f"[demo] wrote {where}/results.json, results.md and figures ({', '.join(Path(p).name for p in res.get('figures', {}).values())})")
+    print(
+        f"[demo] wrote {where}/results.json, results.md and figures ({', '.join(Path(p).name for p in res.get('figures', {}).values())})"
+    )

@@ -15,7 +15,7 @@ from ..utils.outputs import check_output_dir
 from ..utils.paths import default_data_dir
 from ..utils.validation import check_fraction, check_int, check_seed, parse_names
 
-__all__ = ['default_data_dir', 'load_eval_data', 'evaluate_command']
+__all__ = ["default_data_dir", "load_eval_data", "evaluate_command"]
 
 
 DATASETS = ("synthetic", "sfu-store-nav", "eth-ucy")
@@ -23,8 +23,18 @@ DATASETS = ("synthetic", "sfu-store-nav", "eth-ucy")
 REPORT_FILES = ("results.json", "results.md", "*_vs_horizon.png", "heatmap_*.png")
 """What :func:`evaluate_command` writes into its output folder."""
 
-HYGIENE_KEYS = ("samples", "ghosts_gated", "gate_resets", "gate_released", "dropped_short", "gaps_split",
-                "duplicate_times", "clip_counts", "files_read", "files_skipped")
+HYGIENE_KEYS = (
+    "samples",
+    "ghosts_gated",
+    "gate_resets",
+    "gate_released",
+    "dropped_short",
+    "gaps_split",
+    "duplicate_times",
+    "clip_counts",
+    "files_read",
+    "files_skipped",
+)
 """The loaders' counts that go into ``results.json`` (``data.hygiene``)."""
 
 
@@ -32,12 +42,22 @@ def _policy(preset: str, progress: bool, h: float = DEFAULT_H):
     from ..model.policy import BoltzmannPolicy
     from ..model.ttr import PRESETS, load_or_build
     from ..model.value import QFunction
+
     table = load_or_build(PRESETS[preset], progress=progress)
     return BoltzmannPolicy(QFunction(table, h=h))
 
 
-def load_eval_data(dataset: str, data: str | None, train: str | None, split: float | None, policy, n: int,
-                   seed: int, progress: bool = True, max_tracks: int | None = None):
+def load_eval_data(
+    dataset: str,
+    data: str | None,
+    train: str | None,
+    split: float | None,
+    policy,
+    n: int,
+    seed: int,
+    progress: bool = True,
+    max_tracks: int | None = None,
+):
     """The tracks to score and the tracks to fit on, as :class:`~navintent_torch.evaluation.harness.EvalData`.
 
     * ``synthetic``: ``data``/``train`` are files written by ``navintent synth``; when absent,
@@ -61,6 +81,7 @@ def load_eval_data(dataset: str, data: str | None, train: str | None, split: flo
         FileNotFoundError: ``data`` or ``train`` does not exist.
     """
     import torch
+
     if split is not None:
         split = check_fraction(split, "--split")
         if train:
@@ -74,17 +95,19 @@ def load_eval_data(dataset: str, data: str | None, train: str | None, split: flo
     if callable(policy) and not isinstance(policy, torch.nn.Module):
         policy = policy(DEFAULT_H) if dataset == "synthetic" and not (data and train) else None
     from ..evaluation.harness import EvalData
+
     info = {}
     if dataset == "synthetic":
         from ..data.synthetic import load_synthetic, make_dataset
+
         b = load_synthetic(data) if data else make_dataset(n, seed, policy=policy, progress=progress)
-        t = load_synthetic(train) if train else make_dataset(max(n // 2, 4), seed + 1, policy=policy,
-                                                             progress=progress)
+        t = load_synthetic(train) if train else make_dataset(max(n // 2, 4), seed + 1, policy=policy, progress=progress)
         d, tr = EvalData.from_synthetic(b), EvalData.from_synthetic(t)
         info["source"] = data or f"simulated, seed {seed}"
         info["train"] = train or f"simulated, seed {seed + 1}"
     elif dataset in ("sfu-store-nav", "eth-ucy"):
         from ..data import load_dataset, load_paired, split_tracks_by_time
+
         if not data:
             sub = "sfu_store_nav" if dataset == "sfu-store-nav" else "eth_ucy"
             data = str(default_data_dir() / sub)
@@ -127,13 +150,29 @@ def _plain(x):
         return json.loads(json.dumps(x, default=str))
 
 
-def evaluate_command(dataset: str = "synthetic", data: str | None = None, train: str | None = None,
-                     methods: str = "pf,bf,waca,cv", horizons: str | None = None, out: str = "results/eval",
-                     split: float | None = None, protocol: str = "online", preset: str = "default", n: int = 40,
-                     seed: int = 0, stride: int = 5, warmup: int = 5, particles: int = 200,
-                     max_tracks: int | None = None, goal_seed: str = "rings", progress: bool = True,
-                     residual: str | None = None, model: str = "auto", quick_fit: bool = False,
-                     force: bool = False) -> dict:
+def evaluate_command(
+    dataset: str = "synthetic",
+    data: str | None = None,
+    train: str | None = None,
+    methods: str = "pf,bf,waca,cv",
+    horizons: str | None = None,
+    out: str = "results/eval",
+    split: float | None = None,
+    protocol: str = "online",
+    preset: str = "default",
+    n: int = 40,
+    seed: int = 0,
+    stride: int = 5,
+    warmup: int = 5,
+    particles: int = 200,
+    max_tracks: int | None = None,
+    goal_seed: str = "rings",
+    progress: bool = True,
+    residual: str | None = None,
+    model: str = "auto",
+    quick_fit: bool = False,
+    force: bool = False,
+) -> dict:
     """Evaluate methods on a data set and write ``results.json``, ``results.md`` and figures to ``out``.
 
     ``horizons``: comma-separated seconds, each a whole number of the data's steps (else an error
@@ -157,6 +196,7 @@ def evaluate_command(dataset: str = "synthetic", data: str | None = None, train:
     """
     from ..evaluation.harness import METHODS, EvalConfig, evaluate, literature_windows
     from ..evaluation.report import write_report
+
     if dataset not in DATASETS:
         raise ValueError(f"unknown dataset {dataset!r}; choose from {DATASETS}")
     if protocol not in ("online", "literature"):
@@ -182,22 +222,33 @@ def evaluate_command(dataset: str = "synthetic", data: str | None = None, train:
         if key not in policies:
             policies[key] = _policy(preset, progress, h=h)
         return policies[key]
+
     d, tr, info = load_eval_data(dataset, data, train, split, policy_for, n, seed, progress, max_tracks)
     if hs is not None:  # the horizons against the data's step, before the table is built
         from ..evaluation.horizons import horizon_steps
+
         horizon_steps(hs, d.h)
     policy = policy_for(d.h)
-    human = _resolve_model(model, dataset, data, train, split, d.h, policy, preset, seed, particles, quick_fit,
-                           progress)
+    human = _resolve_model(
+        model, dataset, data, train, split, d.h, policy, preset, seed, particles, quick_fit, progress
+    )
     extra = {}
     thesis = HumanModel(policy, FilterConfig(), ForecastConfig(n_particles=particles), name="thesis")
     if "pf-thesis" in method_list:
         extra["pf-thesis"] = thesis
     if residual:
         from ..learn.residual import ResidualPolicy
+
         extra["pf+residual"] = ResidualPolicy.from_checkpoint(residual, policy.q)
-    cfg = dict(horizons=hs, methods=method_list, warmup=warmup, stride=stride, n_particles=particles, seed=seed,
-               goal_seed=goal_seed)
+    cfg = dict(
+        horizons=hs,
+        methods=method_list,
+        warmup=warmup,
+        stride=stride,
+        n_particles=particles,
+        seed=seed,
+        goal_seed=goal_seed,
+    )
     if protocol == "literature":
         d = literature_windows(d, 8, 12, stride=stride)
         if max_tracks:
@@ -214,8 +265,20 @@ def evaluate_command(dataset: str = "synthetic", data: str | None = None, train:
     return write_report(res, out)
 
 
-def _resolve_model(model: str, dataset: str, data, train, split, h: float, policy, preset: str, seed: int,
-                   particles: int, quick: bool, progress: bool) -> HumanModel:
+def _resolve_model(
+    model: str,
+    dataset: str,
+    data,
+    train,
+    split,
+    h: float,
+    policy,
+    preset: str,
+    seed: int,
+    particles: int,
+    quick: bool,
+    progress: bool,
+) -> HumanModel:
     """The :class:`HumanModel` named by ``model`` (see :func:`evaluate_command`)."""
     real = dataset in ("sfu-store-nav", "eth-ucy")
     has_train = bool(train) or (bool(split) and 0 < split < 1)
@@ -231,6 +294,7 @@ def _resolve_model(model: str, dataset: str, data, train, split, h: float, polic
         from ..data import load_paired, split_tracks_by_time
         from ..learn.fit_model import FitModelConfig, fit_human_model
         from .fit_model import QUICK_FIT
+
         if train:
             obs, truth = load_paired(dataset, train)
             o_fit, t_fit = obs.tracks, truth.tracks
@@ -243,14 +307,17 @@ def _resolve_model(model: str, dataset: str, data, train, split, h: float, polic
             cfg = replace(cfg, episode=20, observed=8)
         if quick:
             cfg = replace(cfg, **QUICK_FIT)
-        fitted = fit_human_model(o_fit, t_fit, table=policy.q.table, config=cfg, progress=progress,
-                                 log=print if progress else None)
+        fitted = fit_human_model(
+            o_fit, t_fit, table=policy.q.table, config=cfg, progress=progress, log=print if progress else None
+        )
         fitted.forecast = replace(fitted.forecast, n_particles=particles)
         return fitted
     from ..learn.fit_model import load_human_model
+
     if not Path(model).is_file():
-        raise FileNotFoundError(f"--model must be fit, thesis or a model file from navintent fit-model; {model} "
-                                f"does not exist")
+        raise FileNotFoundError(
+            f"--model must be fit, thesis or a model file from navintent fit-model; {model} does not exist"
+        )
     loaded = load_human_model(model, progress=progress)
     if abs(loaded.h - h) > 1e-9:
         raise ValueError(f"the model {model} has step h = {loaded.h} s, the data {h} s")

@@ -24,10 +24,22 @@ from ..utils.paths import default_data_dir
 
 __all__ = ["fit_model_command", "fit_config", "training_tracks", "QUICK_FIT"]
 
-QUICK_FIT = dict(habit_speed_edges=((),), pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), targets=("pose", "position"), v_maxes=(2.2,),
-                 motion_fractions=(0.0, 0.7), beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),),
-                 em_iterations=2, noise_scales=(0.25, 0.5, 1.0, 2.0), control_jitters=((0.0, 0.0),),
-                 tail_fractions=(0.0, 0.05, 0.1, 0.2), max_pieces=150, spread_particles=100)
+QUICK_FIT = dict(
+    habit_speed_edges=((),),
+    pseudo_counts=(1.0,),
+    habit_persistences=(1.0, 0.5),
+    targets=("pose", "position"),
+    v_maxes=(2.2,),
+    motion_fractions=(0.0, 0.7),
+    beta_grids=((0.1, 10.0), (0.0, 1.0)),
+    walks=(((0.2, 0.2, 0.1), 0.8),),
+    em_iterations=2,
+    noise_scales=(0.25, 0.5, 1.0, 2.0),
+    control_jitters=((0.0, 0.0),),
+    tail_fractions=(0.0, 0.05, 0.1, 0.2),
+    max_pieces=150,
+    spread_particles=100,
+)
 """A smaller search for ``--quick`` (minutes instead of tens of minutes)."""
 
 
@@ -57,13 +69,19 @@ def training_tracks(dataset: str, data: str | None, holdout: str | None = None, 
             o_all += o.tracks
             t_all += t.tracks
         out += [o_all, t_all]
-    info = {"kind": "leave one scene out", "holdout": holdout, "train_files": [p.name for p in train],
-            "val_files": [p.name for p in val], "source": str(root)}
+    info = {
+        "kind": "leave one scene out",
+        "holdout": holdout,
+        "train_files": [p.name for p in train],
+        "val_files": [p.name for p in val],
+        "source": str(root),
+    }
     return out[0], out[1], out[2], out[3], info
 
 
-def fit_config(dataset: str, preset: str = "default", seed: int = 0, quick: bool = False,
-               overrides: dict | None = None) -> FitModelConfig:
+def fit_config(
+    dataset: str, preset: str = "default", seed: int = 0, quick: bool = False, overrides: dict | None = None
+) -> FitModelConfig:
     """The :class:`~navintent_torch.learn.fit_model.FitModelConfig` of ``fit-model``: the whole
     search (or :data:`QUICK_FIT`'s with ``quick``), the ETH/UCY protocol's pieces for ``eth-ucy``,
     then ``overrides`` (``{field: value}``, JSON lists taken as tuples) over it.
@@ -85,10 +103,19 @@ def fit_config(dataset: str, preset: str = "default", seed: int = 0, quick: bool
     return cfg
 
 
-def fit_model_command(dataset: str, data: str | None = None, out: str = "results/model.pt",
-                      holdout: str | None = None, split: float = 0.7, preset: str = "default", seed: int = 0,
-                      quick: bool = False, force: bool = False, progress: bool = True,
-                      overrides: dict | None = None) -> dict:
+def fit_model_command(
+    dataset: str,
+    data: str | None = None,
+    out: str = "results/model.pt",
+    holdout: str | None = None,
+    split: float = 0.7,
+    preset: str = "default",
+    seed: int = 0,
+    quick: bool = False,
+    force: bool = False,
+    progress: bool = True,
+    overrides: dict | None = None,
+) -> dict:
     """Fit a human model on a data set's training tracks and save it to ``out`` (see the module docstring).
 
     ``overrides``: :class:`~navintent_torch.learn.fit_model.FitModelConfig` fields over the search
@@ -97,6 +124,7 @@ def fit_model_command(dataset: str, data: str | None = None, out: str = "results
     Returns a summary dict (also written to ``<out>.json``)."""
     from ..utils.outputs import check_output_file
     from ..utils.validation import check_fraction, check_seed
+
     out_path = Path(out)
     summary_path = out_path.with_suffix(out_path.suffix + ".json")
     for p in (out_path, summary_path):  # before any work
@@ -111,12 +139,24 @@ def fit_model_command(dataset: str, data: str | None = None, out: str = "results
         raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
     cfg = fit_config(dataset, preset, seed, quick, overrides)
     obs, truth, v_obs, v_truth, info = training_tracks(dataset, data, holdout, split)
-    model = fit_human_model(obs, truth, val_observed=v_obs, val_truth=v_truth, config=cfg, progress=progress,
-                            log=print if progress else None)
+    model = fit_human_model(
+        obs,
+        truth,
+        val_observed=v_obs,
+        val_truth=v_truth,
+        config=cfg,
+        progress=progress,
+        log=print if progress else None,
+    )
     model.info["data"] = dict(info, dataset=dataset)
     save_human_model(out_path, model)
-    summary = {"out": str(out_path), "data": model.info["data"], "chosen": model.info["fit"]["chosen"],
-               "validation": model.info["fit"]["validation"], "seconds": model.info["fit"]["seconds"],
-               "model": model.describe()}
+    summary = {
+        "out": str(out_path),
+        "data": model.info["data"],
+        "chosen": model.info["fit"]["chosen"],
+        "validation": model.info["fit"]["validation"],
+        "seconds": model.info["fit"]["seconds"],
+        "model": model.describe(),
+    }
     summary_path.write_text(json.dumps(summary, indent=2, default=str))
     return summary

@@ -25,7 +25,7 @@ def test_covariance_is_rotated_into_the_heading_frame():
     pred = m.predict(torch.tensor([[0.0, 0.0, th, 1.0]], dtype=D), 10, 0.2)  # t = 2 s
     c, s = math.cos(th), math.sin(th)
     R = torch.tensor([[c, -s], [s, c]], dtype=D)
-    expect = R @ torch.diag(torch.tensor([0.4 ** 2, 1.0 ** 2], dtype=D)) @ R.T
+    expect = R @ torch.diag(torch.tensor([0.4**2, 1.0**2], dtype=D)) @ R.T
     assert_close(pred.cov[0], expect, atol=1e-14)
     # floor at t = 0
     assert_close(m.predict(torch.zeros(1, 4, dtype=D), 0, 0.2).cov[0], 1e-4 * torch.eye(2, dtype=D))
@@ -36,10 +36,10 @@ def test_fit_closed_form_on_a_tiny_case_by_hand():
     t1 = torch.tensor([[0.0, 0.0, 0.0, 1.0], [1.1, -0.2, 0.0, 1.0]], dtype=D)
     t2 = torch.tensor([[5.0, 5.0, 0.0, 1.0], [5.7, 5.4, 0.0, 1.0]], dtype=D)
     m = CVBaseline.fit([t1, t2], h=1.0, horizons_steps=[1])
-    assert_close(m.var_par[0], (0.1 ** 2 + 0.3 ** 2) / 2)
-    assert_close(m.var_perp[0], (0.2 ** 2 + 0.4 ** 2) / 2)
+    assert_close(m.var_par[0], (0.1**2 + 0.3**2) / 2)
+    assert_close(m.var_perp[0], (0.2**2 + 0.4**2) / 2)
     assert m.n_samples == (2,)
-    assert_close(m.rate_par, math.sqrt((0.1 ** 2 + 0.3 ** 2) / 2))
+    assert_close(m.rate_par, math.sqrt((0.1**2 + 0.3**2) / 2))
     # the same tracks padded with a mask give the same fit
     pad = torch.full((2, 3, 4), math.nan, dtype=D)
     pad[0, :2], pad[1, :2] = t1, t2

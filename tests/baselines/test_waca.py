@@ -12,14 +12,18 @@ D = torch.float64
 
 def tiny(betas=(10.0,), goal=(3.0, 0.0), n_headings=4, **kw):
     """4 headings + stay, step L = 2 m/s * 0.2 s = 0.4 m = exactly 2 cells of 0.2 m."""
-    return WACA(torch.tensor([goal], dtype=D), speed=2.0, betas=betas, h=0.2, cell=0.2, n_headings=n_headings,
-                **kw)
+    return WACA(torch.tensor([goal], dtype=D), speed=2.0, betas=betas, h=0.2, cell=0.2, n_headings=n_headings, **kw)
 
 
 def hand_policy(beta, L=0.4, D_goal=3.0, stay_cost=0.4):
     """P(a) for the person at the origin, goal at (D_goal, 0): order stay, E, N, W, S."""
-    q = [-stay_cost - D_goal, -L - (D_goal - L), -L - math.hypot(D_goal, L), -L - (D_goal + L),
-         -L - math.hypot(D_goal, L)]
+    q = [
+        -stay_cost - D_goal,
+        -L - (D_goal - L),
+        -L - math.hypot(D_goal, L),
+        -L - (D_goal + L),
+        -L - math.hypot(D_goal, L),
+    ]
     z = [math.exp(beta * v) for v in q]
     return [v / sum(z) for v in z]
 
@@ -84,8 +88,9 @@ def test_mixture_mean_after_one_step_is_the_expected_action():
 def test_occupancy_sums_to_one_at_every_step(dtype):
     goals = torch.tensor([[5.0, 1.0], [-3.0, 4.0], [0.0, -6.0]], dtype=dtype)
     w = WACA(goals, speed=1.25, h=0.4, cell=0.2, n_headings=16)
-    lb = torch.log_softmax(torch.randn(3, 3, 5, generator=torch.Generator().manual_seed(0), dtype=dtype)
-                           .flatten(1), -1).view(3, 3, 5)
+    lb = torch.log_softmax(
+        torch.randn(3, 3, 5, generator=torch.Generator().manual_seed(0), dtype=dtype).flatten(1), -1
+    ).view(3, 3, 5)
     pos = torch.tensor([[0.0, 0.0], [2.3, -1.1], [-4.0, 3.5]], dtype=dtype)
     out = w.predict(lb, pos, list(range(1, 7)))
     assert sorted(out) == [1, 2, 3, 4, 5, 6]
@@ -108,9 +113,9 @@ def test_batch_equals_one_at_a_time():
     both = w.predict(lb, pos, 4)
     probe = pos + torch.tensor([[0.5, 0.2], [-0.4, 0.3]], dtype=D)
     for b in range(2):
-        one = w.predict(lb[b:b + 1], pos[b:b + 1], 4)
+        one = w.predict(lb[b : b + 1], pos[b : b + 1], 4)
         assert_close(both.mean_xy()[b], one.mean_xy()[0], atol=1e-12)
-        assert_close(nll(both, probe)[b], nll(one, probe[b:b + 1])[0], atol=1e-10)
+        assert_close(nll(both, probe)[b], nll(one, probe[b : b + 1])[0], atol=1e-10)
 
 
 def test_belief_moves_to_high_beta_walking_to_the_goal_and_low_beta_walking_away():
@@ -146,8 +151,13 @@ def test_update_is_bayes_rule_by_hand():
 
 def test_observation_likelihood_interpolates_between_ring_headings():
     w = tiny(betas=(1.0, 10.0))
-    d = 0.4 * torch.tensor([[math.cos(math.pi / 8), math.sin(math.pi / 8)],     # a quarter of the way E -> N
-                            [math.cos(-math.pi / 4), math.sin(-math.pi / 4)]], dtype=D)  # half way S -> E
+    d = 0.4 * torch.tensor(
+        [
+            [math.cos(math.pi / 8), math.sin(math.pi / 8)],  # a quarter of the way E -> N
+            [math.cos(-math.pi / 4), math.sin(-math.pi / 4)],
+        ],
+        dtype=D,
+    )  # half way S -> E
     ll = w.observation_log_likelihood(torch.zeros(2, 2, dtype=D), d)[:, 0].exp()
     for i, beta in enumerate((1.0, 10.0)):
         ps, pe, pn, pw, pS = hand_policy(beta)
@@ -183,7 +193,7 @@ def test_fit_goals_finds_clusters_reproducibly():
     pts = torch.cat([c + 0.3 * torch.randn(40, 2, generator=g, dtype=D) for c in centres])
     goals = WACA.fit_goals(pts, 3, seed=1)
     order = torch.argsort(goals[:, 0] * 100 + goals[:, 1])
-    means = torch.stack([pts[i * 40:(i + 1) * 40].mean(0) for i in (0, 2, 1)])  # sorted like `order`
+    means = torch.stack([pts[i * 40 : (i + 1) * 40].mean(0) for i in (0, 2, 1)])  # sorted like `order`
     assert_close(goals[order], means, atol=1e-12)
     assert torch.equal(WACA.fit_goals(pts, 3, seed=1), goals)
     with pytest.raises(ValueError, match="n_goals"):

@@ -28,6 +28,7 @@ from navintent_torch.testing import assert_close
 
 def _cli_has_bench() -> bool:
     from navintent_torch import cli
+
     sub = next(a for a in cli.build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
     return "bench" in sub.choices
 
@@ -39,6 +40,7 @@ def quick_run(tmp_path_factory, small_table):
     argv = ["bench", "--quick", "--quiet", "--threads", "1", "--out", str(out)]
     if _cli_has_bench():
         from navintent_torch.cli import main
+
         code = main(argv)
     else:
         code = main_from_args(argv)
@@ -154,6 +156,7 @@ def test_cli_registration():
     if not _cli_has_bench():
         pytest.skip("bench is not registered in navintent_torch.cli yet")
     from navintent_torch.cli import build_parser
+
     args = build_parser().parse_args(["bench", "--quick", "--out", "x.json"])
     assert args.func is _cmd_bench and args.quick
 
@@ -165,9 +168,17 @@ def test_percentile_matches_numpy(q):
     assert _percentile(xs, q) == pytest.approx(float(np.percentile(xs, 100 * q)))
 
 
-@pytest.mark.parametrize("kw,match", [({"batch_sizes": ()}, "batch_sizes"), ({"n_goals": 0}, "n_goals"),
-                                      ({"warmup": -1}, "warmup"), ({"lookup_batch": 3}, "lookup_batch"),
-                                      ({"horizon_s": 0.0}, "horizon_s"), ({"latency_people": (2, 4)}, "include 1")])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        ({"batch_sizes": ()}, "batch_sizes"),
+        ({"n_goals": 0}, "n_goals"),
+        ({"warmup": -1}, "warmup"),
+        ({"lookup_batch": 3}, "lookup_batch"),
+        ({"horizon_s": 0.0}, "horizon_s"),
+        ({"latency_people": (2, 4)}, "include 1"),
+    ],
+)
 def test_bad_settings(kw, match):
     with pytest.raises(ValueError, match=match):
         bench.BenchSettings(**kw)
@@ -184,9 +195,15 @@ def test_bad_output_preset_threads(tmp_path):
 
 # -- the fast paths compute the plain numbers ----------------------------------------------
 def _states(n, gen, dtype=torch.float64, spread=10.0):
-    return torch.stack([(torch.rand(n, generator=gen) * 2 - 1) * spread, (torch.rand(n, generator=gen) * 2 - 1) * spread,
-                        (torch.rand(n, generator=gen) * 2 - 1) * 7.0, torch.rand(n, generator=gen) * 3.0 - 0.4],
-                       -1).to(dtype)
+    return torch.stack(
+        [
+            (torch.rand(n, generator=gen) * 2 - 1) * spread,
+            (torch.rand(n, generator=gen) * 2 - 1) * spread,
+            (torch.rand(n, generator=gen) * 2 - 1) * 7.0,
+            torch.rand(n, generator=gen) * 3.0 - 0.4,
+        ],
+        -1,
+    ).to(dtype)
 
 
 @pytest.mark.parametrize("dtype,atol", [(torch.float64, 1e-10), (torch.float32, 5e-5)])
@@ -203,9 +220,14 @@ def test_fast_lookup_matches_differentiable_lookup(small_table, dtype, atol):
     assert_close(fast, plain.detach(), atol=atol)
 
 
-@pytest.mark.parametrize("shapes", [((6, 5, 1), (6, 5, 1), (6, 5, 35), (6, 1, 35)),  # as in QFunction.ttr_next
-                                    ((6, 5, 35), (6, 1, 1), (6, 1, 35), (1, 5, 1)),
-                                    ((1, 35), (4, 1), (4, 1), (1,))])
+@pytest.mark.parametrize(
+    "shapes",
+    [
+        ((6, 5, 1), (6, 5, 1), (6, 5, 35), (6, 1, 35)),  # as in QFunction.ttr_next
+        ((6, 5, 35), (6, 1, 1), (6, 1, 35), (1, 5, 1)),
+        ((1, 35), (4, 1), (4, 1), (1,)),
+    ],
+)
 def test_structured_lookup_equals_stacked_states(small_table, shapes):
     """Components of smaller, broadcast shapes give the numbers of the full states."""
     table = copy.deepcopy(small_table).double()
@@ -271,12 +293,19 @@ def test_ttr_next_equals_goal_frame_of_the_successors(small_table, dtype, atol):
     q = QFunction(table)
     gen = torch.Generator().manual_seed(6)
     B, G = 7, 9
-    states = torch.cat([torch.randn(B, 2, generator=gen) * 4, torch.rand(B, 1, generator=gen) * 6.28 - 3.14,
-                        torch.rand(B, 1, generator=gen) * 2.2], -1).to(dtype)
+    states = torch.cat(
+        [
+            torch.randn(B, 2, generator=gen) * 4,
+            torch.rand(B, 1, generator=gen) * 6.28 - 3.14,
+            torch.rand(B, 1, generator=gen) * 2.2,
+        ],
+        -1,
+    ).to(dtype)
     states[0, 3] = 0.0  # braking at rest and accelerating at top speed: the speed clip
     states[1, 3] = 2.2
-    goals = torch.cat([torch.randn(B, G, 2, generator=gen) * 6, torch.rand(B, G, 1, generator=gen) * 6.28 - 3.14],
-                      -1).to(dtype)
+    goals = torch.cat(
+        [torch.randn(B, G, 2, generator=gen) * 6, torch.rand(B, G, 1, generator=gen) * 6.28 - 3.14], -1
+    ).to(dtype)
     with torch.no_grad():
         fast = q.ttr_next(states[:, None], goals)
         nxt = step(states[:, None, None, :], default_controls(dtype), q.h)  # (B, 1, U, 4) world frame
@@ -304,6 +333,7 @@ def test_a_fitted_model_is_what_the_bench_runs(tmp_path, small_table):
     from navintent_torch.data.synthetic import make_dataset
     from navintent_torch.learn.habit import fit_habit
     from navintent_torch.model.habit import HabitSettings
+
     pol = BoltzmannPolicy(QFunction(small_table))
     people = make_dataset(6, seed=2, policy=pol, progress=False)
     hs = HabitSettings(kind="markov", pseudo_count=1.0)

@@ -33,9 +33,11 @@ def test_ttr_query_rejects_bad_shape(capsys):
 
 def test_corrupt_cache_gives_clear_error(tmp_path, capsys):
     from navintent_torch.model.ttr import cache_path
+
     cache_path(SMALL_SETTINGS, tmp_path).write_bytes(b"junk")
-    code = main(["ttr", "query", "--preset", "small", "--quiet", "--cache-dir", str(tmp_path),
-                 "--states", "[[1, 0, 0, 0]]"])
+    code = main(
+        ["ttr", "query", "--preset", "small", "--quiet", "--cache-dir", str(tmp_path), "--states", "[[1, 0, 0, 0]]"]
+    )
     assert code == 2
     assert "cannot read TTR table" in capsys.readouterr().err
 

@@ -40,36 +40,95 @@ def _fails(capsys, argv, *words):
 
 @pytest.mark.parametrize("split", ["1.5", "-0.3", "1.0", "0", "nan"])
 def test_split_outside_zero_one_is_an_error(capsys, tmp_path, eth_file, split):
-    _fails(capsys, ["evaluate", "--dataset", "eth-ucy", "--data", str(eth_file), "--split", split, "--methods", "cv",
-                    "--preset", "small", "--out", str(tmp_path / "o"), "--quiet"], "--split")
+    _fails(
+        capsys,
+        [
+            "evaluate",
+            "--dataset",
+            "eth-ucy",
+            "--data",
+            str(eth_file),
+            "--split",
+            split,
+            "--methods",
+            "cv",
+            "--preset",
+            "small",
+            "--out",
+            str(tmp_path / "o"),
+            "--quiet",
+        ],
+        "--split",
+    )
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("argv,words", [
-    (["--max-tracks", "-1"], ["--max-tracks"]),
-    (["--max-tracks", "0"], ["--max-tracks"]),
-    (["--methods", "cv,cv"], ["--methods", "twice"]),
-    (["--methods", "pf,pf"], ["--methods", "twice"]),
-    (["--methods", ""], ["--methods"]),
-    (["--methods", "cv,oracle"], ["oracle"]),
-    (["--horizons", "inf"], ["--horizons"]),
-    (["--horizons", "nan"], ["--horizons"]),
-    (["--horizons", "0.4,0.4"], ["twice"]),
-    (["--horizons", "0.5"], ["0.5 s", "0.4 s and 0.8 s"]),  # h = 0.4 s
-    (["--train", "nowhere.txt", "--split", "0.5"], ["not both"]),
-    (["--seed", "-1"], ["--seed"]),
-])
+@pytest.mark.parametrize(
+    "argv,words",
+    [
+        (["--max-tracks", "-1"], ["--max-tracks"]),
+        (["--max-tracks", "0"], ["--max-tracks"]),
+        (["--methods", "cv,cv"], ["--methods", "twice"]),
+        (["--methods", "pf,pf"], ["--methods", "twice"]),
+        (["--methods", ""], ["--methods"]),
+        (["--methods", "cv,oracle"], ["oracle"]),
+        (["--horizons", "inf"], ["--horizons"]),
+        (["--horizons", "nan"], ["--horizons"]),
+        (["--horizons", "0.4,0.4"], ["twice"]),
+        (["--horizons", "0.5"], ["0.5 s", "0.4 s and 0.8 s"]),  # h = 0.4 s
+        (["--train", "nowhere.txt", "--split", "0.5"], ["not both"]),
+        (["--seed", "-1"], ["--seed"]),
+    ],
+)
 def test_bad_evaluate_flags_are_errors_and_write_nothing(capsys, tmp_path, eth_file, argv, words):
     out = tmp_path / "o"
-    _fails(capsys, ["evaluate", "--dataset", "eth-ucy", "--data", str(eth_file), "--methods", "cv", "--preset", "small",
-                    "--out", str(out), "--quiet"] + argv, *words)
+    _fails(
+        capsys,
+        [
+            "evaluate",
+            "--dataset",
+            "eth-ucy",
+            "--data",
+            str(eth_file),
+            "--methods",
+            "cv",
+            "--preset",
+            "small",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+        + argv,
+        *words,
+    )
     assert not (out / "results.json").exists()
 
 
 def test_default_horizons_follow_the_data_and_are_labelled_as_scored(capsys, tmp_path, eth_file):
     out = tmp_path / "o"
-    assert main(["evaluate", "--dataset", "eth-ucy", "--data", str(eth_file), "--methods", "cv", "--preset", "small",
-                 "--out", str(out), "--quiet", "--warmup", "2", "--stride", "3"]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                "--dataset",
+                "eth-ucy",
+                "--data",
+                str(eth_file),
+                "--methods",
+                "cv",
+                "--preset",
+                "small",
+                "--out",
+                str(out),
+                "--quiet",
+                "--warmup",
+                "2",
+                "--stride",
+                "3",
+            ]
+        )
+        == 0
+    )
     res = json.loads((out / "results.json").read_text())
     assert res["h"] == 0.4
     assert res["horizon_steps"] == {"0.4": 1, "0.8": 2, "1.2": 3, "2.4": 6, "4.8": 12}
@@ -84,8 +143,24 @@ def test_evaluate_output_path_is_checked_before_the_work(capsys, tmp_path, eth_f
     blocker = tmp_path / "taken"
     blocker.write_text("not a folder")
     out = blocker if make == "file" else blocker / "sub"
-    _fails(capsys, ["evaluate", "--dataset", "eth-ucy", "--data", str(eth_file), "--methods", "cv", "--preset", "small",
-                    "--out", str(out), "--quiet"], str(blocker))
+    _fails(
+        capsys,
+        [
+            "evaluate",
+            "--dataset",
+            "eth-ucy",
+            "--data",
+            str(eth_file),
+            "--methods",
+            "cv",
+            "--preset",
+            "small",
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+        str(blocker),
+    )
     assert blocker.read_text() == "not a folder"
 
 
@@ -94,8 +169,11 @@ def test_synth_checks_its_arguments_and_output_before_the_work(capsys, tmp_path)
     folder.mkdir()
     _fails(capsys, ["synth", "--out", str(folder), "--n", "2", "--preset", "small", "--quiet"], "is a folder")
     assert list(tmp_path.iterdir()) == [folder] and not list(folder.iterdir())  # no stray d.tmp
-    _fails(capsys, ["synth", "--out", str(tmp_path / "s.pt"), "--seed", "99999999999999999999", "--preset", "small",
-                    "--quiet"], "--seed")
+    _fails(
+        capsys,
+        ["synth", "--out", str(tmp_path / "s.pt"), "--seed", "99999999999999999999", "--preset", "small", "--quiet"],
+        "--seed",
+    )
     _fails(capsys, ["synth", "--out", str(tmp_path / "s.pt"), "--n", "0", "--preset", "small", "--quiet"], "--n")
     (tmp_path / "f").write_text("x")
     _fails(capsys, ["synth", "--out", str(tmp_path / "f" / "s.pt"), "--preset", "small", "--quiet"], "lies under")
@@ -110,8 +188,21 @@ def test_bench_and_posterior_check_check_outputs_first(capsys, tmp_path):
     _fails(capsys, ["posterior-check", "--out", str(blocker), "--preset", "small", "--quiet", "--no-data"], "is a file")
     _fails(capsys, ["posterior-check", "--out", str(tmp_path / "pc"), "--sbc-bins", "0", "--quiet"], "--sbc-bins")
     _fails(capsys, ["posterior-check", "--out", str(tmp_path / "pc"), "--max-windows", "0", "--quiet"], "--max-windows")
-    _fails(capsys, ["posterior-check", "--out", str(tmp_path / "pc"), "--data", str(tmp_path / "typo"), "--quiet",
-                    "--preset", "small"], "typo", "does not exist")
+    _fails(
+        capsys,
+        [
+            "posterior-check",
+            "--out",
+            str(tmp_path / "pc"),
+            "--data",
+            str(tmp_path / "typo"),
+            "--quiet",
+            "--preset",
+            "small",
+        ],
+        "typo",
+        "does not exist",
+    )
     assert not (tmp_path / "pc").exists()
 
 
@@ -134,6 +225,7 @@ def test_fit_residual_flags_and_outputs(capsys, tmp_path):
     _fails(capsys, base + ["--out", str(folder)], "is a folder")
     assert not list(tmp_path.glob("*.tmp")) and not list(folder.iterdir())
     from navintent_torch.cli import build_parser
+
     assert build_parser().parse_args(["fit-residual"]).out is None  # the default is not a committed file
 
 
@@ -148,6 +240,7 @@ def test_no_command_overwrites_a_tracked_file_by_default(capsys, tmp_path):
     _fails(capsys, ["fit-residual", "--out", str(ckpt), "--quiet", "--preset", "small"], "tracked by git", "--force")
     assert ckpt.read_bytes() == before
     from navintent_torch.utils.outputs import OutputPathError, check_output_dir
+
     with pytest.raises(OutputPathError, match="tracked"):
         check_output_dir(REPO / "checkpoints", writes=("residual-sfu-loss.png",))
 
@@ -156,30 +249,89 @@ def test_demo_checks_its_output_folders_and_data_before_the_work(capsys, tmp_pat
     blocker = tmp_path / "file"
     blocker.write_text("x")
     _fails(capsys, ["demo", "--out", str(blocker), "--quick", "--quiet", "--preset", "small"], "lies under")
-    _fails(capsys, ["demo", "--out", str(tmp_path / "d"), "--data", str(tmp_path / "typo"), "--quick", "--quiet",
-                    "--preset", "small"], "typo")
+    _fails(
+        capsys,
+        [
+            "demo",
+            "--out",
+            str(tmp_path / "d"),
+            "--data",
+            str(tmp_path / "typo"),
+            "--quick",
+            "--quiet",
+            "--preset",
+            "small",
+        ],
+        "typo",
+    )
     assert not (tmp_path / "d").exists()
 
 
 def test_fit_model_checks_its_output_first(capsys, tmp_path):
     (tmp_path / "f").write_text("x")
-    _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "f" / "m.pt"), "--quiet",
-                    "--preset", "small"], "lies under")
-    _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--split", "1.5",
-                    "--quiet", "--preset", "small"], "--split")
-    for bad, says in (("{nope", "not JSON"), ("[1]", "object of FitModelConfig fields"), ('{"habit_speed_quantile": [[0.5]]}', "unknown"),
-                      ('{"habit_speed_quantiles": [[0.5, 0.25]]}', "habit_speed_quantiles")):
-        _fails(capsys, ["fit-model", "--dataset", "sfu-store-nav", "--out", str(tmp_path / "m.pt"), "--quiet",
-                        "--preset", "small", "--fit-overrides", bad], says)
+    _fails(
+        capsys,
+        [
+            "fit-model",
+            "--dataset",
+            "sfu-store-nav",
+            "--out",
+            str(tmp_path / "f" / "m.pt"),
+            "--quiet",
+            "--preset",
+            "small",
+        ],
+        "lies under",
+    )
+    _fails(
+        capsys,
+        [
+            "fit-model",
+            "--dataset",
+            "sfu-store-nav",
+            "--out",
+            str(tmp_path / "m.pt"),
+            "--split",
+            "1.5",
+            "--quiet",
+            "--preset",
+            "small",
+        ],
+        "--split",
+    )
+    for bad, says in (
+        ("{nope", "not JSON"),
+        ("[1]", "object of FitModelConfig fields"),
+        ('{"habit_speed_quantile": [[0.5]]}', "unknown"),
+        ('{"habit_speed_quantiles": [[0.5, 0.25]]}', "habit_speed_quantiles"),
+    ):
+        _fails(
+            capsys,
+            [
+                "fit-model",
+                "--dataset",
+                "sfu-store-nav",
+                "--out",
+                str(tmp_path / "m.pt"),
+                "--quiet",
+                "--preset",
+                "small",
+                "--fit-overrides",
+                bad,
+            ],
+            says,
+        )
     assert not (tmp_path / "m.pt").exists()
 
 
 def test_fit_config_lays_overrides_over_the_search():
     from navintent_torch.workflows.fit_model import QUICK_FIT, fit_config
+
     base = fit_config("eth-ucy", quick=True)
     assert (base.episode, base.observed, base.max_pieces) == (20, 8, QUICK_FIT["max_pieces"])
-    cfg = fit_config("eth-ucy", quick=True, overrides={"habit_speed_quantiles": [[0.25, 0.5, 0.75]],
-                                                         "noise_scales": [0.5]})
+    cfg = fit_config(
+        "eth-ucy", quick=True, overrides={"habit_speed_quantiles": [[0.25, 0.5, 0.75]], "noise_scales": [0.5]}
+    )
     assert cfg.habit_speed_quantiles == ((0.25, 0.5, 0.75),) and cfg.noise_scales == (0.5,)
     assert cfg.episode == 20 and cfg.tail_fractions == base.tail_fractions
     assert fit_config("sfu-store-nav").episode is None

@@ -25,12 +25,12 @@ def rows_for(pid, frames, x0, y0, vx, vy, fmt="{f}\t{p}\t{x}\t{y}"):
     return out
 
 
-
 def test_two_pedestrians_with_a_missing_frame(tmp_path):
     frames_a = [float(f) for f in range(780, 1000, 10)]  # 22 frames, written as 780.0
     frames_b = [f for f in range(800, 1100, 10) if f != 900]  # frame 900 missing: split
-    lines = rows_for("1.0", frames_a, 0.0, 0.0, 1.0, 0.0) + \
-        rows_for(2, frames_b, 5.0, 5.0, 0.0, -1.2, fmt="{f}   {p} {x}  {y}")  # spaces, not tabs
+    lines = rows_for("1.0", frames_a, 0.0, 0.0, 1.0, 0.0) + rows_for(
+        2, frames_b, 5.0, 5.0, 0.0, -1.2, fmt="{f}   {p} {x}  {y}"
+    )  # spaces, not tabs
     lines.sort(key=lambda r: float(r.split()[0]))  # interleaved by frame, as in the real files
     f = tmp_path / "scene.txt"
     f.write_text("\n".join(lines) + "\n")
@@ -70,8 +70,9 @@ def test_two_pedestrians_with_a_missing_frame(tmp_path):
 def test_standing_pedestrian_and_single_frame(tmp_path):
     lines = rows_for(1, list(range(0, 200, 10)), 1.0, 2.0, 0.0, 0.0)  # stands still
     lines += ["60\t2\t3.0\t3.0"]  # seen in one frame only: dropped, counted
-    lines += rows_for(3, list(range(0, 100, 10)), 0.0, 0.0, 0.0, 0.0) + \
-        rows_for(3, list(range(100, 200, 10)), 0.0, 0.0, -1.0, 0.0)  # stands 3.6 s, then walks west
+    lines += rows_for(3, list(range(0, 100, 10)), 0.0, 0.0, 0.0, 0.0) + rows_for(
+        3, list(range(100, 200, 10)), 0.0, 0.0, -1.0, 0.0
+    )  # stands 3.6 s, then walks west
     f = tmp_path / "s.txt"
     f.write_text("\n".join(sorted(lines, key=lambda r: int(r.split()[0]))) + "\n")
     res = load_eth_ucy(f)
@@ -87,15 +88,18 @@ def test_standing_pedestrian_and_single_frame(tmp_path):
     assert wrap_angle(late.states[first:, 2] - math.pi).abs().max() < 0.2
 
 
-@pytest.mark.parametrize("text, match", [
-    ("frame\tped\tx\ty\n10\t1\t0\t0\n20\t1\t1\t0\n", r"bad\.txt:1: .*header"),
-    ("10\t1\t0\t0\n20\t1\tx1\t0\n", r"bad\.txt:2: non-numeric field 'x1'"),
-    ("10\t1\t0\t0\n", r"only one row"),
-    ("", r"empty file"),
-    ("10\t1\t0\t0\n20\t1\t1\n", r"bad\.txt:2: 3 fields"),
-    ("10\t1\t0\t0\n20\t1\t1\t0\n10\t1\t0.5\t0\n", r"bad\.txt:3: pedestrian 1 appears twice in frame 10"),
-    ("10\t1\t0\t0\n10\t2\t1\t0\n", r"no pedestrian track spans 2 steps"),
-])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("frame\tped\tx\ty\n10\t1\t0\t0\n20\t1\t1\t0\n", r"bad\.txt:1: .*header"),
+        ("10\t1\t0\t0\n20\t1\tx1\t0\n", r"bad\.txt:2: non-numeric field 'x1'"),
+        ("10\t1\t0\t0\n", r"only one row"),
+        ("", r"empty file"),
+        ("10\t1\t0\t0\n20\t1\t1\n", r"bad\.txt:2: 3 fields"),
+        ("10\t1\t0\t0\n20\t1\t1\t0\n10\t1\t0.5\t0\n", r"bad\.txt:3: pedestrian 1 appears twice in frame 10"),
+        ("10\t1\t0\t0\n10\t2\t1\t0\n", r"no pedestrian track spans 2 steps"),
+    ],
+)
 def test_bad_file_raises(tmp_path, text, match):
     f = tmp_path / "bad.txt"
     f.write_text(text)
@@ -137,8 +141,11 @@ def test_causal_load_ignores_later_frames(tmp_path):
     f = tmp_path / "a.txt"
     f.write_text("\n".join(lines) + "\n")
     # pedestrian 1 turns after frame 200; pedestrian 2 is unchanged
-    moved = rows_for(1, frames[:21], 0.0, 0.0, 1.0, 0.5) + rows_for(1, frames[21:], 8.0, 4.0, 0.0, -1.0) + \
-        rows_for(2, frames[5:], 3.0, 1.0, -0.8, 0.0)
+    moved = (
+        rows_for(1, frames[:21], 0.0, 0.0, 1.0, 0.5)
+        + rows_for(1, frames[21:], 8.0, 4.0, 0.0, -1.0)
+        + rows_for(2, frames[5:], 3.0, 1.0, -0.8, 0.0)
+    )
     f2 = tmp_path / "b.txt"
     f2.write_text("\n".join(moved) + "\n")
     c, c2 = load_eth_ucy(f, causal=True), load_eth_ucy(f2, causal=True)
@@ -148,7 +155,7 @@ def test_causal_load_ignores_later_frames(tmp_path):
         assert len(x) == len(y) and torch.equal(x.times, y.times)
     n = 21  # states at frames 0..200
     torch.testing.assert_close(c.tracks[0].states[:n], c2.tracks[0].states[:n], atol=1e-12, rtol=0)
-    torch.testing.assert_close(c.tracks[0].controls[:n - 1], c2.tracks[0].controls[:n - 1], atol=1e-12, rtol=0)
+    torch.testing.assert_close(c.tracks[0].controls[: n - 1], c2.tracks[0].controls[: n - 1], atol=1e-12, rtol=0)
     assert (c.tracks[0].states[n:] - c2.tracks[0].states[n:]).abs().max() > 0.1
     assert (s.tracks[0].states[:n] - s2.tracks[0].states[:n]).abs().max() > 1e-3  # the smoother looks ahead
     torch.testing.assert_close(c.tracks[1].states, c2.tracks[1].states, atol=1e-12, rtol=0)

@@ -28,12 +28,15 @@ def dense_reference(times, z, mask, accel_std, meas_std):
     by solving the joint normal equations of all T states at once (one axis)."""
     T = len(times)
     dt = np.r_[0.0, np.diff(times)]
-    q = accel_std ** 2
+    q = accel_std**2
     # exact discretization of the triple integrator driven by white jerk, written out independently
     F = np.array([[[1.0, d, d * d / 2], [0.0, 1.0, d], [0.0, 0.0, 1.0]] for d in dt])
-    Q = np.array([q * np.array([[d ** 5 / 20, d ** 4 / 8, d ** 3 / 6],
-                                [d ** 4 / 8, d ** 3 / 3, d ** 2 / 2],
-                                [d ** 3 / 6, d ** 2 / 2, d]]) for d in dt])
+    Q = np.array(
+        [
+            q * np.array([[d**5 / 20, d**4 / 8, d**3 / 6], [d**4 / 8, d**3 / 3, d**2 / 2], [d**3 / 6, d**2 / 2, d]])
+            for d in dt
+        ]
+    )
     n = 3 * T
     A = np.zeros((n, n))
     b = np.zeros(n)
@@ -47,16 +50,16 @@ def dense_reference(times, z, mask, accel_std, meas_std):
     for k in range(1, T):  # s_k - F_k s_{k-1} ~ N(0, Q_k)
         Qi = np.linalg.inv(Q[k])
         J = np.zeros((3, n))
-        J[:, 3 * k:3 * k + 3] = np.eye(3)
-        J[:, 3 * k - 3:3 * k] = -F[k]
+        J[:, 3 * k : 3 * k + 3] = np.eye(3)
+        J[:, 3 * k - 3 : 3 * k] = -F[k]
         A += J.T @ Qi @ J
     for k in range(T):
         if mask[k]:
-            A[3 * k, 3 * k] += 1.0 / meas_std ** 2
-            b[3 * k] += z[k] / meas_std ** 2
+            A[3 * k, 3 * k] += 1.0 / meas_std**2
+            b[3 * k] += z[k] / meas_std**2
     mean = np.linalg.solve(A, b).reshape(T, 3)
     cov = np.linalg.inv(A)
-    marg = np.stack([cov[3 * k:3 * k + 3, 3 * k:3 * k + 3] for k in range(T)])
+    marg = np.stack([cov[3 * k : 3 * k + 3, 3 * k : 3 * k + 3] for k in range(T)])
     return mean, marg
 
 
@@ -69,8 +72,9 @@ def test_smoother_matches_dense_least_squares(with_gaps):
     mask = torch.ones(T, dtype=torch.bool)
     if with_gaps:
         mask[[3, 4, 9]] = False  # unobserved interior samples
-    pos, vel, acc, cov = kalman_rts_smooth(times[None], xy[None], mask[None], accel_std=0.7, meas_std=0.3,
-                                           return_cov=True)
+    pos, vel, acc, cov = kalman_rts_smooth(
+        times[None], xy[None], mask[None], accel_std=0.7, meas_std=0.3, return_cov=True
+    )
     for axis in range(2):
         mean, marg = dense_reference(times.numpy(), xy[:, axis].numpy(), mask.numpy(), 0.7, 0.3)
         assert_close(pos[0, :, axis], mean[:, 0], atol=1e-8)
@@ -88,8 +92,7 @@ def test_batch_with_padding_equals_single_tracks():
         rows.append((t, torch.randn(L, 2, generator=g, dtype=torch.float64)))
     Tm = max(lens)
     times = torch.stack([torch.cat([t, t[-1].repeat(Tm - len(t))]) for t, _ in rows])
-    xy = torch.stack([torch.cat([p, torch.full((Tm - len(p), 2), float("nan"), dtype=torch.float64)])
-                      for _, p in rows])
+    xy = torch.stack([torch.cat([p, torch.full((Tm - len(p), 2), float("nan"), dtype=torch.float64)]) for _, p in rows])
     mask = torch.arange(Tm)[None, :] < torch.tensor(lens)[:, None]
     pos_b, vel_b, acc_b = kalman_rts_smooth(times, xy, mask, accel_std=1.0, meas_std=0.1)
     for i, (t, p) in enumerate(rows):
@@ -135,8 +138,9 @@ def test_noisy_circle_speed_and_heading():
     assert wrap_angle(heading - (w * t[inner] + math.pi / 2)).abs().max() < 0.03
 
 
-@pytest.mark.parametrize("bad, match", [
-    ("decreasing", "non-decreasing"), ("nan_obs", "NaN"), ("no_obs", "no observed"), ("shape", "shape")])
+@pytest.mark.parametrize(
+    "bad, match", [("decreasing", "non-decreasing"), ("nan_obs", "NaN"), ("no_obs", "no observed"), ("shape", "shape")]
+)
 def test_smoother_rejects_bad_input(bad, match):
     t = torch.tensor([[0.0, 0.1, 0.2]], dtype=torch.float64)
     p = torch.zeros(1, 3, 2, dtype=torch.float64)
@@ -199,8 +203,9 @@ def test_causal_filter_matches_prefix_posterior(with_gaps):
     pos, vel, acc, cov = kalman_rts_smooth(times, xy, mask, accel_std=0.8, meas_std=0.2, return_cov=True, causal=True)
     for k in range(10):
         for axis in range(2):
-            mean, marg = dense_reference(times[0, :k + 1].numpy(), xy[0, :k + 1, axis].numpy(),
-                                         mask[0, :k + 1].numpy(), 0.8, 0.2)
+            mean, marg = dense_reference(
+                times[0, : k + 1].numpy(), xy[0, : k + 1, axis].numpy(), mask[0, : k + 1].numpy(), 0.8, 0.2
+            )
             assert_close(pos[0, k, axis], mean[-1, 0], atol=1e-8)
             assert_close(vel[0, k, axis], mean[-1, 1], atol=1e-8)
             assert_close(acc[0, k, axis], mean[-1, 2], atol=1e-8)
@@ -216,19 +221,19 @@ def test_causal_estimate_ignores_future_observations(cut):
     times, xy, mask = random_samples(5)
     g = torch.Generator().manual_seed(cut)
     xy2, mask2 = xy.clone(), mask.clone()
-    xy2[:, cut + 1:] += 5.0 * torch.randn(xy2[:, cut + 1:].shape, generator=g, dtype=torch.float64)
-    mask2[:, cut + 1:] = ~mask2[:, cut + 1:]  # observed <-> unobserved after the cut
+    xy2[:, cut + 1 :] += 5.0 * torch.randn(xy2[:, cut + 1 :].shape, generator=g, dtype=torch.float64)
+    mask2[:, cut + 1 :] = ~mask2[:, cut + 1 :]  # observed <-> unobserved after the cut
     xy2[~mask2] = float("nan")  # unobserved values are never read
     kw = dict(accel_std=1.0, meas_std=0.1, return_cov=True)
     a = kalman_rts_smooth(times, xy, mask, causal=True, **kw)
     b = kalman_rts_smooth(times, xy2, mask2, causal=True, **kw)
     for x, y in zip(a, b):
-        assert torch.equal(x[:, :cut + 1], y[:, :cut + 1])  # bit for bit
-        assert (x[:, cut + 1:] - y[:, cut + 1:]).abs().max() > 1e-3  # the perturbation does reach the future
+        assert torch.equal(x[:, : cut + 1], y[:, : cut + 1])  # bit for bit
+        assert (x[:, cut + 1 :] - y[:, cut + 1 :]).abs().max() > 1e-3  # the perturbation does reach the future
     # the smoother, by design, does look ahead
     sa = kalman_rts_smooth(times, xy, mask, **kw)[0]
     sb = kalman_rts_smooth(times, xy2, mask2, **kw)[0]
-    assert (sa[:, :cut + 1] - sb[:, :cut + 1]).abs().max() > 1e-3
+    assert (sa[:, : cut + 1] - sb[:, : cut + 1]).abs().max() > 1e-3
 
 
 def test_causal_needs_first_sample_observed():
@@ -240,6 +245,7 @@ def test_causal_needs_first_sample_observed():
 
 
 # ---------------------------------------------------------------- the innovation gate (ghosts)
+
 
 def test_chi2_quantile_is_the_closed_form():
     # P(chi2_2 > x) = exp(-x / 2)
@@ -277,8 +283,9 @@ def test_a_real_jump_is_not_locked_out():
     t, xy = gentle_walk()
     jump = xy.clone()
     jump[30:] += torch.tensor([0.0, 3.0], dtype=torch.float64)
-    pos, _, _, gate = kalman_rts_smooth(t[None], jump[None], accel_std=1.0, meas_std=0.05, causal=True,
-                                        gate_quantile=GATE_QUANTILE, return_gate=True)
+    pos, _, _, gate = kalman_rts_smooth(
+        t[None], jump[None], accel_std=1.0, meas_std=0.05, causal=True, gate_quantile=GATE_QUANTILE, return_gate=True
+    )
     assert gate["reset"][0].nonzero().squeeze(1).tolist() == [32]
     assert gate["released"][0].nonzero().squeeze(1).tolist() == [30, 31] and not gate["gated"].any()
     assert float((pos[0, 33:] - jump[33:]).norm(dim=-1).max()) < 0.2  # following the new position
@@ -286,8 +293,9 @@ def test_a_real_jump_is_not_locked_out():
     t2 = torch.arange(40, dtype=torch.float64) * 0.4
     v = torch.clamp(t2 - 4.0, 0.0, 1.5)  # standing, then up to 1.5 m/s in 1.5 s
     walk = torch.stack([torch.cumsum(v * 0.4, 0), torch.zeros_like(t2)], -1)
-    g2 = kalman_rts_smooth(t2[None], walk[None], accel_std=1.0, meas_std=0.05, causal=True,
-                           gate_quantile=GATE_QUANTILE, return_gate=True)[-1]
+    g2 = kalman_rts_smooth(
+        t2[None], walk[None], accel_std=1.0, meas_std=0.05, causal=True, gate_quantile=GATE_QUANTILE, return_gate=True
+    )[-1]
     assert not (g2["gated"] | g2["reset"]).any()
 
 
@@ -296,8 +304,9 @@ def test_the_streaming_step_is_the_whole_track_filter_and_batches_like_its_membe
     ghost = xy.clone()
     ghost[[12, 33, 34]] += 3.0
     ghost[45:] += torch.tensor([-2.5, 0.0], dtype=torch.float64)  # a jump
-    pos_all = kalman_rts_smooth(t[None], ghost[None], accel_std=1.0, meas_std=0.05, causal=True,
-                                gate_quantile=GATE_QUANTILE)[0][0]
+    pos_all = kalman_rts_smooth(
+        t[None], ghost[None], accel_std=1.0, meas_std=0.05, causal=True, gate_quantile=GATE_QUANTILE
+    )[0][0]
     # two people at once, the second the first one mirrored, one detection at a time
     both = torch.stack([ghost, -ghost])
     st = KalmanState.start(both[:, 0])
@@ -316,8 +325,13 @@ def test_the_streaming_step_is_the_whole_track_filter_and_batches_like_its_membe
 def test_gate_step_refuses_bad_input():
     st = KalmanState.start(torch.zeros(2, 2, dtype=torch.float64))
     z = torch.zeros(2, 2, dtype=torch.float64)
-    for kw, match in ((dict(dt=-0.1), "dt"), (dict(dt=float("nan")), "dt"), (dict(positions=torch.zeros(3, 2)), "positions"),
-                      (dict(observed=torch.ones(2)), "observed"), (dict(max_rejections=5), "held-back")):
+    for kw, match in (
+        (dict(dt=-0.1), "dt"),
+        (dict(dt=float("nan")), "dt"),
+        (dict(positions=torch.zeros(3, 2)), "positions"),
+        (dict(observed=torch.ones(2)), "observed"),
+        (dict(max_rejections=5), "held-back"),
+    ):
         args = dict(state=st, positions=z, observed=None, dt=0.1)
         args.update(kw)
         with pytest.raises(ValueError, match=match):

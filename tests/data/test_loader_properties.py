@@ -20,8 +20,9 @@ from navintent_torch.data.tracks import read_numeric_table  # noqa: E402
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 
-numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
-                    st.integers(-10 ** 6, 10 ** 6), st.floats(-50, 50))
+numbers = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True, width=64), st.integers(-(10**6), 10**6), st.floats(-50, 50)
+)
 field = st.one_of(numbers.map(repr), st.sampled_from(["", " ", "x", "nan", "1e999", "--1", "0x10", "1,2", "\t"]))
 line = st.lists(field, min_size=0, max_size=6)
 sep = st.sampled_from([",", "\t", " ", ";"])
@@ -43,8 +44,13 @@ def numeric_tables(draw, ncols):
     """Well-formed numeric tables of ``ncols`` columns with arbitrary (also repeated, decreasing,
     huge) values: what a parser must handle without crashing."""
     n = draw(st.integers(0, 40))
-    vals = draw(st.lists(st.lists(st.floats(-1e7, 1e7, allow_nan=False, width=64), min_size=ncols, max_size=ncols),
-                         min_size=n, max_size=n))
+    vals = draw(
+        st.lists(
+            st.lists(st.floats(-1e7, 1e7, allow_nan=False, width=64), min_size=ncols, max_size=ncols),
+            min_size=n,
+            max_size=n,
+        )
+    )
     return vals
 
 
@@ -61,8 +67,11 @@ def _write(tmp_path, name, data: bytes):
 @given(data=text_files())
 def test_random_files_give_data_errors(tmp_path, data):
     p = _write(tmp_path, "f_translation.csv", data)
-    for read in (lambda: read_numeric_table(p, (3, 4), ",", "t, x, y, z"), lambda: read_sfu_file(p),
-                 lambda: read_eth_ucy_file(p)):
+    for read in (
+        lambda: read_numeric_table(p, (3, 4), ",", "t, x, y, z"),
+        lambda: read_sfu_file(p),
+        lambda: read_eth_ucy_file(p),
+    ):
         try:
             read()
         except DataError:

@@ -21,9 +21,11 @@ DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 def scene(tmp_path):
     """Three pedestrians, one cut by a missing frame: 4 tracks of 23, 9, 10 and 30 states."""
     rows = []
-    for pid, frames, (x0, y0, vx, vy) in [(1, range(0, 230, 10), (0, 0, 1.0, 0.2)),
-                                          (2, [f for f in range(100, 300, 10) if f != 190], (5, 5, 0, -1.1)),
-                                          (3, range(50, 350, 10), (2, -2, -0.6, 0.6))]:
+    for pid, frames, (x0, y0, vx, vy) in [
+        (1, range(0, 230, 10), (0, 0, 1.0, 0.2)),
+        (2, [f for f in range(100, 300, 10) if f != 190], (5, 5, 0, -1.1)),
+        (3, range(50, 350, 10), (2, -2, -0.6, 0.6)),
+    ]:
         for f in frames:
             t = (f - frames[0]) * 0.04
             rows.append(f"{f}\t{pid}\t{x0 + vx * t + 0.01 * ((f * 7919) % 13 - 6):.4f}\t{y0 + vy * t:.4f}")
@@ -35,8 +37,11 @@ def scene(tmp_path):
 def test_load_paired_pairs_and_equals_the_two_loads(tmp_path):
     f = scene(tmp_path)
     obs, truth = load_paired("ETH_UCY", f)
-    assert [t.name for t in obs.tracks] == [t.name for t in truth.tracks] == \
-        ["scene.txt:ped1", "scene.txt:ped2.0", "scene.txt:ped2.1", "scene.txt:ped3"]
+    assert (
+        [t.name for t in obs.tracks]
+        == [t.name for t in truth.tracks]
+        == ["scene.txt:ped1", "scene.txt:ped2.0", "scene.txt:ped2.1", "scene.txt:ped3"]
+    )
     assert [len(t) for t in obs.tracks] == [23, 9, 10, 30]
     ref_truth, ref_obs = load_eth_ucy(f), load_eth_ucy(f, causal=True)
     for got, ref in ((obs, ref_obs), (truth, ref_truth)):
@@ -59,16 +64,21 @@ def renamed(t, name):
     return dataclasses.replace(t, name=name)
 
 
-@pytest.mark.parametrize("break_it, match", [
-    (lambda ts: ts[:-1], "3 observed tracks, 4 ground-truth"),
-    (lambda ts: [ts[1], ts[0]] + ts[2:], "track 0 is 'scene.txt:ped2.0'"),
-    (lambda ts: ts[:3] + [renamed(ts[3], "scene.txt:ped9")], "track 3 is 'scene.txt:ped9'"),
-    (lambda ts: ts[:3] + [ts[3].slice(0, 29)], "29 states .* but 30"),
-    (lambda ts: ts[:3] + [dataclasses.replace(ts[3], times=ts[3].times + 1e-6)], "times differ by up to 1e-06"),
-    (lambda ts: ts[:3] + [dataclasses.replace(ts[3], recording="other.txt")], "recording 'other.txt'"),
-    (lambda ts: ts[:3] + [dataclasses.replace(ts[3], meta={**ts[3].meta, "estimate": "smoothed"})],
-     "observed track 'scene.txt:ped3' holds 'smoothed'"),
-])
+@pytest.mark.parametrize(
+    "break_it, match",
+    [
+        (lambda ts: ts[:-1], "3 observed tracks, 4 ground-truth"),
+        (lambda ts: [ts[1], ts[0]] + ts[2:], "track 0 is 'scene.txt:ped2.0'"),
+        (lambda ts: ts[:3] + [renamed(ts[3], "scene.txt:ped9")], "track 3 is 'scene.txt:ped9'"),
+        (lambda ts: ts[:3] + [ts[3].slice(0, 29)], "29 states .* but 30"),
+        (lambda ts: ts[:3] + [dataclasses.replace(ts[3], times=ts[3].times + 1e-6)], "times differ by up to 1e-06"),
+        (lambda ts: ts[:3] + [dataclasses.replace(ts[3], recording="other.txt")], "recording 'other.txt'"),
+        (
+            lambda ts: ts[:3] + [dataclasses.replace(ts[3], meta={**ts[3].meta, "estimate": "smoothed"})],
+            "observed track 'scene.txt:ped3' holds 'smoothed'",
+        ),
+    ],
+)
 def test_check_paired_catches_mismatches(tmp_path, break_it, match):
     obs, truth = load_paired("eth-ucy", scene(tmp_path))
     check_paired(obs, truth)  # fine as loaded
@@ -106,8 +116,9 @@ def rms_gap(obs, truth):
     return float(pos), float(head), float(speed)
 
 
-@pytest.mark.skipif(not (DATA / "eth_ucy" / "crowds_zara01.txt").is_file(),
-                    reason=f"real ETH/UCY data not found at {DATA / 'eth_ucy'}")
+@pytest.mark.skipif(
+    not (DATA / "eth_ucy" / "crowds_zara01.txt").is_file(), reason=f"real ETH/UCY data not found at {DATA / 'eth_ucy'}"
+)
 def test_real_eth_ucy_scene_pairs():
     obs, truth = load_paired("eth-ucy", DATA / "eth_ucy" / "crowds_zara01.txt")
     assert len(obs.tracks) == len(truth.tracks) > 100
@@ -116,8 +127,10 @@ def test_real_eth_ucy_scene_pairs():
     assert 0.002 < pos < 0.03 and 0.02 < head < 0.25 and 0.01 < speed < 0.1
 
 
-@pytest.mark.skipif(not (DATA / "sfu_store_nav" / "vicon_hat_3_hat_3_translation.csv").is_file(),
-                    reason=f"real SFU-Store-Nav data not found at {DATA / 'sfu_store_nav'}")
+@pytest.mark.skipif(
+    not (DATA / "sfu_store_nav" / "vicon_hat_3_hat_3_translation.csv").is_file(),
+    reason=f"real SFU-Store-Nav data not found at {DATA / 'sfu_store_nav'}",
+)
 def test_real_sfu_recording_pairs():
     obs, truth = load_paired("sfu-store-nav", DATA / "sfu_store_nav" / "vicon_hat_3_hat_3_translation.csv")
     assert [t.name for t in obs.tracks] == [t.name for t in truth.tracks] and len(obs.tracks) >= 1

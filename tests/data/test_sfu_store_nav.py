@@ -42,7 +42,6 @@ def write_csv(path, t, xy, z=1.7):
     return path
 
 
-
 def test_standing_then_walking(tmp_path):
     phi = 0.6
     t, xy, dist = walk_samples(phi=phi)
@@ -128,15 +127,18 @@ def test_sharp_turn_and_fast_walk_clipping_counted(tmp_path):
 GOOD = ["1575583725.00,0.1,0.2,1.8", "1575583725.01,0.1,0.2,1.8", "1575583725.02,0.1,0.2,1.8"]
 
 
-@pytest.mark.parametrize("lines, match", [
-    (["time,x,y,z"] + GOOD, r"bad\.csv:1: .*header"),
-    (GOOD + ["1575583725.03,abc,0.2,1.8"], r"bad\.csv:4: non-numeric field 'abc'"),
-    (GOOD[:2] + ["1575583724.99,0.1,0.2,1.8"], r"bad\.csv:3: time stamp .* earlier"),
-    (GOOD[:1], r"only one sample"),
-    ([], r"empty file"),
-    (GOOD + ["1575583725.03,0.1"], r"bad\.csv:4: 2 fields"),
-    (GOOD + ["1575583725.03,nan,0.2,1.8"], r"bad\.csv:4: NaN"),
-])
+@pytest.mark.parametrize(
+    "lines, match",
+    [
+        (["time,x,y,z"] + GOOD, r"bad\.csv:1: .*header"),
+        (GOOD + ["1575583725.03,abc,0.2,1.8"], r"bad\.csv:4: non-numeric field 'abc'"),
+        (GOOD[:2] + ["1575583724.99,0.1,0.2,1.8"], r"bad\.csv:3: time stamp .* earlier"),
+        (GOOD[:1], r"only one sample"),
+        ([], r"empty file"),
+        (GOOD + ["1575583725.03,0.1"], r"bad\.csv:4: 2 fields"),
+        (GOOD + ["1575583725.03,nan,0.2,1.8"], r"bad\.csv:4: NaN"),
+    ],
+)
 def test_bad_file_raises(tmp_path, lines, match):
     f = tmp_path / "bad.csv"
     f.write_text("\n".join(lines) + ("\n" if lines else ""))
@@ -181,8 +183,9 @@ def test_directory_skips_bad_files(tmp_path):
         load_dataset("kitti", tmp_path)
 
 
-@pytest.mark.skipif(not (DATA / "vicon_hat_3_hat_3_translation.csv").is_file(),
-                    reason=f"real SFU-Store-Nav data not found at {DATA}")
+@pytest.mark.skipif(
+    not (DATA / "vicon_hat_3_hat_3_translation.csv").is_file(), reason=f"real SFU-Store-Nav data not found at {DATA}"
+)
 def test_real_recording_sanity():
     res = load_sfu_store_nav(DATA)
     assert res.stats["files_read"] == 1 and res.skipped == []  # the orientation file is not read
@@ -212,8 +215,11 @@ def test_causal_load_pairs_with_smoothed_and_ignores_the_future(tmp_path):
     f = write_csv(tmp_path / "w_translation.csv", t, xy)
     smooth = load_sfu_store_nav(f)
     causal = load_sfu_store_nav(f, causal=True)
-    assert [tr.name for tr in causal.tracks] == [tr.name for tr in smooth.tracks] == \
-        ["w_translation.csv:seg000", "w_translation.csv:seg001"]
+    assert (
+        [tr.name for tr in causal.tracks]
+        == [tr.name for tr in smooth.tracks]
+        == ["w_translation.csv:seg000", "w_translation.csv:seg001"]
+    )
     for c, s in zip(causal.tracks, smooth.tracks):
         assert len(c) == len(s) and torch.equal(c.times, s.times) and c.recording == s.recording
         assert c.meta["estimate"] == "causal" and s.meta["estimate"] == "smoothed"
@@ -236,7 +242,7 @@ def test_causal_load_pairs_with_smoothed_and_ignores_the_future(tmp_path):
         n = int(((c.times - T0) < t_cut - 1e-3).sum())  # grid states before the cut
         assert n >= 2
         torch.testing.assert_close(c.states[:n], c2.states[:n], atol=1e-12, rtol=0)
-        torch.testing.assert_close(c.controls[:n - 1], c2.controls[:n - 1], atol=1e-12, rtol=0)
+        torch.testing.assert_close(c.controls[: n - 1], c2.controls[: n - 1], atol=1e-12, rtol=0)
         torch.testing.assert_close(c.heading_std[:n], c2.heading_std[:n], atol=1e-12, rtol=0)
         assert torch.equal(c.heading_reliable[:n], c2.heading_reliable[:n])
         if n < len(c):

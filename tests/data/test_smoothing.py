@@ -23,15 +23,19 @@ from navintent_torch.model.dynamics import step, wrap_angle
 
 
 def test_heading_hand_case():
-    vel = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [0.05, 0.05], [0.0, 1.0], [0.0, 0.0]],
-                        [[0.01, 0.0], [0.0, 0.02], [0.0, 0.0], [0.1, 0.0], [0.0, 0.0]]], dtype=torch.float64)
+    vel = torch.tensor(
+        [
+            [[0.0, 0.0], [1.0, 0.0], [0.05, 0.05], [0.0, 1.0], [0.0, 0.0]],
+            [[0.01, 0.0], [0.0, 0.02], [0.0, 0.0], [0.1, 0.0], [0.0, 0.0]],
+        ],
+        dtype=torch.float64,
+    )
     var = torch.full((2, 5), 0.01, dtype=torch.float64)
     theta, rel, std = heading_from_velocity(vel, None, 0.15, var)
     assert rel.tolist() == [[False, True, False, True, False], [False] * 5]
     assert_close(theta[0], [0.0, 0.0, 0.0, math.pi / 2, math.pi / 2], atol=1e-12)
     assert_close(theta[1], torch.zeros(5), atol=0)  # never reliable: 0
-    assert_close(std[0], [UNRELIABLE_HEADING_STD, 0.1, UNRELIABLE_HEADING_STD, 0.1, UNRELIABLE_HEADING_STD],
-                 atol=1e-12)
+    assert_close(std[0], [UNRELIABLE_HEADING_STD, 0.1, UNRELIABLE_HEADING_STD, 0.1, UNRELIABLE_HEADING_STD], atol=1e-12)
     assert_close(std[1], torch.full((5,), UNRELIABLE_HEADING_STD, dtype=torch.float64), atol=1e-12)
     # the leading standing part takes the first reliable heading
     vel2 = torch.tensor([[[0.0, 0.0], [0.0, 0.0], [-1.0, 0.0], [-1.0, -1.0]]], dtype=torch.float64)
@@ -45,8 +49,9 @@ def test_heading_hand_case():
 
 def test_controls_reproduce_dynamics_and_clip():
     h = 0.2
-    theta_obs = torch.tensor([[0.0, 0.1, 0.2, math.pi / 2 + 0.2, math.pi / 2 + 0.2, math.pi / 2 + 0.2, 3.0, -3.0]],
-                             dtype=torch.float64)
+    theta_obs = torch.tensor(
+        [[0.0, 0.1, 0.2, math.pi / 2 + 0.2, math.pi / 2 + 0.2, math.pi / 2 + 0.2, 3.0, -3.0]], dtype=torch.float64
+    )
     v_obs = torch.tensor([[0.0, 0.1, 0.5, 0.5, 0.6, 2.2, 2.2, 1.0]], dtype=torch.float64)
     theta, v, u, clipped = controls_from_states(theta_obs, v_obs, h)
     assert (u[..., 0].abs() <= 1.5 + 1e-12).all() and (u[..., 1].abs() <= 1.0 + 1e-12).all()
@@ -133,6 +138,7 @@ def test_heading_causal_hand_case():
 def ramp_walk(seed, noise=0.03, phi=0.7):
     """Irregular ~67 Hz samples of a walk: stand until 2 s, speed up at 0.8 m/s^2 to 1 m/s
     (until 3.25 s), walk straight at heading phi until 10 s; returns times, noisy xy and the truth."""
+
     def dist(t):
         return torch.where(t < 2, 0 * t, torch.where(t < 3.25, 0.4 * (t - 2) ** 2, 0.625 + (t - 3.25)))
 
@@ -161,10 +167,12 @@ def test_causal_track_of_a_noisy_walk_lags_and_errs_more_but_boundedly(seed):
         walk = tt > 4.5
         ramp = (tt > 2.2) & (tt < 3.25)  # speeding up: the true speed is 0.8 (t - 2)
         pos_err = (tr.states[:, :2] - truth(tt)).norm(dim=-1)[walk]
-        err[causal] = dict(pos=pos_err.pow(2).mean().sqrt(),
-                           heading=wrap_angle(tr.states[walk, 2] - phi).pow(2).mean().sqrt(),
-                           speed=(tr.states[walk, 3] - 1.0).pow(2).mean().sqrt(),
-                           lag=(tr.states[ramp, 3] - 0.8 * (tt[ramp] - 2)).mean())
+        err[causal] = dict(
+            pos=pos_err.pow(2).mean().sqrt(),
+            heading=wrap_angle(tr.states[walk, 2] - phi).pow(2).mean().sqrt(),
+            speed=(tr.states[walk, 3] - 1.0).pow(2).mean().sqrt(),
+            lag=(tr.states[ramp, 3] - 0.8 * (tt[ramp] - 2)).mean(),
+        )
         # the controls still reproduce theta and v
         s = tr.states[0]
         for k in range(len(tr) - 1):
@@ -188,11 +196,17 @@ from navintent_torch.data import load_paired  # noqa: E402
 SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 
 
-@pytest.mark.parametrize("bad,match", [
-    (dict(gate_quantile=1.0), "gate_quantile"), (dict(gate_quantile=0), "gate_quantile"),
-    (dict(gate_max_rejections=0), "gate_max_rejections"), (dict(gate_max_rejections=2.5), "gate_max_rejections"),
-    (dict(gate_std=-0.1), "gate_std"), (dict(gate_std=float("nan")), "gate_std"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (dict(gate_quantile=1.0), "gate_quantile"),
+        (dict(gate_quantile=0), "gate_quantile"),
+        (dict(gate_max_rejections=0), "gate_max_rejections"),
+        (dict(gate_max_rejections=2.5), "gate_max_rejections"),
+        (dict(gate_std=-0.1), "gate_std"),
+        (dict(gate_std=float("nan")), "gate_std"),
+    ],
+)
 def test_gate_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):
         TrackSettings(**bad)
@@ -222,8 +236,10 @@ def _inject(rows: np.ndarray, idx, offset):
 
 def _max_dev(a, b, min_speed=0.3):
     pos = max(float((x.states[:, :2] - y.states[:, :2]).norm(dim=-1).max()) for x, y in zip(a.tracks, b.tracks))
-    head = max(float((wrap_angle(x.states[:, 2] - y.states[:, 2]).abs() * (x.states[:, 3] > min_speed)).max())
-               for x, y in zip(a.tracks, b.tracks))
+    head = max(
+        float((wrap_angle(x.states[:, 2] - y.states[:, 2]).abs() * (x.states[:, 3] > min_speed)).max())
+        for x, y in zip(a.tracks, b.tracks)
+    )
     return pos, head
 
 
@@ -253,8 +269,9 @@ def test_ghosts_injected_into_sfu_store_nav_are_counted_and_move_nothing(tmp_pat
     assert _max_dev(oc, nog[0])[0] > 0.2 and _max_dev(tc, nog[1])[0] > 0.05
 
 
-@pytest.mark.skipif(not (SHARED / "eth_ucy" / "crowds_zara01.txt").is_file(),
-                    reason=f"ETH/UCY data not found at {SHARED}")
+@pytest.mark.skipif(
+    not (SHARED / "eth_ucy" / "crowds_zara01.txt").is_file(), reason=f"ETH/UCY data not found at {SHARED}"
+)
 def test_ghosts_injected_into_eth_ucy_are_counted_and_move_little(tmp_path):
     src = SHARED / "eth_ucy" / "crowds_zara01.txt"
     rows = np.loadtxt(src)
@@ -285,12 +302,17 @@ def test_ghosts_injected_into_eth_ucy_are_counted_and_move_little(tmp_path):
     assert _max_dev(tc, nog[1])[0] > 0.5
 
 
-@pytest.mark.skipif(not (SHARED / "sfu_store_nav").is_dir() or not (SHARED / "eth_ucy").is_dir(),
-                    reason=f"real data not found at {SHARED}")
+@pytest.mark.skipif(
+    not (SHARED / "sfu_store_nav").is_dir() or not (SHARED / "eth_ucy").is_dir(),
+    reason=f"real data not found at {SHARED}",
+)
 def test_the_gate_leaves_the_real_files_alone():
     """On the shipped recordings the gate drops no sample (a genuine start of walking or a fast
     turn is never a ghost); see the README's data hygiene paragraph for every file."""
-    for name, path in (("sfu-store-nav", SHARED / "sfu_store_nav"), ("eth-ucy", SHARED / "eth_ucy" / "crowds_zara01.txt")):
+    for name, path in (
+        ("sfu-store-nav", SHARED / "sfu_store_nav"),
+        ("eth-ucy", SHARED / "eth_ucy" / "crowds_zara01.txt"),
+    ):
         obs, truth = load_paired(name, path)
         assert obs.stats["ghosts_gated"] == truth.stats["ghosts_gated"] == 0
         assert obs.stats["gate_resets"] == 0
@@ -302,8 +324,9 @@ def test_measured_positions_at_the_steps():
     gate holds back is not taken."""
     # 1 m/s along x; samples on the 0.2 s steps until 1.0 s, then off them (0.15 s before the next),
     # none in (2.0, 2.2], and a ghost at 1.3 s
-    t = torch.tensor([0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.05, 1.25, 1.3, 1.45, 1.65, 1.85, 2.25, 2.4, 2.6],
-                     dtype=torch.float64)
+    t = torch.tensor(
+        [0.0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.05, 1.25, 1.3, 1.45, 1.65, 1.85, 2.25, 2.4, 2.6], dtype=torch.float64
+    )
     xy = torch.stack([t, torch.zeros_like(t)], -1)
     xy[8] = torch.tensor([6.0, 6.0], dtype=torch.float64)  # the ghost
     st = TrackSettings(h=0.2, meas_std=0.01, accel_std=1.0, causal=True)
@@ -314,7 +337,7 @@ def test_measured_positions_at_the_steps():
     assert torch.equal(m[:6], xy[:6])  # on the steps: the samples themselves
     k = {round(float(x), 6): i for i, x in enumerate(tr.times)}
     # the step at 1.2 takes the sample at 1.05, moved 0.15 s by the causal velocity (about 1 m/s)
-    vel = (tr.states[k[1.2], 3] * torch.stack([torch.cos(tr.states[k[1.2], 2]), torch.sin(tr.states[k[1.2], 2])]))
+    vel = tr.states[k[1.2], 3] * torch.stack([torch.cos(tr.states[k[1.2], 2]), torch.sin(tr.states[k[1.2], 2])])
     torch.testing.assert_close(m[k[1.2]], xy[6] + 0.15 * vel, atol=1e-9, rtol=0)
     # 1.4: the ghost at 1.3 is held back, so the sample at 1.25 (not the ghost) is moved to 1.4
     assert float(m[k[1.4], 0]) == pytest.approx(1.4, abs=0.02) and abs(float(m[k[1.4], 1])) < 0.05

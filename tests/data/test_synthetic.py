@@ -72,8 +72,9 @@ def test_stops_at_first_arrival(batch, small_policy):
 
 def test_ball_arrival_uses_the_4d_target(small_policy):
     starts, goals = random_scenarios(8, torch.Generator().manual_seed(5))
-    out = simulate(small_policy, starts, goals, 10.0, 0.99, t_max=15.0, arrival="ball",
-                   generator=torch.Generator().manual_seed(2))
+    out = simulate(
+        small_policy, starts, goals, 10.0, 0.99, t_max=15.0, arrival="ball", generator=torch.Generator().manual_seed(2)
+    )
     loc = to_goal_frame(out.states, out.goals[:, None])
     r = loc.norm(dim=-1)
     assert out.arrived.sum() >= 4
@@ -125,17 +126,20 @@ def test_float64_follows_the_inputs(small_policy):
     assert out.states.dtype == torch.float64 and out.controls.dtype == torch.float64
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(starts=torch.tensor([[0.0, float("nan"), 0.0, 0.0]])), "NaN"),
-    (dict(goals=torch.zeros(2, 3)), "same B"),
-    (dict(starts=torch.zeros(1, 3)), "shape"),
-    (dict(h=0.1), "time step"),
-    (dict(betas=-1.0), "betas"),
-    (dict(gammas=1.5), "gammas"),
-    (dict(betas=torch.ones(3)), "betas"),
-    (dict(arrival="near"), "arrival"),
-    (dict(t_max=0.0), "t_max"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(starts=torch.tensor([[0.0, float("nan"), 0.0, 0.0]])), "NaN"),
+        (dict(goals=torch.zeros(2, 3)), "same B"),
+        (dict(starts=torch.zeros(1, 3)), "shape"),
+        (dict(h=0.1), "time step"),
+        (dict(betas=-1.0), "betas"),
+        (dict(gammas=1.5), "gammas"),
+        (dict(betas=torch.ones(3)), "betas"),
+        (dict(arrival="near"), "arrival"),
+        (dict(t_max=0.0), "t_max"),
+    ],
+)
 def test_bad_simulate_input_raises(small_policy, kwargs, match):
     args = dict(starts=torch.zeros(1, 4), goals=torch.tensor([[5.0, 0.0, 0.0]]), betas=10.0, gammas=0.99)
     args.update(kwargs)
@@ -176,8 +180,18 @@ def test_save_load_roundtrip(tmp_path, batch):
     save_synthetic(p, batch, info={"seed": 1})
     back, info = load_synthetic(p, with_info=True)
     assert info == {"seed": 1}
-    for k in ("states", "control_indices", "controls", "mask", "lengths", "arrived", "goals", "betas", "gammas",
-              "control_set"):
+    for k in (
+        "states",
+        "control_indices",
+        "controls",
+        "mask",
+        "lengths",
+        "arrived",
+        "goals",
+        "betas",
+        "gammas",
+        "control_set",
+    ):
         assert torch.equal(getattr(back, k), getattr(batch, k)), k
     assert back.h == batch.h
 

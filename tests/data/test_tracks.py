@@ -31,18 +31,30 @@ def make_track(T=5, t0=0.0, h=0.2, name="t", recording="rec", omega=0.5, a=0.25,
     if clip_every:
         cc[::clip_every, 0] = True
     sc = torch.zeros(T, dtype=torch.bool)
-    return Track(states=states, controls=u, times=t0 + h * torch.arange(T, dtype=torch.float64), h=h,
-                 heading_reliable=torch.ones(T, dtype=torch.bool),
-                 heading_std=torch.full((T,), 0.1, dtype=torch.float64),
-                 name=name, source="test", clip_counts={"omega": int(cc[:, 0].sum()), "a": 0, "v": 0},
-                 recording=recording, control_clipped=cc, speed_clipped=sc, meta={"k": 1.5})
+    return Track(
+        states=states,
+        controls=u,
+        times=t0 + h * torch.arange(T, dtype=torch.float64),
+        h=h,
+        heading_reliable=torch.ones(T, dtype=torch.bool),
+        heading_std=torch.full((T,), 0.1, dtype=torch.float64),
+        name=name,
+        source="test",
+        clip_counts={"omega": int(cc[:, 0].sum()), "a": 0, "v": 0},
+        recording=recording,
+        control_clipped=cc,
+        speed_clipped=sc,
+        meta={"k": 1.5},
+    )
 
 
 def test_track_validation():
     tr = make_track()
     assert len(tr) == 5 and math.isclose(tr.duration, 0.8)
-    kw = {k: getattr(tr, k) for k in ("states", "controls", "times", "h", "heading_reliable", "heading_std",
-                                       "name", "source")}
+    kw = {
+        k: getattr(tr, k)
+        for k in ("states", "controls", "times", "h", "heading_reliable", "heading_std", "name", "source")
+    }
     with pytest.raises(DataError, match="controls must have shape"):
         Track(**{**kw, "controls": tr.controls[:-1]})
     with pytest.raises(DataError, match="spaced by h"):
@@ -102,8 +114,7 @@ def test_split_by_time():
     assert mid_tr.clip_counts["omega"] == 2 and mid_te.clip_counts["omega"] == 1
     assert len(train[2]) == 4 and len(test[1]) == 2  # r2: 10.0 .. 10.6 | 10.8, 11.0
     # a part of one state is dropped with min_steps=2
-    tr2, te2 = split_tracks_by_time([make_track(6, t0=0.0, recording="x"), make_track(2, t0=0.2, recording="x")],
-                                    0.95)
+    tr2, te2 = split_tracks_by_time([make_track(6, t0=0.0, recording="x"), make_track(2, t0=0.2, recording="x")], 0.95)
     assert sum(len(t) for t in tr2) + sum(len(t) for t in te2) == 6 + 2 - 1
     with pytest.raises(ValueError, match="fraction"):
         split_tracks_by_time([before], 1.0)
@@ -116,11 +127,15 @@ def test_save_load_roundtrip(tmp_path):
     back = load_tracks(p)
     assert [t.name for t in back] == ["a", "b"]
     for x, y in zip(tracks, back):
-        for k in ("states", "controls", "times", "heading_reliable", "heading_std", "control_clipped",
-                  "speed_clipped"):
+        for k in ("states", "controls", "times", "heading_reliable", "heading_std", "control_clipped", "speed_clipped"):
             assert torch.equal(getattr(x, k), getattr(y, k)), k
-        assert (x.h, x.source, x.recording, x.clip_counts, x.meta) == (y.h, y.source, y.recording, y.clip_counts,
-                                                                       y.meta)
+        assert (x.h, x.source, x.recording, x.clip_counts, x.meta) == (
+            y.h,
+            y.source,
+            y.recording,
+            y.clip_counts,
+            y.meta,
+        )
 
 
 def test_load_tracks_errors(tmp_path):
@@ -171,11 +186,14 @@ def _empty(tmp_path):
 
 def test_measured_positions_are_checked_sliced_padded_and_saved(tmp_path):
     from navintent_torch.data import pad_measured
+
     tr = make_track(T=5)
     m = tr.states[:, :2] + 0.01
     m[2] = math.nan
-    kw = {k: getattr(tr, k) for k in ("states", "controls", "times", "h", "heading_reliable", "heading_std",
-                                       "name", "source")}
+    kw = {
+        k: getattr(tr, k)
+        for k in ("states", "controls", "times", "h", "heading_reliable", "heading_std", "name", "source")
+    }
     t = Track(**kw, measured=m)
     s = t.slice(1, 4)
     torch.testing.assert_close(s.measured, m[1:4], equal_nan=True, atol=0, rtol=0)

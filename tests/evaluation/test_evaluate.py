@@ -59,8 +59,28 @@ def test_literature_windows():
 
 def test_end_to_end_cli_json_fields(tmp_path, capsys):
     out = tmp_path / "ev"
-    code = main(["evaluate", "--dataset", "synthetic", "--preset", "small", "--n", "4", "--methods", "pf,bf,waca,cv",
-                 "--horizons", "0.2,0.6,1.0", "--stride", "12", "--particles", "40", "--out", str(out), "--quiet"])
+    code = main(
+        [
+            "evaluate",
+            "--dataset",
+            "synthetic",
+            "--preset",
+            "small",
+            "--n",
+            "4",
+            "--methods",
+            "pf,bf,waca,cv",
+            "--horizons",
+            "0.2,0.6,1.0",
+            "--stride",
+            "12",
+            "--particles",
+            "40",
+            "--out",
+            str(out),
+            "--quiet",
+        ]
+    )
     assert code == 0
     res = json.loads((out / "results.json").read_text())
     assert res["dataset"] == "synthetic" and res["h"] == pytest.approx(0.2) and res["n_predictions"] > 0
@@ -92,6 +112,7 @@ def test_synth_command_writes_a_file(tmp_path, capsys):
     out = tmp_path / "people.pt"
     assert main(["synth", "--preset", "small", "--n", "3", "--seed", "1", "--out", str(out), "--quiet"]) == 0
     from navintent_torch.data.synthetic import load_synthetic
+
     b = load_synthetic(out)
     assert b.states.shape[0] == 3
 
@@ -103,6 +124,7 @@ def test_nll_and_coverage_are_scored_at_t_plus_k(small_policy, monkeypatch):
     from navintent_torch.baselines.cv import CVBaseline
     from navintent_torch.evaluation import harness
     from navintent_torch.evaluation.metrics import chi2_2_quantile
+
     sigma, h, v = 0.1, 0.2, 1.0
     # CV with zero velocity error: N(z_t + k h v (cos, sin), sigma^2 I) at every horizon
     monkeypatch.setattr(harness.CVBaseline, "default", classmethod(lambda cls: CVBaseline(0.0, 0.0, sigma)))
@@ -112,8 +134,15 @@ def test_nll_and_coverage_are_scored_at_t_plus_k(small_policy, monkeypatch):
     states[..., 1] = torch.arange(B, dtype=torch.float64)[:, None]  # one line per track
     truth = states.clone()
     truth[..., :2] += sigma * torch.randn(B, T, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    data = EvalData(states, d.controls.expand(B, T - 1, 2), truth, torch.ones(B, T, dtype=torch.bool), h,
-                    [f"line{b}" for b in range(B)], "lines")
+    data = EvalData(
+        states,
+        d.controls.expand(B, T - 1, 2),
+        truth,
+        torch.ones(B, T, dtype=torch.bool),
+        h,
+        [f"line{b}" for b in range(B)],
+        "lines",
+    )
     horizons = (0.2, 0.6, 1.0)
     cfg = EvalConfig(horizons=horizons, methods=("cv",), warmup=2, stride=1)
     r = evaluate(data, small_policy, cfg, progress=False)["methods"]["cv"]
@@ -122,21 +151,22 @@ def test_nll_and_coverage_are_scored_at_t_plus_k(small_policy, monkeypatch):
         k = round(H / h)
         ts = torch.arange(2, T - k)  # scored steps with t + k inside the track
         mean = states[:, ts, :2] + torch.tensor([k * h * v, 0.0], dtype=torch.float64)
-        d2 = ((truth[:, ts + k, :2] - mean) ** 2).sum(-1) / sigma ** 2  # (B, n) squared Mahalanobis
-        expect_nll = math.log(2 * math.pi * sigma ** 2) + 0.5 * d2
+        d2 = ((truth[:, ts + k, :2] - mean) ** 2).sum(-1) / sigma**2  # (B, n) squared Mahalanobis
+        expect_nll = math.log(2 * math.pi * sigma**2) + 0.5 * d2
         key = f"{H:g}"
         assert r["n"][key] == d2.numel()
         assert r["nll"][key] == pytest.approx(float(expect_nll.mean()), abs=1e-9)
         assert r["coverage90"][key] == pytest.approx(float((d2 <= q90).double().mean()), abs=1e-6)  # float32 mean
         assert r["coverage90"][key] == pytest.approx(0.9, abs=0.035)  # ~1300 draws: 3 binomial sd
         # the closed form of the NLL's mean: log(2 pi sigma^2) + 1 (E d2 / 2 = 1)
-        assert r["nll"][key] == pytest.approx(math.log(2 * math.pi * sigma ** 2) + 1.0, abs=0.1)
+        assert r["nll"][key] == pytest.approx(math.log(2 * math.pi * sigma**2) + 1.0, abs=0.1)
 
 
 def test_a_last_step_model_needs_and_uses_the_measured_positions(small_policy):
     from dataclasses import replace
 
     from navintent_torch import FilterConfig, ForecastConfig, HumanModel
+
     d = straight_tracks(B=2, T=30)
     model = HumanModel(small_policy, FilterConfig(n_goals=6), ForecastConfig(n_particles=20, start="last_step"))
     cfg = EvalConfig(horizons=(0.2, 1.0), methods=("pf",), warmup=3, stride=7)
@@ -149,8 +179,9 @@ def test_a_last_step_model_needs_and_uses_the_measured_positions(small_policy):
     off[..., 1] += 3.0
     d2 = EvalData(off, d.controls, d.truth, d.mask, d.h, d.names, "lines", measured=d.truth[..., :2].clone())
     r = evaluate(d2, model, cfg, progress=False)["methods"]["pf"]
-    r_tracker = evaluate(d2, HumanModel(model.policy, model.config, replace(model.forecast, start="tracker")), cfg,
-                         progress=False)["methods"]["pf"]
+    r_tracker = evaluate(
+        d2, HumanModel(model.policy, model.config, replace(model.forecast, start="tracker")), cfg, progress=False
+    )["methods"]["pf"]
     assert r["fde"]["1"] < 0.5 < 2.5 < r_tracker["fde"]["1"]
     w = literature_windows(d2, 8, 12, stride=5)
     assert torch.equal(w.measured[2], d2.measured[0, 10:30])
@@ -166,6 +197,7 @@ def test_recent_xy_windows():
     from navintent_torch import ForecastConfig
     from navintent_torch.evaluation.harness import _recent_xy
     from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
+
     d = straight_tracks(B=3, T=20)
     d = EvalData(d.states, d.controls, d.truth, d.mask, d.h, d.names, "lines", measured=d.truth[..., :2].clone())
     active = torch.tensor([0, 2])
@@ -173,14 +205,16 @@ def test_recent_xy_windows():
     class _M:  # only the forecast settings are read
         def __init__(self, start):
             self.forecast = ForecastConfig(start=start)
+
     n = DEFAULT_NOISE_BANK.window
     assert _recent_xy(d, _M("tracker"), active, 5) is None
     assert torch.equal(_recent_xy(d, _M("last_step"), active, 5), d.measured[active, 4:6])
     assert torch.equal(_recent_xy(d, _M("last_step"), active, 0), d.measured[active, :1].expand(-1, 2, -1))
-    assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 12), d.measured[active, 13 - n:13])
+    assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 12), d.measured[active, 13 - n : 13])
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 2), d.measured[active, :3])  # fewer at the start
     assert torch.equal(_recent_xy(d, _M("noise_bank"), active, 0), d.measured[active, :1])
     from dataclasses import replace
+
     m4 = _M("noise_bank")  # the model's own bank window
     m4.forecast = ForecastConfig(start="noise_bank", noise_bank=replace(DEFAULT_NOISE_BANK, window=4))
     assert torch.equal(_recent_xy(d, m4, active, 12), d.measured[active, 9:13])
@@ -192,6 +226,7 @@ def test_the_training_goals_are_the_filters_scene_prior(small_policy, monkeypatc
     (for re-draws and goal moves); with the rings, none."""
     from navintent_torch import FilterConfig, ForecastConfig, HumanModel
     from navintent_torch.evaluation import harness
+
     seen = []
     orig = HumanModel.update
 

@@ -16,8 +16,15 @@ def lines(h, B=2, T=40):
     s = torch.zeros(B, T, 4, dtype=torch.float64)
     s[..., 0] = t
     s[..., 3] = 1.0
-    return EvalData(s, torch.zeros(B, T - 1, 2, dtype=torch.float64), s.clone(), torch.ones(B, T, dtype=torch.bool), h,
-                    [f"l{b}" for b in range(B)], "lines")
+    return EvalData(
+        s,
+        torch.zeros(B, T - 1, 2, dtype=torch.float64),
+        s.clone(),
+        torch.ones(B, T, dtype=torch.bool),
+        h,
+        [f"l{b}" for b in range(B)],
+        "lines",
+    )
 
 
 def test_horizon_steps_are_whole_numbers_or_an_error():
@@ -60,18 +67,29 @@ def test_evaluate_scores_the_horizons_it_says(small_policy):
     # the default horizons at h = 0.4 s: five distinct step counts, labelled by what is scored
     from navintent_torch.model.policy import BoltzmannPolicy
     from navintent_torch.model.value import QFunction
+
     pol4 = BoltzmannPolicy(QFunction(small_policy.q.table, h=0.4))
     res = evaluate(lines(0.4), pol4, EvalConfig(methods=("cv",), warmup=2, stride=4), progress=False)
     assert res["horizon_steps"] == {"0.4": 1, "0.8": 2, "1.2": 3, "2.4": 6, "4.8": 12}
     assert list(res["methods"]["cv"]["fde"]) == res["horizons"]
 
 
-@pytest.mark.parametrize("kw,match", [
-    (dict(batch_size=0), "batch_size"), (dict(batch_size=2.5), "batch_size"), (dict(methods=("pf", "pf")), "twice|once"),
-    (dict(methods=()), "methods"), (dict(horizons=(0.2, math.nan)), "horizons"), (dict(horizons=(0.2, 0.2)), "twice"),
-    (dict(horizons=()), "horizons"), (dict(n_particles=0), "n_particles"), (dict(stride=0), "stride"),
-    (dict(warmup=-1), "warmup"), (dict(heatmap_horizons=(math.inf,)), "heatmap_horizons"),
-])
+@pytest.mark.parametrize(
+    "kw,match",
+    [
+        (dict(batch_size=0), "batch_size"),
+        (dict(batch_size=2.5), "batch_size"),
+        (dict(methods=("pf", "pf")), "twice|once"),
+        (dict(methods=()), "methods"),
+        (dict(horizons=(0.2, math.nan)), "horizons"),
+        (dict(horizons=(0.2, 0.2)), "twice"),
+        (dict(horizons=()), "horizons"),
+        (dict(n_particles=0), "n_particles"),
+        (dict(stride=0), "stride"),
+        (dict(warmup=-1), "warmup"),
+        (dict(heatmap_horizons=(math.inf,)), "heatmap_horizons"),
+    ],
+)
 def test_eval_config_refuses_bad_settings(kw, match):
     with pytest.raises(ValueError, match=match):
         EvalConfig(**kw)
@@ -83,6 +101,7 @@ def test_heatmap_panel_titles_do_not_overlap(tmp_path):
     from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: F401 - the renderer below
 
     import navintent_torch.utils.plotting as plotting
+
     figs = []
     real = plotting.save_figure
 
@@ -92,9 +111,16 @@ def test_heatmap_panel_titles_do_not_overlap(tmp_path):
 
     g = torch.Generator().manual_seed(0)
     obs = torch.cumsum(torch.rand(12, 2, generator=g), 0)
-    item = {"name": "vicon_hat_3_hat_3_translation.csv:seg001@test", "t": 25, "h": 0.2,
-            "particles": {0.6: obs[-1] + torch.randn(50, 2, generator=g), 1.6: obs[-1] + torch.randn(50, 2, generator=g)},
-            "goals": torch.zeros(4, 3), "goal_w": torch.ones(4), "observed": obs, "future": obs[-1] + obs[:5] * 0.1}
+    item = {
+        "name": "vicon_hat_3_hat_3_translation.csv:seg001@test",
+        "t": 25,
+        "h": 0.2,
+        "particles": {0.6: obs[-1] + torch.randn(50, 2, generator=g), 1.6: obs[-1] + torch.randn(50, 2, generator=g)},
+        "goals": torch.zeros(4, 3),
+        "goal_w": torch.ones(4),
+        "observed": obs,
+        "future": obs[-1] + obs[:5] * 0.1,
+    }
     plotting.save_figure = keep
     try:
         paths = _draw_heatmaps([item], tmp_path, "sfu-store-nav")
@@ -109,5 +135,6 @@ def test_heatmap_panel_titles_do_not_overlap(tmp_path):
     sup = fig._suptitle.get_window_extent(r)
     W = fig.bbox.width
     assert 0 <= sup.x0 and sup.x1 <= W and all(0 <= b.x0 and b.x1 <= W for b in boxes)
-    assert "seg001@test" in fig._suptitle.get_text() and all(ax.get_title().endswith("s ahead")
-                                                             for ax in fig.axes if ax.get_title())
+    assert "seg001@test" in fig._suptitle.get_text() and all(
+        ax.get_title().endswith("s ahead") for ax in fig.axes if ax.get_title()
+    )

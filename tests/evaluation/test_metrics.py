@@ -40,8 +40,9 @@ def grid_2x2():
 
 
 def test_displacement_ade_fde_by_hand():
-    assert_close(displacement_error(torch.tensor([[0.0, 0.0], [1.0, 1.0]]), torch.tensor([[3.0, 4.0], [1.0, 1.0]])),
-                 [5.0, 0.0])
+    assert_close(
+        displacement_error(torch.tensor([[0.0, 0.0], [1.0, 1.0]]), torch.tensor([[3.0, 4.0], [1.0, 1.0]])), [5.0, 0.0]
+    )
     pred = torch.zeros(2, 2, 2, dtype=D)
     true = torch.tensor([[[1.0, 0.0], [0.0, 2.0]], [[3.0, 0.0], [0.0, -4.0]]], dtype=D)
     assert_close(ade(pred, true), 2.5)
@@ -116,10 +117,15 @@ def test_gaussian_rejects_bad_covariance():
 
 def test_grid_nll_and_coverage_by_hand():
     g = grid_2x2()
-    pts = torch.tensor([[1.2, 1.5],    # cell (1, 1): p = 0.4
-                        [0.9, -0.7],   # cell (1, 0): p = 0.3
-                        [-0.4, 2.9],   # cell (0, 1): p = 0.2
-                        [0.1, 0.2]], dtype=D)  # cell (0, 0): p = 0.1
+    pts = torch.tensor(
+        [
+            [1.2, 1.5],  # cell (1, 1): p = 0.4
+            [0.9, -0.7],  # cell (1, 0): p = 0.3
+            [-0.4, 2.9],  # cell (0, 1): p = 0.2
+            [0.1, 0.2],
+        ],
+        dtype=D,
+    )  # cell (0, 0): p = 0.1
     gb = GridPrediction(g.log_p.expand(4, 2, 2), g.x, g.y)
     assert_close(nll(gb, pts), [-math.log(0.4 / 2), -math.log(0.3 / 2), -math.log(0.2 / 2), -math.log(0.1 / 2)])
     # level 0.65: cells 0.4, 0.3 (mass 0.7) make the HDR
@@ -138,7 +144,7 @@ def test_grid_floor_outside_and_in_empty_cells_by_hand():
     vx = 0.7 * 0.3 + 1.0 / 12
     vy = 0.6 * 0.4 * 4.0 + 4.0 / 12
     cxy = 0.4 * 1.0 * 2.0 - mx * my
-    s2 = 0.5 ** 2
+    s2 = 0.5**2
     a, c, b = vx + s2, vy + s2, cxy
     det = a * c - b * b
     dx, dy = 5.0 - mx, 5.0 - my
@@ -159,8 +165,10 @@ def test_grid_validates():
     with pytest.raises(ValueError, match="normalized"):
         nll(GridPrediction(g.log_p + 1.0, g.x, g.y), torch.zeros(1, 2, dtype=D))
     with pytest.raises(ValueError, match="uniformly"):
-        nll(GridPrediction(torch.full((1, 3, 2), -math.log(6), dtype=D), torch.tensor([0.0, 1.0, 3.0]), g.y),
-            torch.zeros(1, 2, dtype=D))
+        nll(
+            GridPrediction(torch.full((1, 3, 2), -math.log(6), dtype=D), torch.tensor([0.0, 1.0, 3.0]), g.y),
+            torch.zeros(1, 2, dtype=D),
+        )
 
 
 # ----------------------------------------------------------------- particles
@@ -171,7 +179,7 @@ def test_single_particle_kde_by_hand():
     h = 0.05
     assert_close(kde_bandwidth(pp), (h * h) * torch.eye(2, dtype=D)[None], atol=1e-15)
     x = torch.tensor([[1.03, 2.04]], dtype=D)
-    expect = math.log(2 * math.pi * h * h) + 0.5 * (0.03 ** 2 + 0.04 ** 2) / h ** 2
+    expect = math.log(2 * math.pi * h * h) + 0.5 * (0.03**2 + 0.04**2) / h**2
     assert_close(nll(pp, x), [expect], atol=1e-10)
     # its 90% HDR is the disc of radius h sqrt(-2 ln 0.1) = 2.146 h
     pts = torch.tensor([[1.0 + 1.9 * h, 2.0], [1.0, 2.0 - 2.4 * h]], dtype=D)
@@ -181,15 +189,15 @@ def test_single_particle_kde_by_hand():
 
 def test_two_weighted_particles_bandwidth_and_nll_by_hand():
     pp = particles([[0.0, 0.0], [2.0, 0.0]], [0.25, 0.75])
-    n_eff = 1.0 / (0.25 ** 2 + 0.75 ** 2)  # 1.6
-    var_x = 0.25 * 1.5 ** 2 + 0.75 * 0.5 ** 2  # 0.75, weighted variance about the mean 1.5
+    n_eff = 1.0 / (0.25**2 + 0.75**2)  # 1.6
+    var_x = 0.25 * 1.5**2 + 0.75 * 0.5**2  # 0.75, weighted variance about the mean 1.5
     hx2 = n_eff ** (-1 / 3) * var_x
-    hy2 = 0.05 ** 2  # the y spread is 0: floored
+    hy2 = 0.05**2  # the y spread is 0: floored
     assert_close(kde_bandwidth(pp), [[[hx2, 0.0], [0.0, hy2]]], atol=1e-14)
     x, y = 1.0, 0.1
 
     def comp(cx):
-        return math.exp(-0.5 * ((x - cx) ** 2 / hx2 + y ** 2 / hy2)) / (2 * math.pi * math.sqrt(hx2 * hy2))
+        return math.exp(-0.5 * ((x - cx) ** 2 / hx2 + y**2 / hy2)) / (2 * math.pi * math.sqrt(hx2 * hy2))
 
     expect = -math.log(0.25 * comp(0.0) + 0.75 * comp(2.0))
     assert_close(nll(pp, torch.tensor([[x, y]], dtype=D)), [expect], rtol=1e-10)

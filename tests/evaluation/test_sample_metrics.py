@@ -92,7 +92,7 @@ def test_kde_nll_of_a_window_does_not_depend_on_its_batch():
     s = _samples(B=5, S=100, K=3, seed=7)
     t = s[:, 3] + 0.2
     all_, _ = kde_nll(s, t, block=2)
-    one = torch.cat([kde_nll(s[b:b + 1], t[b:b + 1])[0] for b in range(5)])
+    one = torch.cat([kde_nll(s[b : b + 1], t[b : b + 1])[0] for b in range(5)])
     assert torch.equal(all_, one)
 
 
@@ -147,6 +147,7 @@ def test_inputs_checked():
 
 def test_kde_nll_per_step_values_average_to_the_nll():
     from navintent_torch.evaluation.sample_metrics import kde_nll
+
     g = torch.Generator().manual_seed(4)
     samples = torch.randn(3, 400, 5, 2, generator=g, dtype=torch.float64)
     truth = torch.randn(3, 5, 2, generator=g, dtype=torch.float64)

@@ -29,8 +29,9 @@ def policy64(small_table):
 @pytest.fixture(scope="module")
 def data(small_policy):
     # near goals, so that some arrive and the lengths differ
-    return make_dataset(6, seed=12, fixed=(10.0, 0.99), policy=small_policy, t_max=6.0, region=4.0,
-                        min_goal_distance=1.5)
+    return make_dataset(
+        6, seed=12, fixed=(10.0, 0.99), policy=small_policy, t_max=6.0, region=4.0, min_goal_distance=1.5
+    )
 
 
 def lse(log_w):
@@ -42,8 +43,10 @@ def test_one_update_matches_hand_computed_posterior(policy64):
     cfg = FilterConfig(**STILL, gamma_prior=(0.3, 0.7))
     filt = IntentFilter(policy64, cfg)
     z = torch.tensor([[0.0, 0.0, 0.2, 1.0], [3.0, 1.0, -2.0, 0.4]], dtype=torch.float64)
-    cands = torch.tensor([[[4.0, 1.0, 0.0], [-2.0, 3.0, 1.0], [0.5, -4.0, 2.0]],
-                          [[6.0, 1.0, 0.5], [3.0, -3.0, -1.0], [0.0, 0.0, 3.0]]], dtype=torch.float64)
+    cands = torch.tensor(
+        [[[4.0, 1.0, 0.0], [-2.0, 3.0, 1.0], [0.5, -4.0, 2.0]], [[6.0, 1.0, 0.5], [3.0, -3.0, -1.0], [0.0, 0.0, 3.0]]],
+        dtype=torch.float64,
+    )
     bel = filt.init(z, goal_candidates=cands)
     u = torch.tensor([17, 3])
     new = filt.update(bel, z, u)
@@ -68,18 +71,23 @@ def test_bayes_step_matches_hand_computation_on_each_path(policy64, path, contin
     the posterior ``w_h P(u | h) / sum``, the predictive ``sum_h w_h P(u | h)`` before the update and
     the ESS of the posterior's goal marginal; continuous controls mix the four corners' probabilities."""
     from navintent_torch.inference import fused_step
+
     cfg = FilterConfig(**STILL, betas=(0.1, 10.0), gammas=(0.9, 0.99), gamma_prior=(0.3, 0.7))
     filt = IntentFilter(policy64, cfg)
     z = torch.tensor([[0.0, 0.0, 0.2, 1.0], [3.0, 1.0, -2.0, 0.4]], dtype=torch.float64)
-    cands = torch.tensor([[[4.0, 1.0, 0.0], [-2.0, 3.0, 1.0], [0.5, -4.0, 2.0]],
-                          [[6.0, 1.0, 0.5], [3.0, -3.0, -1.0], [0.0, 0.0, 3.0]]], dtype=torch.float64)
+    cands = torch.tensor(
+        [[[4.0, 1.0, 0.0], [-2.0, 3.0, 1.0], [0.5, -4.0, 2.0]], [[6.0, 1.0, 0.5], [3.0, -3.0, -1.0], [0.0, 0.0, 3.0]]],
+        dtype=torch.float64,
+    )
     bel = filt.init(z, goal_candidates=cands)
     g = torch.Generator().manual_seed(7)
-    bel.log_w = torch.log_softmax((bel.log_w + torch.randn(bel.log_w.shape, generator=g, dtype=torch.float64))
-                                  .reshape(2, -1), -1).reshape(bel.log_w.shape)  # uneven prior
+    bel.log_w = torch.log_softmax(
+        (bel.log_w + torch.randn(bel.log_w.shape, generator=g, dtype=torch.float64)).reshape(2, -1), -1
+    ).reshape(bel.log_w.shape)  # uneven prior
     u = torch.tensor([[0.3, -0.2], [-1.2, 0.75]], dtype=torch.float64) if continuous else torch.tensor([17, 3])
-    idx, wts = filt._control_weights(filt._check_controls(u, 2, torch.ones(2, dtype=torch.bool), "cpu",
-                                                          torch.float64), torch.float64)
+    idx, wts = filt._control_weights(
+        filt._check_controls(u, 2, torch.ones(2, dtype=torch.bool), "cpu", torch.float64), torch.float64
+    )
     with torch.no_grad():
         if path == "tensor":
             got = filt._terms(bel, z, bel.betas, idx, wts)
@@ -104,7 +112,7 @@ def test_bayes_step_matches_hand_computation_on_each_path(policy64, path, contin
     assert_close(log_w, expect, atol=1e-10, rtol=0)
     assert_close(pbar, mix, atol=1e-12, rtol=1e-10)
     m = expect.exp().sum((2, 3))
-    assert_close(ess, 1.0 / (m ** 2).sum(-1), atol=0, rtol=1e-10)
+    assert_close(ess, 1.0 / (m**2).sum(-1), atol=0, rtol=1e-10)
 
 
 def test_zeta_is_the_predictive_ratio(policy64):
@@ -154,8 +162,9 @@ def test_masked_out_trajectories_are_unchanged(small_policy):
 
 def test_beliefs_stay_normalized_through_walks_resampling_and_redraws(small_policy, data):
     for cfg in (FilterConfig(), FilterConfig(zeta_threshold=0.3, ess_fraction=0.9)):
-        run = run_filter(small_policy, data.states, data.controls, data.state_mask, cfg, generator=3,
-                         record_beliefs=True)
+        run = run_filter(
+            small_policy, data.states, data.controls, data.state_mask, cfg, generator=3, record_beliefs=True
+        )
         assert len(run.beliefs) == data.num_steps + 1
         for bel in run.beliefs:
             assert_close(lse(bel.log_w), 0.0, atol=2e-5)
@@ -181,15 +190,19 @@ def test_bilinear_control_likelihood():
     logp = torch.log_softmax(torch.randn(4, 3, 35, generator=g, dtype=torch.float64), -1)
     p = logp.exp()
     k = lambda i, j: i * 5 + j  # noqa: E731
-    u = torch.tensor([[0.5, -0.5],       # exactly control (4, 1)
-                      [0.75, -0.5],      # omega midpoint between bins 4 and 5
-                      [-1.25, 0.25],     # midpoint on both axes: bins (0..1) x (2..3)
-                      [1.5 + 5e-4, -1.0 - 5e-4]], dtype=torch.float64)  # clipped to (6, 0)
+    u = torch.tensor(
+        [
+            [0.5, -0.5],  # exactly control (4, 1)
+            [0.75, -0.5],  # omega midpoint between bins 4 and 5
+            [-1.25, 0.25],  # midpoint on both axes: bins (0..1) x (2..3)
+            [1.5 + 5e-4, -1.0 - 5e-4],
+        ],
+        dtype=torch.float64,
+    )  # clipped to (6, 0)
     ll = control_log_likelihood(logp, u, w, a, tolerance=1e-3).exp()
     assert_close(ll[0], p[0, :, k(4, 1)], atol=1e-15, rtol=0)
     assert_close(ll[1], 0.5 * (p[1, :, k(4, 1)] + p[1, :, k(5, 1)]), atol=1e-14)
-    assert_close(ll[2], 0.25 * (p[2, :, k(0, 2)] + p[2, :, k(0, 3)] + p[2, :, k(1, 2)] + p[2, :, k(1, 3)]),
-                 atol=1e-14)
+    assert_close(ll[2], 0.25 * (p[2, :, k(0, 2)] + p[2, :, k(0, 3)] + p[2, :, k(1, 2)] + p[2, :, k(1, 3)]), atol=1e-14)
     assert_close(ll[3], p[3, :, k(6, 0)], atol=1e-14)
     # general point: weights from the fractional positions, summing to 1
     idx, wts = interpolation_weights(torch.tensor([[0.1, 0.8]], dtype=torch.float64), w, a)
@@ -203,8 +216,7 @@ def test_bilinear_control_likelihood():
 
 def test_exact_bin_control_equals_its_index(small_policy, data):
     a = run_filter(small_policy, data.states, data.controls, data.state_mask, FilterConfig(**STILL), generator=0)
-    b = run_filter(small_policy, data.states, data.control_indices, data.state_mask, FilterConfig(**STILL),
-                   generator=0)
+    b = run_filter(small_policy, data.states, data.control_indices, data.state_mask, FilterConfig(**STILL), generator=0)
     assert_close(a.belief.log_w, b.belief.log_w, atol=1e-6, rtol=0)
 
 
@@ -232,16 +244,23 @@ def test_concentrates_on_beta_01(small_policy):
 
 
 # -- batching, masks, randomness -----------------------------------------------------------------
-@pytest.mark.parametrize("cfg", [FilterConfig(), FilterConfig(zeta_threshold=0.3, ess_fraction=0.9)],
-                         ids=["default", "redraws"])
+@pytest.mark.parametrize(
+    "cfg", [FilterConfig(), FilterConfig(zeta_threshold=0.3, ess_fraction=0.9)], ids=["default", "redraws"]
+)
 def test_batch_equals_single_runs(small_policy, data, cfg):
     rng = TrajectoryRNG.from_seed(5, len(data))
     run = run_filter(small_policy, data.states, data.controls, data.lengths + 1, cfg, generator=rng)
     assert len(set(data.lengths.tolist())) > 1  # different lengths in the batch
     for b in range(len(data)):
         n = int(data.lengths[b]) + 1
-        one = run_filter(small_policy, data.states[b:b + 1, :n], data.controls[b:b + 1, :n - 1], None, cfg,
-                         generator=TrajectoryRNG.from_seed(5, len(data)).index([b]))
+        one = run_filter(
+            small_policy,
+            data.states[b : b + 1, :n],
+            data.controls[b : b + 1, : n - 1],
+            None,
+            cfg,
+            generator=TrajectoryRNG.from_seed(5, len(data)).index([b]),
+        )
         assert_close(run.belief.goals[b], one.belief.goals[0], atol=1e-5, rtol=0)
         assert_close(run.belief.log_w[b], one.belief.log_w[0], atol=1e-4, rtol=0)
         assert run.belief.redraws[b] == one.belief.redraws[0]
@@ -254,8 +273,14 @@ def test_batch_equals_single_runs(small_policy, data, cfg):
 
 def test_int_seed_means_per_trajectory_streams(small_policy, data):
     a = run_filter(small_policy, data.states, data.controls, data.state_mask, generator=9, record=False)
-    b = run_filter(small_policy, data.states, data.controls, data.state_mask,
-                   generator=TrajectoryRNG.from_seed(9, len(data)), record=False)
+    b = run_filter(
+        small_policy,
+        data.states,
+        data.controls,
+        data.state_mask,
+        generator=TrajectoryRNG.from_seed(9, len(data)),
+        record=False,
+    )
     c = run_filter(small_policy, data.states, data.controls, data.state_mask, generator=10, record=False)
     assert torch.equal(a.belief.goals, b.belief.goals)
     assert not torch.equal(a.belief.goals, c.belief.goals)
@@ -274,14 +299,23 @@ def test_bool_mask_and_lengths_agree_and_padding_may_be_nan(small_policy, data):
 
 
 def test_torch_generator_is_reproducible(small_policy, data):
-    runs = [run_filter(small_policy, data.states, data.control_indices, data.state_mask,
-                       generator=torch.Generator().manual_seed(s), record=False) for s in (1, 1, 2)]
+    runs = [
+        run_filter(
+            small_policy,
+            data.states,
+            data.control_indices,
+            data.state_mask,
+            generator=torch.Generator().manual_seed(s),
+            record=False,
+        )
+        for s in (1, 1, 2)
+    ]
     assert torch.equal(runs[0].belief.goals, runs[1].belief.goals)
     assert not torch.equal(runs[0].belief.goals, runs[2].belief.goals)
 
 
 def test_trajectory_rng_streams():
-    rng = TrajectoryRNG(torch.tensor([0, 1, 2 ** 62, -5]))
+    rng = TrajectoryRNG(torch.tensor([0, 1, 2**62, -5]))
     u = rng.rand((20000,), torch.float64)
     assert u.shape == (4, 20000) and (u > 0).all() and (u < 1).all()
     assert_close(u.mean(1), 0.5, atol=0.01)
@@ -291,9 +325,9 @@ def test_trajectory_rng_streams():
     assert_close(n.std(1), 1.0, atol=0.03)
     assert rng.counter == 2
     # a sub-batch reproduces its rows, draws differ between rows and between calls
-    again = TrajectoryRNG(torch.tensor([0, 1, 2 ** 62, -5]))
+    again = TrajectoryRNG(torch.tensor([0, 1, 2**62, -5]))
     first = again.rand((5,))
-    sub = TrajectoryRNG(torch.tensor([2 ** 62])).rand((5,))
+    sub = TrajectoryRNG(torch.tensor([2**62])).rand((5,))
     assert torch.equal(first[2], sub[0])
     assert not torch.equal(first[0], first[1])
     assert not torch.equal(first, again.rand((5,)))
@@ -314,8 +348,7 @@ def test_redraw_set_geometry():
     S = redraw_set(z, radii=(1.0, 2.0, 4.0), bearings=8)
     assert S.shape == (1, 24, 3)
     d = S[0, :, :2] - z[0, :2]
-    assert_close(d.norm(dim=-1), torch.tensor([1.0] * 8 + [2.0] * 8 + [4.0] * 8, dtype=torch.float64),
-                 atol=1e-12)
+    assert_close(d.norm(dim=-1), torch.tensor([1.0] * 8 + [2.0] * 8 + [4.0] * 8, dtype=torch.float64), atol=1e-12)
     bearing = torch.atan2(d[:, 1], d[:, 0])
     assert_close(wrap_angle(S[0, :, 2] - bearing), 0.0, atol=1e-12)  # headings point away from the person
     assert_close(S[0, 0], [1.0 + math.cos(0.5), -2.0 + math.sin(0.5), 0.5], atol=1e-12)  # straight ahead
@@ -354,8 +387,14 @@ def test_no_api_for_the_true_goal(small_policy):
 
 
 def test_redraw_replaces_particles_and_resets_weights(small_policy):
-    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=0.0, zeta_smoothing=1.0,
-                       redraw_jitter=(0.0, 0.0, 0.0), ess_fraction=0.0, n_goals=30)
+    cfg = FilterConfig(
+        walk_sigma=(0.0, 0.0, 0.0),
+        zeta_threshold=0.0,
+        zeta_smoothing=1.0,
+        redraw_jitter=(0.0, 0.0, 0.0),
+        ess_fraction=0.0,
+        n_goals=30,
+    )
     filt = IntentFilter(small_policy, cfg)
     z = torch.tensor([[0.0, 0.0, 0.0, 1.0], [2.0, 1.0, 2.0, 0.5]])
     cands = torch.tensor([[5.0, 5.0, 0.0]]).expand(30, 3).clone()
@@ -406,10 +445,14 @@ def test_resample_belief_keeps_conditionals_and_marginals_in_expectation():
     log_w = torch.randn(1, G, 2, 2, generator=g, dtype=torch.float64) * 2
     log_w = log_w - torch.logsumexp(log_w, dim=(1, 2, 3), keepdim=True)
     n = 3000
-    bel = Belief(goals=torch.randn(1, G, 3, generator=g, dtype=torch.float64).expand(n, G, 3),
-                 log_w=log_w.expand(n, G, 2, 2), betas=torch.tensor([0.1, 10.0], dtype=torch.float64),
-                 gammas=torch.tensor([0.9, 0.99], dtype=torch.float64),
-                 zeta=torch.zeros(n, dtype=torch.float64), redraws=torch.zeros(n, dtype=torch.int64))
+    bel = Belief(
+        goals=torch.randn(1, G, 3, generator=g, dtype=torch.float64).expand(n, G, 3),
+        log_w=log_w.expand(n, G, 2, 2),
+        betas=torch.tensor([0.1, 10.0], dtype=torch.float64),
+        gammas=torch.tensor([0.9, 0.99], dtype=torch.float64),
+        zeta=torch.zeros(n, dtype=torch.float64),
+        redraws=torch.zeros(n, dtype=torch.int64),
+    )
     u = torch.rand(n, generator=g, dtype=torch.float64)
     res = resample_belief(bel, u)
     assert_close(res.goal_marginal(), 1.0 / G, atol=1e-12)
@@ -428,7 +471,7 @@ def _goal_marginal_with_ess(G, ess):
     p = (-b + math.sqrt(b * b - 4 * a * c)) / (2 * a)
     m = torch.full((G,), (1.0 - p) / (G - 1), dtype=torch.float64)
     m[0] = p
-    assert abs(1.0 / float((m ** 2).sum()) - ess) < 1e-9 * ess
+    assert abs(1.0 / float((m**2).sum()) - ess) < 1e-9 * ess
     return m
 
 
@@ -438,8 +481,7 @@ def test_resampling_trigger_at_the_ess_threshold(policy64):
     marginal becomes uniform, each particle carries its source's goal and conditional over
     (beta, gamma), the counter goes up); above, the belief is left as it was."""
     G, frac = 8, 0.5
-    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=math.inf, ess_fraction=frac,
-                       betas=(0.0, 0.0))
+    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), zeta_threshold=math.inf, ess_fraction=frac, betas=(0.0, 0.0))
     filt = IntentFilter(policy64, cfg)
     z = torch.tensor([[0.0, 0.0, 0.3, 1.0], [1.0, -1.0, 2.0, 0.5]], dtype=torch.float64)
     gen = torch.Generator().manual_seed(4)
@@ -447,11 +489,17 @@ def test_resampling_trigger_at_the_ess_threshold(policy64):
     bel = filt.init(z, goal_candidates=cands)
     cond = torch.log_softmax(torch.randn(2, G, 4, generator=gen, dtype=torch.float64) * 2, -1).reshape(2, G, 2, 2)
     target = frac * G
-    marg = torch.stack([_goal_marginal_with_ess(G, target * (1 - 1e-6)), _goal_marginal_with_ess(G, target * (1 + 1e-6))])
+    marg = torch.stack(
+        [_goal_marginal_with_ess(G, target * (1 - 1e-6)), _goal_marginal_with_ess(G, target * (1 + 1e-6))]
+    )
     marg = marg[:, torch.randperm(G, generator=gen)]  # the heavy particle anywhere
     bel.log_w = marg.log()[..., None, None] + cond
-    assert_close(effective_sample_size(torch.logsumexp(bel.log_w, dim=(2, 3))),
-                 [target * (1 - 1e-6), target * (1 + 1e-6)], rtol=1e-10, atol=0)
+    assert_close(
+        effective_sample_size(torch.logsumexp(bel.log_w, dim=(2, 3))),
+        [target * (1 - 1e-6), target * (1 + 1e-6)],
+        rtol=1e-10,
+        atol=0,
+    )
     for seed in range(3):
         new = filt.update(bel, z, torch.tensor([3, 30]), generator=torch.Generator().manual_seed(seed))
         # below the threshold: resampled
@@ -462,7 +510,7 @@ def test_resampling_trigger_at_the_ess_threshold(policy64):
         new_cond = new.log_w[0] - torch.logsumexp(new.log_w[0], dim=(1, 2), keepdim=True)
         assert_close(new_cond, cond[0, src], atol=1e-12, rtol=0)
         counts = torch.bincount(src, minlength=G).double()  # systematic: floor or ceil of G m
-        assert bool(((counts >= torch.floor(G * marg[0]) ) & (counts <= torch.ceil(G * marg[0]))).all())
+        assert bool(((counts >= torch.floor(G * marg[0])) & (counts <= torch.ceil(G * marg[0]))).all())
         # above it: untouched
         assert torch.equal(new.goals[1], bel.goals[1])
         assert_close(new.log_w[1], bel.log_w[1], atol=1e-12, rtol=0)
@@ -472,8 +520,9 @@ def test_a_run_reports_its_resamplings(small_policy, data):
     """``FilterRun.resamples`` counts the resamplings per trajectory: it rises by one exactly at the
     steps after which the goal marginal is uniform without a re-draw (a resampling makes it so,
     and otherwise the posterior is uneven), and the belief carries the final count."""
-    run = run_filter(small_policy, data.states, data.controls, data.state_mask, FilterConfig(), generator=3,
-                     record_beliefs=True)
+    run = run_filter(
+        small_policy, data.states, data.controls, data.state_mask, FilterConfig(), generator=3, record_beliefs=True
+    )
     B, T = data.states.shape[:2]
     assert run.resamples.shape == (B, T) and run.resamples.dtype == torch.int64
     assert torch.equal(run.resamples[:, -1], run.belief.resamples)
@@ -491,16 +540,19 @@ def test_a_run_reports_its_resamplings(small_policy, data):
 
 
 # -- bad input -----------------------------------------------------------------------------
-@pytest.mark.parametrize("change,match", [
-    ("nan_state", "NaN"),
-    ("state_dim", "states must be"),
-    ("control_len", "controls must be"),
-    ("control_batch", "batch size"),
-    ("control_bounds", "outside the control bounds"),
-    ("bad_index", "outside \\[0, 35\\)"),
-    ("mask_shape", "mask must be"),
-    ("zero_length", "lengths"),
-])
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        ("nan_state", "NaN"),
+        ("state_dim", "states must be"),
+        ("control_len", "controls must be"),
+        ("control_batch", "batch size"),
+        ("control_bounds", "outside the control bounds"),
+        ("bad_index", "outside \\[0, 35\\)"),
+        ("mask_shape", "mask must be"),
+        ("zero_length", "lengths"),
+    ],
+)
 def test_bad_run_input_raises(small_policy, data, change, match):
     states, controls, mask = data.states.clone(), data.controls.clone(), data.state_mask
     if change == "nan_state":
@@ -540,12 +592,19 @@ def test_bad_update_input_raises(small_policy):
         filt.init(z, goal_candidates=torch.zeros(3, 2, 3))
 
 
-@pytest.mark.parametrize("kwargs,match", [
-    (dict(n_goals=0), "n_goals"), (dict(betas=(-1.0,)), "betas"), (dict(gammas=(0.0,)), "gammas"),
-    (dict(beta_prior=(1.0,)), "beta_prior"), (dict(walk_sigma=(0.1, 0.1)), "walk_sigma"),
-    (dict(zeta_smoothing=0.0), "zeta_smoothing"), (dict(ess_fraction=1.5), "ess_fraction"),
-    (dict(redraw_radii=()), "redraw_radii"),
-])
+@pytest.mark.parametrize(
+    "kwargs,match",
+    [
+        (dict(n_goals=0), "n_goals"),
+        (dict(betas=(-1.0,)), "betas"),
+        (dict(gammas=(0.0,)), "gammas"),
+        (dict(beta_prior=(1.0,)), "beta_prior"),
+        (dict(walk_sigma=(0.1, 0.1)), "walk_sigma"),
+        (dict(zeta_smoothing=0.0), "zeta_smoothing"),
+        (dict(ess_fraction=1.5), "ess_fraction"),
+        (dict(redraw_radii=()), "redraw_radii"),
+    ],
+)
 def test_bad_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
         FilterConfig(**kwargs)
@@ -555,8 +614,9 @@ def test_trajectory_rng_is_splitmix64():
     """Known answers: SplitMix64's first output for seed 1234567 (the reference implementation's
     6457827717110365317), and the tensor mixer against the Python-int one on edge values."""
     from navintent_torch.inference.rng import _GOLDEN, _mix64, _mix64_int, _signed64
+
     assert _mix64_int(1234567 + _GOLDEN) == 6457827717110365317
-    xs = [0, 1, -1, 2 ** 62, 2 ** 63 - 1, -2 ** 63, 123456789123, -987654321]
+    xs = [0, 1, -1, 2**62, 2**63 - 1, -(2**63), 123456789123, -987654321]
     assert _mix64(torch.tensor(xs, dtype=torch.int64)).tolist() == [_signed64(_mix64_int(x)) for x in xs]
     # the element stream of a draw is SplitMix64's sequence from the draw's key
     rng = TrajectoryRNG(torch.tensor([42]))
@@ -572,6 +632,7 @@ def test_trajectory_rng_is_splitmix64():
 
 def test_trajectory_rng_normals_pass_a_ks_test():
     from scipy import stats
+
     z = TrajectoryRNG.from_seed(11, 2).randn((20001,), torch.float64)
     assert z.shape == (2, 20001)
     for row in z:
@@ -588,8 +649,9 @@ def test_trajectory_rng_edge_cases():
 
 # -- bad input: empty batches and settings ---------------------------------------------------------------------
 def test_an_empty_batch_runs_and_returns_empty_results(small_policy):
-    run = run_filter(small_policy, torch.zeros(0, 6, 4), torch.zeros(0, 5, 2), config=FilterConfig(n_goals=8),
-                     generator=0)
+    run = run_filter(
+        small_policy, torch.zeros(0, 6, 4), torch.zeros(0, 5, 2), config=FilterConfig(n_goals=8), generator=0
+    )
     assert run.belief.goals.shape == (0, 8, 3) and run.beta.shape == (0, 6, 2) and run.mask.shape == (0, 6)
     flt = IntentFilter(small_policy, FilterConfig(n_goals=8))
     b = flt.init(torch.zeros(0, 4))

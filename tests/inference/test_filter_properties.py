@@ -40,11 +40,13 @@ def tensors(draw, max_dims=4):
 def tracks(draw):
     """Mostly well-shaped (B, T, 4) states and (B, T-1, 2) controls, with bad values or a bad shape now and then."""
     B, T = draw(st.integers(0, 3)), draw(st.integers(1, 5))
-    states = torch.tensor(draw(st.lists(st.floats(-5, 5), min_size=B * T * 4, max_size=B * T * 4)),
-                          dtype=torch.float64).reshape(B, T, 4)
+    states = torch.tensor(
+        draw(st.lists(st.floats(-5, 5), min_size=B * T * 4, max_size=B * T * 4)), dtype=torch.float64
+    ).reshape(B, T, 4)
     states[..., 3] = states[..., 3].abs() / 3
-    controls = torch.tensor(draw(st.lists(st.floats(-1.5, 1.5), min_size=B * (T - 1) * 2,
-                                          max_size=B * (T - 1) * 2)), dtype=torch.float64).reshape(B, T - 1, 2)
+    controls = torch.tensor(
+        draw(st.lists(st.floats(-1.5, 1.5), min_size=B * (T - 1) * 2, max_size=B * (T - 1) * 2)), dtype=torch.float64
+    ).reshape(B, T - 1, 2)
     kind = draw(st.sampled_from(["ok", "nan_state", "nan_control", "big_control", "shape", "random", "indices"]))
     if kind == "nan_state" and states.numel():
         states.view(-1)[draw(st.integers(0, states.numel() - 1))] = float("nan")
@@ -99,8 +101,13 @@ def test_filter_update_and_init_give_documented_errors(small_policy, states, con
 
 
 @SETTINGS
-@given(times=tensors(2), positions=tensors(3), mask=st.one_of(st.none(), tensors(2)), causal=st.booleans(),
-       gate=st.sampled_from([None, 0.9999, 0.5]))
+@given(
+    times=tensors(2),
+    positions=tensors(3),
+    mask=st.one_of(st.none(), tensors(2)),
+    causal=st.booleans(),
+    gate=st.sampled_from([None, 0.9999, 0.5]),
+)
 def test_the_kalman_front_end_gives_documented_errors(times, positions, mask, causal, gate):
     try:
         pos, vel, acc = kalman_rts_smooth(times, positions, mask, causal=causal, gate_quantile=gate)
@@ -110,8 +117,7 @@ def test_the_kalman_front_end_gives_documented_errors(times, positions, mask, ca
 
 
 @SETTINGS
-@given(z=tensors(2), observed=st.one_of(st.none(), tensors(1)), dt=st.one_of(values, tensors(1)),
-       rej=st.integers(0, 5))
+@given(z=tensors(2), observed=st.one_of(st.none(), tensors(1)), dt=st.one_of(values, tensors(1)), rej=st.integers(0, 5))
 def test_the_gate_step_gives_documented_errors(z, observed, dt, rej):
     st0 = KalmanState.start(torch.zeros(2, 2, dtype=torch.float64))
     try:

@@ -48,8 +48,16 @@ def test_same_numbers_as_filter_and_pf(small_policy):
     assert_close(p3[1].states, p4[1].states, atol=0, rtol=0)
 
 
-@pytest.mark.parametrize("kw", [dict(n_particles=0), dict(n_particles=2.5), dict(state_noise_scale=0.0),
-                                dict(state_noise_scale=float("nan")), dict(start="kalman")])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(n_particles=0),
+        dict(n_particles=2.5),
+        dict(state_noise_scale=0.0),
+        dict(state_noise_scale=float("nan")),
+        dict(start="kalman"),
+    ],
+)
 def test_forecast_config_rejects(kw):
     with pytest.raises(ValueError):
         ForecastConfig(**kw)
@@ -87,13 +95,16 @@ def test_last_step_start_is_the_tracker_start_from_those_states(small_policy):
     bel = tracker.init(s[:, 0], TrajectoryRNG.from_seed(1, 3))
     xy = s[:, 2:4, :2] + 0.05
     sd = torch.full((3, 4), 0.1)
-    p_last = last.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy,
-                          recent_dt=0.2)
+    p_last = last.predict(
+        s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy, recent_dt=0.2
+    )
     z0 = last_step_states(s[:, 3], xy, 0.2)
     p_ref = tracker.predict(z0, bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd)
     assert_close(p_last[4].states, p_ref[4].states, atol=0, rtol=0)
-    assert not torch.allclose(p_last[1].states, tracker.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3),
-                                                                  state_std=sd)[1].states)
+    assert not torch.allclose(
+        p_last[1].states,
+        tracker.predict(s[:, 3], bel, 1, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd)[1].states,
+    )
     with pytest.raises(ValueError, match="recent_xy"):
         last.predict(s[:, 3], bel, 4, generator=3)
 
@@ -116,6 +127,7 @@ def test_habit_start_marginal_is_the_no_context_row(small_q):
     from navintent_torch.inference.human_model import HABIT_STARTS
     from navintent_torch.model.habit import HabitPrior, HabitSettings
     from navintent_torch.model.policy import BoltzmannPolicy
+
     assert HABIT_STARTS == ("tracker", "marginal")
     with pytest.raises(ValueError, match="habit_start"):
         ForecastConfig(habit_start="last")

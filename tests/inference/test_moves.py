@@ -39,8 +39,7 @@ def habit_policy64(policy64):
 
 @pytest.fixture(scope="module")
 def data(policy64):
-    return make_dataset(4, seed=21, fixed=(10.0, 0.99), policy=policy64, t_max=4.0, region=5.0,
-                        min_goal_distance=2.0)
+    return make_dataset(4, seed=21, fixed=(10.0, 0.99), policy=policy64, t_max=4.0, region=5.0, min_goal_distance=2.0)
 
 
 def _goal_cells():
@@ -54,8 +53,9 @@ def test_window_likelihood_is_the_offline_observation_terms(habit_policy64, data
     """The filter's window holds exactly the last ``window`` observed steps: their likelihood under any
     goal equals the offline terms (its own time loop, habit context and corner weights) summed over them."""
     pol = habit_policy64
-    controls = data.controls + 0.13 * torch.tensor([1.0, -0.7], dtype=torch.float64) if continuous \
-        else data.control_indices
+    controls = (
+        data.controls + 0.13 * torch.tensor([1.0, -0.7], dtype=torch.float64) if continuous else data.control_indices
+    )
     if continuous:
         controls = controls.clamp(-1.5, 1.5)
         controls[..., 1] = controls[..., 1].clamp(-1.0, 1.0)
@@ -99,12 +99,13 @@ def test_moves_sample_the_exact_window_posterior(policy64, data):
     fine grid, within Monte Carlo error."""
     pol, b, radius = policy64, 1, 3.0
     n = 7
-    states = data.states[b:b + 1, :n + 1]
+    states = data.states[b : b + 1, : n + 1]
     G = 3000
     start = torch.tensor([[[float(states[0, n, 0]) + 1.0, float(states[0, n, 1]), 0.0]]], dtype=torch.float64)
     cfg = FilterConfig(**STILL, moves=MoveConfig(window=20))
-    run = run_filter(pol, states, data.control_indices[b:b + 1, :n], None, cfg, generator=0,
-                     goal_candidates=start.expand(1, G, 3))
+    run = run_filter(
+        pol, states, data.control_indices[b : b + 1, :n], None, cfg, generator=0, goal_candidates=start.expand(1, G, 3)
+    )
     bel = run.belief  # every particle at `start`, its conditional the exact one there
     mv = MoveConfig(window=20, sweeps=120, step_std=(0.6, 0.6, 0.8), radius=radius)
     g = torch.Generator().manual_seed(0)
@@ -130,8 +131,14 @@ def test_a_move_with_zero_step_changes_nothing(habit_policy64, data):
     bel = run.belief
     B, G = bel.goals.shape[:2]
     mv = MoveConfig(window=4, sweeps=3, step_std=(0.0, 0.0, 0.0))
-    out = move_goals(pol, bel, data.states[:, 0], mv, torch.randn(B, 3, G, 3, dtype=torch.float64),
-                     torch.rand(B, 3, G, dtype=torch.float64) * 0.999)
+    out = move_goals(
+        pol,
+        bel,
+        data.states[:, 0],
+        mv,
+        torch.randn(B, 3, G, 3, dtype=torch.float64),
+        torch.rand(B, 3, G, dtype=torch.float64) * 0.999,
+    )
     assert_close(out.goals, bel.goals, atol=0, rtol=0)
     assert_close(out.log_w, bel.log_w, atol=1e-10, rtol=0)
     assert bool((out.moves - bel.moves == 3 * G).all())
@@ -141,8 +148,7 @@ def test_moves_follow_resampling(policy64):
     """Filter-level: with moves the resampled rows' particles move (counted), only those, and the belief
     stays normalized; without, none move. (Whether moves find goals better is measured by
     experiments/synthetic_inference.py, not asserted here.)"""
-    data = make_dataset(12, seed=5, fixed=(10.0, 0.99), policy=policy64, t_max=6.0, region=5.0,
-                        min_goal_distance=2.5)
+    data = make_dataset(12, seed=5, fixed=(10.0, 0.99), policy=policy64, t_max=6.0, region=5.0, min_goal_distance=2.5)
     for w in (0, 15):
         cfg = FilterConfig(n_goals=40, redraw_radii=(1.5, 3.0, 4.5), moves=MoveConfig(window=w, sweeps=3))
         run = run_filter(policy64, data.states, data.control_indices, data.lengths + 1, cfg, generator=2)
@@ -161,8 +167,14 @@ def test_batch_equals_single_runs_with_moves(policy64, data):
     assert int(run.belief.moves.sum()) > 0
     for b in range(len(data)):
         n = int(data.lengths[b]) + 1
-        one = run_filter(policy64, data.states[b:b + 1, :n], data.control_indices[b:b + 1, :n - 1], None, cfg,
-                         generator=TrajectoryRNG.from_seed(9, len(data)).index([b]))
+        one = run_filter(
+            policy64,
+            data.states[b : b + 1, :n],
+            data.control_indices[b : b + 1, : n - 1],
+            None,
+            cfg,
+            generator=TrajectoryRNG.from_seed(9, len(data)).index([b]),
+        )
         assert_close(run.belief.goals[b], one.belief.goals[0], atol=1e-9, rtol=0)
         assert_close(run.belief.log_w[b], one.belief.log_w[0], atol=1e-9, rtol=0)
         assert run.belief.moves[b] == one.belief.moves[0]
@@ -182,21 +194,32 @@ def test_masked_rows_keep_their_window(policy64, data):
 
 def test_window_fields_are_checked_and_carried():
     B, G = 2, 3
-    kw = dict(goals=torch.zeros(B, G, 3), log_w=torch.full((B, G, 1, 1), -math.log(G)), betas=torch.ones(1),
-              gammas=torch.ones(1), zeta=torch.zeros(B), redraws=torch.zeros(B, dtype=torch.int64))
+    kw = dict(
+        goals=torch.zeros(B, G, 3),
+        log_w=torch.full((B, G, 1, 1), -math.log(G)),
+        betas=torch.ones(1),
+        gammas=torch.ones(1),
+        zeta=torch.zeros(B),
+        redraws=torch.zeros(B, dtype=torch.int64),
+    )
     bel = Belief(**kw)
     assert bel.window == 0 and bel.window_log_prior.shape == (B, 0, 0)
     with pytest.raises(ValueError, match="come together"):
         Belief(**kw, window_states=torch.zeros(B, 2, 4))
-    win = dict(window_states=torch.zeros(B, 2, 4), window_controls=torch.zeros(B, 2, 4, dtype=torch.int64),
-               window_log_weights=torch.zeros(B, 2, 4), window_log_prior=torch.zeros(B, 2, 5),
-               window_valid=torch.zeros(B, 2, dtype=torch.bool))
+    win = dict(
+        window_states=torch.zeros(B, 2, 4),
+        window_controls=torch.zeros(B, 2, 4, dtype=torch.int64),
+        window_log_weights=torch.zeros(B, 2, 4),
+        window_log_prior=torch.zeros(B, 2, 5),
+        window_valid=torch.zeros(B, 2, dtype=torch.bool),
+    )
     full = Belief(**kw, **win)
     assert full.index([1]).window_log_prior.shape == (1, 2, 5)
     assert full.to(torch.float64).window_valid.dtype == torch.bool
     with pytest.raises(ValueError, match="window_controls must be"):
         Belief(**kw, **{**win, "window_controls": torch.zeros(B, 3, 4, dtype=torch.int64)})
     from navintent_torch.inference.moves import push_window
+
     step = (torch.zeros(B, 4), torch.zeros(B, 1, dtype=torch.int64), torch.zeros(B, 1))
     with pytest.raises(ValueError, match="no window"):
         push_window(bel, *step, None, torch.ones(B, dtype=torch.bool))
@@ -206,9 +229,16 @@ def test_window_fields_are_checked_and_carried():
     assert pushed.window_valid[:, -1].tolist() == [True, False] and pushed.window_log_weights[0, -1, 1] == -math.inf
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(window=-1), "window"), (dict(window=2, sweeps=0), "sweep"), (dict(step_std=(1.0, 1.0)), "step_std"),
-    (dict(radius=0.0), "radius"), (dict(window=1.5), "window")])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(window=-1), "window"),
+        (dict(window=2, sweeps=0), "sweep"),
+        (dict(step_std=(1.0, 1.0)), "step_std"),
+        (dict(radius=0.0), "radius"),
+        (dict(window=1.5), "window"),
+    ],
+)
 def test_bad_move_config_raises(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MoveConfig(**kwargs)
@@ -219,6 +249,7 @@ def test_bad_move_config_raises(kwargs, match):
 def test_a_checkpoint_keeps_the_move_settings(small_table, tmp_path):
     from navintent_torch.inference.human_model import HumanModel
     from navintent_torch.learn.model_checkpoints import load_human_model, save_human_model
+
     base = HumanModel.thesis(small_table)
     assert not base.config.moves.enabled  # the thesis makes no moves
     mv = MoveConfig(window=12, sweeps=3, step_std=(0.4, 0.3, 0.2), radius=7.0)
@@ -231,9 +262,15 @@ def test_a_redraw_clears_the_window_and_a_renewal_carries_its_evidence(policy64,
     """The moves read the window's evidence off each particle's conditional: re-drawn particles (the
     prior) get an empty window; renewed ones get the prior times the window's likelihood."""
     from navintent_torch.inference.proposals import ProposalConfig
-    B = len(data)
-    cfg = FilterConfig(walk_sigma=(0.0, 0.0, 0.0), ess_fraction=0.0, zeta_threshold=math.inf,
-                       proposals=ProposalConfig(refresh_fraction=0.2), moves=MoveConfig(window=5))
+
+    len(data)
+    cfg = FilterConfig(
+        walk_sigma=(0.0, 0.0, 0.0),
+        ess_fraction=0.0,
+        zeta_threshold=math.inf,
+        proposals=ProposalConfig(refresh_fraction=0.2),
+        moves=MoveConfig(window=5),
+    )
     filt = IntentFilter(policy64, cfg)
     bel = filt.init(data.states[:, 0], generator=0)
     for t in range(3):

@@ -24,21 +24,22 @@ def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float
     """One axis, by the joint Gaussian: ``(log N(z_1..n-1 | z_0), mean (p, v) at n-1, cov)`` of
     the model x_k = F x_{k-1} + w_k, z_k = p_k + e_k, x_0 ~ N((z_0, 0), diag(sr^2, v0^2)); NaN
     entries are not measured (leading ones dropped: the model starts at the first measured one)."""
-    z = z[int(torch.isfinite(z).nonzero()[0]):]
+    z = z[int(torch.isfinite(z).nonzero()[0]) :]
     n = z.shape[0]
     meas = [k for k in range(1, n) if math.isfinite(float(z[k]))]
     F = torch.tensor([[1.0, dt], [0.0, 1.0]], dtype=torch.float64)
-    Q = sa ** 2 * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]], dtype=torch.float64)
-    P0 = torch.diag(torch.tensor([sr ** 2, v0 ** 2], dtype=torch.float64))
+    Q = sa**2 * torch.tensor([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]], dtype=torch.float64)
+    P0 = torch.diag(torch.tensor([sr**2, v0**2], dtype=torch.float64))
     # the stacked states X = (x_0, ..., x_{n-1}) as a linear map of (x_0, w_1, ..., w_{n-1})
     A = torch.zeros(2 * n, 2 * n, dtype=torch.float64)
     for k in range(n):
         for j in range(k + 1):
-            A[2 * k:2 * k + 2, 2 * j:2 * j + 2] = torch.linalg.matrix_power(F, k - j)
+            A[2 * k : 2 * k + 2, 2 * j : 2 * j + 2] = torch.linalg.matrix_power(F, k - j)
     S_src = torch.block_diag(P0, *([Q] * (n - 1)))
     cov_X = A @ S_src @ A.T
-    mean_X = (A @ torch.cat([torch.tensor([float(z[0]), 0.0], dtype=torch.float64), torch.zeros(2 * (n - 1),
-                                                                                              dtype=torch.float64)]))
+    mean_X = A @ torch.cat(
+        [torch.tensor([float(z[0]), 0.0], dtype=torch.float64), torch.zeros(2 * (n - 1), dtype=torch.float64)]
+    )
     m = len(meas)
     last = slice(2 * (n - 1), 2 * n)
     if m == 0:
@@ -46,7 +47,7 @@ def _joint_reference(z: torch.Tensor, dt: float, sa: float, sr: float, v0: float
     Hp = torch.zeros(m, 2 * n, dtype=torch.float64)
     for i, k in enumerate(meas):
         Hp[i, 2 * k] = 1.0
-    cov_z = Hp @ cov_X @ Hp.T + sr ** 2 * torch.eye(m, dtype=torch.float64)
+    cov_z = Hp @ cov_X @ Hp.T + sr**2 * torch.eye(m, dtype=torch.float64)
     mean_z = Hp @ mean_X
     zm = z[meas]
     ll = torch.distributions.MultivariateNormal(mean_z, cov_z).log_prob(zm)
@@ -74,8 +75,9 @@ def _assert_each_hypothesis_is_the_joint_gaussian(est, xy: torch.Tensor, s, dt: 
 def test_each_hypothesis_is_the_joint_gaussian():
     g = torch.Generator().manual_seed(0)
     t = torch.arange(8, dtype=torch.float64) * 0.4
-    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t ** 2], -1) + 0.03 * torch.randn(8, 2, generator=g,
-                                                                                          dtype=torch.float64)
+    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t**2], -1) + 0.03 * torch.randn(
+        8, 2, generator=g, dtype=torch.float64
+    )
     s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
     est = noise_bank_posterior(xy[None], 0.4, s)
     _assert_each_hypothesis_is_the_joint_gaussian(est, xy, s)
@@ -88,8 +90,9 @@ def test_missed_measurements_are_predicted_through():
     leading ones as if the window began later; a batch with and without gaps equals its members."""
     g = torch.Generator().manual_seed(2)
     t = torch.arange(8, dtype=torch.float64) * 0.4
-    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t ** 2], -1) + 0.03 * torch.randn(8, 2, generator=g,
-                                                                                          dtype=torch.float64)
+    xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t**2], -1) + 0.03 * torch.randn(
+        8, 2, generator=g, dtype=torch.float64
+    )
     gappy = xy.clone()
     gappy[[0, 1, 4, 6]] = math.nan  # two leading, two inside
     s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
@@ -148,7 +151,7 @@ def test_translation_and_rotation_invariance():
 def test_window_and_a_single_position():
     xy = torch.randn(2, 12, 2, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     a = noise_bank_posterior(xy, 0.4)
-    b = noise_bank_posterior(xy[:, -DEFAULT_NOISE_BANK.window:], 0.4)
+    b = noise_bank_posterior(xy[:, -DEFAULT_NOISE_BANK.window :], 0.4)
     assert_close(a.log_post, b.log_post, atol=1e-13, rtol=0)
     one = noise_bank_posterior(xy[:, -1:], 0.4)
     assert_close(one.log_post, DEFAULT_NOISE_BANK.prior()[None].expand(2, -1), atol=0, rtol=0)
@@ -160,9 +163,12 @@ def test_window_and_a_single_position():
 def test_sample_states_moments_and_batch():
     t = torch.arange(8, dtype=torch.float64) * 0.4
     g = torch.Generator().manual_seed(5)
-    xy = torch.stack([torch.stack([0.9 * t, 0.5 * t], -1) + 0.05 * torch.randn(8, 2, generator=g, dtype=torch.float64),
-                      torch.stack([-0.3 * t, 0.0 * t], -1) + 0.01 * torch.randn(8, 2, generator=g,
-                                                                               dtype=torch.float64)])
+    xy = torch.stack(
+        [
+            torch.stack([0.9 * t, 0.5 * t], -1) + 0.05 * torch.randn(8, 2, generator=g, dtype=torch.float64),
+            torch.stack([-0.3 * t, 0.0 * t], -1) + 0.01 * torch.randn(8, 2, generator=g, dtype=torch.float64),
+        ]
+    )
     est = noise_bank_posterior(xy, 0.4)
     n = 40000
     z = est.sample_states(n, TrajectoryRNG.from_seed(9, 2))
@@ -197,15 +203,27 @@ def test_sample_scale_and_tail():
     a = est.sample_states(4000, TrajectoryRNG.from_seed(1, 1), tail_fraction=0.25, tail_scale=4.0)
     b = est.sample_states(4000, TrajectoryRNG.from_seed(1, 1))
     pa, _ = est.mean_state()
-    spread = lambda z: (z[0, :, :2] - pa[0]).norm(dim=-1)
+
+    def spread(z):
+        return (z[0, :, :2] - pa[0]).norm(dim=-1)
+
     assert float(spread(a)[:1000].mean()) > 2.0 * float(spread(b)[:1000].mean())
     assert_close(a[:, 1000:], b[:, 1000:], atol=0, rtol=0)
 
 
-@pytest.mark.parametrize("kw", [dict(accel_stds=()), dict(meas_stds=(0.1, -1.0)), dict(velocity_std=0.0),
-                                dict(window=1), dict(window=True), dict(log_prior=(0.0,)),
-                                dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(-math.inf,)),
-                                dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(math.nan,))])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(accel_stds=()),
+        dict(meas_stds=(0.1, -1.0)),
+        dict(velocity_std=0.0),
+        dict(window=1),
+        dict(window=True),
+        dict(log_prior=(0.0,)),
+        dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(-math.inf,)),
+        dict(accel_stds=(1.0,), meas_stds=(1.0,), log_prior=(math.nan,)),
+    ],
+)
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
         NoiseBankSettings(**kw)
@@ -244,19 +262,28 @@ def test_noise_bank_forecast_start(small_policy):
     bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 3))
     xy = s[:, :4, :2] + 0.01 * torch.randn(3, 4, 2, generator=torch.Generator().manual_seed(0))
     sd = torch.full((3, 4), 0.1)
-    p = model.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy,
-                      recent_dt=0.2)
+    p = model.predict(
+        s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy, recent_dt=0.2
+    )
     g = TrajectoryRNG.from_seed(3, 3)
-    starts = noise_bank_posterior(xy, 0.2).sample_states(25, g, scale=0.5, tail_fraction=0.2, tail_scale=3.0,
-                                                         dtype=s.dtype)
+    starts = noise_bank_posterior(xy, 0.2).sample_states(
+        25, g, scale=0.5, tail_fraction=0.2, tail_scale=3.0, dtype=s.dtype
+    )
     from navintent_torch import predict_pf
+
     ref = predict_pf(small_policy, s[:, 3], bel, 4, n_particles=25, generator=g, start_particles=starts)
     for k in (1, 4):
         assert_close(p[k].states, ref[k].states, atol=0, rtol=0)
     other = model.predict(s[:, 3] + 1.0, bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
     assert_close(other[4].states, p[4].states, atol=0, rtol=0)
-    one = model.predict(s[1:2, 3], bel.index(torch.tensor([1])), 4, generator=TrajectoryRNG.from_seed(3, 3).index([1]),
-                        recent_xy=xy[1:2], recent_dt=0.2)
+    one = model.predict(
+        s[1:2, 3],
+        bel.index(torch.tensor([1])),
+        4,
+        generator=TrajectoryRNG.from_seed(3, 3).index([1]),
+        recent_xy=xy[1:2],
+        recent_dt=0.2,
+    )
     assert_close(one[4].states, p[4].states[1:2], atol=0, rtol=0)
     with pytest.raises(ValueError, match="recent_xy"):
         model.predict(s[:, 3], bel, 4, generator=3)
@@ -271,8 +298,9 @@ def test_noise_bank_forecast_start(small_policy):
     assert not torch.equal(q[2].states, p[2].states)
     # one position (no velocity yet): the tracker's start, with its spread
     tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
-    a = model.predict(s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy[:, -1:],
-                      recent_dt=0.2)
+    a = model.predict(
+        s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd, recent_xy=xy[:, -1:], recent_dt=0.2
+    )
     b = tracker.predict(s[:, 3], bel, 3, generator=TrajectoryRNG.from_seed(3, 3), state_std=sd)
     assert_close(a[3].states, b[3].states, atol=0, rtol=0)
 
@@ -292,29 +320,55 @@ def test_bank_process_noise_kicks_each_particle_by_its_hypothesis(small_policy):
     p = model.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
     g = TrajectoryRNG.from_seed(3, 3)
     est = noise_bank_posterior(xy, 0.2)
-    assert_close(est.accel_std, torch.tensor(DEFAULT_NOISE_BANK.accel_stds, dtype=torch.float64).repeat_interleave(
-        len(DEFAULT_NOISE_BANK.meas_stds)), atol=0, rtol=0)
+    assert_close(
+        est.accel_std,
+        torch.tensor(DEFAULT_NOISE_BANK.accel_stds, dtype=torch.float64).repeat_interleave(
+            len(DEFAULT_NOISE_BANK.meas_stds)
+        ),
+        atol=0,
+        rtol=0,
+    )
     starts, j = est.sample_states(25, g, scale=0.5, dtype=s.dtype, heading=s[:, 3, 2], return_hypotheses=True)
     assert j.shape == (3, 25) and j.dtype == torch.int64
     from navintent_torch import predict_pf
-    ref = predict_pf(small_policy, s[:, 3], bel, 4, n_particles=25, generator=g, start_particles=starts,
-                     accel_noise=(0.7 * est.accel_std[j]).to(s.dtype))
+
+    ref = predict_pf(
+        small_policy,
+        s[:, 3],
+        bel,
+        4,
+        n_particles=25,
+        generator=g,
+        start_particles=starts,
+        accel_noise=(0.7 * est.accel_std[j]).to(s.dtype),
+    )
     for k in (1, 4):
         assert_close(p[k].states, ref[k].states, atol=0, rtol=0)
     off = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, bank_accel_scale=0.0))
     q = off.predict(s[:, 3], bel, 4, generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2)
     assert not torch.equal(q[4].states, p[4].states)
     assert_close(q[1].states[..., :2], p[1].states[..., :2], atol=0, rtol=0)  # a kick moves a particle from step 2
-    one = model.predict(s[1:2, 3], bel.index(torch.tensor([1])), 4, generator=TrajectoryRNG.from_seed(3, 3).index([1]),
-                        recent_xy=xy[1:2], recent_dt=0.2)
+    one = model.predict(
+        s[1:2, 3],
+        bel.index(torch.tensor([1])),
+        4,
+        generator=TrajectoryRNG.from_seed(3, 3).index([1]),
+        recent_xy=xy[1:2],
+        recent_dt=0.2,
+    )
     assert_close(one[4].states, p[4].states[1:2], atol=0, rtol=0)
     for start in ("tracker", "last_step"):
         a = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start=start))
         b = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start=start, bank_accel_scale=0.0))
-        kw = dict(generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2, state_std=torch.full((3, 4), 0.1))
-        assert_close(a.predict(s[:, 3], bel, 3, **kw)[3].states,
-                     b.predict(s[:, 3], bel, 3, **dict(kw, generator=TrajectoryRNG.from_seed(3, 3)))[3].states,
-                     atol=0, rtol=0)
+        kw = dict(
+            generator=TrajectoryRNG.from_seed(3, 3), recent_xy=xy, recent_dt=0.2, state_std=torch.full((3, 4), 0.1)
+        )
+        assert_close(
+            a.predict(s[:, 3], bel, 3, **kw)[3].states,
+            b.predict(s[:, 3], bel, 3, **dict(kw, generator=TrajectoryRNG.from_seed(3, 3)))[3].states,
+            atol=0,
+            rtol=0,
+        )
     for bad in (-0.1, math.inf, True, "0.5"):
         with pytest.raises(ValueError, match="bank_accel_scale"):
             ForecastConfig(bank_accel_scale=bad)
@@ -323,7 +377,9 @@ def test_bank_process_noise_kicks_each_particle_by_its_hypothesis(small_policy):
 def test_a_draw_without_velocity_keeps_the_given_heading():
     still = torch.zeros(2, 8, 2, dtype=torch.float64) + torch.tensor([1.0, 2.0], dtype=torch.float64)
     est = noise_bank_posterior(still, 0.4)
-    z = est.sample_states(5, TrajectoryRNG.from_seed(0, 2), scale=0.0, heading=torch.tensor([0.7, -2.0], dtype=torch.float64))
+    z = est.sample_states(
+        5, TrajectoryRNG.from_seed(0, 2), scale=0.0, heading=torch.tensor([0.7, -2.0], dtype=torch.float64)
+    )
     assert_close(z[..., 3], torch.zeros(2, 5, dtype=torch.float64), atol=1e-12, rtol=0)
     assert_close(z[..., 2], torch.tensor([0.7, -2.0], dtype=torch.float64)[:, None].expand(2, 5), atol=0, rtol=0)
     assert float(est.sample_states(5, TrajectoryRNG.from_seed(0, 2), scale=0.0)[..., 2].abs().max()) == 0.0
@@ -337,14 +393,16 @@ def test_predict_pf_start_particles_checks(small_policy):
     model = HumanModel(small_policy, FilterConfig(n_goals=8), ForecastConfig(n_particles=10))
     bel = model.init(s[:, 0], TrajectoryRNG.from_seed(1, 2))
     from navintent_torch import predict_pf
+
     sp = s[:, 2, None, :].expand(2, 10, 4).clone()
     with pytest.raises(ValueError, match="not both"):
         predict_pf(small_policy, s[:, 2], bel, 2, n_particles=10, state_std=torch.full((2, 4), 0.1), start_particles=sp)
     with pytest.raises(ValueError, match="start_particles"):
         predict_pf(small_policy, s[:, 2], bel, 2, n_particles=10, start_particles=sp[:, :5])
     # particles all at the states: the forecast of states without spread
-    a = predict_pf(small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2),
-                   start_particles=sp)
+    a = predict_pf(
+        small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2), start_particles=sp
+    )
     b = predict_pf(small_policy, s[:, 2], bel, 3, n_particles=10, generator=TrajectoryRNG.from_seed(4, 2))
     assert_close(a[3].states, b[3].states, atol=0, rtol=0)
 
@@ -366,6 +424,7 @@ def test_the_bank_start_with_missed_positions(small_policy):
     g = TrajectoryRNG.from_seed(3, 2)
     starts = noise_bank_posterior(gappy, 0.2).sample_states(10, g, scale=0.5, dtype=s.dtype, heading=s[:, 3, 2])
     from navintent_torch import predict_pf
+
     ref = predict_pf(small_policy, s[:, 3], bel, 2, n_particles=10, generator=g, start_particles=starts)
     assert_close(p[2].states, ref[2].states, atol=0, rtol=0)
     mixed = xy.clone()
@@ -382,6 +441,7 @@ def test_the_bank_start_with_missed_positions(small_policy):
     assert_close(pm[2].states[1:], alone1[2].states, atol=0, rtol=0)
     assert gm.counter == max(g0.counter, g1.counter) > 0
     from navintent_torch.online.rng import SlotRNG  # per-row counters: each row's own moves on
+
     sr = SlotRNG(torch.tensor([5, 6]), torch.tensor([0, 10]))
     ps = model.predict(s[:, 3], bel, 2, generator=sr, state_std=sd1, recent_xy=mixed, recent_dt=0.2)
     s0 = SlotRNG(torch.tensor([5]), torch.tensor([0]))
@@ -392,11 +452,13 @@ def test_the_bank_start_with_missed_positions(small_policy):
     few[:, :4] = math.nan  # nobody has two: the tracker's start, as with one position
     tracker = HumanModel(small_policy, FilterConfig(n_goals=8), replace(fc, start="tracker"))
     sd = torch.full((2, 4), 0.1)
-    a = model.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd, recent_xy=few,
-                      recent_dt=0.2)
+    a = model.predict(
+        s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd, recent_xy=few, recent_dt=0.2
+    )
     b = tracker.predict(s[:, 3], bel, 2, generator=TrajectoryRNG.from_seed(3, 2), state_std=sd)
     assert_close(a[2].states, b[2].states, atol=0, rtol=0)
     from navintent_torch.inference.human_model import last_step_states
+
     both = last_step_states(s[:, 3], gappy[:, 2:4], 0.2)  # position 2 missed: the tracker's state
     assert_close(both, s[:, 3], atol=0, rtol=0)
     fine = last_step_states(s[:, 3], xy[:, 2:4], 0.2)

@@ -36,9 +36,14 @@ def make_belief(B, G, betas=(0.1, 10.0), gammas=(0.9, 0.99), seed=0, dtype=torch
     if zero is not None:
         log_w = log_w.masked_fill(zero[..., None, None], -math.inf)
     log_w = log_w - torch.logsumexp(log_w.reshape(B, -1), -1)[:, None, None, None]
-    return Belief(goals=goals.to(dtype), log_w=log_w.to(dtype), betas=torch.tensor(betas, dtype=dtype),
-                  gammas=torch.tensor(gammas, dtype=dtype), zeta=torch.zeros(B, dtype=dtype),
-                  redraws=torch.zeros(B, dtype=torch.int64))
+    return Belief(
+        goals=goals.to(dtype),
+        log_w=log_w.to(dtype),
+        betas=torch.tensor(betas, dtype=dtype),
+        gammas=torch.tensor(gammas, dtype=dtype),
+        zeta=torch.zeros(B, dtype=dtype),
+        redraws=torch.zeros(B, dtype=torch.int64),
+    )
 
 
 def make_states(B, dtype=torch.float32, seed=1):
@@ -68,16 +73,17 @@ def mixture_prob(policy, z, belief, b, u):
 # brute force
 # ---------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("k", [1, 2, 3])
 def test_bf_weights_sum_to_one_and_shapes(policy, k):
     B, G = 2, 3 if k == 3 else 6
     pred = predict_bf(policy, make_states(B), make_belief(B, G), k)
     assert isinstance(pred, SequencePrediction) and isinstance(pred, ParticlePrediction)
-    assert pred.states.shape == (B, U ** k, 4) and pred.log_w.shape == (B, U ** k)
-    assert pred.sequences.shape == (B, U ** k, k)
+    assert pred.states.shape == (B, U**k, 4) and pred.log_w.shape == (B, U**k)
+    assert pred.sequences.shape == (B, U**k, k)
     assert_close(pred.log_w.exp().sum(1), torch.ones(B), atol=2e-6)  # not renormalized when exact
     # sequence m has base-35 digits (u_1, ..., u_k)
-    digits = torch.stack([(torch.arange(U ** k) // U ** (k - 1 - j)) % U for j in range(k)], -1)
+    digits = torch.stack([(torch.arange(U**k) // U ** (k - 1 - j)) % U for j in range(k)], -1)
     assert torch.equal(pred.sequences[0], digits) and torch.equal(pred.sequences[1], digits)
 
 
@@ -99,7 +105,7 @@ def test_bf_multi_step_matches_per_sequence_products(policy, k):
     states, belief = make_states(B, seed=5), make_belief(B, G, seed=6)
     pred = predict_bf(policy, states, belief, k)
     gen = torch.Generator().manual_seed(0)
-    picks = torch.randint(0, U ** k, (4,), generator=gen).tolist()
+    picks = torch.randint(0, U**k, (4,), generator=gen).tolist()
     # also the most likely sequence, so that a sizeable weight is checked
     picks.append(int(pred.log_w[0].argmax()))
     Gs, Nb, Ng = belief.log_w.shape[1:]
@@ -112,8 +118,9 @@ def test_bf_multi_step_matches_per_sequence_products(policy, k):
                     for ci in range(Ng):
                         z, lp = states[b], float(belief.log_w[b, gi, bi, ci])
                         for u in seq:
-                            lp = lp + float(policy(z, belief.goals[b, gi], float(belief.betas[bi]),
-                                                   float(belief.gammas[ci]))[u])
+                            lp = lp + float(
+                                policy(z, belief.goals[b, gi], float(belief.betas[bi]), float(belief.gammas[ci]))[u]
+                            )
                             z = step(z, policy.controls[u], policy.q.h)
                         total += math.exp(lp)
             assert_close(pred.log_w[b, m].exp(), total, rtol=1e-4, atol=1e-12)
@@ -129,9 +136,9 @@ def test_bf_batched_equals_one_at_a_time_and_chunking_is_invisible(policy):
     assert_close(chunked.log_w, full.log_w, atol=1e-6)
     assert_close(chunked.states, full.states, atol=0.0, rtol=0.0)
     for b in range(B):
-        one = predict_bf(policy, states[b:b + 1], belief.index(slice(b, b + 1)), 2)
-        assert_close(one.log_w, full.log_w[b:b + 1], atol=1e-6)
-        assert_close(one.states, full.states[b:b + 1], atol=1e-6)
+        one = predict_bf(policy, states[b : b + 1], belief.index(slice(b, b + 1)), 2)
+        assert_close(one.log_w, full.log_w[b : b + 1], atol=1e-6)
+        assert_close(one.states, full.states[b : b + 1], atol=1e-6)
 
 
 def test_bf_all_steps_are_the_tree_levels(policy):
@@ -165,7 +172,7 @@ def test_bf_pruning_keeps_exactly_the_likely_sequences(policy, prune):
             if k == 1:
                 n_level1.append(m.numel())
             else:
-                assert 0 < m.numel() < U ** 2
+                assert 0 < m.numel() < U**2
             p_exact = exact[k].log_w[b, m].exp()
             assert_close(pruned[k].log_w[b][keep].exp(), p_exact / p_exact.sum(), rtol=1e-4)
             assert_close(pruned[k].states[b][keep], exact[k].states[b, m], atol=0.0, rtol=0.0)
@@ -182,6 +189,7 @@ def test_bf_float64_follows_input_dtype(policy):
 # ---------------------------------------------------------------------------
 # particle forecast
 # ---------------------------------------------------------------------------
+
 
 def _moments(states, log_w):
     """Linear mean (B, 4) and covariance (B, 4, 4) of weighted states, plus SE helpers."""
@@ -204,15 +212,16 @@ def test_pf_mean_and_covariance_converge_to_bf(policy, k):
     random = var > 1e-12  # x, y after one step are deterministic
     rel_err = {}
     for M in (200, 20000):
-        pf = predict_pf(policy, states, belief, k, n_particles=M, generator=torch.Generator().manual_seed(M),
-                        return_all_steps=False)
+        pf = predict_pf(
+            policy, states, belief, k, n_particles=M, generator=torch.Generator().manual_seed(M), return_all_steps=False
+        )
         assert pf.states.shape == (B, M, 4)
         assert_close(pf.log_w, torch.full((B, M), -math.log(M), dtype=dtype))
         mean_pf, cov_pf, _ = _moments(pf.states, pf.log_w)
         # deterministic components agree exactly, random ones within a few standard errors
         assert_close(mean_pf[~random], mean_bf[~random], atol=1e-6)  # BF weights sum to 1 up to float32
         z_mean = (mean_pf - mean_bf)[random] / (var[random] / M).sqrt()
-        var_prod = (fourth - cov_bf ** 2)  # variance of d_i d_j
+        var_prod = fourth - cov_bf**2  # variance of d_i d_j
         both = random[:, :, None] & random[:, None, :]
         z_cov = (cov_pf - cov_bf)[both] / (var_prod[both] / M).sqrt()
         assert z_mean.abs().max() < 5.0, (M, z_mean)
@@ -226,39 +235,57 @@ def test_pf_mean_and_covariance_converge_to_bf(policy, k):
         assert_close(bf.cov_xy(), cov_bf[:, :2, :2])
 
 
-@pytest.mark.parametrize("cells", [
-    [[0.05, 0.1], [0.8, 0.05]],                  # beta (0.1, 100) x gamma (0.9, 0.99)
-    [[0.05, 0.1], [0.05, 0.05], [0.7, 0.05]],    # beta (0.1, 3, 100) x gamma (0.9, 0.99)
-])
+@pytest.mark.parametrize(
+    "cells",
+    [
+        [[0.05, 0.1], [0.8, 0.05]],  # beta (0.1, 100) x gamma (0.9, 0.99)
+        [[0.05, 0.1], [0.05, 0.05], [0.7, 0.05]],  # beta (0.1, 3, 100) x gamma (0.9, 0.99)
+    ],
+)
 def test_pf_one_step_controls_follow_the_exact_mixture(policy, cells):
     """The PF's one-step control histogram against BF's exact probabilities (a chi-square test),
     for well-separated hypotheses (beta = 0.1, near uniform, against beta = 100, near greedy; goals
     1.5-2.5 m ahead) with uneven joint weights: a hypothesis decoded with beta and gamma mixed up,
     or with the wrong goal, draws its controls from another policy."""
     from scipy import stats
+
     betas = (0.1, 3.0, 100.0) if len(cells) == 3 else (0.1, 100.0)
     B, G, M = 2, 3, 20000
     states = torch.tensor([[0.0, 0.0, 0.3, 1.0], [1.0, -0.5, -2.0, 0.8]])
     g = torch.Generator().manual_seed(21)
     r = 1.5 + torch.rand(B, G, generator=g)
     phi = states[:, 2:3] + (torch.rand(B, G, generator=g) - 0.5) * 2.5
-    goals = torch.stack([states[:, :1] + r * torch.cos(phi), states[:, 1:2] + r * torch.sin(phi),
-                         (torch.rand(B, G, generator=g) - 0.5) * 6], -1)
+    goals = torch.stack(
+        [
+            states[:, :1] + r * torch.cos(phi),
+            states[:, 1:2] + r * torch.sin(phi),
+            (torch.rand(B, G, generator=g) - 0.5) * 6,
+        ],
+        -1,
+    )
     # (beta, gamma) cells of uneven weight, most on (beta = 100, gamma = 0.9); goals weighted 0.5 / 0.3 / 0.2
     w = torch.tensor([0.5, 0.3, 0.2])[:, None, None] * torch.tensor(cells)[None] / torch.tensor(cells).sum()
     log_w = w.log().expand(B, G, len(betas), 2).contiguous()
 
     def belief_with(lw):
-        return Belief(goals=goals, log_w=lw, betas=torch.tensor(betas), gammas=torch.tensor([0.9, 0.99]),
-                      zeta=torch.zeros(B), redraws=torch.zeros(B, dtype=torch.int64))
+        return Belief(
+            goals=goals,
+            log_w=lw,
+            betas=torch.tensor(betas),
+            gammas=torch.tensor([0.9, 0.99]),
+            zeta=torch.zeros(B),
+            redraws=torch.zeros(B, dtype=torch.int64),
+        )
+
     belief = belief_with(log_w)
     bf = predict_bf(policy, states, belief, 1)
     p = bf.log_w.exp().double()  # (B, 35) exact control probabilities
     # the test has power: the same weights on the (beta, gamma) cells in reverse order differ clearly
     rev = predict_bf(policy, states, belief_with(log_w.reshape(B, G, -1).flip(-1).reshape(log_w.shape)), 1)
     assert bool((0.5 * (rev.log_w.exp().double() - p).abs().sum(-1) > 0.1).all())
-    pf = predict_pf(policy, states, belief, 1, n_particles=M, generator=torch.Generator().manual_seed(3),
-                    return_all_steps=False)
+    pf = predict_pf(
+        policy, states, belief, 1, n_particles=M, generator=torch.Generator().manual_seed(3), return_all_steps=False
+    )
     for b in range(B):
         # the control of each particle: the BF successor it landed on (the 35 successors are distinct)
         dist = (pf.states[b][:, None, :] - bf.states[b][None, :, :]).abs().sum(-1)  # (M, 35)
@@ -268,7 +295,10 @@ def test_pf_one_step_controls_follow_the_exact_mixture(policy, cells):
         big = expect >= 5.0  # pool the rare controls (if any) into one cell
         obs, exp_ = counts[big], expect[big]
         if not bool(big.all()):
-            obs, exp_ = torch.cat([obs, counts[~big].sum().reshape(1)]), torch.cat([exp_, expect[~big].sum().reshape(1)])
+            obs, exp_ = (
+                torch.cat([obs, counts[~big].sum().reshape(1)]),
+                torch.cat([exp_, expect[~big].sum().reshape(1)]),
+            )
         chi2 = float(((obs - exp_) ** 2 / exp_).sum())
         pval = float(stats.chi2.sf(chi2, obs.numel() - 1))
         assert pval > 1e-4, (b, chi2, obs.numel() - 1)
@@ -317,9 +347,9 @@ def test_pf_batched_equals_one_at_a_time_with_the_same_stream(policy):
     full = predict_pf(policy, states, belief, 3, n_particles=M, generator=torch.Generator().manual_seed(9))
     gen = torch.Generator().manual_seed(9)
     for b in range(B):
-        one = predict_pf(policy, states[b:b + 1], belief.index(slice(b, b + 1)), 3, n_particles=M, generator=gen)
+        one = predict_pf(policy, states[b : b + 1], belief.index(slice(b, b + 1)), 3, n_particles=M, generator=gen)
         for t in (1, 2, 3):
-            assert_close(one[t].states, full[t].states[b:b + 1], atol=1e-5)
+            assert_close(one[t].states, full[t].states[b : b + 1], atol=1e-5)
 
 
 def test_pf_never_draws_zero_weight_hypotheses(policy):
@@ -330,8 +360,14 @@ def test_pf_never_draws_zero_weight_hypotheses(policy):
     zero[:, 4] = True  # also the last one (the end of the CDF)
     full = make_belief(B, G, seed=16, zero=zero)
     keep = [0, 2, 3]
-    small = Belief(goals=full.goals[:, keep], log_w=full.log_w[:, keep], betas=full.betas, gammas=full.gammas,
-                   zeta=full.zeta, redraws=full.redraws)
+    small = Belief(
+        goals=full.goals[:, keep],
+        log_w=full.log_w[:, keep],
+        betas=full.betas,
+        gammas=full.gammas,
+        zeta=full.zeta,
+        redraws=full.redraws,
+    )
     states = make_states(B)
     a = predict_pf(policy, states, full, 2, n_particles=M, generator=3)
     b = predict_pf(policy, states, small, 2, n_particles=M, generator=3)
@@ -352,14 +388,22 @@ def test_pf_return_forms(policy):
 
 
 def test_pf_float64_follows_input_dtype(policy):
-    pred = predict_pf(policy, make_states(2, torch.float64), make_belief(2, 3, dtype=torch.float64), 1,
-                      n_particles=8, generator=0, return_all_steps=False)
+    pred = predict_pf(
+        policy,
+        make_states(2, torch.float64),
+        make_belief(2, 3, dtype=torch.float64),
+        1,
+        n_particles=8,
+        generator=0,
+        return_all_steps=False,
+    )
     assert pred.states.dtype == torch.float64 and pred.log_w.dtype == torch.float64
 
 
 # ---------------------------------------------------------------------------
 # bad input
 # ---------------------------------------------------------------------------
+
 
 def test_bad_inputs_raise(policy):
     B, G = 2, 3
@@ -402,6 +446,7 @@ def test_bad_inputs_raise(policy):
 # occupancy grid
 # ---------------------------------------------------------------------------
 
+
 def _random_prediction(B, M, seed=0, dtype=torch.float64):
     g = torch.Generator().manual_seed(seed)
     states = torch.randn(B, M, 4, generator=g, dtype=dtype)
@@ -420,18 +465,24 @@ def test_occupancy_histogram_matches_numpy():
     grid = occupancy_grid(pred, x_edges, y_edges)
     assert grid.shape == (2, 6, 8)
     for b in range(2):
-        ref, _, _ = np.histogram2d(pred.states[b, :, 0].numpy(), pred.states[b, :, 1].numpy(),
-                                   bins=[x_edges.numpy(), y_edges.numpy()], weights=pred.log_w[b].exp().numpy())
+        ref, _, _ = np.histogram2d(
+            pred.states[b, :, 0].numpy(),
+            pred.states[b, :, 1].numpy(),
+            bins=[x_edges.numpy(), y_edges.numpy()],
+            weights=pred.log_w[b].exp().numpy(),
+        )
         assert_close(grid[b], ref, atol=1e-12)
     assert (grid.sum((1, 2)) < 1.0).all()  # mass outside the grid is left out
 
 
 def test_occupancy_kde_closed_form_and_limits():
     from scipy.stats import norm
+
     x_edges = torch.linspace(-2.0, 2.0, 11, dtype=torch.float64)
     y_edges = torch.linspace(-1.0, 3.0, 9, dtype=torch.float64)
-    one = ParticlePrediction(states=torch.tensor([[[0.3, 0.8, 0.0, 1.0]]], dtype=torch.float64),
-                             log_w=torch.zeros(1, 1, dtype=torch.float64))
+    one = ParticlePrediction(
+        states=torch.tensor([[[0.3, 0.8, 0.0, 1.0]]], dtype=torch.float64), log_w=torch.zeros(1, 1, dtype=torch.float64)
+    )
     sx, sy = 0.4, 0.7
     grid = occupancy_grid(one, x_edges, y_edges, bandwidth=(sx, sy))[0]
     px = np.diff(norm.cdf(x_edges.numpy(), loc=0.3, scale=sx))
@@ -473,6 +524,7 @@ def test_occupancy_bad_input():
 
 def test_inverse_cdf_draws_and_never_returns_zero_probability_indices():
     from navintent_torch.inference.predict import _inverse_cdf
+
     probs = torch.tensor([[0.0, 0.3, 0.0, 0.7, 0.0, 0.0]])
     u = torch.tensor([[0.0, 0.29, 0.31, 0.999, 1.0]])  # 1.0 (v = total) stands for round-off at the top
     assert _inverse_cdf(probs, u).tolist() == [[1, 1, 3, 3, 3]]
@@ -511,6 +563,7 @@ def test_pf_in_the_goals_frames_equals_the_world_frame_forecast():
     """Stepping each particle in its goal's frame (the default) gives the particles of the plain
     world-frame forecast (same random numbers), up to float64 round-off."""
     from navintent_torch.inference.predict import _has_local_advantages
+
     q = QFunction(copy.deepcopy(load_or_build(SMALL_SETTINGS, progress=False)).double())
     local, world = BoltzmannPolicy(q), _WorldFramePolicy(q)
     assert _has_local_advantages(local) and not _has_local_advantages(world)
@@ -525,6 +578,7 @@ def test_pf_in_the_goals_frames_equals_the_world_frame_forecast():
 
 def test_inverse_cdf_by_counting_equals_searchsorted():
     from navintent_torch.inference.predict import _inverse_cdf
+
     gen = torch.Generator().manual_seed(7)
     p = torch.rand(50, 35, generator=gen, dtype=torch.float64) ** 4
     p[p < 0.05] = 0.0
@@ -537,6 +591,7 @@ def test_inverse_cdf_by_counting_equals_searchsorted():
 
 def test_inverse_cdf_all_zero_row_stays_in_range():
     from navintent_torch.inference.predict import _inverse_cdf
+
     out = _inverse_cdf(torch.zeros(2, 5), torch.rand(2, 3))
     assert ((out >= 0) & (out < 5)).all()
 
@@ -565,7 +620,10 @@ def test_pf_and_bf_follow_a_subclass_value_and_refuse_bypassed_overrides(policy)
         assert_close(pf.states[..., d].mean(1), exact, atol=0.01)
     heading_shift = (bf.states[..., 2] * bf.log_w.exp()).sum(1) - (base.states[..., 2] * base.log_w.exp()).sum(1)
     assert (heading_shift.abs() > 0.05).all()  # the bonus favours left turns: 0.1 rad, ten times the tolerance
-    for fn in (lambda p: predict_pf(p, z, belief, 1, n_particles=10, generator=0), lambda p: predict_bf(p, z, belief, 1)):
+    for fn in (
+        lambda p: predict_pf(p, z, belief, 1, n_particles=10, generator=0),
+        lambda p: predict_bf(p, z, belief, 1),
+    ):
         with pytest.raises(TypeError, match="forward"):
             fn(ForwardOnly(policy.q))
 
@@ -573,13 +631,14 @@ def test_pf_and_bf_follow_a_subclass_value_and_refuse_bypassed_overrides(policy)
 # -- bad input: empty batches, beliefs of another precision ----------------------------------------------------
 def test_empty_batches_give_empty_forecasts(small_policy):
     from navintent_torch.inference.filter import IntentFilter
+
     flt = IntentFilter(small_policy)
     b0 = flt.init(torch.zeros(0, 4))
     assert b0.goals.shape[0] == 0 and b0.log_w.shape[0] == 0
     pf = predict_pf(small_policy, torch.zeros(0, 4), b0, 3, n_particles=7, generator=0)
     assert sorted(pf) == [1, 2, 3] and pf[3].states.shape == (0, 7, 4) and pf[3].mean_xy().shape == (0, 2)
     bf = predict_bf(small_policy, torch.zeros(0, 4), b0, 2)
-    assert bf.states.shape == (0, 35 ** 2, 4) and bf.sequences.shape == (0, 35 ** 2, 2)
+    assert bf.states.shape == (0, 35**2, 4) and bf.sequences.shape == (0, 35**2, 2)
 
 
 @pytest.mark.parametrize("cast", ["states", "belief"])
@@ -587,6 +646,7 @@ def test_a_float32_belief_works_with_float64_states(small_policy, cast):
     """A float32 belief is normalized to float32 precision: used with float64 states (or cast to
     float64) it is accepted (and renormalized), not refused as "total probability 1"."""
     from navintent_torch.inference.filter import IntentFilter
+
     z = torch.tensor([[0.0, 0.0, 0.3, 1.0], [1.0, -1.0, -2.0, 0.4]])
     bel = IntentFilter(small_policy).init(z, generator=0)
     bel = bel.to(dtype=torch.float64) if cast == "belief" else bel
@@ -610,6 +670,7 @@ def test_a_float32_belief_works_with_float64_states(small_policy, cast):
 def _peaked_habit_policy(q, u: int = 17):
     """A state-free habit with all but 1e-8 of its mass on control ``u`` (omega = a = 0 for 17)."""
     from navintent_torch.model.habit import HabitPrior, HabitSettings
+
     lp = torch.full((1, 1, U), -30.0, dtype=torch.float64)
     lp[0, 0, u] = 0.0
     lp = lp - torch.logsumexp(lp, -1, keepdim=True)
@@ -621,6 +682,7 @@ def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):
     plus independent triangular offsets of half-width one spacing (0.5 rad/s, 0.5 m/s^2): variance
     spacing^2 / 6, three quarters within half a spacing."""
     from navintent_torch.model.control_grid import grid_spacing
+
     pol = _peaked_habit_policy(policy.q)
     assert_close(grid_spacing(pol.controls), torch.tensor([0.5, 0.5]), atol=1e-7)
     belief = make_belief(1, 2, betas=(0.0,), gammas=(0.9,), dtype=torch.float64)
@@ -636,8 +698,17 @@ def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):
         assert float((x.abs() < 0.25).double().mean()) == pytest.approx(0.75, abs=0.01)
     assert abs(float(torch.corrcoef(torch.stack([w, a]))[0, 1])) < 0.02
     # with a Gaussian jitter beside it the variances add; off, the grid control exactly
-    both = predict_pf(pol, z, belief, 1, n_particles=M, generator=2, cell_jitter=True, control_jitter=(0.2, 0.1),
-                      return_all_steps=False)
+    both = predict_pf(
+        pol,
+        z,
+        belief,
+        1,
+        n_particles=M,
+        generator=2,
+        cell_jitter=True,
+        control_jitter=(0.2, 0.1),
+        return_all_steps=False,
+    )
     wb = (both.states[0, :, 2] - z[0, 2]) / h
     assert float(wb.var()) == pytest.approx(0.25 / 6 + 0.04, abs=0.002)
     off = predict_pf(pol, z, belief, 1, n_particles=M, generator=2, return_all_steps=False)
@@ -650,6 +721,7 @@ def test_accel_noise_is_a_white_acceleration_kick_of_the_velocity(policy):
     kick over the speed; at rest over ACCEL_NOISE_MIN_SPEED); K steps: the speed's variance is
     K h sigma^2 (independent kicks); a particle of sigma 0 goes straight at constant speed."""
     from navintent_torch.inference.predict import ACCEL_NOISE_MIN_SPEED
+
     pol = _peaked_habit_policy(policy.q)
     belief = make_belief(2, 2, betas=(0.0,), gammas=(0.9,), dtype=torch.float64)
     z = torch.tensor([[0.0, 0.0, 0.4, 1.2], [1.0, 2.0, -1.0, 0.0]], dtype=torch.float64)
@@ -657,8 +729,8 @@ def test_accel_noise_is_a_white_acceleration_kick_of_the_velocity(policy):
     sigma = torch.full((2, M), sig, dtype=torch.float64)
     sigma[:, : M // 4] = 0.0  # a quarter without noise
     one = predict_pf(pol, z, belief, 1, n_particles=M, generator=3, accel_noise=sigma, return_all_steps=False)
-    dth = (one.states[:, M // 4:, 2] - z[:, None, 2] + math.pi) % (2 * math.pi) - math.pi
-    dv = one.states[0, M // 4:, 3] - z[0, 3]
+    dth = (one.states[:, M // 4 :, 2] - z[:, None, 2] + math.pi) % (2 * math.pi) - math.pi
+    dv = one.states[0, M // 4 :, 3] - z[0, 3]
     assert float(dv.std()) == pytest.approx(math.sqrt(h) * sig, rel=0.02)
     assert float(dth[0].std()) == pytest.approx(math.sqrt(h) * sig / 1.2, rel=0.02)
     assert float(dth[1].std()) == pytest.approx(math.sqrt(h) * sig / ACCEL_NOISE_MIN_SPEED, rel=0.02)
@@ -667,15 +739,20 @@ def test_accel_noise_is_a_white_acceleration_kick_of_the_velocity(policy):
     assert float((still[..., 2:] - z[:, None, 2:]).abs().max()) < 1e-12  # sigma 0: the grid control exactly
     K = 6
     many = predict_pf(pol, z, belief, K, n_particles=M, generator=3, accel_noise=sigma, return_all_steps=False)
-    vK = many.states[0, M // 4:, 3]
-    assert float(vK.var()) == pytest.approx(K * h * sig ** 2, rel=0.04)
+    vK = many.states[0, M // 4 :, 3]
+    assert float(vK.var()) == pytest.approx(K * h * sig**2, rel=0.04)
     assert float(vK.mean()) == pytest.approx(1.2, abs=0.005)
     straight = many.states[0, : M // 4]
-    assert_close(straight[:, :2], (z[0, :2] + K * h * 1.2 * torch.tensor([math.cos(0.4), math.sin(0.4)],
-                                                                         dtype=torch.float64)).expand(M // 4, 2), atol=1e-9)
+    assert_close(
+        straight[:, :2],
+        (z[0, :2] + K * h * 1.2 * torch.tensor([math.cos(0.4), math.sin(0.4)], dtype=torch.float64)).expand(M // 4, 2),
+        atol=1e-9,
+    )
     # zero noise is the forecast without it, draw for draw; bad noise is refused
     none = predict_pf(pol, z, belief, 3, n_particles=50, generator=1)
-    zero = predict_pf(pol, z, belief, 3, n_particles=50, generator=1, accel_noise=torch.zeros(2, 50, dtype=torch.float64))
+    zero = predict_pf(
+        pol, z, belief, 3, n_particles=50, generator=1, accel_noise=torch.zeros(2, 50, dtype=torch.float64)
+    )
     assert torch.equal(none[3].states, zero[3].states)
     for bad in (torch.zeros(2, 49), torch.full((2, 50), -0.1), torch.full((2, 50), math.nan)):
         with pytest.raises(ValueError, match="accel_noise must be"):
@@ -684,24 +761,37 @@ def test_accel_noise_is_a_white_acceleration_kick_of_the_velocity(policy):
 
 def test_accel_noise_batch_equals_its_members(policy):
     from navintent_torch.inference.rng import TrajectoryRNG
+
     belief = make_belief(3, 4, dtype=torch.float64)
     z = torch.tensor([[0.0, 0.0, 0.4, 1.2], [1.0, 2.0, -1.0, 0.2], [-1.0, 0.5, 2.0, 0.8]], dtype=torch.float64)
     sig = torch.rand(3, 30, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     seeds = torch.tensor([11, 12, 13])
     pol = policy
-    full = predict_pf(pol, z, belief, 4, n_particles=30, generator=TrajectoryRNG(seeds), accel_noise=sig,
-                      control_jitter=(0.1, 0.1))
+    full = predict_pf(
+        pol, z, belief, 4, n_particles=30, generator=TrajectoryRNG(seeds), accel_noise=sig, control_jitter=(0.1, 0.1)
+    )
     for b in range(3):
-        one = predict_pf(pol, z[b:b + 1], belief.index(slice(b, b + 1)), 4, n_particles=30,
-                         generator=TrajectoryRNG(seeds[b:b + 1]), accel_noise=sig[b:b + 1], control_jitter=(0.1, 0.1))
+        one = predict_pf(
+            pol,
+            z[b : b + 1],
+            belief.index(slice(b, b + 1)),
+            4,
+            n_particles=30,
+            generator=TrajectoryRNG(seeds[b : b + 1]),
+            accel_noise=sig[b : b + 1],
+            control_jitter=(0.1, 0.1),
+        )
         assert torch.equal(full[4].states[b], one[4].states[0])
 
 
 def test_cell_jitter_needs_an_evenly_spaced_grid():
     from navintent_torch.model.control_grid import grid_spacing
+
     ok = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 1.0]), torch.tensor([-0.5, 0.0, 0.5]))
     assert_close(grid_spacing(ok), torch.tensor([1.0, 0.5]), atol=0)  # (omega, a), in that order
-    fine = torch.cartesian_prod(torch.linspace(-1.5, 1.5, 31, dtype=torch.float64), torch.tensor([0.0, 0.3], dtype=torch.float64))
+    fine = torch.cartesian_prod(
+        torch.linspace(-1.5, 1.5, 31, dtype=torch.float64), torch.tensor([0.0, 0.3], dtype=torch.float64)
+    )
     assert_close(grid_spacing(fine.float()), torch.tensor([0.1, 0.3]), atol=1e-6)  # float32 round-off is even
     bad = torch.cartesian_prod(torch.tensor([-1.0, 0.0, 2.0]), torch.tensor([-0.5, 0.5]))
     with pytest.raises(ValueError, match="turn rate axis .* not evenly spaced"):

@@ -28,9 +28,17 @@ def _case(B, seed=0):
     goals = torch.stack([r * torch.cos(phi), r * torch.sin(phi), phi], -1)
     log_w = torch.randn(B, 6, 2, 2, generator=g)
     log_w = log_w - torch.logsumexp(log_w.reshape(B, -1), -1)[:, None, None, None]
-    bel = Belief(goals=goals, log_w=log_w, betas=torch.tensor([0.1, 10.0]), gammas=torch.tensor([0.9, 0.99]),
-                 zeta=torch.zeros(B), redraws=torch.zeros(B, dtype=torch.int64))
-    states = torch.cat([torch.rand(B, 2, generator=g) - 0.5, 0.3 * torch.ones(B, 1), 0.6 + torch.rand(B, 1, generator=g)], -1)
+    bel = Belief(
+        goals=goals,
+        log_w=log_w,
+        betas=torch.tensor([0.1, 10.0]),
+        gammas=torch.tensor([0.9, 0.99]),
+        zeta=torch.zeros(B),
+        redraws=torch.zeros(B, dtype=torch.int64),
+    )
+    states = torch.cat(
+        [torch.rand(B, 2, generator=g) - 0.5, 0.3 * torch.ones(B, 1), 0.6 + torch.rand(B, 1, generator=g)], -1
+    )
     return states, bel
 
 
@@ -40,8 +48,15 @@ def test_trajectory_streams_make_each_forecast_independent_of_the_batch(policy):
     std = torch.tensor([0.05, 0.05, 0.2, 0.1]).expand(5, 4)
     full = predict_pf(policy, states, bel, 4, n_particles=30, generator=TrajectoryRNG(seeds), state_std=std)
     order = torch.tensor([3, 0, 4])
-    part = predict_pf(policy, states[order], bel.index(order), 4, n_particles=30,
-                      generator=TrajectoryRNG(seeds[order]), state_std=std[order])
+    part = predict_pf(
+        policy,
+        states[order],
+        bel.index(order),
+        4,
+        n_particles=30,
+        generator=TrajectoryRNG(seeds[order]),
+        state_std=std[order],
+    )
     for k in (1, 4):
         assert torch.equal(part[k].states, full[k].states[order])
     other = predict_pf(policy, states, bel, 4, n_particles=30, generator=TrajectoryRNG(seeds + 1), state_std=std)

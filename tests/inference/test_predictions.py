@@ -26,7 +26,7 @@ def test_moments_are_translation_invariant_and_renormalized(offset):
     q = ParticlePrediction(p.states + shift, p.log_w + 1e-6)
     assert torch.allclose(q.mean_xy() - shift[:2], p.mean_xy(), atol=1e-9 * offset, rtol=0)
     assert torch.allclose(q.mean()[:, [0, 1, 3]] - shift[[0, 1, 3]], p.mean()[:, [0, 1, 3]], atol=1e-9 * offset, rtol=0)
-    assert torch.allclose(q.cov_xy(), p.cov_xy(), atol=1e-9 * offset ** 2 * 1e-6, rtol=1e-6)
+    assert torch.allclose(q.cov_xy(), p.cov_xy(), atol=1e-9 * offset**2 * 1e-6, rtol=1e-6)
     # against a direct two-pass reference with exactly normalized weights
     w = p.log_w.double().exp()
     w = w / w.sum(-1, keepdim=True)
@@ -78,24 +78,33 @@ def _brute_median(xy, w, n=401, half=3.0):
 
 def test_geometric_median_matches_a_grid_search_and_beats_the_mean_in_distance():
     from navintent_torch.inference.predictions import geometric_median
+
     g = torch.Generator().manual_seed(3)
     xy = torch.randn(40, 2, generator=g, dtype=torch.float64)
-    xy[:5] += torch.tensor([6.0, 0.0], dtype=torch.float64)  # a lump of outliers: the mean is pulled, the median much less
+    xy[:5] += torch.tensor(
+        [6.0, 0.0], dtype=torch.float64
+    )  # a lump of outliers: the mean is pulled, the median much less
     w = torch.rand(40, generator=g, dtype=torch.float64) + 0.1
     w = w / w.sum()
     med = geometric_median(xy, w)
     ref = _brute_median(xy, w)
     assert (med - ref).norm() < 2 * 6.0 / 400  # within a grid cell or two
-    obj = lambda m: float(((xy - m).norm(dim=-1) * w).sum())
+
+    def obj(m):
+        return float(((xy - m).norm(dim=-1) * w).sum())
+
     mean = (w[:, None] * xy).sum(0)
     assert obj(med) <= obj(ref) + 1e-9 and obj(med) < obj(mean) - 1e-3
 
 
 def test_geometric_median_closed_forms():
     from navintent_torch.inference.predictions import geometric_median
+
     # collinear points: the (weighted) median of the coordinate
     xy = torch.tensor([[0.0, 1.0], [1.0, 1.0], [5.0, 1.0], [20.0, 1.0], [21.0, 1.0]], dtype=torch.float64)
-    assert torch.allclose(geometric_median(xy, iterations=200), torch.tensor([5.0, 1.0], dtype=torch.float64), atol=1e-5)
+    assert torch.allclose(
+        geometric_median(xy, iterations=200), torch.tensor([5.0, 1.0], dtype=torch.float64), atol=1e-5
+    )
     # a symmetric set: its centre; a majority weight on one point: that point
     sq = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=torch.float64) + 7.0
     assert torch.allclose(geometric_median(sq), torch.full((2,), 7.0, dtype=torch.float64), atol=1e-12)
@@ -105,6 +114,7 @@ def test_geometric_median_closed_forms():
 
 def test_geometric_median_is_equivariant_batched_and_checked():
     from navintent_torch.inference.predictions import geometric_median
+
     g = torch.Generator().manual_seed(5)
     xy = torch.randn(3, 50, 2, generator=g, dtype=torch.float64)
     med = geometric_median(xy)
@@ -126,6 +136,7 @@ def test_geometric_median_is_equivariant_batched_and_checked():
 
 def test_particle_prediction_point_kinds():
     from navintent_torch.inference.predictions import ParticlePrediction
+
     g = torch.Generator().manual_seed(1)
     st = torch.randn(2, 30, 4, generator=g, dtype=torch.float64)
     lw = torch.log_softmax(torch.randn(2, 30, generator=g, dtype=torch.float64), -1)
@@ -141,6 +152,7 @@ def test_grid_point_forecasts():
     """A grid's median is the probability-weighted geometric median of its cell centres; all its
     mass on one cell puts both points there."""
     from navintent_torch.inference.predictions import geometric_median
+
     x = torch.linspace(-2.0, 3.0, 11, dtype=torch.float64)
     y = torch.linspace(1.0, 4.0, 7, dtype=torch.float64)
     g = torch.Generator().manual_seed(4)

@@ -33,13 +33,21 @@ def test_heading_uncertainty_widens_the_spread():
     m = motion_set(z, 200, (3.0,), 0.2, heading_std=torch.tensor([0.0, 0.6], dtype=torch.float64))
     off = torch.atan2(m[..., 1], m[..., 0])
     assert float(off[0].std()) == pytest.approx(0.2, abs=0.01)
-    assert float(off[1].std()) == pytest.approx(math.sqrt(0.2 ** 2 + 0.6 ** 2), abs=0.02)
+    assert float(off[1].std()) == pytest.approx(math.sqrt(0.2**2 + 0.6**2), abs=0.02)
     with pytest.raises(ValueError):
         motion_set(z, 5, heading_std=torch.tensor([float("nan"), 0.1]))
 
 
-@pytest.mark.parametrize("kw", [dict(motion_fraction=1.5), dict(motion_fraction=0.7, scene_fraction=0.5),
-                                dict(distances=()), dict(distances=(0.0,)), dict(bearing_std=-1.0)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(motion_fraction=1.5),
+        dict(motion_fraction=0.7, scene_fraction=0.5),
+        dict(distances=()),
+        dict(distances=(0.0,)),
+        dict(bearing_std=-1.0),
+    ],
+)
 def test_config_rejects(kw):
     with pytest.raises(ValueError):
         ProposalConfig(**kw)
@@ -62,8 +70,11 @@ def test_default_is_the_rings(small_policy):
 
 def test_mixed_proposals(small_policy):
     z = torch.tensor([[0.0, 0.0, 0.0, 1.2]])
-    cfg = FilterConfig(n_goals=20, redraw_jitter=(0.0, 0.0, 0.0),
-                       proposals=ProposalConfig(motion_fraction=0.5, scene_fraction=0.25, distances=(3.0,)))
+    cfg = FilterConfig(
+        n_goals=20,
+        redraw_jitter=(0.0, 0.0, 0.0),
+        proposals=ProposalConfig(motion_fraction=0.5, scene_fraction=0.25, distances=(3.0,)),
+    )
     flt = IntentFilter(small_policy, cfg)
     scene = torch.tensor([[7.0, 7.0, 1.0], [-7.0, 7.0, 2.0]])
     bel = flt.init(z, generator=0, scene_goals=scene)
@@ -76,6 +87,7 @@ def test_mixed_proposals(small_policy):
 
 def test_batch_equals_members_with_motion_proposals(small_policy):
     from navintent_torch.data.synthetic import make_dataset
+
     people = make_dataset(3, seed=1, policy=small_policy, progress=False)
     cfg = FilterConfig(n_goals=12, proposals=ProposalConfig(motion_fraction=0.6), zeta_threshold=0.3)
     flt = IntentFilter(small_policy, cfg)
@@ -86,25 +98,32 @@ def test_batch_equals_members_with_motion_proposals(small_policy):
         bel = flt.update(bel, people.states[:, t], people.controls[:, t], generator=rng, heading_std=hs)
     for b in range(3):
         r1 = TrajectoryRNG(torch.tensor([7 + b]))
-        one = flt.init(people.states[b:b + 1, 0], r1, heading_std=hs[b:b + 1])
+        one = flt.init(people.states[b : b + 1, 0], r1, heading_std=hs[b : b + 1])
         for t in range(4):
-            one = flt.update(one, people.states[b:b + 1, t], people.controls[b:b + 1, t], generator=r1,
-                             heading_std=hs[b:b + 1])
+            one = flt.update(
+                one, people.states[b : b + 1, t], people.controls[b : b + 1, t], generator=r1, heading_std=hs[b : b + 1]
+            )
         assert_close(one.goals[0], bel.goals[b], atol=1e-6)
         assert_close(one.log_w[0], bel.log_w[b], atol=1e-6)
 
 
 def test_refresh_keeps_the_mass_and_replaces_the_least_probable(small_policy):
     from navintent_torch.inference.belief import Belief
+
     cfg = FilterConfig(n_goals=6, proposals=ProposalConfig(refresh_fraction=0.34, distances=(3.0,), bearing_std=0.0))
     flt = IntentFilter(small_policy, cfg)
     z = torch.tensor([[0.0, 0.0, 0.5, 1.0]], dtype=torch.float64)
     g = torch.randn(1, 6, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     w = torch.tensor([0.3, 0.01, 0.29, 0.02, 0.28, 0.1], dtype=torch.float64)
     lw = (w[:, None, None] * torch.full((6, 2, 2), 0.25, dtype=torch.float64)).log()[None]
-    bel = Belief(goals=g, log_w=lw, betas=torch.tensor([0.1, 10.0], dtype=torch.float64),
-                 gammas=torch.tensor([0.9, 0.99], dtype=torch.float64), zeta=torch.zeros(1, dtype=torch.float64),
-                 redraws=torch.zeros(1, dtype=torch.int64))
+    bel = Belief(
+        goals=g,
+        log_w=lw,
+        betas=torch.tensor([0.1, 10.0], dtype=torch.float64),
+        gammas=torch.tensor([0.9, 0.99], dtype=torch.float64),
+        zeta=torch.zeros(1, dtype=torch.float64),
+        redraws=torch.zeros(1, dtype=torch.int64),
+    )
     new = flt._refresh(bel, z, 2, None)
     m = torch.logsumexp(new.log_w, dim=(2, 3)).exp()[0]
     assert_close(m.sum(), torch.tensor(1.0, dtype=torch.float64), atol=1e-12)

@@ -29,6 +29,7 @@ def fused_lookup(table, x, y, th, v):
         return None
     return kernel_ops.successor_lookup(table.xy_major(), x, y, th, v, table.kernel_geometry())
 
+
 pytestmark = pytest.mark.skipif(shutil.which("c++") is None, reason="no C++ compiler to build the fused kernel")
 
 
@@ -108,9 +109,14 @@ def _terms_case(table, controls, gammas, betas, B, G, dtype, gen):
     near, far from and outside the table, for comparing the fused and tensor likelihood terms."""
     policy = BoltzmannPolicy(QFunction(table, controls=controls))
     filt = IntentFilter(policy, FilterConfig(n_goals=G, betas=betas, gammas=gammas))
-    states = torch.cat([torch.randn(B, 2, generator=gen, dtype=torch.float64) * 4,
-                        torch.randn(B, 1, generator=gen, dtype=torch.float64) * 3,
-                        torch.rand(B, 1, generator=gen, dtype=torch.float64) * 2.2], -1).to(dtype)
+    states = torch.cat(
+        [
+            torch.randn(B, 2, generator=gen, dtype=torch.float64) * 4,
+            torch.randn(B, 1, generator=gen, dtype=torch.float64) * 3,
+            torch.rand(B, 1, generator=gen, dtype=torch.float64) * 2.2,
+        ],
+        -1,
+    ).to(dtype)
     bel = filt.init(states, generator=3)
     goals = bel.goals.clone()
     goals[0, 0] = torch.cat([states[0, :2], states[0, 2:3]])  # the goal at the person: on the target ball
@@ -133,8 +139,11 @@ def _observed(filt, policy, B, dtype, gen, continuous):
     return torch.randint(0, policy.controls.shape[0], (B, 1), generator=gen), torch.ones(B, 1, dtype=dtype)
 
 
-_CONTROL_SETS = [None, ControlSet(omegas=(-1.0, 0.0, 1.5), accels=(-1.0, 0.0, 0.5, 1.0)),
-                 ControlSet(omegas=(-1.5, -0.5, 0.5, 1.5), accels=(-1.0, -0.5, 0.5, 1.0))]  # 35, 12, 16 controls
+_CONTROL_SETS = [
+    None,
+    ControlSet(omegas=(-1.0, 0.0, 1.5), accels=(-1.0, 0.0, 0.5, 1.0)),
+    ControlSet(omegas=(-1.5, -0.5, 0.5, 1.5), accels=(-1.0, -0.5, 0.5, 1.0)),
+]  # 35, 12, 16 controls
 
 
 @pytest.mark.parametrize("gammas,betas", [((0.9, 0.99), (0.1, 10.0)), ((0.5, 0.995, 1.0), (0.0, 3.0, 60.0))])
@@ -181,8 +190,14 @@ def test_filter_terms_float32_against_float64(kernel, small_table, gammas, betas
     p32, f32, s32, b32 = _terms_case(t32, ctl, gammas, betas, 37, 7, torch.float32, gen)
     p64 = BoltzmannPolicy(QFunction(t64, controls=None if ctl is None else ctl.double()))
     f64 = IntentFilter(p64, FilterConfig(n_goals=7, betas=betas, gammas=gammas))
-    b64 = Belief(goals=b32.goals.double(), log_w=b32.log_w.double(), betas=b32.betas.double(),
-                 gammas=b32.gammas.double(), zeta=b32.zeta.double(), redraws=b32.redraws)
+    b64 = Belief(
+        goals=b32.goals.double(),
+        log_w=b32.log_w.double(),
+        betas=b32.betas.double(),
+        gammas=b32.gammas.double(),
+        zeta=b32.zeta.double(),
+        redraws=b32.redraws,
+    )
     idx, wts = _observed(f32, p32, 37, torch.float32, gen, continuous)
     with torch.no_grad():
         got = fused_step.filter_terms(p32, s32, b32.goals, b32.betas, b32.gammas, b32.log_w, idx, wts.log())
@@ -206,11 +221,14 @@ def test_simd_exp_expm1_log_in_ulps(kernel, dtype, bound):
     hi = 88.0 if dtype == torch.float32 else 709.0
     u = torch.rand(20000, generator=gen, dtype=torch.float64)
     a, b = math.log10(torch.finfo(dtype).tiny) + 1, math.log10(torch.finfo(dtype).max) - 1  # positive normals
-    tiny = (torch.rand(4000, generator=gen, dtype=torch.float64) * 2 - 1) * 10.0 ** (-30 * torch.rand(4000, generator=gen,
-                                                                                                     dtype=torch.float64))
-    xs = {0: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0, lo, hi - 1e-3])]),
-          1: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0])]),
-          2: torch.cat([10.0 ** (a + (b - a) * u), 1.0 + tiny.abs(), torch.tensor([1.0, 2.0, 0.5])])}
+    tiny = (torch.rand(4000, generator=gen, dtype=torch.float64) * 2 - 1) * 10.0 ** (
+        -30 * torch.rand(4000, generator=gen, dtype=torch.float64)
+    )
+    xs = {
+        0: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0, lo, hi - 1e-3])]),
+        1: torch.cat([lo + (hi - lo) * u, tiny, torch.tensor([0.0])]),
+        2: torch.cat([10.0 ** (a + (b - a) * u), 1.0 + tiny.abs(), torch.tensor([1.0, 2.0, 0.5])]),
+    }
     refs = {0: np.exp, 1: np.expm1, 2: np.log}
     for which, x in xs.items():
         x = x.to(dtype)
@@ -226,6 +244,7 @@ def test_simd_exp_expm1_log_in_ulps(kernel, dtype, bound):
 
 def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, monkeypatch):
     from navintent_torch.learn.residual import ResidualPolicy
+
     gen = torch.Generator().manual_seed(6)
     policy, filt, states, bel = _terms_case(small_table, None, (0.9, 0.99), (0.1, 10.0), 4, 3, torch.float32, gen)
     idx, lwc = torch.zeros(4, 1, dtype=torch.int64), torch.zeros(4, 1)
@@ -248,6 +267,7 @@ def test_filter_terms_checks_and_fallbacks(kernel, small_table, small_policy, mo
 
 def test_the_filter_takes_the_fused_step_where_it_applies(kernel, small_policy, monkeypatch):
     from navintent_torch.learn.residual import ResidualPolicy
+
     gen = torch.Generator().manual_seed(7)
     states = torch.cat([torch.randn(5, 3, generator=gen), torch.rand(5, 1, generator=gen)], -1)
     controls = torch.zeros(5, 2)
@@ -272,6 +292,7 @@ def test_build_falls_back_to_the_default_target_and_without_openmp(monkeypatch, 
     """A compiler that refuses -march=native, then -fopenmp, gets the next build; a failure reports
     the compiler's error lines, not ninja's last line."""
     from torch.utils import cpp_extension
+
     monkeypatch.setenv("TORCH_EXTENSIONS_DIR", str(tmp_path))  # keep torch's real cache clean
     seen = []
 
@@ -279,18 +300,27 @@ def test_build_falls_back_to_the_default_target_and_without_openmp(monkeypatch, 
         seen.append((name, tuple(extra_cflags), tuple(extra_ldflags)))
         for bad in ("-march=native", "-fopenmp"):
             if bad in extra_cflags:
-                raise RuntimeError(f"Error building extension '{name}':\n[1/2] c++ -c main.cpp\nFAILED: main.o\n"
-                                   f"c++: error: unrecognized command-line option '{bad}'\n"
-                                   "ninja: build stopped: subcommand failed.")
+                raise RuntimeError(
+                    f"Error building extension '{name}':\n[1/2] c++ -c main.cpp\nFAILED: main.o\n"
+                    f"c++: error: unrecognized command-line option '{bad}'\n"
+                    "ninja: build stopped: subcommand failed."
+                )
         return "module"
 
     monkeypatch.setattr(cpp_extension, "load_inline", fake_load_inline)
     assert fused._build("int f() { return 1; }", False) == "module"
-    assert [("-march=native" in f, "-fopenmp" in f) for _, f, _ in seen] == [(True, True), (False, True), (False, False)]
+    assert [("-march=native" in f, "-fopenmp" in f) for _, f, _ in seen] == [
+        (True, True),
+        (False, True),
+        (False, False),
+    ]
     assert seen[2][2] == ()  # no OpenMP at the link either
     assert len({n for n, _, _ in seen}) == 3  # three names: the builds never share torch's cache entry
-    monkeypatch.setattr(cpp_extension, "load_inline", lambda **kw: fake_load_inline(
-        kw["name"], None, None, kw["extra_cflags"] + ["-fopenmp"], [], False))
+    monkeypatch.setattr(
+        cpp_extension,
+        "load_inline",
+        lambda **kw: fake_load_inline(kw["name"], None, None, kw["extra_cflags"] + ["-fopenmp"], [], False),
+    )
     with pytest.raises(RuntimeError, match="unrecognized command-line option '-march=native'") as err:
         fused._build("int f() { return 1; }", False)
     assert "ninja" not in str(err.value) and str(err.value).count("unrecognized") == 3

@@ -61,13 +61,20 @@ def test_fused_matches_tensor_path(small_q, setup, monkeypatch, habit, jitter, d
 def test_fused_pf_follows_the_habit(small_q):
     """beta = 0: the first control of every particle is distributed as p0(u | last control)."""
     from navintent_torch.inference.belief import Belief
+
     pol = BoltzmannPolicy(small_q, habit=_habit(small_q, 3))
     if pf_step_table(pol, torch.zeros(1, 4)) is None:
         pytest.skip("the fused kernels are not available here")
     z = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
-    bel = Belief(goals=torch.tensor([[[4.0, 0.0, 0.0]]]), log_w=torch.zeros(1, 1, 1, 1), betas=torch.tensor([0.0]),
-                 gammas=torch.tensor([0.9]), zeta=torch.zeros(1), redraws=torch.zeros(1, dtype=torch.int64),
-                 last_control=small_q.controls[12:13].clone())
+    bel = Belief(
+        goals=torch.tensor([[[4.0, 0.0, 0.0]]]),
+        log_w=torch.zeros(1, 1, 1, 1),
+        betas=torch.tensor([0.0]),
+        gammas=torch.tensor([0.9]),
+        zeta=torch.zeros(1),
+        redraws=torch.zeros(1, dtype=torch.int64),
+        last_control=small_q.controls[12:13].clone(),
+    )
     M = 40000
     pf = predict_pf(pol, z, bel, 1, n_particles=M, generator=5, return_all_steps=False)
     h = small_q.h

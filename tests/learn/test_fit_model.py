@@ -13,8 +13,8 @@ from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.learn.fit_model import (
     FitModelConfig,
     _forecast_better,
-    _select_forecast,
     _forecast_score,
+    _select_forecast,
     coverage_bin,
     fit_data,
     fit_human_model,
@@ -103,8 +103,13 @@ def test_speed_quantile_edges_by_hand():
     """Edges at quantiles of the speeds the valid controls were taken at: the speed of the last
     state, a masked state and a control next to a masked or NaN one never count; rounded, at or
     below zero dropped, repeats merged."""
-    speeds = torch.tensor([[0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 9.0],
-                           [5.0, 5.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]], dtype=torch.float64)
+    speeds = torch.tensor(
+        [
+            [0.0, 0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 9.0],
+            [5.0, 5.0, 5.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0],
+        ],
+        dtype=torch.float64,
+    )
     states = torch.zeros(2, 11, 4, dtype=torch.float64)
     states[..., 3] = speeds
     controls = torch.zeros(2, 10, 2, dtype=torch.float64)
@@ -114,7 +119,9 @@ def test_speed_quantile_edges_by_hand():
     # valid speeds: 0.0, 0.1, ..., 0.8 (9 values, the 9 m/s of the last state never) and 5.0, 5.0
     vals = torch.tensor([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 5.0, 5.0], dtype=torch.float64)
     q = (0.25, 0.5, 0.75)
-    want = tuple(round(round(float(v) / 0.01) * 0.01, 6) for v in torch.quantile(vals, torch.tensor(q, dtype=torch.float64)))
+    want = tuple(
+        round(round(float(v) / 0.01) * 0.01, 6) for v in torch.quantile(vals, torch.tensor(q, dtype=torch.float64))
+    )
     assert speed_quantile_edges(states, controls, mask, q) == want == (0.25, 0.5, 0.75)
     assert speed_quantile_edges(states, controls, mask, (0.001, 0.5)) == (0.5,)  # 0.001 m/s rounds to 0: dropped
     assert speed_quantile_edges(states, controls, mask, (0.01, 0.5)) == (0.01, 0.5)
@@ -170,14 +177,20 @@ def test_em_step_against_a_loop_over_every_control(small_q):
     control (4 corners weighted by w p(corner | none)) and each transition (16 corner pairs weighted by
     w_prev w_cur p(cur | prev, speed bin))."""
     from navintent_torch.model.control_grid import control_grid, interpolation_weights
+
     ctrl = small_q.controls.double()
     omegas, accels = control_grid(ctrl)
     g = torch.Generator().manual_seed(11)
     B, T = 2, 9
     s = torch.zeros(B, T, 4, dtype=torch.float64)
     s[..., 3] = torch.rand(B, T, generator=g, dtype=torch.float64) * 2
-    c = torch.stack([(torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 3,
-                     (torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 2], -1)
+    c = torch.stack(
+        [
+            (torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 3,
+            (torch.rand(B, T - 1, generator=g, dtype=torch.float64) - 0.5) * 2,
+        ],
+        -1,
+    )
     m = torch.ones(B, T, dtype=torch.bool)
     m[0, 4] = False  # a gap: controls 3 and 4 of track 0 do not count
     m[1, 7:] = False  # padding
@@ -210,12 +223,18 @@ def test_em_from_a_uniform_table_is_the_weight_count(small_q):
     g = torch.Generator().manual_seed(4)
     s = torch.zeros(3, 9, 4, dtype=torch.float64)
     s[..., 3] = torch.rand(3, 9, generator=g, dtype=torch.float64) * 2
-    c = torch.stack([(torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 3,
-                     (torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 2], -1)
+    c = torch.stack(
+        [
+            (torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 3,
+            (torch.rand(3, 8, generator=g, dtype=torch.float64) - 0.5) * 2,
+        ],
+        -1,
+    )
     for st in (HabitSettings("markov", speed_edges=(1.0,)), HabitSettings("state_free")):
         flat = torch.full((st.n_speed_bins, st.n_contexts(35), 35), -math.log(35), dtype=torch.float64)
-        assert_close(transition_counts(s, c, None, ctrl, st, log_table=flat), transition_counts(s, c, None, ctrl, st),
-                     atol=1e-12)
+        assert_close(
+            transition_counts(s, c, None, ctrl, st, log_table=flat), transition_counts(s, c, None, ctrl, st), atol=1e-12
+        )
 
 
 @pytest.mark.parametrize("kind", ["state_free", "markov"])
@@ -226,8 +245,13 @@ def test_em_never_lowers_the_likelihood(small_q, kind):
     g = torch.Generator().manual_seed(5)
     s = torch.zeros(6, 15, 4, dtype=torch.float64)
     s[..., 3] = 1.0
-    c = torch.stack([torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1.5, 1.5),
-                     torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1, 1)], -1)
+    c = torch.stack(
+        [
+            torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1.5, 1.5),
+            torch.randn(6, 14, generator=g, dtype=torch.float64).mul(0.3).clamp(-1, 1),
+        ],
+        -1,
+    )
     st = HabitSettings(kind, pseudo_count=1e-9, floor=1e-12)
     lls = [habit_log_likelihood(fit_habit(s, c, None, ctrl, st, em_iterations=k), s, c) for k in range(6)]
     assert all(b >= a - 1e-9 for a, b in zip(lls, lls[1:])), lls
@@ -240,13 +264,28 @@ def test_em_never_lowers_the_likelihood(small_q, kind):
 def tiny_fit(small_table, small_policy):
     people = make_dataset(16, seed=3, policy=small_policy, progress=False)
     tracks = people.to_tracks("synthetic-train")
-    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0, 0.6),
-                         beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
-                         pseudo_counts=(1.0,), habit_persistences=(1.0, 0.5), noise_scales=(1.0, 3.0),
-                         control_jitters=((0.0, 0.0), (0.3, 0.2)), tail_fractions=(0.0,), em_iterations=1,
-                         spread_particles=40, max_pieces=40, horizons=(0.6, 1.2), habit_em_iterations=(0, 2),
-                         cell_jitters=(False, True), habit_speed_quantiles=((0.25, 0.5, 0.75),),
-                         habit_pool_chains=(False, True))
+    cfg = FitModelConfig(
+        preset="small",
+        targets=("pose",),
+        v_maxes=(2.2,),
+        motion_fractions=(0.0, 0.6),
+        beta_grids=((0.1, 10.0), (0.0, 1.0)),
+        walks=(((0.2, 0.2, 0.1), 0.8),),
+        habit_speed_edges=((),),
+        pseudo_counts=(1.0,),
+        habit_persistences=(1.0, 0.5),
+        noise_scales=(1.0, 3.0),
+        control_jitters=((0.0, 0.0), (0.3, 0.2)),
+        tail_fractions=(0.0,),
+        em_iterations=1,
+        spread_particles=40,
+        max_pieces=40,
+        horizons=(0.6, 1.2),
+        habit_em_iterations=(0, 2),
+        cell_jitters=(False, True),
+        habit_speed_quantiles=((0.25, 0.5, 0.75),),
+        habit_pool_chains=(False, True),
+    )
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     return model, tracks, cfg
 
@@ -274,15 +313,31 @@ def test_fit_never_worse_than_its_start(tiny_fit):
     sets = [tuple(e) for e in rec["habit_speed_edge_sets"]]
     assert len(sets) == 2 and sets[0] == () and len(sets[1]) >= 1
     assert all(b > a > 0 for a, b in zip(sets[1], sets[1][1:])) and sets[1][0] > 0
-    pairs = [(c["habit"]["kind"], tuple(c["habit"]["speed_edges"]), c["habit"]["pool_chain"], c["habit"]["persistence"],
-              tuple(c["betas"])) for c in s6["candidates"]]
+    pairs = [
+        (
+            c["habit"]["kind"],
+            tuple(c["habit"]["speed_edges"]),
+            c["habit"]["pool_chain"],
+            c["habit"]["persistence"],
+            tuple(c["betas"]),
+        )
+        for c in s6["candidates"]
+    ]
     assert len(pairs) == len(set(pairs)) and set(pairs) == {
-        (k, e, pool, lam, b) for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5)) for e in sets
-        for pool in ((False, True) if k == "markov" and e else (False,)) for b in ((0.1, 10.0), (0.0, 1.0))}
+        (k, e, pool, lam, b)
+        for k, lam in (("state_free", 1.0), ("markov", 1.0), ("markov", 0.5))
+        for e in sets
+        for pool in ((False, True) if k == "markov" and e else (False,))
+        for b in ((0.1, 10.0), (0.0, 1.0))
+    }
     for c in s6["candidates"]:  # each (kind, bins, pooling) group's prior is its best held-out likelihood of step 1
-        group = [x for x in s1["candidates"] if x["habit"]["kind"] == c["habit"]["kind"]
-                 and tuple(x["habit"]["speed_edges"]) == tuple(c["habit"]["speed_edges"])
-                 and x["habit"]["pool_chain"] == c["habit"]["pool_chain"]]
+        group = [
+            x
+            for x in s1["candidates"]
+            if x["habit"]["kind"] == c["habit"]["kind"]
+            and tuple(x["habit"]["speed_edges"]) == tuple(c["habit"]["speed_edges"])
+            and x["habit"]["pool_chain"] == c["habit"]["pool_chain"]
+        ]
         top_g = max(group, key=lambda x: x["val_ll"])
         assert c["em_iterations"] == top_g["em_iterations"]
     cfg = tiny_fit[2]
@@ -300,9 +355,13 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         assert c["spread"]["bank"] == 0.0  # no measured positions: no bank, so none of its noise
         if c["habit"]["kind"] == "state_free":
             assert c["spread"]["habit_start"] == "tracker"
-    assert (best["habit"]["kind"], tuple(best["betas"])) == (s6["chosen"]["habit"]["kind"], tuple(s6["chosen"]["betas"]))
-    assert model.policy.habit.settings == HabitSettings(**{k: tuple(v) if isinstance(v, list) else v
-                                                         for k, v in s6["chosen"]["habit"].items()})
+    assert (best["habit"]["kind"], tuple(best["betas"])) == (
+        s6["chosen"]["habit"]["kind"],
+        tuple(s6["chosen"]["betas"]),
+    )
+    assert model.policy.habit.settings == HabitSettings(
+        **{k: tuple(v) if isinstance(v, list) else v for k, v in s6["chosen"]["habit"].items()}
+    )
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
     assert rec["chosen"]["habit_em_iterations"] == best["em_iterations"]
     assert model.forecast.cell_jitter == rec["chosen"]["spread"]["cell"]
@@ -341,6 +400,7 @@ def test_the_spread_search_runs_until_a_pass_changes_nothing(tiny_fit):
 def test_model_likelihood_counts_controls(tiny_fit, small_policy):
     model, tracks, _ = tiny_fit
     from navintent_torch.data import pad_tracks
+
     s, c, m, _ = pad_tracks(tracks[:4])
     ll = model_control_log_likelihood(model, s, c, m)
     cm = m[:, :-1] & m[:, 1:]
@@ -363,13 +423,17 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     assert_close(p1[3].states, p2[3].states, atol=1e-6)
     # the forecast's start travels with the model
     from dataclasses import replace
+
     last = HumanModel(model.policy, model.config, replace(model.forecast, start="last_step"), name="fit")
     back = load_human_model(save_human_model(tmp_path / "last.pt", last), table=small_table)
     assert back.forecast.start == "last_step" and back.forecast == last.forecast
     # the noise bank's settings travel with the model (a prior, a window): the same forecast back;
     # a file from before the field loads with the default bank, as it was fitted with
     from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK, NoiseBankSettings
-    nb = NoiseBankSettings(accel_stds=(0.1, 1.0), meas_stds=(0.01, 0.05), window=5, log_prior=(0.0, -1.0, -2.0, -math.inf))
+
+    nb = NoiseBankSettings(
+        accel_stds=(0.1, 1.0), meas_stds=(0.01, 0.05), window=5, log_prior=(0.0, -1.0, -2.0, -math.inf)
+    )
     bm = HumanModel(model.policy, model.config, replace(model.forecast, start="noise_bank", noise_bank=nb), name="fit")
     back = load_human_model(save_human_model(tmp_path / "bank.pt", bm), table=small_table)
     assert back.forecast.noise_bank == nb and back.forecast == bm.forecast
@@ -381,22 +445,30 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     q3 = bd.predict(zb, bd.init(zb, 3), 2, generator=7, recent_xy=xy.to(z.dtype))  # the default bank: another start
     assert_close(q1[2].states, q2[2].states, atol=1e-6)
     assert not torch.allclose(q1[2].states[..., :2], q3[2].states[..., :2], atol=1e-3)
-    from navintent_torch.utils.checkpoints import read_versioned, write_versioned
     from navintent_torch.learn.model_checkpoints import MODEL_FORMAT, MODEL_VERSION
+    from navintent_torch.utils.checkpoints import read_versioned, write_versioned
+
     raw = read_versioned(tmp_path / "bank.pt", MODEL_FORMAT, MODEL_VERSION, ValueError, "m", remedy="", checksum=True)
     del raw["forecast"]["noise_bank"]
     old = load_human_model(write_versioned(tmp_path / "old.pt", raw), table=small_table)
     assert old.forecast.noise_bank == DEFAULT_NOISE_BANK and old.forecast.start == "noise_bank"
     from navintent_torch import ForecastConfig
+
     with pytest.raises(ValueError, match="noise_bank"):
         ForecastConfig(noise_bank={"window": 5})
     # a persistent Markov habit travels as its chain and its persistence: the same prior back
     lam = HabitSettings("markov", persistence=0.4)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5
     hp = HabitPrior.from_counts(counts, model.policy.q.controls.double(), lam)
-    pm = HumanModel(BoltzmannPolicy(model.policy.q, habit=HabitPrior(hp.chain_log_table.to(model.policy.q.controls),
-                                                                     model.policy.q.controls, lam)), model.config,
-                    model.forecast, name="fit")
+    pm = HumanModel(
+        BoltzmannPolicy(
+            model.policy.q,
+            habit=HabitPrior(hp.chain_log_table.to(model.policy.q.controls), model.policy.q.controls, lam),
+        ),
+        model.config,
+        model.forecast,
+        name="fit",
+    )
     back = load_human_model(save_human_model(tmp_path / "lam.pt", pm), table=small_table)
     assert back.policy.habit.settings == lam
     assert_close(back.policy.habit.log_table.double(), hp.log_table, atol=1e-6)
@@ -414,6 +486,7 @@ def test_checkpoint_refuses_changes(tiny_fit, small_table, tmp_path):
         load_human_model(tmp_path / "changed.pt", table=small_table)
     # NaN in the habit table with a recomputed checksum
     from navintent_torch.utils.checkpoints import payload_checksum
+
     payload = torch.load(path, weights_only=True)
     payload["habit"]["log_table"][0, 0, 0] = float("nan")
     payload["sha256"] = payload_checksum(payload)
@@ -422,8 +495,10 @@ def test_checkpoint_refuses_changes(tiny_fit, small_table, tmp_path):
         load_human_model(tmp_path / "nan.pt", table=small_table)
     # another table
     import copy
+
     other = copy.deepcopy(small_table)
     from dataclasses import replace
+
     other.settings = replace(small_table.settings, v_max=1.5)
     with pytest.raises(CheckpointError, match="table"):
         load_human_model(path, table=other)
@@ -437,8 +512,11 @@ def test_thesis_model_saves(small_table, tmp_path):
     assert back.policy.habit is None and back.config == m.config and back.name == "thesis"
     z = torch.tensor([[0.0, 0.0, 0.0, 1.0]])
     b = back.init(z, 0)
-    assert_close(predict_pf(back.policy, z, b, 2, generator=1)[2].states,
-                 predict_pf(m.policy, z, m.init(z, 0), 2, generator=1)[2].states, atol=0)
+    assert_close(
+        predict_pf(back.policy, z, b, 2, generator=1)[2].states,
+        predict_pf(m.policy, z, m.init(z, 0), 2, generator=1)[2].states,
+        atol=0,
+    )
 
 
 def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
@@ -446,17 +524,42 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
     the benchmark), not on the filter's; here the two differ, and the model's table is the one of
     the habit pieces."""
     from navintent_torch.learn.fit_model import fit_data
+
     a = make_dataset(8, seed=5, policy=small_policy, progress=False).to_tracks("a")
     b = make_dataset(8, seed=6, policy=small_policy, progress=False, fixed=(10.0, 0.99)).to_tracks("b")
-    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
-                         beta_grids=((0.1, 10.0),), walks=(((0.2, 0.2, 0.1), 0.8),), habit_kinds=("state_free",),
-                         habit_speed_edges=((),), pseudo_counts=(1.0,), noise_scales=(1.0,),
-                         control_jitters=((0.0, 0.0),), tail_fractions=(0.0,), em_iterations=0, spread_particles=20,
-                         max_pieces=20, horizons=(0.6,), starts=("tracker",))
+    cfg = FitModelConfig(
+        preset="small",
+        targets=("pose",),
+        v_maxes=(2.2,),
+        motion_fractions=(0.0,),
+        beta_grids=((0.1, 10.0),),
+        walks=(((0.2, 0.2, 0.1), 0.8),),
+        habit_kinds=("state_free",),
+        habit_speed_edges=((),),
+        pseudo_counts=(1.0,),
+        noise_scales=(1.0,),
+        control_jitters=((0.0, 0.0),),
+        tail_fractions=(0.0,),
+        em_iterations=0,
+        spread_particles=20,
+        max_pieces=20,
+        horizons=(0.6,),
+        starts=("tracker",),
+    )
     fit_p, val_p = fit_data(a, a, None, 20, 0), fit_data(a, a, None, 20, 1)
     hab_f, hab_v = fit_data(b, b, None, 20, 0), fit_data(b, b, None, 20, 1)
-    m = fit_human_model([], table=small_table, config=cfg, progress=False, log=None, fit=fit_p, val=val_p, h=0.2,
-                        habit_fit=hab_f, habit_val=hab_v)
+    m = fit_human_model(
+        [],
+        table=small_table,
+        config=cfg,
+        progress=False,
+        log=None,
+        fit=fit_p,
+        val=val_p,
+        h=0.2,
+        habit_fit=hab_f,
+        habit_val=hab_v,
+    )
     hs = HabitSettings(kind="state_free", pseudo_count=1.0)
     want = fit_habit(hab_f.states, hab_f.controls, hab_f.mask, small_policy.controls, hs)
     other = fit_habit(fit_p.states, fit_p.controls, fit_p.mask, small_policy.controls, hs)
@@ -471,18 +574,38 @@ def test_the_bank_process_noise_is_searched_with_the_banks_start(small_table, sm
     from dataclasses import replace as _r
 
     from navintent_torch.learn.fit_model import _forecast_better, fit_data
+
     a = make_dataset(10, seed=7, policy=small_policy, progress=False).to_tracks("a")
-    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
-                         beta_grids=((0.1, 10.0),), walks=(((0.2, 0.2, 0.1), 0.8),), habit_kinds=("state_free",),
-                         habit_speed_edges=((),), pseudo_counts=(1.0,), noise_scales=(1.0,),
-                         control_jitters=((0.0, 0.0),), tail_fractions=(0.0,), em_iterations=0, spread_particles=30,
-                         max_pieces=20, horizons=(0.6, 1.2), starts=("noise_bank",), bank_accel_scales=(0.0, 3.0),
-                         spread_passes=1, points=("mean",))
+    cfg = FitModelConfig(
+        preset="small",
+        targets=("pose",),
+        v_maxes=(2.2,),
+        motion_fractions=(0.0,),
+        beta_grids=((0.1, 10.0),),
+        walks=(((0.2, 0.2, 0.1), 0.8),),
+        habit_kinds=("state_free",),
+        habit_speed_edges=((),),
+        pseudo_counts=(1.0,),
+        noise_scales=(1.0,),
+        control_jitters=((0.0, 0.0),),
+        tail_fractions=(0.0,),
+        em_iterations=0,
+        spread_particles=30,
+        max_pieces=20,
+        horizons=(0.6, 1.2),
+        starts=("noise_bank",),
+        bank_accel_scales=(0.0, 3.0),
+        spread_passes=1,
+        points=("mean",),
+    )
     g = torch.Generator().manual_seed(0)
 
     def measured(p):
-        return _r(p, measured=p.truth[..., :2] + 0.02 * torch.randn(p.truth.shape[:-1] + (2,), generator=g,
-                                                                      dtype=p.truth.dtype))
+        return _r(
+            p,
+            measured=p.truth[..., :2] + 0.02 * torch.randn(p.truth.shape[:-1] + (2,), generator=g, dtype=p.truth.dtype),
+        )
+
     fit_p, val_p = measured(fit_data(a, a, None, 20, 0)), measured(fit_data(a, a, None, 20, 1))
     m = fit_human_model([], table=small_table, config=cfg, progress=False, log=None, fit=fit_p, val=val_p, h=0.2)
     step = next(s for s in m.info["fit"]["steps"] if s["part"] == "bank's process noise")
@@ -504,8 +627,16 @@ def test_config_refuses_bad_persistences(bad):
         FitModelConfig(habit_persistences=bad)
 
 
-@pytest.mark.parametrize("kw", [dict(habit_em_iterations=()), dict(habit_em_iterations=(-1,)),
-                                dict(habit_em_iterations=(1.5,)), dict(cell_jitters=()), dict(cell_jitters=(1,))])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(habit_em_iterations=()),
+        dict(habit_em_iterations=(-1,)),
+        dict(habit_em_iterations=(1.5,)),
+        dict(cell_jitters=()),
+        dict(cell_jitters=(1,)),
+    ],
+)
 def test_config_refuses_bad_habit_em_and_cell_candidates(kw):
     with pytest.raises(ValueError, match="habit_em_iterations|cell_jitters"):
         FitModelConfig(**kw)
@@ -574,25 +705,47 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
 
     from navintent_torch.inference.human_model import HumanModel
     from navintent_torch.learn.fit_model import ablations
+
     model, _, _ = tiny_fit
-    fit = HumanModel(model.policy, model.config, _r(model.forecast, point="median", tail_fraction=0.05, tail_scale=4.0,
-                                                    habit_start="marginal"), name="fit")
+    fit = HumanModel(
+        model.policy,
+        model.config,
+        _r(model.forecast, point="median", tail_fraction=0.05, tail_scale=4.0, habit_start="marginal"),
+        name="fit",
+    )
     thesis = HumanModel.thesis(small_table)
     ab = ablations(fit, thesis)
-    assert list(ab) == ["fit", "no habit prior", "no habit persistence", "no pass-through goals / preferred speed",
-                        "no motion proposals",
-                        "no fitted grids / priors / walk", "no calibrated spread", "no noise bank",
-                        "no bank process noise", "mean point forecast",
-                        "thesis"]
+    assert list(ab) == [
+        "fit",
+        "no habit prior",
+        "no habit persistence",
+        "no pass-through goals / preferred speed",
+        "no motion proposals",
+        "no fitted grids / priors / walk",
+        "no calibrated spread",
+        "no noise bank",
+        "no bank process noise",
+        "mean point forecast",
+        "thesis",
+    ]
     assert ab["no habit prior"].policy.habit is None and ab["no habit prior"].config == fit.config
     assert ab["no pass-through goals / preferred speed"].policy.q.table is thesis.policy.q.table
     assert ab["no motion proposals"].config.proposals == thesis.config.proposals
     g = ab["no fitted grids / priors / walk"].config
-    assert (g.betas, g.gammas, g.walk_sigma, g.zeta_threshold) == (thesis.config.betas, thesis.config.gammas,
-                                                                   thesis.config.walk_sigma, thesis.config.zeta_threshold)
+    assert (g.betas, g.gammas, g.walk_sigma, g.zeta_threshold) == (
+        thesis.config.betas,
+        thesis.config.gammas,
+        thesis.config.walk_sigma,
+        thesis.config.zeta_threshold,
+    )
     sp = ab["no calibrated spread"].forecast
-    assert (sp.state_noise_scale, sp.control_jitter, sp.tail_fraction, sp.start, sp.habit_start) == \
-        (1.0, (0.0, 0.0), 0.0, "tracker", "tracker") and sp.point == "median"
+    assert (sp.state_noise_scale, sp.control_jitter, sp.tail_fraction, sp.start, sp.habit_start) == (
+        1.0,
+        (0.0, 0.0),
+        0.0,
+        "tracker",
+        "tracker",
+    ) and sp.point == "median"
     pt = ab["mean point forecast"].forecast
     assert pt.point == "mean" and _r(pt, point="median") == fit.forecast
     assert ab["no noise bank"] is fit  # its start is not the bank's
@@ -616,8 +769,11 @@ def test_ablations_switch_off_one_part_each(tiny_fit, small_table):
     lam = _r(hab.settings, kind="markov", speed_edges=(), persistence=0.5)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 5
     mk = HabitPrior.from_counts(counts, hab.controls.double(), lam)
-    fitp = HumanModel(BoltzmannPolicy(fit.policy.q, habit=HabitPrior(mk.chain_log_table.to(hab.log_table), hab.controls, lam)),
-                      fit.config, fit.forecast)
+    fitp = HumanModel(
+        BoltzmannPolicy(fit.policy.q, habit=HabitPrior(mk.chain_log_table.to(hab.log_table), hab.controls, lam)),
+        fit.config,
+        fit.forecast,
+    )
     chain = ablations(fitp, thesis)["no habit persistence"]
     assert chain.policy.habit.settings.persistence == 1.0 and chain.policy.q is fitp.policy.q
     want = HabitPrior.from_counts(counts, hab.controls.double(), _r(lam, persistence=1.0)).log_table
@@ -652,11 +808,25 @@ def test_anchored_selection_keeps_the_lowest_nll_near_the_smallest_miss():
 def test_an_anchored_fit_chooses_each_coordinate_from_its_candidates(small_table, small_policy):
     people = make_dataset(10, seed=4, policy=small_policy, progress=False)
     tracks = people.to_tracks("synthetic-train")
-    cfg = FitModelConfig(preset="small", targets=("pose",), v_maxes=(2.2,), motion_fractions=(0.0,),
-                         beta_grids=((0.1, 10.0), (0.0, 1.0)), walks=(((0.2, 0.2, 0.1), 0.8),), habit_speed_edges=((),),
-                         pseudo_counts=(1.0,), habit_persistences=(1.0,), noise_scales=(0.5, 1.0, 3.0),
-                         tail_fractions=(0.0, 0.1), em_iterations=1, spread_particles=30, max_pieces=24,
-                         horizons=(0.6, 1.2), coverage_selection="anchored", spread_passes=2)
+    cfg = FitModelConfig(
+        preset="small",
+        targets=("pose",),
+        v_maxes=(2.2,),
+        motion_fractions=(0.0,),
+        beta_grids=((0.1, 10.0), (0.0, 1.0)),
+        walks=(((0.2, 0.2, 0.1), 0.8),),
+        habit_speed_edges=((),),
+        pseudo_counts=(1.0,),
+        habit_persistences=(1.0,),
+        noise_scales=(0.5, 1.0, 3.0),
+        tail_fractions=(0.0, 0.1),
+        em_iterations=1,
+        spread_particles=30,
+        max_pieces=24,
+        horizons=(0.6, 1.2),
+        coverage_selection="anchored",
+        spread_passes=2,
+    )
     model = fit_human_model(tracks, tracks, table=small_table, config=cfg, progress=False, log=None)
     rec = model.info["fit"]
     checked = 0

@@ -77,7 +77,7 @@ def test_features_hand_computed():
     nxt = torch.tensor([[[-3.0, 4.0, 0.0, 1.1]]], dtype=torch.float64)  # d = 5, heading +x
     u = torch.tensor([[0.75, -0.5]], dtype=torch.float64)
     f = residual_features(nxt, u)[0, 0]
-    ds = math.sqrt(25 + 0.05 ** 2)
+    ds = math.sqrt(25 + 0.05**2)
     expect = [-0.5, 4 / 6, math.log(6.0), 0.0, 1.0, -4 / ds, 3 / ds, 0.5, 0.5, -0.5]
     assert f.shape == (len(FEATURES),)
     assert_close(f, expect, atol=1e-12)
@@ -85,8 +85,9 @@ def test_features_hand_computed():
 
 def test_features_bearing_is_the_angle_to_the_goal():
     # the person at (-2, 0) facing +y: the goal (origin) lies 90 degrees to the right
-    f = residual_features(torch.tensor([[-2.0, 0.0, math.pi / 2, 0.0]], dtype=torch.float64),
-                          torch.zeros(1, 2, dtype=torch.float64))[0]
+    f = residual_features(
+        torch.tensor([[-2.0, 0.0, math.pi / 2, 0.0]], dtype=torch.float64), torch.zeros(1, 2, dtype=torch.float64)
+    )[0]
     sin_b, cos_b = f[FEATURES.index("sin(bearing)")], f[FEATURES.index("cos(bearing)")]
     assert_close(torch.atan2(sin_b, cos_b), -math.pi / 2, atol=1e-12)
 
@@ -112,8 +113,7 @@ def test_zero_residual_reproduces_the_policy(q64, base64, scene, beta, gamma):
     assert_close(rp(z[:, None], g, beta, gamma), base64(z[:, None], g, beta, gamma), atol=1e-12, rtol=0)
     betas = torch.tensor([beta, 1.0], dtype=torch.float64)
     gammas = torch.tensor([gamma, 0.95], dtype=torch.float64)
-    assert_close(rp.log_probs_grid(z, g, betas, gammas), base64.log_probs_grid(z, g, betas, gammas), atol=1e-12,
-                 rtol=0)
+    assert_close(rp.log_probs_grid(z, g, betas, gammas), base64.log_probs_grid(z, g, betas, gammas), atol=1e-12, rtol=0)
 
 
 def test_residual_policy_closed_form(q64, scene):
@@ -203,7 +203,7 @@ def test_marginal_likelihood_matches_explicit_sum(q64):
     for b in range(data.batch_size):  # reference: loops over everything, policy calls one hypothesis at a time
         terms = []
         for k in range(data.goals.shape[1]):
-            for ib, beta in enumerate(cfg.betas):
+            for _ib, beta in enumerate(cfg.betas):
                 for ig, gamma in enumerate(cfg.gammas):
                     lp = math.log(1 / 3) + math.log(0.5) + math.log(cfg.gamma_prior[ig])
                     for t in range(data.states.shape[1] - 1):
@@ -223,8 +223,9 @@ def test_online_likelihood_is_the_chain_rule_of_the_marginal(q64):
     rp = ResidualPolicy(q64, random_mlp(6))
     data = _tiny_data(rp, n=3, seed=2)
     cfg = FilterConfig(**STILL)
-    on = online_control_log_likelihood(rp, data.states, data.controls, data.mask, cfg, generator=0,
-                                       goal_candidates=data.goals)
+    on = online_control_log_likelihood(
+        rp, data.states, data.controls, data.mask, cfg, generator=0, goal_candidates=data.goals
+    )
     assert on.shape == (3, data.states.shape[1] - 1)
     assert_close(on.sum(1), marginal_control_log_likelihood(rp, data, cfg), atol=1e-9)
 
@@ -232,16 +233,25 @@ def test_online_likelihood_is_the_chain_rule_of_the_marginal(q64):
 def test_pyro_model_uses_the_residual(q64):
     from navintent_torch.offline.exact import pyro_log_evidence
     from navintent_torch.offline.model import make_problem
+
     rp = ResidualPolicy(q64, random_mlp(7))
     data = _tiny_data(rp, n=2, seed=4)
     grid = data.goals[0]  # one shared grid for the Pyro model
     shared = ControlData(data.states, data.controls, data.mask, grid.expand(2, *grid.shape))
-    prob = make_problem(rp, data.states, data.controls, data.control_mask, grid, torch.tensor([0.1, 10.0]),
-                        torch.tensor([0.9, 0.99]))
+    prob = make_problem(
+        rp, data.states, data.controls, data.control_mask, grid, torch.tensor([0.1, 10.0]), torch.tensor([0.9, 0.99])
+    )
     expect = marginal_control_log_likelihood(rp, shared, FilterConfig()).sum()
     assert_close(pyro_log_evidence(prob), float(expect), atol=1e-6)
-    base_prob = make_problem(BoltzmannPolicy(q64), data.states, data.controls, data.control_mask, grid,
-                             torch.tensor([0.1, 10.0]), torch.tensor([0.9, 0.99]))
+    base_prob = make_problem(
+        BoltzmannPolicy(q64),
+        data.states,
+        data.controls,
+        data.control_mask,
+        grid,
+        torch.tensor([0.1, 10.0]),
+        torch.tensor([0.9, 0.99]),
+    )
     assert abs(pyro_log_evidence(base_prob) - pyro_log_evidence(prob)) > 1e-3  # the switch changes the model
 
 
@@ -257,6 +267,7 @@ def _synthetic_split(truth_policy, n_train=24, n_val=8, n_test=16, t_max=5.0):
 
     def part(sl):
         return ControlData(batch.states[sl], batch.controls[sl], sm[sl], cand[sl])
+
     return part(slice(0, n_train)), part(slice(n_train, n_train + n_val)), part(slice(n_train + n_val, n))
 
 
@@ -268,15 +279,16 @@ def test_fit_recovers_a_known_residual(q64, base64, truth):
     cfg = FitConfig(epochs=30, patience=5, batch_size=4, lr=1e-2, seed=0)
     res, hist = fit_residual(base64, train, val, cfg, progress=False)
     # the fit's own losses agree with the independent likelihood code (before and after training)
-    assert_close(hist["val"][0], -float(marginal_control_log_likelihood(base64, val).sum()) / val.n_controls,
-                 atol=1e-9)
+    assert_close(hist["val"][0], -float(marginal_control_log_likelihood(base64, val).sum()) / val.n_controls, atol=1e-9)
     fitted = ResidualPolicy(q64, res)
-    assert_close(hist["best_val"], -float(marginal_control_log_likelihood(fitted, val).sum()) / val.n_controls,
-                 atol=1e-9)
+    assert_close(
+        hist["best_val"], -float(marginal_control_log_likelihood(fitted, val).sum()) / val.n_controls, atol=1e-9
+    )
     assert hist["best_val"] < hist["val"][0]
 
     def held_out(p):
         return float(marginal_control_log_likelihood(p, test).sum()) / test.n_controls
+
     l_base, l_true, l_fit = held_out(base64), held_out(true_pol), held_out(fitted)
     assert l_true > l_base + 0.05  # the residual matters
     assert (l_fit - l_base) / (l_true - l_base) > 0.6, (l_base, l_fit, l_true)
@@ -327,8 +339,14 @@ def test_filter_belief_windows_match_the_online_likelihood(q64, base64):
     assert_close(torch.logsumexp(w.log_w.flatten(2), -1)[w.control_mask], 0.0, atol=1e-9)
     online = online_control_log_likelihood(base64, batch.states, batch.controls, batch.state_mask, cfg, generator=3)
     assert_close(marginal_control_log_likelihood(base64, w, cfg).sum(), online.sum(), atol=1e-9)
-    _, hist = fit_residual(base64, w, w, FitConfig(epochs=2, batch_size=4, filter=cfg, seed=3),
-                           online_val=(batch.states, batch.controls, batch.state_mask), progress=False)
+    _, hist = fit_residual(
+        base64,
+        w,
+        w,
+        FitConfig(epochs=2, batch_size=4, filter=cfg, seed=3),
+        online_val=(batch.states, batch.controls, batch.state_mask),
+        progress=False,
+    )
     assert_close(hist["val"][0], -float(online.sum()) / w.n_controls, atol=1e-9)
     assert hist["val"][-1] < hist["val"][0]
     # early stopping on the online criterion: epoch 0 is the TTR-only filter run with the fit's seed
@@ -364,8 +382,9 @@ def test_hindsight_stops_hand_made_track():
 
 
 def test_pool_goals_clusters_with_circular_mean_headings():
-    p = torch.tensor([[0.0, 0.0, math.pi - 0.1], [0.1, 0.0, -math.pi + 0.1], [5.0, 5.0, 0.5], [5.1, 5.0, 0.7]],
-                     dtype=torch.float64)
+    p = torch.tensor(
+        [[0.0, 0.0, math.pi - 0.1], [0.1, 0.0, -math.pi + 0.1], [5.0, 5.0, 0.5], [5.1, 5.0, 0.7]], dtype=torch.float64
+    )
     assert torch.equal(pool_goals(p, 4), p)
     k = pool_goals(p, 2)
     k = k[k[:, 0].argsort()]
@@ -381,10 +400,18 @@ def test_control_windows_cover_every_control_once():
         s = torch.zeros(T, 4, dtype=torch.float64)
         s[:, 0] = x0 + 0.2 * torch.arange(T, dtype=torch.float64)
         s[:, 3] = 1.0
-        return Track(states=s, controls=torch.zeros(T - 1, 2, dtype=torch.float64),
-                     times=0.2 * torch.arange(T, dtype=torch.float64), h=0.2,
-                     heading_reliable=torch.ones(T, dtype=torch.bool), heading_std=torch.zeros(T, dtype=torch.float64),
-                     name=name, source="test", recording=rec)
+        return Track(
+            states=s,
+            controls=torch.zeros(T - 1, 2, dtype=torch.float64),
+            times=0.2 * torch.arange(T, dtype=torch.float64),
+            h=0.2,
+            heading_reliable=torch.ones(T, dtype=torch.bool),
+            heading_std=torch.zeros(T, dtype=torch.float64),
+            name=name,
+            source="test",
+            recording=rec,
+        )
+
     tracks = [track("a", "r1", 30, 0.0), track("b", "r1", 7, 10.0), track("c", "r2", 2, 20.0)]
     w = control_windows(tracks, window=10)
     assert w.n_controls == 29 + 6 + 1
@@ -402,8 +429,14 @@ def test_control_windows_cover_every_control_once():
 @pytest.fixture
 def saved(tmp_path, q64):
     res = random_mlp(9, hidden=(8, 8))
-    path = save_residual(tmp_path / "r.pt", res, q64.table, q64.h, q64.controls,
-                         {"dataset": "synthetic", "seed": 9, "final_losses": {"val": 1.5}})
+    path = save_residual(
+        tmp_path / "r.pt",
+        res,
+        q64.table,
+        q64.h,
+        q64.controls,
+        {"dataset": "synthetic", "seed": 9, "final_losses": {"val": 1.5}},
+    )
     return path, res
 
 
@@ -411,16 +444,23 @@ def test_checkpoint_round_trip(saved, q64, scene):
     path, res = saved
     assert path.stat().st_size < 1_000_000
     loaded, info = load_residual(path, q64.table, h=q64.h, controls=q64.controls)
-    assert loaded.architecture() == res.architecture() == {"class": "ResidualMLP", "n_features": len(FEATURES),
-                                                           "hidden": [8, 8], "activation": "tanh"}
+    assert (
+        loaded.architecture()
+        == res.architecture()
+        == {"class": "ResidualMLP", "n_features": len(FEATURES), "hidden": [8, 8], "activation": "tanh"}
+    )
     assert all(torch.equal(p, q) for p, q in zip(loaded.state_dict().values(), res.state_dict().values()))
     assert info["meta"]["seed"] == 9 and info["table"]["key"] == q64.table.settings.key()
     assert info["features"] == list(FEATURES) and not any(p.requires_grad for p in loaded.parameters())
     z, g = scene
     a = ResidualPolicy(q64, res)
     b = ResidualPolicy.from_checkpoint(path, q64)
-    assert_close(b.log_probs_grid(z, g, torch.tensor([10.0]), torch.tensor([0.99])),
-                 a.log_probs_grid(z, g, torch.tensor([10.0]), torch.tensor([0.99])), atol=0, rtol=0)
+    assert_close(
+        b.log_probs_grid(z, g, torch.tensor([10.0]), torch.tensor([0.99])),
+        a.log_probs_grid(z, g, torch.tensor([10.0]), torch.tensor([0.99])),
+        atol=0,
+        rtol=0,
+    )
 
 
 def _tamper(path, rechecksum=True, **changes):
@@ -453,20 +493,23 @@ def _drop_layer(p):
     p["architecture"]["hidden"] = [8]
 
 
-@pytest.mark.parametrize("change,match", [
-    (dict(format="something-else"), "not a navintent value-residual"),
-    (dict(version=99), "version 99"),
-    (dict(features=["x", "y"]), "features"),
-    (dict(feature_version=0), "features"),
-    (dict(table={"key": "0123456789ab", "settings": {"n_xy": 3}}), "TTR table 0123456789ab"),
-    (dict(h=0.4), "h = 0.4"),
-    (dict(mod=_bump_weight, rechecksum=False), "checksum"),
-    (dict(h=0.4, rechecksum=False), "checksum"),
-    (dict(meta={"seed": 1}, rechecksum=False), "checksum"),
-    (dict(mod=_nan_weight), "NaN or infinite"),
-    (dict(mod=_other_hidden), "do not fit the recorded architecture"),
-    (dict(mod=_drop_layer), "do not fit the recorded architecture"),
-])
+@pytest.mark.parametrize(
+    "change,match",
+    [
+        (dict(format="something-else"), "not a navintent value-residual"),
+        (dict(version=99), "version 99"),
+        (dict(features=["x", "y"]), "features"),
+        (dict(feature_version=0), "features"),
+        (dict(table={"key": "0123456789ab", "settings": {"n_xy": 3}}), "TTR table 0123456789ab"),
+        (dict(h=0.4), "h = 0.4"),
+        (dict(mod=_bump_weight, rechecksum=False), "checksum"),
+        (dict(h=0.4, rechecksum=False), "checksum"),
+        (dict(meta={"seed": 1}, rechecksum=False), "checksum"),
+        (dict(mod=_nan_weight), "NaN or infinite"),
+        (dict(mod=_other_hidden), "do not fit the recorded architecture"),
+        (dict(mod=_drop_layer), "do not fit the recorded architecture"),
+    ],
+)
 def test_mismatched_checkpoints_are_refused(saved, q64, change, match):
     path, _ = saved
     change = dict(change)
@@ -502,8 +545,9 @@ def test_single_bit_flips_never_load_altered(saved, q64, tmp_path):
         want = dict(ref_info)
         want.pop("path")
         assert info == want, f"bit {bit}: the metadata changed and loaded"
-        assert all(torch.equal(a, b) for a, b in zip(res.state_dict().values(), ref_res.state_dict().values())), \
+        assert all(torch.equal(a, b) for a, b in zip(res.state_dict().values(), ref_res.state_dict().values())), (
             f"bit {bit}: the weights changed and loaded"
+        )
     assert refused > 100  # most of the file is read; flips there are found
 
 
@@ -543,6 +587,7 @@ def test_other_table_step_controls_and_bad_files_are_refused(saved, q64, tmp_pat
 # -- command line --------------------------------------------------------------------------------------------
 def test_cli_registers_fit_residual_and_reports_missing_data(tmp_path, capsys):
     from navintent_torch.cli import build_parser, main
+
     args = build_parser().parse_args(["fit-residual", "--data", "x", "--out", "y.pt", "--epochs", "3"])
     assert args.epochs == 3 and args.split == 0.7
     rc = main(["fit-residual", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "r.pt"), "--quiet"])
@@ -552,11 +597,20 @@ def test_cli_registers_fit_residual_and_reports_missing_data(tmp_path, capsys):
 @pytest.mark.skipif(not (DATA / "sfu_store_nav").is_dir(), reason=f"SFU-Store-Nav data not found at {DATA}")
 def test_fit_residual_command_on_sfu_store_nav(tmp_path, small_table):
     from navintent_torch.learn.fit import fit_residual_command
+
     out = tmp_path / "res.pt"
     # small sizes: the first 30 % only, one epoch, hindsight-stop windows (the filter-belief objective is
     # tested on synthetic data above)
-    info = fit_residual_command("sfu-store-nav", str(DATA / "sfu_store_nav"), str(out), split=0.3, epochs=1,
-                                goals="stops", progress=False, table=small_table)
+    info = fit_residual_command(
+        "sfu-store-nav",
+        str(DATA / "sfu_store_nav"),
+        str(out),
+        split=0.3,
+        epochs=1,
+        goals="stops",
+        progress=False,
+        table=small_table,
+    )
     assert out.exists() and info["bytes"] < 1_000_000 and Path(info["loss_plot"]).exists()
     res, meta = load_residual(out, small_table, h=0.2)
     sp = meta["meta"]["split"]
@@ -564,8 +618,10 @@ def test_fit_residual_command_on_sfu_store_nav(tmp_path, small_table):
     fl = meta["meta"]["final_losses"]
     assert fl["val_online"] <= fl["val_online_ttr_only"] and fl["unit"] == "nats per control"
     with pytest.raises(CheckpointError, match="TTR table"):
-        load_residual(out, TTRTable(torch.zeros(TTRSettings(n_xy=5, n_theta=4, n_v=2).shape),
-                                    TTRSettings(n_xy=5, n_theta=4, n_v=2)))
+        load_residual(
+            out,
+            TTRTable(torch.zeros(TTRSettings(n_xy=5, n_theta=4, n_v=2).shape), TTRSettings(n_xy=5, n_theta=4, n_v=2)),
+        )
 
 
 def test_residual_advantages_in_goal_frame_grid_and_world_agree(q64, scene):
@@ -588,6 +644,7 @@ def test_filter_update_with_a_residual_that_requires_grad(q64, scene):
     """The update runs without autograd, so a trainable residual (parameters requiring grad) works
     and gives the numbers of a no-grad run."""
     from navintent_torch.inference.filter import IntentFilter
+
     z, g = scene
     rp = ResidualPolicy(q64, random_mlp(2))
     assert any(p.requires_grad for p in rp.residual.parameters())

@@ -48,9 +48,16 @@ def _habit(controls: torch.Tensor, seed: int, kind: str = "markov") -> HabitPrio
     return HabitPrior.from_counts(counts, controls.double(), st)
 
 
-FIT_FILTER = FilterConfig(n_goals=16, betas=(0.0, 1.0), beta_prior=(0.3, 0.7), gammas=(0.9, 0.99),
-                          gamma_prior=(0.4, 0.6), walk_sigma=(0.3, 0.3, 0.15), zeta_threshold=0.7,
-                          proposals=ProposalConfig(motion_fraction=0.5))
+FIT_FILTER = FilterConfig(
+    n_goals=16,
+    betas=(0.0, 1.0),
+    beta_prior=(0.3, 0.7),
+    gammas=(0.9, 0.99),
+    gamma_prior=(0.4, 0.6),
+    walk_sigma=(0.3, 0.3, 0.15),
+    zeta_threshold=0.7,
+    proposals=ProposalConfig(motion_fraction=0.5),
+)
 """Filter settings unlike the thesis's in every part a fit chooses (grids, priors, walk, proposals)."""
 
 
@@ -124,43 +131,64 @@ def test_fit_objective_on_a_base_is_its_filter_likelihood(base, people):
     cfg = base.config
     w = filter_windows(base.policy, tracks, window=4, config=cfg, seed=3)
     assert w.prev_controls is not None and bool(torch.isnan(w.prev_controls[:, 0]).sum() == len(tracks) * 2)
-    online = online_control_log_likelihood(base.policy, people.states, people.controls, people.state_mask, cfg,
-                                           generator=3)
+    online = online_control_log_likelihood(
+        base.policy, people.states, people.controls, people.state_mask, cfg, generator=3
+    )
     n = w.n_controls
     assert_close(marginal_control_log_likelihood(base.policy, w, cfg).sum(), online.sum(), atol=1e-9)
     # in-window previous controls (none at each window's start) are another, lower-scoring number
     inwin = replace(w, prev_controls=None)
     assert abs(float(marginal_control_log_likelihood(base.policy, inwin, cfg).sum() - online.sum())) > 1e-3
-    _, hist = fit_residual(base.policy, w, w, FitConfig(epochs=2, batch_size=4, filter=cfg, seed=3),
-                           online_val=(people.states, people.controls, people.state_mask), progress=False)
+    _, hist = fit_residual(
+        base.policy,
+        w,
+        w,
+        FitConfig(epochs=2, batch_size=4, filter=cfg, seed=3),
+        online_val=(people.states, people.controls, people.state_mask),
+        progress=False,
+    )
     assert_close(hist["train"][0], -float(online.sum()) / n, atol=1e-9)
     assert_close(hist["val_online"][0], -float(online.sum()) / n, atol=1e-9)
     assert hist["train"][-1] < hist["train"][0]
     # the library function: the base's filter settings replace the config's, the model carries the base
-    model, hist2 = fit_residual_on_model(base, tracks, tracks, window=4, seed=3,
-                                         config=FitConfig(epochs=2, batch_size=4), progress=False)
+    model, hist2 = fit_residual_on_model(
+        base, tracks, tracks, window=4, seed=3, config=FitConfig(epochs=2, batch_size=4), progress=False
+    )
     assert_close(hist2["val_online"][0], -float(online.sum()) / n, atol=1e-9)
     assert model.config == base.config and model.forecast == base.forecast
     assert model.info["base_model"]["fingerprint"] == model_fingerprint(base)
     assert model.info["residual_fit"]["base_model"]["fingerprint"] == model_fingerprint(base)
     with pytest.raises(ValueError, match="step"):
-        fit_residual_on_model(base, [replace(t, h=0.4, times=2 * t.times) for t in tracks],
-                              [replace(t, h=0.4, times=2 * t.times) for t in tracks], progress=False)
+        fit_residual_on_model(
+            base,
+            [replace(t, h=0.4, times=2 * t.times) for t in tracks],
+            [replace(t, h=0.4, times=2 * t.times) for t in tracks],
+            progress=False,
+        )
 
 
 def test_fingerprint_survives_a_save_and_float32(base, small_table, tmp_path):
     path = save_human_model(tmp_path / "m.pt", base)
     back = load_human_model(path, table=base.policy.q.table)
     assert model_fingerprint(back) == model_fingerprint(base)
-    f32 = HumanModel(BoltzmannPolicy(QFunction(small_table), habit=HabitPrior(
-        base.policy.habit.chain_log_table.float(), small_table_controls(small_table), base.policy.habit.settings)),
-        base.config, base.forecast)
+    f32 = HumanModel(
+        BoltzmannPolicy(
+            QFunction(small_table),
+            habit=HabitPrior(
+                base.policy.habit.chain_log_table.float(), small_table_controls(small_table), base.policy.habit.settings
+            ),
+        ),
+        base.config,
+        base.forecast,
+    )
     assert model_fingerprint(f32) == model_fingerprint(base)
     # every part the residual is fitted with changes it; the forecast does not
-    assert model_fingerprint(HumanModel(base.policy, replace(base.config, betas=(0.0, 2.0)), base.forecast)) \
-        != model_fingerprint(base)
-    assert model_fingerprint(HumanModel(BoltzmannPolicy(base.policy.q, _habit(base.policy.controls, 2)),
-                                        base.config, base.forecast)) != model_fingerprint(base)
+    assert model_fingerprint(
+        HumanModel(base.policy, replace(base.config, betas=(0.0, 2.0)), base.forecast)
+    ) != model_fingerprint(base)
+    assert model_fingerprint(
+        HumanModel(BoltzmannPolicy(base.policy.q, _habit(base.policy.controls, 2)), base.config, base.forecast)
+    ) != model_fingerprint(base)
     assert model_fingerprint(HumanModel(base.policy, base.config, ForecastConfig())) == model_fingerprint(base)
     # a persistent Markov habit: the same fingerprint in float32, another than the plain chain's
     hab = base.policy.habit
@@ -169,6 +197,7 @@ def test_fingerprint_survives_a_save_and_float32(base, small_table, tmp_path):
     def with_habit(table, dtype, settings):
         h = HabitPrior(hab.chain_log_table.to(dtype), small_table_controls(small_table).to(dtype), settings)
         return HumanModel(BoltzmannPolicy(QFunction(table), habit=h), base.config, base.forecast)
+
     p64 = with_habit(base.policy.q.table, torch.float64, lam)
     assert model_fingerprint(with_habit(small_table, torch.float32, lam)) == model_fingerprint(p64)
     assert model_fingerprint(p64) != model_fingerprint(base)
@@ -183,11 +212,16 @@ def residual_parts_without_persistence(model):
 
     from navintent_torch.learn.model_checkpoints import _jsonable
     from navintent_torch.learn.residual_model import _f32
+
     pol = model.policy
     hs = {k: v for k, v in asdict(pol.habit.settings).items() if k != "persistence"}
-    return {"table_key": pol.q.table.settings.key(), "h": float(pol.q.h), "controls": _f32(pol.controls),
-            "habit": {"settings": _jsonable(hs), "log_table": _f32(pol.habit.log_table)},
-            "filter": _jsonable(asdict(model.config))}
+    return {
+        "table_key": pol.q.table.settings.key(),
+        "h": float(pol.q.h),
+        "controls": _f32(pol.controls),
+        "habit": {"settings": _jsonable(hs), "log_table": _f32(pol.habit.log_table)},
+        "filter": _jsonable(asdict(model.config)),
+    }
 
 
 def small_table_controls(table):
@@ -219,10 +253,12 @@ def test_residual_on_base_checkpoint_round_trip(saved, base, people):
         z = people.states[:, 3]
         g = people.states[:, -1, :3][:, None].expand(-1, 5, 3).contiguous()
         prev = people.controls[:, 2]
-        want = residual_model(base, res).policy.log_probs_grid(z, g, torch.tensor([0.0, 1.0], dtype=torch.float64),
-                                                               torch.tensor([0.9, 0.99], dtype=torch.float64), prev)
-        got = m.policy.log_probs_grid(z, g, torch.tensor([0.0, 1.0], dtype=torch.float64),
-                                      torch.tensor([0.9, 0.99], dtype=torch.float64), prev)
+        want = residual_model(base, res).policy.log_probs_grid(
+            z, g, torch.tensor([0.0, 1.0], dtype=torch.float64), torch.tensor([0.9, 0.99], dtype=torch.float64), prev
+        )
+        got = m.policy.log_probs_grid(
+            z, g, torch.tensor([0.0, 1.0], dtype=torch.float64), torch.tensor([0.9, 0.99], dtype=torch.float64), prev
+        )
         assert_close(got, want, atol=0, rtol=0)
     # a base with another forecast spread is the same base for the residual (it takes the base's forecast)
     m = load_residual_model(rpath, HumanModel(base.policy, base.config, ForecastConfig()))
@@ -249,8 +285,9 @@ def test_residual_refuses_another_base(saved, base, q64, tmp_path):
     other_table = copy.deepcopy(q64.table)
     other_table.settings = replace(other_table.settings, target="position")
     with pytest.raises(CheckpointError, match="TTR table"):
-        load_residual_model(rpath, HumanModel(BoltzmannPolicy(QFunction(other_table), base.policy.habit),
-                                              base.config, base.forecast))
+        load_residual_model(
+            rpath, HumanModel(BoltzmannPolicy(QFunction(other_table), base.policy.habit), base.config, base.forecast)
+        )
     # the thesis path refuses a residual fitted on a base, and a thesis residual refuses a base
     with pytest.raises(CheckpointError, match="load_residual_model"):
         ResidualPolicy.from_checkpoint(rpath, base.policy.q)
@@ -295,9 +332,21 @@ def test_command_fits_on_a_base_file_with_the_benchmark_splits(small_table, tmp_
     base = HumanModel(pol, replace(FIT_FILTER, n_goals=8), ForecastConfig(n_particles=20), name="fit")
     bpath = save_human_model(tmp_path / "base.pt", base)
     out = tmp_path / "res.pt"
-    res = fit_residual_command("eth-ucy", str(DATA / "eth_ucy"), out=str(out), holdout="eth", seed=0, epochs=1,
-                               window=20, episode=20, max_windows=12, hidden=(4,), progress=False,
-                               base_model=str(bpath), splits=True)
+    res = fit_residual_command(
+        "eth-ucy",
+        str(DATA / "eth_ucy"),
+        out=str(out),
+        holdout="eth",
+        seed=0,
+        epochs=1,
+        window=20,
+        episode=20,
+        max_windows=12,
+        hidden=(4,),
+        progress=False,
+        base_model=str(bpath),
+        splits=True,
+    )
     assert res["base_model"]["file"] == str(bpath) and res["base_model"]["fingerprint"] == model_fingerprint(base)
     assert all("biwi_eth" not in f for f in res["split"]["train_files"] + res["split"]["val_files"])
     assert res["split"]["n_train_windows"] == 12 and res["split"]["n_val_windows"] == 12

@@ -68,10 +68,13 @@ def test_heading_wraps_across_pi():
     assert_close(z1[2], -math.pi + 0.25, atol=1e-6)
 
 
-@pytest.mark.parametrize("bad,match", [
-    (torch.tensor([0.0, 0.0, float("nan"), 0.0]), "NaN"),
-    (torch.zeros(3), "shape"),
-])
+@pytest.mark.parametrize(
+    "bad,match",
+    [
+        (torch.tensor([0.0, 0.0, float("nan"), 0.0]), "NaN"),
+        (torch.zeros(3), "shape"),
+    ],
+)
 def test_bad_states_raise(bad, match):
     with pytest.raises(ValueError, match=match):
         step(bad, torch.zeros(2))
@@ -85,6 +88,7 @@ def test_bad_step_raises():
 @pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
 def test_check_states_finds_any_non_finite_value(bad):
     from navintent_torch.model.dynamics import _all_finite, check_states
+
     big = torch.full((3, 5, 4), 3e38)  # large but finite: the sum of 0 * t stays 0
     assert _all_finite(big) and _all_finite(torch.empty(0, 4))
     z = big.clone()

@@ -56,12 +56,25 @@ def test_from_counts_normalized_and_floored(small_q):
     assert_close(hp0.log_table.exp(), torch.full((2, 36, 35), 1 / 35), atol=1e-6)
 
 
-@pytest.mark.parametrize("kw", [dict(kind="other"), dict(speed_edges=(1.0, 0.5)), dict(pseudo_count=0.0),
-                                dict(floor=0.0), dict(floor=1.0), dict(speed_edges=(float("nan"),)),
-                                dict(persistence=1.5), dict(persistence=-0.1), dict(persistence=float("nan")),
-                                dict(persistence=True), dict(kind="state_free", persistence=0.5),
-                                dict(pool_chain=True), dict(kind="state_free", speed_edges=(1.0,), pool_chain=True),
-                                dict(speed_edges=(1.0,), pool_chain=1)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(kind="other"),
+        dict(speed_edges=(1.0, 0.5)),
+        dict(pseudo_count=0.0),
+        dict(floor=0.0),
+        dict(floor=1.0),
+        dict(speed_edges=(float("nan"),)),
+        dict(persistence=1.5),
+        dict(persistence=-0.1),
+        dict(persistence=float("nan")),
+        dict(persistence=True),
+        dict(kind="state_free", persistence=0.5),
+        dict(pool_chain=True),
+        dict(kind="state_free", speed_edges=(1.0,), pool_chain=True),
+        dict(speed_edges=(1.0,), pool_chain=1),
+    ],
+)
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
         HabitSettings(**kw)
@@ -110,8 +123,14 @@ def test_table_checks(small_q):
 def test_beta_zero_gives_the_prior(habit_policy):
     g = torch.Generator().manual_seed(1)
     B = 6
-    states = torch.cat([torch.rand(B, 2, generator=g) * 6 - 3, torch.rand(B, 1, generator=g) * 6 - 3,
-                        torch.rand(B, 1, generator=g) * 2], -1)
+    states = torch.cat(
+        [
+            torch.rand(B, 2, generator=g) * 6 - 3,
+            torch.rand(B, 1, generator=g) * 6 - 3,
+            torch.rand(B, 1, generator=g) * 2,
+        ],
+        -1,
+    )
     goals = torch.rand(B, 3, generator=g) * 4 - 2
     prev = torch.tensor([0, 17, 34, -1, 5, 20])
     lp = habit_policy(states, goals, 0.0, 0.95, prev_controls=prev)
@@ -127,7 +146,7 @@ def test_mixture_row_of_a_continuous_control(habit_policy):
     got = hp.log_prior(speeds, ctrl)
     idx, w = interpolation_weights(ctrl[:2], hp.omegas, hp.accels)
     for b in range(2):  # the mixture sum_k w_k p0(u | c_k), recomputed in probability space
-        s = int(hp.speed_bin(speeds[b:b + 1]))
+        s = int(hp.speed_bin(speeds[b : b + 1]))
         row = sum(float(w[b, k]) * hp.log_table[s, int(idx[b, k])].exp() for k in range(4))
         assert_close(got[b].exp(), row.to(got.dtype), atol=1e-6)
     assert_close(got[2], hp.log_table[2, 35].to(got.dtype), atol=1e-6)  # NaN: no previous control
@@ -180,15 +199,17 @@ def test_fused_kernel_runs_with_the_prior(habit_policy):
 def test_filter_hand_computation(habit_policy):
     """One update against log w + log [p0 exp(beta A) / Z] at the observed control, by hand."""
     people = make_dataset(3, seed=11, policy=BoltzmannPolicy(habit_policy.q), progress=False)
-    flt = IntentFilter(habit_policy, FilterConfig(n_goals=5, walk_sigma=(0, 0, 0), ess_fraction=0.0,
-                                                  zeta_threshold=math.inf))
+    flt = IntentFilter(
+        habit_policy, FilterConfig(n_goals=5, walk_sigma=(0, 0, 0), ess_fraction=0.0, zeta_threshold=math.inf)
+    )
     bel = flt.init(people.states[:, 0], generator=0)
     bel = flt.update(bel, people.states[:, 0], people.controls[:, 0], generator=0)  # sets the context
     z, u = people.states[:, 1], people.control_indices[:, 1]
     new = flt.update(bel, z, u, generator=0)
     lp0 = habit_policy.habit.log_prior(z[:, 3], bel.last_control)  # (B, U)
-    adv = BoltzmannPolicy.advantages(habit_policy, z[:, None, None, :], bel.goals[:, :, None, :],
-                                     bel.gammas.reshape(1, 1, -1))  # (B, G, Ng, U)
+    adv = BoltzmannPolicy.advantages(
+        habit_policy, z[:, None, None, :], bel.goals[:, :, None, :], bel.gammas.reshape(1, 1, -1)
+    )  # (B, G, Ng, U)
     x = bel.betas.reshape(1, 1, -1, 1, 1) * adv[:, :, None] + lp0[:, None, None, None, :]
     lp = torch.log_softmax(x, -1)
     ll = lp.gather(-1, u.reshape(-1, 1, 1, 1, 1).expand(*lp.shape[:-1], 1)).squeeze(-1)
@@ -204,8 +225,14 @@ def test_batch_equals_members(habit_policy):
     rng = TrajectoryRNG(torch.arange(4) + 100)
     full = run_filter(habit_policy, people.states, people.controls, people.state_mask, cfg, generator=rng)
     for b in range(4):
-        one = run_filter(habit_policy, people.states[b:b + 1], people.controls[b:b + 1], people.state_mask[b:b + 1],
-                         cfg, generator=TrajectoryRNG(torch.tensor([100 + b])))
+        one = run_filter(
+            habit_policy,
+            people.states[b : b + 1],
+            people.controls[b : b + 1],
+            people.state_mask[b : b + 1],
+            cfg,
+            generator=TrajectoryRNG(torch.tensor([100 + b])),
+        )
         assert_close(one.belief.log_w[0], full.belief.log_w[b], atol=1e-6)
 
 
@@ -213,12 +240,15 @@ def test_pf_one_step_histogram_matches_bf(habit_policy):
     """With a peaked habit and beta = 0.1 the PF's first controls follow p0(u | last control)."""
     torch.manual_seed(0)
     z = torch.tensor([[0.0, 0.0, 0.3, 1.0]])
-    bel = Belief(goals=torch.tensor([[[3.0, 1.0, 0.0], [-2.0, 2.0, 1.0]]]),
-                 log_w=torch.log(torch.tensor([[[[0.5, 0.0001], [0.0001, 0.0001]],
-                                                [[0.4997, 0.0001], [0.0001, 0.0001]]]])),
-                 betas=torch.tensor([0.1, 100.0]), gammas=torch.tensor([0.9, 0.99]),
-                 zeta=torch.zeros(1), redraws=torch.zeros(1, dtype=torch.int64),
-                 last_control=torch.tensor([[0.5, 0.0]]))
+    bel = Belief(
+        goals=torch.tensor([[[3.0, 1.0, 0.0], [-2.0, 2.0, 1.0]]]),
+        log_w=torch.log(torch.tensor([[[[0.5, 0.0001], [0.0001, 0.0001]], [[0.4997, 0.0001], [0.0001, 0.0001]]]])),
+        betas=torch.tensor([0.1, 100.0]),
+        gammas=torch.tensor([0.9, 0.99]),
+        zeta=torch.zeros(1),
+        redraws=torch.zeros(1, dtype=torch.int64),
+        last_control=torch.tensor([[0.5, 0.0]]),
+    )
     bel.log_w = bel.log_w - torch.logsumexp(bel.log_w.reshape(1, -1), -1).reshape(1, 1, 1, 1)
     bf = predict_bf(habit_policy, z, bel, 1)
     M = 20000
@@ -260,10 +290,18 @@ def test_simulate_follows_the_transitions(small_q):
 def test_pyro_model_agrees_with_filter_under_habit(habit_policy):
     from navintent_torch.offline.exact import agreement_check
     from navintent_torch.offline.model import make_goal_grid
+
     people = make_dataset(4, seed=8, policy=BoltzmannPolicy(habit_policy.q), progress=False)
     pol = copy.deepcopy(habit_policy).double()
     grid = make_goal_grid([-4.0, 0.0, 4.0], [-4.0, 0.0, 4.0], [0.0, math.pi / 2]).double()
-    res = agreement_check(pol, people.states.double(), people.controls.double(), people.state_mask, grid,
-                          torch.tensor([0.1, 10.0], dtype=torch.float64), torch.tensor([0.9, 0.99], dtype=torch.float64))
+    res = agreement_check(
+        pol,
+        people.states.double(),
+        people.controls.double(),
+        people.state_mask,
+        grid,
+        torch.tensor([0.1, 10.0], dtype=torch.float64),
+        torch.tensor([0.9, 0.99], dtype=torch.float64),
+    )
     tv = res["tv_max"] if isinstance(res, dict) else res
     assert float(tv) < 1e-4

@@ -97,6 +97,7 @@ def test_advantages_are_q_minus_its_maximum(policy, scene):
 
 def test_goal_frame_and_grid_advantages(policy, scene):
     from navintent_torch.model.value import to_goal_frame
+
     z, g = scene
     gammas = torch.tensor([0.9, 0.99], dtype=torch.float64)
     grid = policy.advantages_grid(z, g, gammas)  # (B, G, Ng, U)
@@ -121,7 +122,9 @@ def test_differentiable_in_goals_and_states(policy, scene):
     w = torch.linspace(-1.0, 1.0, 35, dtype=torch.float64)
 
     def f(goals):
-        return (policy.log_probs_grid(z, goals, betas, gammas) * w).sum() + (policy(z[:, None], goals, 2.0, 0.9) * w).sum()
+        return (policy.log_probs_grid(z, goals, betas, gammas) * w).sum() + (
+            policy(z[:, None], goals, 2.0, 0.9) * w
+        ).sum()
 
     f(g).backward()
     num = torch.zeros_like(g)
@@ -141,6 +144,7 @@ def test_float32_accurate_for_gamma_near_one(gamma):
     import copy
 
     from navintent_torch.model.ttr import SMALL_SETTINGS, load_or_build
+
     t32 = load_or_build(SMALL_SETTINGS, progress=False)
     p32 = BoltzmannPolicy(QFunction(t32))
     p64 = BoltzmannPolicy(QFunction(copy.deepcopy(t32).double()))
@@ -181,6 +185,7 @@ class _OwnValue(BoltzmannPolicy):
 def test_check_policy_refuses_bypassed_overrides(policy, scene):
     from navintent_torch.inference.filter import IntentFilter
     from navintent_torch.model.policy import check_policy
+
     with pytest.raises(TypeError, match="forward"):
         IntentFilter(_ForwardOnly(policy.q))
     with pytest.raises(TypeError, match="BoltzmannPolicy"):

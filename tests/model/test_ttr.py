@@ -125,14 +125,15 @@ def _ray_by_search(d: float, v: float, r: float = 0.2, v_max: float = 2.2, dt: f
 
     def accelerating(tt):  # position and speed at time tt of the first phase
         ta = tt.clamp(max=t_cap)
-        return -d + v * ta + 0.5 * ta ** 2 + v_max * (tt - ta), v + ta
+        return -d + v * ta + 0.5 * ta**2 + v_max * (tt - ta), v + ta
+
     p1, v1 = accelerating(t1)
     p_acc, v_acc = accelerating(t)
     s = (t - t1).clamp(min=0.0)
     sb = torch.minimum(s, v1)  # braking stops at rest
-    p = torch.where(t <= t1, p_acc, p1 + v1 * sb - 0.5 * sb ** 2)
+    p = torch.where(t <= t1, p_acc, p1 + v1 * sb - 0.5 * sb**2)
     vel = torch.where(t <= t1, v_acc, v1 - sb)
-    inside = p ** 2 + vel ** 2 <= r * r  # (S, T)
+    inside = p**2 + vel**2 <= r * r  # (S, T)
     first = torch.where(inside.any(1), t[0, inside.to(torch.int8).argmax(1)], torch.tensor(math.inf, dtype=t.dtype))
     return float(first.min())
 
@@ -175,11 +176,18 @@ def test_zero_on_target_and_positive_outside(table):
 def test_dynamic_programming_consistency(table):
     """T(z) <= tau + T(z after tau under u) for every control, with near equality for the best u."""
     from navintent_torch.model.dynamics import step
+
     gen = torch.Generator().manual_seed(0)
     n = 400
-    z = torch.stack([torch.rand(n, generator=gen) * 10 - 5, torch.rand(n, generator=gen) * 10 - 5,
-                     torch.rand(n, generator=gen) * 2 * math.pi - math.pi,
-                     torch.rand(n, generator=gen) * 2.0], -1).double()
+    z = torch.stack(
+        [
+            torch.rand(n, generator=gen) * 10 - 5,
+            torch.rand(n, generator=gen) * 10 - 5,
+            torch.rand(n, generator=gen) * 2 * math.pi - math.pi,
+            torch.rand(n, generator=gen) * 2.0,
+        ],
+        -1,
+    ).double()
     s = table.settings
     tau, n_sub = 2 * s.dt, 40
     u = default_controls(torch.float64)  # (35, 2)
@@ -197,25 +205,43 @@ def test_dynamic_programming_consistency(table):
 class TestLookup:
     def _rgi(self, table):
         from scipy.interpolate import RegularGridInterpolator
+
         s = table.settings
         vals = table.values.numpy()  # (J, L, N, N)
         J = s.n_theta
         periodic = np.concatenate([vals, vals[:1]], 0)  # theta seam: node J == node 0
-        axes = (np.arange(J + 1, dtype=np.float64), np.linspace(0, 1, s.n_v),
-                np.linspace(-1, 1, s.n_xy), np.linspace(-1, 1, s.n_xy))
+        axes = (
+            np.arange(J + 1, dtype=np.float64),
+            np.linspace(0, 1, s.n_v),
+            np.linspace(-1, 1, s.n_xy),
+            np.linspace(-1, 1, s.n_xy),
+        )
         return RegularGridInterpolator(axes, periodic, method="linear")
 
     def _grid_coords(self, table, z):
         s = table.settings
-        return np.stack([s.theta_axis.to_index(z[:, 2]).numpy(), s.v_axis.to_unit(z[:, 3]).numpy(),
-                         s.x_axis.to_unit(z[:, 0]).numpy(), s.x_axis.to_unit(z[:, 1]).numpy()], -1)
+        return np.stack(
+            [
+                s.theta_axis.to_index(z[:, 2]).numpy(),
+                s.v_axis.to_unit(z[:, 3]).numpy(),
+                s.x_axis.to_unit(z[:, 0]).numpy(),
+                s.x_axis.to_unit(z[:, 1]).numpy(),
+            ],
+            -1,
+        )
 
     def test_agrees_with_independent_multilinear_interpolation(self, table):
         gen = torch.Generator().manual_seed(1)
         n = 2000
-        z = torch.stack([torch.rand(n, generator=gen) * 15.8 - 7.9, torch.rand(n, generator=gen) * 15.8 - 7.9,
-                         torch.rand(n, generator=gen) * 2 * math.pi - math.pi,
-                         torch.rand(n, generator=gen) * 2.19], -1).double()
+        z = torch.stack(
+            [
+                torch.rand(n, generator=gen) * 15.8 - 7.9,
+                torch.rand(n, generator=gen) * 15.8 - 7.9,
+                torch.rand(n, generator=gen) * 2 * math.pi - math.pi,
+                torch.rand(n, generator=gen) * 2.19,
+            ],
+            -1,
+        ).double()
         ref = self._rgi(table)(self._grid_coords(table, z))
         assert np.abs(table(z).numpy() - ref).max() < 1e-5
 
@@ -268,10 +294,14 @@ class TestLookup:
             fd = (table(z + dz) - table(z - dz)) / (2 * e)
             assert_close(g[:, k], fd.detach(), atol=1e-4, rtol=1e-3)
 
-    @pytest.mark.parametrize("bad,match", [
-        (torch.zeros(3, 3), "shape"), (torch.tensor([[0.0, float("nan"), 0.0, 0.0]]), "NaN"),
-        (torch.zeros(2, 4, dtype=torch.long), "floating"),
-    ])
+    @pytest.mark.parametrize(
+        "bad,match",
+        [
+            (torch.zeros(3, 3), "shape"),
+            (torch.tensor([[0.0, float("nan"), 0.0, 0.0]]), "NaN"),
+            (torch.zeros(2, 4, dtype=torch.long), "floating"),
+        ],
+    )
     def test_bad_input(self, table, bad, match):
         with pytest.raises(ValueError, match=match):
             table(bad)
@@ -346,6 +376,7 @@ class TestCheckpoint:
 
     def test_non_finite_values_with_a_matching_checksum_are_refused(self, tmp_path):
         from navintent_torch.utils.checkpoints import payload_checksum
+
         t = load_or_build(SMALL_SETTINGS, progress=False)
         p = tmp_path / "t.pt"
         t.save(p)
@@ -373,13 +404,16 @@ class TestCheckpoint:
         with pytest.raises(ValueError, match="lies under"):
             load_or_build(s, cache_dir=blocker / "sub", progress=False)
 
-    @pytest.mark.parametrize("values,settings,err,match", [
-        (torch.zeros(0, 4), None, ValueError, r"shape \(0, 4\)"),
-        (torch.zeros(4, 2, 5, 5, dtype=torch.long), TTRSettings(n_xy=5, n_theta=4, n_v=2), TypeError, "floating"),
-        ([[0.0]], None, TypeError, "floating-point tensor"),
-        (torch.full((4, 2, 5, 5), float("nan")), TTRSettings(n_xy=5, n_theta=4, n_v=2), ValueError, "NaN"),
-        (torch.zeros(4, 2, 5, 5), {"n_xy": 5}, TypeError, "TTRSettings"),
-    ])
+    @pytest.mark.parametrize(
+        "values,settings,err,match",
+        [
+            (torch.zeros(0, 4), None, ValueError, r"shape \(0, 4\)"),
+            (torch.zeros(4, 2, 5, 5, dtype=torch.long), TTRSettings(n_xy=5, n_theta=4, n_v=2), TypeError, "floating"),
+            ([[0.0]], None, TypeError, "floating-point tensor"),
+            (torch.full((4, 2, 5, 5), float("nan")), TTRSettings(n_xy=5, n_theta=4, n_v=2), ValueError, "NaN"),
+            (torch.zeros(4, 2, 5, 5), {"n_xy": 5}, TypeError, "TTRSettings"),
+        ],
+    )
     def test_bad_tables_are_clear_errors(self, values, settings, err, match):
         with pytest.raises(err, match=match):
             TTRTable(values) if settings is None else TTRTable(values, settings)
@@ -395,6 +429,7 @@ class TestCheckpoint:
         import shutil
 
         from navintent_torch.model import ttr_solver
+
         s = SMALL_SETTINGS
         fp = ttr_solver.solver_fingerprint()
         here = cache_path(s, tmp_path)
@@ -406,6 +441,7 @@ class TestCheckpoint:
         def build(cls, settings, progress=True):  # stands in for the solver: records that it was asked
             builds.append(settings)
             return cls(small_table.values.clone() + 1.0, settings)
+
         monkeypatch.setattr(TTRTable, "build", classmethod(build))
         assert load_or_build(s, cache_dir=tmp_path, progress=False) is not None and builds == []  # cached
         monkeypatch.setattr(ttr_solver, "solver_fingerprint", lambda: "0123456789" + "f" * 54)  # other code
@@ -423,6 +459,7 @@ class TestCheckpoint:
         from pathlib import Path
 
         from navintent_torch.model import ttr_solver
+
         here = Path(ttr_solver.__file__).parent
         src = {n: (here / n).read_text() for n in ("ttr_solver.py", "grid.py")}
 
@@ -435,13 +472,20 @@ class TestCheckpoint:
                     text = text.replace(old, new, 1)
                 (d / n).write_text(text)
             return ttr_solver._fingerprint(d)
+
         base = fingerprint()
         assert base == ttr_solver.solver_fingerprint()
-        cosmetic = {"ttr_solver": [('"""Value (s) used for', '"""The value (s) used for'),
-                                   ("    s = settings\n", "    # a comment\n    s = settings  # the settings\n"),
-                                   ("def _wrap(a: torch.Tensor) -> torch.Tensor:\n",
-                                    "def _wrap(a: torch.Tensor) -> torch.Tensor:\n    \"\"\"Wrap to [-pi, pi).\"\"\"\n")],
-                    "grid": [("Symmetric axis on", "A symmetric axis on")]}
+        cosmetic = {
+            "ttr_solver": [
+                ('"""Value (s) used for', '"""The value (s) used for'),
+                ("    s = settings\n", "    # a comment\n    s = settings  # the settings\n"),
+                (
+                    "def _wrap(a: torch.Tensor) -> torch.Tensor:\n",
+                    'def _wrap(a: torch.Tensor) -> torch.Tensor:\n    """Wrap to [-pi, pi)."""\n',
+                ),
+            ],
+            "grid": [("Symmetric axis on", "A symmetric axis on")],
+        }
         assert fingerprint(**cosmetic) == base
         assert fingerprint(ttr_solver=[('val = val + c["tau"]', 'val = val - c["tau"]')]) != base
         assert fingerprint(grid=[("torch.sinh(self.warp * s)", "torch.sinh(-self.warp * s)")]) != base
@@ -458,7 +502,8 @@ class TestCheckpoint:
 
 def test_solver_refines_toward_reference(reference):
     """A finer grid is closer to the grid-free values than a coarser one (the solver converges)."""
-    coarse = TTRTable.build(TTRSettings(n_xy=17, n_theta=12, n_v=6, theta_steps=1, max_sweeps=60, tol=1e-3),
-                            progress=False).double()
+    coarse = TTRTable.build(
+        TTRSettings(n_xy=17, n_theta=12, n_v=6, theta_steps=1, max_sweeps=60, tol=1e-3), progress=False
+    ).double()
     fine = load_or_build(SMALL_SETTINGS, progress=False).double()
     assert reference_errors(fine, reference)["mae"] < reference_errors(coarse, reference)["mae"]

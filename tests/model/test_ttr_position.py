@@ -45,6 +45,7 @@ def test_table_against_closed_forms(position_table):
 def test_bounds_detect_a_scaled_table(position_table):
     """The checks can fail: a table 15 % too fast violates the lower bound, 15 % too slow misses the rays."""
     import copy
+
     fast = copy.deepcopy(position_table)
     fast.values.mul_(0.85)
     assert position_reference_errors(fast)["lower_bound_violation"] > 0.05
@@ -58,8 +59,9 @@ def test_zero_on_the_disc_at_any_heading_and_speed(position_table):
     n = 50
     r = position_table.settings.target_radius * 0.9 * torch.rand(n, generator=g)
     a = torch.rand(n, generator=g) * 2 * math.pi
-    st = torch.stack([r * torch.cos(a), r * torch.sin(a), torch.rand(n, generator=g) * 6 - 3,
-                      torch.rand(n, generator=g) * 2], -1)
+    st = torch.stack(
+        [r * torch.cos(a), r * torch.sin(a), torch.rand(n, generator=g) * 6 - 3, torch.rand(n, generator=g) * 2], -1
+    )
     assert torch.equal(position_table(st), torch.zeros(n))
     # the pose table is not zero there (it needs the heading and the speed too)
     pose = load_or_build(SMALL_SETTINGS, progress=False)

@@ -18,8 +18,9 @@ def test_goal_frame_closed_form():
     z = torch.tensor([2.0, 3.0, 1.0, 0.5], dtype=torch.float64)
     g = torch.tensor([1.0, 1.0, math.pi / 2], dtype=torch.float64)
     # relative position (1, 2) rotated by -pi/2 -> (2, -1); heading 1 - pi/2
-    assert_close(to_goal_frame(z, g), torch.tensor([2.0, -1.0, 1.0 - math.pi / 2, 0.5], dtype=torch.float64),
-                 atol=1e-12)
+    assert_close(
+        to_goal_frame(z, g), torch.tensor([2.0, -1.0, 1.0 - math.pi / 2, 0.5], dtype=torch.float64), atol=1e-12
+    )
 
 
 def test_goal_frame_sign_matches_ttr_invariance(q):
@@ -28,6 +29,7 @@ def test_goal_frame_sign_matches_ttr_invariance(q):
     (-3, 0, 0, 1)); rotating by +theta_g would give the goal-frame state (3, 0, pi, 1), past the goal,
     which is more than a second longer."""
     from navintent_torch.model.ttr_reference import ray_ttr
+
     g = torch.tensor([[5.0, 5.0, math.pi / 2]], dtype=torch.float64)
     z = torch.tensor([[5.0, 2.0, math.pi / 2, 1.0]], dtype=torch.float64)  # below the goal, walking +y
     local = to_goal_frame(z, g)
@@ -50,8 +52,9 @@ def test_discounted_cost_closed_forms():
     h = 0.2
     for gamma in (0.5, 0.9, 0.99):
         # the explicit discounted sum of -h over the K + 1 steps until arrival
-        expect = torch.tensor([-h * sum(gamma ** i for i in range(round(t / h) + 1)) for t in ttr.tolist()],
-                              dtype=torch.float64)
+        expect = torch.tensor(
+            [-h * sum(gamma**i for i in range(round(t / h) + 1)) for t in ttr.tolist()], dtype=torch.float64
+        )
         assert_close(discounted_cost(ttr, gamma, h), expect, atol=1e-12)
     assert_close(discounted_cost(ttr, 1.0, h), -h * (ttr / h + 1), atol=1e-12)
     assert_close(discounted_cost(ttr, 1 - 1e-9, h), -h * (ttr / h + 1), atol=1e-6)
@@ -71,8 +74,14 @@ def test_q_is_discounted_ttr_of_the_next_state(q):
 
 def test_rigid_motion_invariance(q):
     gen = torch.Generator().manual_seed(3)
-    z = torch.cat([torch.rand(20, 2, generator=gen) * 6 - 3, torch.rand(20, 1, generator=gen) * 6 - 3,
-                   torch.rand(20, 1, generator=gen) * 2], -1).double()
+    z = torch.cat(
+        [
+            torch.rand(20, 2, generator=gen) * 6 - 3,
+            torch.rand(20, 1, generator=gen) * 6 - 3,
+            torch.rand(20, 1, generator=gen) * 2,
+        ],
+        -1,
+    ).double()
     g = torch.cat([torch.rand(20, 2, generator=gen) * 6 - 3, torch.rand(20, 1, generator=gen) * 6 - 3], -1).double()
     base = q(z, g, 0.95)
     for ang, shift in ((0.7, (1.0, -2.0)), (-2.5, (3.0, 0.5)), (math.pi, (0.0, 0.0))):
@@ -108,11 +117,21 @@ def test_bad_input(q):
 
 def test_from_goal_frame_inverts_to_goal_frame():
     gen = torch.Generator().manual_seed(8)
-    z = torch.cat([torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
-                   (torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi,
-                   torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2], -1)
-    g = torch.cat([torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
-                   torch.randn(30, 1, generator=gen, dtype=torch.float64) * 4], -1)
+    z = torch.cat(
+        [
+            torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
+            (torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2 - 1) * math.pi,
+            torch.rand(30, 1, generator=gen, dtype=torch.float64) * 2,
+        ],
+        -1,
+    )
+    g = torch.cat(
+        [
+            torch.randn(30, 2, generator=gen, dtype=torch.float64) * 5,
+            torch.randn(30, 1, generator=gen, dtype=torch.float64) * 4,
+        ],
+        -1,
+    )
     back = from_goal_frame(to_goal_frame(z, g), g)
     assert_close(back[:, [0, 1, 3]], z[:, [0, 1, 3]], atol=1e-12)
     assert_close(torch.sin(back[:, 2] - z[:, 2]), torch.zeros(30, dtype=torch.float64), atol=1e-12)
@@ -126,11 +145,21 @@ def test_ttr_next_local_equals_world_frame(q, product):
     gen = torch.Generator().manual_seed(9)
     qq = q if product else QFunction(q.table, default_controls(torch.float64).flip(0))
     assert qq._product == product
-    z = torch.cat([torch.randn(12, 1, 2, generator=gen, dtype=torch.float64) * 4,
-                   torch.randn(12, 1, 1, generator=gen, dtype=torch.float64) * 3,
-                   torch.rand(12, 1, 1, generator=gen, dtype=torch.float64) * 2.2], -1)
-    g = torch.cat([torch.randn(12, 5, 2, generator=gen, dtype=torch.float64) * 4,
-                   torch.randn(12, 5, 1, generator=gen, dtype=torch.float64) * 3], -1)
+    z = torch.cat(
+        [
+            torch.randn(12, 1, 2, generator=gen, dtype=torch.float64) * 4,
+            torch.randn(12, 1, 1, generator=gen, dtype=torch.float64) * 3,
+            torch.rand(12, 1, 1, generator=gen, dtype=torch.float64) * 2.2,
+        ],
+        -1,
+    )
+    g = torch.cat(
+        [
+            torch.randn(12, 5, 2, generator=gen, dtype=torch.float64) * 4,
+            torch.randn(12, 5, 1, generator=gen, dtype=torch.float64) * 3,
+        ],
+        -1,
+    )
     world = qq.ttr_next(z, g)
     assert_close(qq.ttr_next_local(to_goal_frame(z, g)), world, atol=1e-9)
     # and both equal the table at the goal-frame successors, control by control

@@ -67,8 +67,9 @@ def data(policy64):
 def continuous(batch):
     """Continuous controls near the grid ones (off-grid by up to a third of a bin), within bounds."""
     g = torch.Generator().manual_seed(5)
-    c = batch.controls + (torch.rand(batch.controls.shape, generator=g, dtype=torch.float64) - 0.5) \
-        * torch.tensor([0.33, 0.16], dtype=torch.float64)
+    c = batch.controls + (torch.rand(batch.controls.shape, generator=g, dtype=torch.float64) - 0.5) * torch.tensor(
+        [0.33, 0.16], dtype=torch.float64
+    )
     return torch.stack([c[..., 0].clamp(-1.5, 1.5), c[..., 1].clamp(-1.0, 1.0)], -1)
 
 
@@ -76,14 +77,20 @@ def continuous(batch):
 def test_direct_posterior_matches_hand_computed(policy64, grid):
     # independent reference: Python loops over hypotheses with the policy's forward (not log_probs_grid)
     torch.manual_seed(0)
-    states = torch.tensor([[[1.0, 2.0, 0.3, 0.8], [1.2, 2.1, 0.4, 0.9], [1.4, 2.2, 0.4, 1.0]],
-                           [[5.0, 5.0, -2.0, 0.2], [4.9, 4.9, -2.1, 0.3], [0.0, 0.0, 0.0, 0.0]]], dtype=torch.float64)
+    states = torch.tensor(
+        [
+            [[1.0, 2.0, 0.3, 0.8], [1.2, 2.1, 0.4, 0.9], [1.4, 2.2, 0.4, 1.0]],
+            [[5.0, 5.0, -2.0, 0.2], [4.9, 4.9, -2.1, 0.3], [0.0, 0.0, 0.0, 0.0]],
+        ],
+        dtype=torch.float64,
+    )
     controls = torch.tensor([[17, 24], [3, 9]])
     mask = torch.tensor([[True, True], [True, False]])
     goals = grid[[0, 13, 26]]
     gp, bp, cp = torch.tensor([0.2, 0.5, 0.3], dtype=torch.float64), (0.25, 0.75), (0.6, 0.4)
-    prob = make_problem(policy64, states, controls, mask, goals, BETAS, GAMMAS, goal_prior=gp, beta_prior=bp,
-                        gamma_prior=cp)
+    prob = make_problem(
+        policy64, states, controls, mask, goals, BETAS, GAMMAS, goal_prior=gp, beta_prior=bp, gamma_prior=cp
+    )
     expect = torch.empty(2, 3, 2, 2, dtype=torch.float64)
     for b in range(2):
         for k in range(3):
@@ -107,8 +114,11 @@ def test_pyro_enumeration_equals_direct_enumeration(policy64, grid, data, kind, 
     kw = {}
     if priors == "informative":
         g = torch.Generator().manual_seed(1)
-        kw = dict(goal_prior=torch.rand(len(data), grid.shape[0], generator=g, dtype=torch.float64),  # per trajectory
-                  beta_prior=(0.2, 0.8), gamma_prior=(0.7, 0.3))
+        kw = dict(
+            goal_prior=torch.rand(len(data), grid.shape[0], generator=g, dtype=torch.float64),  # per trajectory
+            beta_prior=(0.2, 0.8),
+            gamma_prior=(0.7, 0.3),
+        )
     prob = make_problem(policy64, data.states, controls, data.mask, grid, BETAS, GAMMAS, **kw)
     lp_direct = direct_log_posterior(prob)
     lp_pyro = enumerated_log_posterior(prob)
@@ -127,8 +137,17 @@ def test_model_scores_sampled_hypotheses(policy64, grid, data):
     # the trace's log joint equals the closed-form joint at the sampled hypotheses
     pyro = pytest.importorskip("pyro")
     from navintent_torch.offline.model import trajectory_model
-    kw = dict(policy=policy64, states=data.states, controls=data.control_indices, mask=data.mask, goal_grid=grid,
-              betas=BETAS, gammas=GAMMAS, beta_prior=(0.3, 0.7))
+
+    kw = dict(
+        policy=policy64,
+        states=data.states,
+        controls=data.control_indices,
+        mask=data.mask,
+        goal_grid=grid,
+        betas=BETAS,
+        gammas=GAMMAS,
+        beta_prior=(0.3, 0.7),
+    )
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(0)
         tr = pyro.poutine.trace(trajectory_model).get_trace(**kw)
@@ -144,8 +163,9 @@ def test_model_scores_sampled_hypotheses(policy64, grid, data):
 def test_tempered_likelihood_on_both_paths(policy64, grid, data):
     # tau != 1 switches the Categorical observation to a factor: both must equal the closed form
     for tau in (1.0, 0.3, 4.0):
-        prob = make_problem(policy64, data.states, data.control_indices, data.mask, grid, BETAS, GAMMAS,
-                            likelihood_scale=tau)
+        prob = make_problem(
+            policy64, data.states, data.control_indices, data.mask, grid, BETAS, GAMMAS, likelihood_scale=tau
+        )
         lj = prob.log_prior() + tau * prob.terms.log_lik.sum(1)
         expect = lj - torch.logsumexp(lj, dim=(1, 2, 3), keepdim=True)
         assert_close(enumerated_log_posterior(prob), expect, atol=1e-9)
@@ -173,12 +193,12 @@ def test_posterior_over_time_prefixes(policy64, grid, data):
     prob = make_problem(policy64, data.states, data.control_indices, data.mask, grid, BETAS, GAMMAS)
     pt = posterior_over_time(prob)
     assert pt.shape == (len(data), data.num_steps + 1, grid.shape[0], 2, 2)
-    assert_close(pt[:, 0], prob.log_prior() - torch.logsumexp(prob.log_prior(), (1, 2, 3), keepdim=True),
-                 atol=1e-12)
+    assert_close(pt[:, 0], prob.log_prior() - torch.logsumexp(prob.log_prior(), (1, 2, 3), keepdim=True), atol=1e-12)
     assert_close(pt[:, -1], direct_log_posterior(prob), atol=1e-10)
     t = 3
-    cut = make_problem(policy64, data.states[:, :t + 1], data.control_indices[:, :t], data.mask[:, :t], grid,
-                       BETAS, GAMMAS)
+    cut = make_problem(
+        policy64, data.states[:, : t + 1], data.control_indices[:, :t], data.mask[:, :t], grid, BETAS, GAMMAS
+    )
     assert_close(pt[:, t], direct_log_posterior(cut), atol=1e-10)
 
 
@@ -217,15 +237,23 @@ def test_sample_posterior_draws_the_exact_joint(policy64, grid, data):
 @pytest.mark.parametrize("kind", ["indices", "continuous"])
 def test_filter_with_static_grid_agrees_with_exact_posterior(policy64, grid, data, kind):
     controls = data.control_indices if kind == "indices" else continuous(data)
-    res = agreement_check(policy64, data.states, controls, data.state_mask, grid, BETAS, GAMMAS,
-                          gamma_prior=(0.3, 0.7))
+    res = agreement_check(policy64, data.states, controls, data.state_mask, grid, BETAS, GAMMAS, gamma_prior=(0.3, 0.7))
     assert res["tv"].shape == (len(data),)
     assert res["tv_max"] < 1e-4
     assert res["tv_direct_max"] < 1e-4
     assert res["pyro_vs_direct_max"] < 1e-9
     # the comparison can fail: a filter with another prior is far off
-    other = filter_joint_posterior(policy64, data.states, controls, data.state_mask, grid, BETAS, GAMMAS,
-                                   beta_prior=(0.9, 0.1), gamma_prior=(0.3, 0.7))
+    other = filter_joint_posterior(
+        policy64,
+        data.states,
+        controls,
+        data.state_mask,
+        grid,
+        BETAS,
+        GAMMAS,
+        beta_prior=(0.9, 0.1),
+        gamma_prior=(0.3, 0.7),
+    )
     assert float(total_variation(other, res["log_post_pyro"]).max()) > 1e-3
 
 
@@ -288,11 +316,13 @@ def test_sbc_is_calibrated(policy64, grid):
     assert res.hpd_mass50 >= 0.5 and res.hpd_mass90 >= 0.9
 
 
-@pytest.mark.parametrize("wrong", [dict(infer_likelihood_scale=4.0), dict(infer_beta_prior=(0.98, 0.02))],
-                         ids=["overconfident", "wrong-beta-prior"])
+@pytest.mark.parametrize(
+    "wrong",
+    [dict(infer_likelihood_scale=4.0), dict(infer_beta_prior=(0.98, 0.02))],
+    ids=["overconfident", "wrong-beta-prior"],
+)
 def test_sbc_detects_miscalibrated_inference(policy64, grid, wrong):
-    res = simulation_based_calibration(policy64, grid, n_sims=40, n_steps=12, num_draws=19, n_bins=5, seed=0,
-                                       **wrong)
+    res = simulation_based_calibration(policy64, grid, n_sims=40, n_steps=12, num_draws=19, n_bins=5, seed=0, **wrong)
     assert _bonferroni_min_p(res) < 0.01, res.summary()
 
 
@@ -328,17 +358,22 @@ def test_goal_grids():
 
 def _track(batch, b, name):
     T = int(batch.lengths[b]) + 1
-    return Track(states=batch.states[b, :T], controls=batch.controls[b, :T - 1],
-                 times=torch.arange(T, dtype=torch.float64) * batch.h, h=batch.h,
-                 heading_reliable=torch.ones(T, dtype=torch.bool), heading_std=torch.zeros(T, dtype=torch.float64),
-                 name=name, source="synthetic")
+    return Track(
+        states=batch.states[b, :T],
+        controls=batch.controls[b, : T - 1],
+        times=torch.arange(T, dtype=torch.float64) * batch.h,
+        h=batch.h,
+        heading_reliable=torch.ones(T, dtype=torch.bool),
+        heading_std=torch.zeros(T, dtype=torch.float64),
+        name=name,
+        source="synthetic",
+    )
 
 
 def test_track_windows(policy64):
     starts = torch.tensor([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     goals = torch.tensor([[6.0, 0.0, 0.0], [6.0, 0.0, 0.0]], dtype=torch.float64)
-    sim = simulate(policy64, starts, goals, torch.tensor([10.0, 0.0]), 0.99, t_max=5.0, generator=0,
-                   arrive_radius=1e-9)
+    sim = simulate(policy64, starts, goals, torch.tensor([10.0, 0.0]), 0.99, t_max=5.0, generator=0, arrive_radius=1e-9)
     tracks = [_track(sim, 0, "fast"), _track(sim, 1, "random")]
     states, controls, info = track_windows(tracks, window=10, min_mean_speed=0.0)
     assert states.shape == (4, 11, 4) and controls.shape == (4, 10, 2)  # 25 steps -> 2 windows each
@@ -356,9 +391,14 @@ def windows(policy64, grid):
     # people of the model (beta = 10, gamma = 0.99) walking to grid goals; continuous controls
     g = torch.Generator().manual_seed(4)
     k = torch.randint(grid.shape[0], (6,), generator=g)
-    starts = torch.cat([torch.rand(6, 2, generator=g, dtype=torch.float64) * 8,
-                        (torch.rand(6, 1, generator=g, dtype=torch.float64) * 2 - 1) * math.pi,
-                        torch.rand(6, 1, generator=g, dtype=torch.float64)], 1)
+    starts = torch.cat(
+        [
+            torch.rand(6, 2, generator=g, dtype=torch.float64) * 8,
+            (torch.rand(6, 1, generator=g, dtype=torch.float64) * 2 - 1) * math.pi,
+            torch.rand(6, 1, generator=g, dtype=torch.float64),
+        ],
+        1,
+    )
     sim = simulate(policy64, starts, grid[k], 10.0, 0.99, t_max=3.0, generator=g, arrive_radius=1e-9)
     return make_problem(policy64, sim.states, continuous(sim), None, grid, BETAS, GAMMAS)
 
@@ -423,16 +463,37 @@ def test_bad_input_is_named(policy64, grid, data):
 
 
 # -- the command --------------------------------------------------------------------------
-TINY = PosteriorCheckSettings(n_sbc=12, sbc_steps=6, sbc_draws=9, sbc_bins=5, n_agree=4, agree_t_max=2.0, window=15,
-                              max_windows=3, ppc_draws=3, goal_axis=(2.0, 6.0), goal_headings=(0.0, 3.0))
-REQUIRED = ("filter_vs_exact_tv_max", "sbc_pvalues", "coverage50", "coverage90", "ppc_distances",
-            "prior_predictive_distances", "online_vs_offline", "real_data", "plots")
+TINY = PosteriorCheckSettings(
+    n_sbc=12,
+    sbc_steps=6,
+    sbc_draws=9,
+    sbc_bins=5,
+    n_agree=4,
+    agree_t_max=2.0,
+    window=15,
+    max_windows=3,
+    ppc_draws=3,
+    goal_axis=(2.0, 6.0),
+    goal_headings=(0.0, 3.0),
+)
+REQUIRED = (
+    "filter_vs_exact_tv_max",
+    "sbc_pvalues",
+    "coverage50",
+    "coverage90",
+    "ppc_distances",
+    "prior_predictive_distances",
+    "online_vs_offline",
+    "real_data",
+    "plots",
+)
 
 
 def test_command_writes_report_without_real_data(small_table, tmp_path, monkeypatch):
     # the default data folder absent: reported, and the synthetic parts still run (a path the user
     # gives that does not exist is an error instead: tests/offline/test_check.py)
     import navintent_torch.offline.check as check
+
     monkeypatch.setattr(check, "default_data_path", lambda: tmp_path / "missing")
     rep = posterior_check_command(tmp_path / "out", seed=1, table=small_table, progress=False, settings=TINY)
     on_disk = json.loads((tmp_path / "out" / "report.json").read_text())
@@ -463,9 +524,25 @@ def test_command_on_real_data(small_table, tmp_path):
 def test_cli_registration(small_table, tmp_path, capsys):
     parser = argparse.ArgumentParser(prog="navintent")
     add_posterior_check(parser.add_subparsers(dest="cmd", required=True))
-    args = parser.parse_args(["posterior-check", "--out", str(tmp_path), "--no-data", "--sbc-sims", "8",
-                              "--sbc-steps", "4", "--sbc-draws", "4", "--sbc-bins", "5", "--preset", "small",
-                              "--quiet"])
+    args = parser.parse_args(
+        [
+            "posterior-check",
+            "--out",
+            str(tmp_path),
+            "--no-data",
+            "--sbc-sims",
+            "8",
+            "--sbc-steps",
+            "4",
+            "--sbc-draws",
+            "4",
+            "--sbc-bins",
+            "5",
+            "--preset",
+            "small",
+            "--quiet",
+        ]
+    )
     assert args.sbc_sims == 8 and args.preset == "small" and args.no_data
     assert args.func(args) == 0
     printed = json.loads(capsys.readouterr().out)

@@ -37,7 +37,9 @@ def _model(small_table, h=0.2, M=24, dtype=torch.float64, extended=False):
     fc = ForecastConfig(n_particles=M)
     if extended:
         cfg = replace(cfg, proposals=ProposalConfig(motion_fraction=0.5))
-        fc = ForecastConfig(n_particles=M, control_jitter=(0.2, 0.1), tail_fraction=0.1, tail_scale=3.0, cell_jitter=True)
+        fc = ForecastConfig(
+            n_particles=M, control_jitter=(0.2, 0.1), tail_fraction=0.1, tail_scale=3.0, cell_jitter=True
+        )
     m = HumanModel(base.policy, cfg, fc, name="test")
     return copy.deepcopy(m).to(dtype)
 
@@ -79,21 +81,37 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
         births.append(birth)
         seeds.append(person_seed(predictor.config.seed, ids_of(tr), birth))
     from navintent_torch.data import pad_tracks
+
     states, controls, mask, lengths = pad_tracks(tracks)
     sd = torch.zeros_like(states)  # the harness's (EvalData.from_tracks) standard deviations
     sd[..., :2], sd[..., 3] = 0.05, 0.1
     for b, tr in enumerate(tracks):
-        sd[b, :len(tr), 2] = tr.heading_std
-        sd[b, len(tr):, 2] = tr.heading_std[-1]
+        sd[b, : len(tr), 2] = tr.heading_std
+        sd[b, len(tr) :, 2] = tr.heading_std[-1]
     # the harness's loop: init at the first state, then one update per step, per-track streams
     gen = TrajectoryRNG(torch.tensor(seeds))
     beliefs = [model.init(states[:, 0], generator=gen, state_std=sd[:, 0])]
     for t in range(1, states.shape[1]):
-        beliefs.append(model.update(beliefs[-1], states[:, t - 1], controls[:, t - 1], mask=mask[:, t], generator=gen,
-                                    state_std=sd[:, t - 1]))
+        beliefs.append(
+            model.update(
+                beliefs[-1],
+                states[:, t - 1],
+                controls[:, t - 1],
+                mask=mask[:, t],
+                generator=gen,
+                state_std=sd[:, t - 1],
+            )
+        )
     if not extended_ok(model):  # the thesis model: the same as run_filter
-        run = run_filter(model.policy, states, controls, mask, config=model.config,
-                         generator=TrajectoryRNG(torch.tensor(seeds)), record_beliefs=True)
+        run = run_filter(
+            model.policy,
+            states,
+            controls,
+            mask,
+            config=model.config,
+            generator=TrajectoryRNG(torch.tensor(seeds)),
+            record_beliefs=True,
+        )
         for a, b in zip(run.beliefs, beliefs):
             torch.testing.assert_close(a.log_w, b.log_w, atol=1e-12, rtol=0)
     fseeds = torch.tensor([forecast_seed(s) for s in seeds])
@@ -106,30 +124,55 @@ def _compare_with_batch(model, tracks, seen, predictor, ids_of, atol, raw=None):
         recent = None
         if model.forecast.start == "last_step":  # the harness's: the last two, at the first state the first twice
             lo = max(0, k - 1)
-            recent = torch.stack([tracks[b].measured[lo:k + 1] if k else tracks[b].measured[0:1].expand(2, 2)
-                                  for b in rows.tolist()]).to(states.dtype)
+            recent = torch.stack(
+                [tracks[b].measured[lo : k + 1] if k else tracks[b].measured[0:1].expand(2, 2) for b in rows.tolist()]
+            ).to(states.dtype)
         if model.forecast.start == "noise_bank":
             lo = max(0, k + 1 - model.forecast.noise_bank.window)
             if raw is None:  # the loader's measured positions (its rule for detections off the steps)
-                recent = torch.stack([tracks[b].measured[lo:k + 1] for b in rows.tolist()]).to(states.dtype)
+                recent = torch.stack([tracks[b].measured[lo : k + 1] for b in rows.tolist()]).to(states.dtype)
             else:
-                recent = torch.tensor(np.array([[raw[(ids_of(tracks[b]), round(float(tracks[b].times[j]), 6))]
-                                                 for j in range(lo, k + 1)] for b in rows.tolist()]),
-                                      dtype=states.dtype)
-        ref = model.predict(states[rows, k], bel, list(predictor.steps),
-                            generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
-                            state_std=sd[rows, k], return_all_steps=False, recent_xy=recent, recent_dt=model.h)
+                recent = torch.tensor(
+                    np.array(
+                        [
+                            [raw[(ids_of(tracks[b]), round(float(tracks[b].times[j]), 6))] for j in range(lo, k + 1)]
+                            for b in rows.tolist()
+                        ]
+                    ),
+                    dtype=states.dtype,
+                )
+        ref = model.predict(
+            states[rows, k],
+            bel,
+            list(predictor.steps),
+            generator=TrajectoryRNG(fseeds[rows], counter=k * FORECAST_COUNTER_STRIDE),
+            state_std=sd[rows, k],
+            return_all_steps=False,
+            recent_xy=recent,
+            recent_dt=model.h,
+        )
         for j, key in enumerate(keys):
             b_on, f_on, _ = seen[key]
             for fl in fields(bel):
                 a, e = getattr(b_on, fl.name), getattr(bel, fl.name)
-                e = e[j:j + 1] if fl.name in Belief.per_trajectory() else e
-                torch.testing.assert_close(a, e.to(a.dtype), atol=atol, rtol=0, equal_nan=True,
-                                           msg=lambda m: f"{key} belief.{fl.name}: {m}")
+                e = e[j : j + 1] if fl.name in Belief.per_trajectory() else e
+                torch.testing.assert_close(
+                    a,
+                    e.to(a.dtype),
+                    atol=atol,
+                    rtol=0,
+                    equal_nan=True,
+                    msg=lambda m, key=key, fl=fl: f"{key} belief.{fl.name}: {m}",
+                )
             torch.testing.assert_close(f_on["state"], states[rows[j], k].to(f_on["state"].dtype), atol=atol, rtol=0)
             for ki, kk in enumerate(predictor.steps):
-                torch.testing.assert_close(f_on["particles"][ki], ref[kk].states[j].to(f_on["particles"].dtype),
-                                           atol=100 * atol, rtol=0, msg=f"{key} forecast k={kk}")
+                torch.testing.assert_close(
+                    f_on["particles"][ki],
+                    ref[kk].states[j].to(f_on["particles"].dtype),
+                    atol=100 * atol,
+                    rtol=0,
+                    msg=f"{key} forecast k={kk}",
+                )
             checked += 1
     return checked
 
@@ -143,8 +186,12 @@ def _samples(seed=0):
     """Four people, irregular samples, entering at different times, on and off the tick lattice."""
     rng = np.random.default_rng(seed)
     people = []
-    for pid, t0, n, dt, v, th in ((7, 0.0, 40, "irr", 1.0, 0.3), (3, 1.2, 20, 0.4, 1.2, 2.0),
-                                  (11, 2.0, 30, "irr", 0.8, -1.0), (5, 2.8, 25, 0.4, 0.3, 1.0)):
+    for pid, t0, n, dt, v, th in (
+        (7, 0.0, 40, "irr", 1.0, 0.3),
+        (3, 1.2, 20, 0.4, 1.2, 2.0),
+        (11, 2.0, 30, "irr", 0.8, -1.0),
+        (5, 2.8, 25, 0.4, 0.3, 1.0),
+    ):
         if dt == "irr":
             t = t0 + np.r_[0.0, np.cumsum(rng.uniform(0.05, 0.3, n - 1))]
         else:  # on the tick lattice, the same time stamps for everyone there (one frame)
@@ -167,8 +214,9 @@ def _frames_of(people):
     return frames
 
 
-@pytest.mark.parametrize("extended", [False, True, "bank", "last_step", "moves"],
-                         ids=["thesis", "extended", "bank", "last_step", "moves"])
+@pytest.mark.parametrize(
+    "extended", [False, True, "bank", "last_step", "moves"], ids=["thesis", "extended", "bank", "last_step", "moves"]
+)
 def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
     """``bank`` / ``last_step``: a model starting from the noise bank / the last two positions,
     against the batch path given the loader's ``measured`` positions (irregular detections moved to
@@ -177,18 +225,33 @@ def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
     model_h04 = _model(small_table, h=0.4, extended=bool(extended))
     if extended == "moves":
         from navintent_torch.inference.moves import MoveConfig
-        model_h04 = HumanModel(model_h04.policy, replace(model_h04.config, moves=MoveConfig(window=4, always=True)),
-                               model_h04.forecast, name="moves")
+
+        model_h04 = HumanModel(
+            model_h04.policy,
+            replace(model_h04.config, moves=MoveConfig(window=4, always=True)),
+            model_h04.forecast,
+            name="moves",
+        )
     if extended in ("bank", "last_step"):
-        model_h04 = HumanModel(model_h04.policy, model_h04.config,
-                               replace(model_h04.forecast, start="noise_bank" if extended == "bank" else "last_step",
-                                       bank_accel_scale=0.3), name=extended)
+        model_h04 = HumanModel(
+            model_h04.policy,
+            model_h04.config,
+            replace(
+                model_h04.forecast, start="noise_bank" if extended == "bank" else "last_step", bank_accel_scale=0.3
+            ),
+            name=extended,
+        )
     people = _samples()
     settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
-    tracks, _ = tracks_from_samples(torch.from_numpy(seg), torch.from_numpy(np.concatenate([p[1] for p in people])),
-                                    torch.from_numpy(np.concatenate([p[2] for p in people])),
-                                    [str(p[0]) for p in people], settings, "test")
+    tracks, _ = tracks_from_samples(
+        torch.from_numpy(seg),
+        torch.from_numpy(np.concatenate([p[1] for p in people])),
+        torch.from_numpy(np.concatenate([p[2] for p in people])),
+        [str(p[0]) for p in people],
+        settings,
+        "test",
+    )
     pred = OnlinePredictor(model_h04, (0.8, 1.6), OnlineConfig(drop_after=1.0, seed=5), dtype=torch.float64)
     seen = _stream(pred, _frames_of(people))
     n = _compare_with_batch(model_h04, tracks, seen, pred, lambda tr: int(tr.name), atol=1e-10)
@@ -215,16 +278,19 @@ def test_streaming_equals_batch_on_eth_ucy(tmp_path, model_h04):
     """A 16 s cut of crowds_zara01 (the loader's causal tracks vs the same frames streamed)."""
     from navintent_torch.data import load_paired
     from navintent_torch.online.replay import read_frames
+
     path = _zara_cut(tmp_path)
     obs, _ = load_paired("eth-ucy", path)
     frames = read_frames("eth-ucy", path)
     # the loader cuts a track where a frame is missing (gap > 0.6 s): drop after 0.5 s does the same
-    pred = OnlinePredictor(model_h04, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
-                           dtype=torch.float64)
+    pred = OnlinePredictor(
+        model_h04, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2), dtype=torch.float64
+    )
     seen = _stream(pred, frames)
 
     def pid(tr):
         return int(tr.name.split(":ped")[1].split(".")[0])
+
     n = _compare_with_batch(model_h04, obs.tracks, seen, pred, pid, atol=1e-9)
     assert len(obs.tracks) >= 5 and n == sum(len(t) for t in obs.tracks)
 
@@ -235,23 +301,29 @@ def test_streaming_noise_bank_equals_batch_on_eth_ucy(tmp_path, model_h04):
     every forecast equals the batch path's (a track's first state from the tracker in both)."""
     from navintent_torch.data import load_paired
     from navintent_torch.online.replay import read_frames
+
     path = _zara_cut(tmp_path, dur=12.0)
     obs, _ = load_paired("eth-ucy", path)
     frames = read_frames("eth-ucy", path)
     from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK
+
     nb = replace(DEFAULT_NOISE_BANK, window=5)  # the model's own bank window, not the default's
-    bank = HumanModel(model_h04.policy, model_h04.config,
-                      replace(model_h04.forecast, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.4,
-                              noise_bank=nb),
-                      name="bank")
-    pred = OnlinePredictor(bank, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2),
-                           dtype=torch.float64)
+    bank = HumanModel(
+        model_h04.policy,
+        model_h04.config,
+        replace(model_h04.forecast, start="noise_bank", state_noise_scale=0.5, bank_accel_scale=0.4, noise_bank=nb),
+        name="bank",
+    )
+    pred = OnlinePredictor(
+        bank, (1.2, 2.4), OnlineConfig.for_dataset("eth-ucy", drop_after=0.5, seed=2), dtype=torch.float64
+    )
     assert pred.model.forecast.start == "noise_bank" and pred._recent.shape[1] == 5
     seen = _stream(pred, frames)
     raw = {(int(i), round(float(t), 6)): xy for t, ids, xys in frames for i, xy in zip(ids, xys)}
 
     def pid(tr):
         return int(tr.name.split(":ped")[1].split(".")[0])
+
     n = _compare_with_batch(bank, obs.tracks, seen, pred, pid, atol=1e-9, raw=raw)
     assert len(obs.tracks) >= 5 and n == sum(len(t) for t in obs.tracks)
     assert pred.stats["detections_held_back"] == 0
@@ -307,7 +379,9 @@ def test_a_bank_forecast_does_not_depend_on_company_and_survives_a_restart(model
     assert 99 in fc.ids and len(fc.ids) == 5
     for pid in fc.ids:
         alone = _run(bank, [(t, ids[ids == pid], xy[ids == pid]) for t, ids, xy in frames])
-        torch.testing.assert_close(alone.predict([pid]).particles[0], fc.particles[fc.ids.index(pid)], atol=1e-12, rtol=0)
+        torch.testing.assert_close(
+            alone.predict([pid]).particles[0], fc.particles[fc.ids.index(pid)], atol=1e-12, rtol=0
+        )
     q = OnlinePredictor(bank, (0.4, 1.0), OnlineConfig(t_origin=0.0), dtype=torch.float64)
     buf = io.BytesIO()
     torch.save(full.state_dict(), buf)
@@ -344,7 +418,7 @@ def test_late_frames_are_dropped_and_counted(model_h02):
     bad = list(frames)
     t, ids, xy = frames[10]
     bad.insert(11, (t - 0.05, ids, xy + 5.0))  # out of order: before the frame it follows
-    bad.insert(20, bad[19])                     # the same time again
+    bad.insert(20, bad[19])  # the same time again
     p = _run(model_h02, bad)
     assert p.stats["late_frames"] == 2 and p.stats["late_detections"] == 2 * len(ids)
     _assert_same_people(p, clean, clean.present_ids())
@@ -444,8 +518,13 @@ def test_bad_frames_raise_and_change_nothing(model_h02):
 def test_restart_from_state_dict_gives_identical_forecasts(model_h02, moves):
     if moves:  # goal moves at every update: their window is part of the saved state
         from navintent_torch.inference.moves import MoveConfig
-        model_h02 = HumanModel(model_h02.policy, replace(model_h02.config, moves=MoveConfig(window=3, always=True)),
-                               model_h02.forecast, name="moves")
+
+        model_h02 = HumanModel(
+            model_h02.policy,
+            replace(model_h02.config, moves=MoveConfig(window=3, always=True)),
+            model_h02.forecast,
+            name="moves",
+        )
     frames = _crowd(n=6, duration=10.0, stay=3.0, dropout=0.1, jitter=0.04, reuse_ids=True, seed=4)
     a = OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(capacity=2, seed=9), dtype=torch.float64)
     half = len(frames) // 2
@@ -466,7 +545,9 @@ def test_restart_from_state_dict_gives_identical_forecasts(model_h02, moves):
         compared += len(fa)
     assert compared > 20 and a.stats == b.stats
     with pytest.raises(ValueError, match="config"):
-        OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(seed=1), dtype=torch.float64).load_state_dict(a.state_dict())
+        OnlinePredictor(model_h02, (0.4, 1.0), OnlineConfig(seed=1), dtype=torch.float64).load_state_dict(
+            a.state_dict()
+        )
 
 
 def test_memory_is_bounded_by_people_present(model_h02):
@@ -484,7 +565,7 @@ def test_memory_is_bounded_by_people_present(model_h02):
 
 def test_forecast_does_not_depend_on_slots_or_company(model_h02):
     frames = _crowd(n=5, duration=5.0, seed=3)
-    a = _run(model_h02, frames, capacity=1)   # grows 1 -> 2 -> 4 -> 8
+    a = _run(model_h02, frames, capacity=1)  # grows 1 -> 2 -> 4 -> 8
     b = _run(model_h02, frames, capacity=64)
     _assert_same_people(a, b, a.present_ids())
     alone = [(t, ids[ids == 2], xy[ids == 2]) for t, ids, xy in frames]
@@ -506,6 +587,7 @@ def test_prediction_container_and_occupancy(model_h02):
     torch.testing.assert_close(one["mean"], fc.particles[0, :, :, :2].mean(1), atol=1e-5, rtol=0)
     assert torch.equal(one["point"], one["mean"])  # the thesis's point forecast: the mean
     from navintent_torch.inference.predictions import geometric_median
+
     med = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, point="median"))
     pm = OnlinePredictor(med, (0.4, 1.0, 2.0), OnlineConfig())
     for f in _crowd(duration=3.0):
@@ -552,12 +634,17 @@ def test_the_bank_window_is_the_loaders_measured_through_ghosts_and_jumps(model_
     xy[20] += np.array([3.0, -2.0])  # a ghost
     xy[50:] += np.array([4.0, 0.0])  # a real jump
     settings = TrackSettings(h=0.2, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
-    (tr,), stats = tracks_from_samples(torch.zeros(t.size, dtype=torch.int64), torch.from_numpy(t),
-                                       torch.from_numpy(xy), ["1"], settings, "test")
+    (tr,), stats = tracks_from_samples(
+        torch.zeros(t.size, dtype=torch.int64), torch.from_numpy(t), torch.from_numpy(xy), ["1"], settings, "test"
+    )
     assert stats["ghosts_gated"] >= 1 and stats["gate_resets"] == 1
     bank = HumanModel(model_h02.policy, model_h02.config, replace(model_h02.forecast, start="noise_bank"), name="b")
-    p = OnlinePredictor(bank, (0.4,), OnlineConfig(drop_after=1.0, accel_std=1.0, meas_std=0.05, speed_threshold=0.15),
-                        dtype=torch.float64)
+    p = OnlinePredictor(
+        bank,
+        (0.4,),
+        OnlineConfig(drop_after=1.0, accel_std=1.0, meas_std=0.05, speed_threshold=0.15),
+        dtype=torch.float64,
+    )
     seen = []
     for ti, xi in zip(t, xy):
         tick = p.last_tick
@@ -568,6 +655,6 @@ def test_the_bank_window_is_the_loaders_measured_through_ghosts_and_jumps(model_
         seen.append((p.last_tick, p._recent[int((p._ids == 1).nonzero()[0])][-1].clone()))
     assert p.stats["gate_resets"] == 1 and p.stats["detections_held_back"] >= 2
     assert len(seen) == len(tr)
-    for k, (n, pos) in enumerate(seen):
+    for k, (_n, pos) in enumerate(seen):
         torch.testing.assert_close(pos, tr.measured[k], atol=1e-9, rtol=0, equal_nan=True, msg=f"step {k}")
     assert bool(torch.isnan(tr.measured[:, 0]).any())  # the held-back samples left a step without one

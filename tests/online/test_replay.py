@@ -19,8 +19,11 @@ from navintent_torch.online.replay import read_frames, replay
 def _eth_file(tmp_path, n_frames=20):
     rows = []
     for f in range(n_frames):
-        for pid, (x0, y0, vx, vy, first) in {1: (0.0, 0.0, 1.0, 0.2, 0), 4: (5.0, 2.0, -0.8, 0.3, 3),
-                                              9: (2.0, -3.0, 0.1, 1.1, 8)}.items():
+        for pid, (x0, y0, vx, vy, first) in {
+            1: (0.0, 0.0, 1.0, 0.2, 0),
+            4: (5.0, 2.0, -0.8, 0.3, 3),
+            9: (2.0, -3.0, 0.1, 1.1, 8),
+        }.items():
             if f >= first and not (pid == 4 and f == 12):  # pedestrian 4 is missed once
                 t = 0.4 * (f - first)
                 rows.append((100 + 10 * f, pid, x0 + vx * t, y0 + vy * t))
@@ -66,8 +69,18 @@ def small_model_h04(small_table):
 def test_replay_writes_animation_and_json(tmp_path, small_model_h04):
     path = _eth_file(tmp_path, n_frames=13)
     out = tmp_path / "out"
-    res = replay("eth-ucy", path, out, duration=None, model=small_model_h04, particles=20, snapshots=2, dpi=30,
-                 mp4=False, progress=False)
+    res = replay(
+        "eth-ucy",
+        path,
+        out,
+        duration=None,
+        model=small_model_h04,
+        particles=20,
+        snapshots=2,
+        dpi=30,
+        mp4=False,
+        progress=False,
+    )
     assert (out / "replay.gif").exists() and (out / "replay.json").exists()
     with Image.open(out / "replay.gif") as im:
         assert im.n_frames == res["video_frames"] == 13
@@ -90,13 +103,53 @@ def test_replay_command_line(tmp_path, small_table):
     assert "replay" in sub.choices
     path = _eth_file(tmp_path, n_frames=8)
     out = tmp_path / "cli"
-    code = main(["replay", "--dataset", "eth-ucy", "--data", str(path), "--out", str(out), "--preset", "small",
-                 "--particles", "20", "--snapshots", "0", "--dpi", "30", "--no-mp4", "--quiet", "--person", "4"])
+    code = main(
+        [
+            "replay",
+            "--dataset",
+            "eth-ucy",
+            "--data",
+            str(path),
+            "--out",
+            str(out),
+            "--preset",
+            "small",
+            "--particles",
+            "20",
+            "--snapshots",
+            "0",
+            "--dpi",
+            "30",
+            "--no-mp4",
+            "--quiet",
+            "--person",
+            "4",
+        ]
+    )
     assert code == 0
     res = json.loads((out / "replay.json").read_text())
     assert res["person"] == 4 and res["horizons"] == [1.2, 2.4, 3.6] and res["video_frames"] == 8
-    assert main(["replay", "--dataset", "eth-ucy", "--data", str(path), "--out", str(out), "--preset", "small",
-                 "--quiet"]) == 2  # refuses to overwrite
-    assert main(["replay", "--dataset", "eth-ucy", "--data", str(path), "--out", str(tmp_path / "h"),
-                 "--preset", "small", "--horizons", "1.0", "--quiet"]) == 2  # not a multiple of 0.4 s
+    assert (
+        main(["replay", "--dataset", "eth-ucy", "--data", str(path), "--out", str(out), "--preset", "small", "--quiet"])
+        == 2
+    )  # refuses to overwrite
+    assert (
+        main(
+            [
+                "replay",
+                "--dataset",
+                "eth-ucy",
+                "--data",
+                str(path),
+                "--out",
+                str(tmp_path / "h"),
+                "--preset",
+                "small",
+                "--horizons",
+                "1.0",
+                "--quiet",
+            ]
+        )
+        == 2
+    )  # not a multiple of 0.4 s
     assert torch.get_num_threads() >= 1

@@ -10,15 +10,15 @@ from navintent_torch.online.rng import SlotRNG, forecast_seed, person_seed
 
 
 def test_rows_are_trajectory_streams_at_their_own_counters():
-    seeds = torch.tensor([5, -7, 2 ** 62 + 3, 0], dtype=torch.int64)
-    counters = torch.tensor([0, 3, 11, 2 ** 40], dtype=torch.int64)
+    seeds = torch.tensor([5, -7, 2**62 + 3, 0], dtype=torch.int64)
+    counters = torch.tensor([0, 3, 11, 2**40], dtype=torch.int64)
     rng = SlotRNG(seeds, counters)
     u = rng.rand((3, 5), torch.float64)
     z = rng.randn((7,), torch.float32)
     for b in range(4):
-        ref = TrajectoryRNG(seeds[b:b + 1], counter=int(counters[b]))
-        assert torch.equal(u[b:b + 1], ref.rand((3, 5), torch.float64))
-        assert torch.equal(z[b:b + 1], ref.randn((7,), torch.float32))
+        ref = TrajectoryRNG(seeds[b : b + 1], counter=int(counters[b]))
+        assert torch.equal(u[b : b + 1], ref.rand((3, 5), torch.float64))
+        assert torch.equal(z[b : b + 1], ref.randn((7,), torch.float32))
     assert torch.equal(rng.counters, counters + 2)
 
 
@@ -37,4 +37,4 @@ def test_seeds_differ_by_person_and_birth():
     assert len(s) == 400
     assert person_seed(0, 3, 4) != person_seed(1, 3, 4)
     assert forecast_seed(person_seed(0, 3, 4)) != person_seed(0, 3, 4)
-    assert all(-2 ** 63 <= x < 2 ** 63 for x in s)
+    assert all(-(2**63) <= x < 2**63 for x in s)

@@ -32,7 +32,9 @@ def _people(seed=0):
     t = np.cumsum(np.r_[0.0, rng.uniform(0.05, 0.4, 30)])
     ang = 2.5 * np.sin(1.5 * t)
     sp = 0.5 + 0.8 * t
-    xy = np.stack([np.cumsum(np.r_[0, np.diff(t)] * sp * np.cos(ang)), np.cumsum(np.r_[0, np.diff(t)] * sp * np.sin(ang))], -1)
+    xy = np.stack(
+        [np.cumsum(np.r_[0, np.diff(t)] * sp * np.cos(ang)), np.cumsum(np.r_[0, np.diff(t)] * sp * np.sin(ang))], -1
+    )
     out.append((t + 1.3, xy + rng.normal(0, 0.03, xy.shape)))
     # 3: lattice (every sample on the grid)
     t = 0.2 * np.arange(25)
@@ -45,8 +47,14 @@ def _batch_tracks(people, settings: TrackSettings):
     seg = np.concatenate([np.full(t.size, i) for i, (t, _) in enumerate(people)])
     times = np.concatenate([t for t, _ in people])
     xy = np.concatenate([p for _, p in people])
-    tracks, _ = tracks_from_samples(torch.from_numpy(seg), torch.from_numpy(times), torch.from_numpy(xy),
-                                    [str(i) for i in range(len(people))], settings, "test")
+    tracks, _ = tracks_from_samples(
+        torch.from_numpy(seg),
+        torch.from_numpy(times),
+        torch.from_numpy(xy),
+        [str(i) for i in range(len(people))],
+        settings,
+        "test",
+    )
     return tracks
 
 
@@ -90,8 +98,9 @@ def test_streaming_front_end_is_the_loaders_causal_path():
     people = _people()
     ts = TrackSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
     tracks = _batch_tracks(people, ts)
-    states, controls, hstd = _stream(people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05,
-                                                             speed_threshold=0.15), 0.05)
+    states, controls, hstd = _stream(
+        people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
+    )
     clipped = 0
     for i, track in enumerate(tracks):
         assert len(states[i]) == len(track)
@@ -110,13 +119,14 @@ def test_ghost_detections_are_gated_as_the_loaders_gate_them():
     people = _people(seed=1)
     t, xy = people[2]
     xy = xy.copy()
-    xy[9] += np.array([3.0, -1.0])   # one ghost
+    xy[9] += np.array([3.0, -1.0])  # one ghost
     xy[17:] += np.array([4.0, 0.0])  # the person really is elsewhere from here on
     people[2] = (t, xy)
     ts = TrackSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
     tracks = _batch_tracks(people, ts)
-    states, controls, hstd = _stream(people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05,
-                                                             speed_threshold=0.15), 0.05)
+    states, controls, hstd = _stream(
+        people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
+    )
     for i, track in enumerate(tracks):
         torch.testing.assert_close(torch.stack(states[i]), track.states, atol=1e-12, rtol=0)
         torch.testing.assert_close(torch.stack(controls[i]), track.controls, atol=1e-12, rtol=0)
@@ -142,13 +152,23 @@ def test_detected_heading_stands_in_while_standing():
     assert float(tr.t["heading_std"][0]) == pytest.approx(0.25)
     for k in range(1, 15):  # person 0 stands (no more headings detected), person 1 walks along +x
         t = 0.2 * k
-        tr.measure(torch.tensor([0, 1]), t, torch.tensor([[0.0, 0.0], [5.0 + 1.2 * t, 0.0]], dtype=torch.float64),
-                   var, torch.tensor([math.nan, -2.0], dtype=torch.float64))
+        tr.measure(
+            torch.tensor([0, 1]),
+            t,
+            torch.tensor([[0.0, 0.0], [5.0 + 1.2 * t, 0.0]], dtype=torch.float64),
+            var,
+            torch.tensor([math.nan, -2.0], dtype=torch.float64),
+        )
         tr.tick(torch.tensor([0, 1]), t)
     assert float(tr.t["state"][0, 2]) == pytest.approx(1.0)  # held from the detected heading
     assert abs(float(tr.t["state"][1, 2])) < 0.05  # the velocity's heading, not the detected -2
-    tr.measure(torch.tensor([0]), 3.1, torch.tensor([[0.0, 0.0]], dtype=torch.float64), var[:1],
-               torch.tensor([2.5], dtype=torch.float64))
+    tr.measure(
+        torch.tensor([0]),
+        3.1,
+        torch.tensor([[0.0, 0.0]], dtype=torch.float64),
+        var[:1],
+        torch.tensor([2.5], dtype=torch.float64),
+    )
     tr.tick(torch.tensor([0]), 3.2)
     # the stored heading tracks the new detected heading within the turn-rate bound (1.5 rad/s * 0.2 s)
     assert float(tr.t["state"][0, 2]) == pytest.approx(1.0 + 0.3)
@@ -157,8 +177,13 @@ def test_detected_heading_stands_in_while_standing():
 def test_tracker_state_dict_round_trip():
     s = TrackerSettings()
     tr = StreamingTracker(s, capacity=3)
-    tr.start(torch.tensor([1]), 0.0, torch.tensor([[1.0, 2.0]], dtype=torch.float64),
-             torch.tensor([0.1], dtype=torch.float64), torch.tensor([math.nan], dtype=torch.float64))
+    tr.start(
+        torch.tensor([1]),
+        0.0,
+        torch.tensor([[1.0, 2.0]], dtype=torch.float64),
+        torch.tensor([0.1], dtype=torch.float64),
+        torch.tensor([math.nan], dtype=torch.float64),
+    )
     tr.tick(torch.tensor([1]), 0.0)
     sd = tr.state_dict()
     other = StreamingTracker(s, capacity=1)

@@ -20,8 +20,8 @@ def _heatmap_inputs():
     g = torch.Generator().manual_seed(0)
     states = torch.randn(1, 400, 4, generator=g, dtype=torch.float64)
     pred = ParticlePrediction(states=states, log_w=torch.full((1, 400), -np.log(400.0), dtype=torch.float64))
-    x_edges = torch.linspace(-3.0, 3.0, 13, dtype=torch.float64)   # H = 12
-    y_edges = torch.linspace(-2.0, 2.0, 9, dtype=torch.float64)    # W = 8: not square, catches a transpose
+    x_edges = torch.linspace(-3.0, 3.0, 13, dtype=torch.float64)  # H = 12
+    y_edges = torch.linspace(-2.0, 2.0, 9, dtype=torch.float64)  # W = 8: not square, catches a transpose
     probs = occupancy_grid(pred, x_edges, y_edges)[0]
     return probs, x_edges, y_edges
 
@@ -34,8 +34,17 @@ def test_heatmap_draws_the_input_array_and_writes_a_file(tmp_path):
     observed = torch.tensor([[-1.0, -0.5], [-0.5, -0.2], [0.0, 0.0]])
     fig, ax = make_figure()
     assert isinstance(fig, Figure)
-    mesh = plot_heatmap(ax, probs, x_edges, y_edges, goals=goals, goal_weights=weights, true_path=true_path,
-                        observed_path=observed, title="k = 3")
+    mesh = plot_heatmap(
+        ax,
+        probs,
+        x_edges,
+        y_edges,
+        goals=goals,
+        goal_weights=weights,
+        true_path=true_path,
+        observed_path=observed,
+        title="k = 3",
+    )
     assert isinstance(mesh, QuadMesh)
     drawn = np.asarray(mesh.get_array()).reshape(8, 12)  # rows are y
     assert_close(drawn.T, probs.numpy(), atol=0.0, rtol=0.0)
@@ -57,6 +66,7 @@ def test_heatmap_draws_the_input_array_and_writes_a_file(tmp_path):
     assert path.exists() and path.stat().st_size > 1000
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     from matplotlib.image import imread
+
     img = imread(path)
     assert img.ndim == 3 and img[..., :3].std() > 0.05  # not a blank image
 
@@ -95,7 +105,11 @@ def test_belief_over_time_lines_carry_the_marginals(tmp_path):
 
 def test_error_vs_horizon_one_line_per_method(tmp_path):
     hz = [0.2, 0.4, 0.6, 0.8]
-    errors = {"PF": [0.05, 0.12, 0.2, 0.31], "BF": [0.05, 0.11, 0.19, float("nan")], "CV": np.array([.1, .2, .3, .4])}
+    errors = {
+        "PF": [0.05, 0.12, 0.2, 0.31],
+        "BF": [0.05, 0.11, 0.19, float("nan")],
+        "CV": np.array([0.1, 0.2, 0.3, 0.4]),
+    }
     fig, ax = make_figure(figsize=(5, 3))
     lines = plot_error_vs_horizon(ax, hz, errors, xlabel="horizon (s)")
     assert set(lines) == {"PF", "BF", "CV"}

@@ -60,8 +60,13 @@ def test_every_bar_comes_from_utils_progress():
         if path.name == "progress.py" and path.parent.name == "utils":
             continue
         for node in ast.walk(ast.parse(path.read_text())):
-            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
-                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
             if any(n.split(".")[0] == "tqdm" for n in names):
                 offenders.append(str(path.relative_to(PACKAGE)))
     assert not offenders, offenders

@@ -17,6 +17,7 @@ def _without_fit_module(monkeypatch):
         if name == "navintent_torch.learn.fit_model":
             raise ImportError("No module named 'navintent_torch.learn.fit_model'")
         return real(name, *a, **k)
+
     monkeypatch.setattr(models.importlib, "import_module", fake)
 
 
@@ -41,6 +42,7 @@ def test_fit_and_file_fail_clearly_without_the_fit_module(monkeypatch, tmp_path)
 def test_benchmark_refuses_fit_before_any_work(monkeypatch, tmp_path):
     _without_fit_module(monkeypatch)
     from navintent_torch.workflows.benchmark import run_benchmark
+
     with pytest.raises(ModelUnavailable):
         run_benchmark(tmp_path / "no-data-needed", None, ["hotel"], ["pf"], "fit", progress=False)
 
@@ -55,20 +57,33 @@ def test_every_pf_variant_has_its_model(small_table):
     from navintent_torch.inference.human_model import ForecastConfig, HumanModel
     from navintent_torch.model.habit import HabitPrior, HabitSettings
     from navintent_torch.model.policy import BoltzmannPolicy
+
     thesis = scene_model("thesis", table=small_table, h=0.4)
     q = thesis.policy.q
     hs = HabitSettings("markov", persistence=0.5)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 5
     habit = HabitPrior.from_counts(counts, q.controls.double(), hs)
     habit = HabitPrior(habit.chain_log_table.to(q.controls), q.controls, hs)
-    fit = HumanModel(BoltzmannPolicy(q, habit=habit), FilterConfig(betas=(0.0, 1.0)),
-                     ForecastConfig(point="median", state_noise_scale=0.5), name="fit")
+    fit = HumanModel(
+        BoltzmannPolicy(q, habit=habit),
+        FilterConfig(betas=(0.0, 1.0)),
+        ForecastConfig(point="median", state_noise_scale=0.5),
+        name="fit",
+    )
     got = models._variants(list(PF_VARIANTS), fit, small_table, 0.4, False)
     assert list(got) == list(PF_VARIANTS)
-    want = {"pf-thesis": "thesis", "pf-no-habit": "no habit prior", "pf-no-persistence": "no habit persistence",
-            "pf-no-goal-family": "no goal family", "pf-no-proposals": "no motion proposals",
-            "pf-no-grids": "no fitted grids", "pf-no-spread": "no calibrated spread",
-            "pf-no-bank": "fit", "pf-no-bank-noise": "fit", "pf-mean-point": "mean point forecast"}
+    want = {
+        "pf-thesis": "thesis",
+        "pf-no-habit": "no habit prior",
+        "pf-no-persistence": "no habit persistence",
+        "pf-no-goal-family": "no goal family",
+        "pf-no-proposals": "no motion proposals",
+        "pf-no-grids": "no fitted grids",
+        "pf-no-spread": "no calibrated spread",
+        "pf-no-bank": "fit",
+        "pf-no-bank-noise": "fit",
+        "pf-mean-point": "mean point forecast",
+    }
     assert {v: m.name for v, m in got.items()} == want
     assert got["pf-no-persistence"].policy.habit.settings.persistence == 1.0
     assert got["pf-no-habit"].policy.habit is None and got["pf-mean-point"].forecast.point == "mean"
@@ -79,24 +94,42 @@ def test_every_pf_variant_has_its_model(small_table):
 # -- drawing the fit's data evenly from the training places (--fit-balance) ------------------------
 def test_place_of_the_eth_ucy_files():
     from navintent_torch.workflows.benchmark import place_of
-    assert [place_of(n) for n in ("biwi_eth_train.txt", "biwi_hotel_val.txt", "students003_val.txt",
-                                  "uni_examples_train.txt", "crowds_zara03_train.txt", "crowds_zara01.txt")] == \
-        ["eth", "hotel", "univ", "univ", "zara", "zara"]
+
+    assert [
+        place_of(n)
+        for n in (
+            "biwi_eth_train.txt",
+            "biwi_hotel_val.txt",
+            "students003_val.txt",
+            "uni_examples_train.txt",
+            "crowds_zara03_train.txt",
+            "crowds_zara01.txt",
+        )
+    ] == ["eth", "hotel", "univ", "univ", "zara", "zara"]
     assert place_of("somewhere_else_train.txt") == "somewhere_else"  # no known place: its own
 
 
-@pytest.mark.parametrize("sizes,total,expect", [([10, 1000, 50, 3000], 150, [10, 47, 46, 47]),
-                                                ([10, 20], 100, [10, 20]), ([7, 7, 7], 9, [3, 3, 3]),
-                                                ([5, 100], 0, [0, 0])])
+@pytest.mark.parametrize(
+    "sizes,total,expect",
+    [
+        ([10, 1000, 50, 3000], 150, [10, 47, 46, 47]),
+        ([10, 20], 100, [10, 20]),
+        ([7, 7, 7], 9, [3, 3, 3]),
+        ([5, 100], 0, [0, 0]),
+    ],
+)
 def test_even_quotas(sizes, total, expect):
     from navintent_torch.workflows.benchmark import _even_quotas
+
     q = _even_quotas(sizes, total)
     assert q == expect and sum(q) == min(total, sum(sizes)) and all(a <= b for a, b in zip(q, sizes))
 
 
 def test_place_subsample_balances_and_keeps_the_old_draw_without():
     import torch
+
     from navintent_torch.workflows.benchmark import _place_subsample
+
     groups = ["univ"] * 300 + ["eth"] * 12 + ["zara"] * 60
     idx = _place_subsample(groups, 60, 3, True)
     got = [groups[i] for i in idx.tolist()]
@@ -104,7 +137,9 @@ def test_place_subsample_balances_and_keeps_the_old_draw_without():
     assert idx.tolist() == sorted(set(idx.tolist())) and torch.equal(idx, _place_subsample(groups, 60, 3, True))
     # without balancing: the uniform seeded draw the benchmark always made (so old fits are unchanged)
     g = torch.Generator().manual_seed(3)
-    assert torch.equal(_place_subsample(groups, 60, 3, False), torch.randperm(len(groups), generator=g)[:60].sort().values)
+    assert torch.equal(
+        _place_subsample(groups, 60, 3, False), torch.randperm(len(groups), generator=g)[:60].sort().values
+    )
     assert torch.equal(_place_subsample(groups, 1000, 3, False), torch.arange(len(groups)))
 
 
@@ -119,6 +154,7 @@ def _eth_ucy_file(path, n_peds: int, frames: int = 24):
 
 def test_benchmark_fit_data_draws_evenly_from_the_places(tmp_path):
     from navintent_torch.workflows.benchmark import benchmark_fit_data, place_of
+
     few, many = tmp_path / "biwi_eth_train.txt", tmp_path / "students001_train.txt"
     _eth_ucy_file(few, 1)
     _eth_ucy_file(many, 6)

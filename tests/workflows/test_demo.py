@@ -34,6 +34,7 @@ def test_demo_command_end_to_end(tmp_path, monkeypatch, capsys):
         if dataset != "synthetic":
             kwargs.update(max_tracks=1, methods="pf,cv", horizons="0.2")
         return real(dataset, **kwargs)
+
     monkeypatch.setattr(demo_module, "evaluate_command", shrunk)
     root = default_data_dir()
     has_sfu = (root / "sfu_store_nav").exists()

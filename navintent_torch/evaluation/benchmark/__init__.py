@@ -16,5 +16,16 @@ are in :mod:`navintent_torch.evaluation.sample_metrics`.
 from .protocol import SCENES, TRAINING_ONLY, BenchmarkProtocol, Windows, make_windows, plan_scenes
 from .runner import METHODS, BenchmarkSettings, SceneContext, fit_cv_spread, score_chunk
 
-__all__ = ["SCENES", "TRAINING_ONLY", "BenchmarkProtocol", "Windows", "make_windows", "plan_scenes",
-           "METHODS", "BenchmarkSettings", "SceneContext", "fit_cv_spread", "score_chunk"]
+__all__ = [
+    "SCENES",
+    "TRAINING_ONLY",
+    "BenchmarkProtocol",
+    "Windows",
+    "make_windows",
+    "plan_scenes",
+    "METHODS",
+    "BenchmarkSettings",
+    "SceneContext",
+    "fit_cv_spread",
+    "score_chunk",
+]

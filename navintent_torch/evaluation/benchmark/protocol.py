@@ -94,13 +94,16 @@ class BenchmarkProtocol:
     def describe(self) -> dict:
         """The protocol as a JSON-serialisable dict."""
         d = asdict(self)
-        d.update(window_len=self.window_len, observed_s=round(self.n_obs * self.annotation_step, 9),
-                 predicted_s=round(self.n_pred * self.annotation_step, 9),
-                 windows="every pedestrian present in window_len consecutive annotated frames, one window per "
-                         "start frame (stride frames apart); errors against the raw annotated positions",
-                 scenes={k: [f"{s}.txt" for s in v] for k, v in SCENES.items()},
-                 training="train/<stem>_train.txt and val/<stem>_val.txt of every stem not in the scored scene "
-                          f"(training-only stems: {', '.join(TRAINING_ONLY)})")
+        d.update(
+            window_len=self.window_len,
+            observed_s=round(self.n_obs * self.annotation_step, 9),
+            predicted_s=round(self.n_pred * self.annotation_step, 9),
+            windows="every pedestrian present in window_len consecutive annotated frames, one window per "
+            "start frame (stride frames apart); errors against the raw annotated positions",
+            scenes={k: [f"{s}.txt" for s in v] for k, v in SCENES.items()},
+            training="train/<stem>_train.txt and val/<stem>_val.txt of every stem not in the scored scene "
+            f"(training-only stems: {', '.join(TRAINING_ONLY)})",
+        )
         return d
 
 
@@ -187,8 +190,9 @@ def _crc(s: str) -> int:
     return zlib.crc32(s.encode("utf-8")) & 0xFFFFFFFF
 
 
-def window_seeds(seed: int, file_name: str, track_names: list[str], track_of_window: np.ndarray,
-                 start_frames: np.ndarray) -> np.ndarray:
+def window_seeds(
+    seed: int, file_name: str, track_names: list[str], track_of_window: np.ndarray, start_frames: np.ndarray
+) -> np.ndarray:
     """64-bit seeds (as int64) of windows identified by ``(file name, track name, start frame)``.
 
     ``mix(mix(mix(mix(seed) ^ crc(file)) ^ crc(track)) ^ frame)`` with SplitMix64's finalizer
@@ -261,12 +265,22 @@ class Windows:
     @property
     def future(self) -> torch.Tensor:
         """``(W, n_pred, 2)`` the true future positions (m)."""
-        return self.xy[:, self.n_obs:]
+        return self.xy[:, self.n_obs :]
 
-    def index(self, idx) -> "Windows":
+    def index(self, idx) -> Windows:
         """The windows ``idx`` (a slice, index tensor or bool mask), same files and tracks."""
-        return Windows(self.xy[idx], self.start_frame[idx], self.file_index[idx], self.track_index[idx],
-                       self.seeds[idx], self.files, self.tracks, self.n_obs, self.scene, None)
+        return Windows(
+            self.xy[idx],
+            self.start_frame[idx],
+            self.file_index[idx],
+            self.track_index[idx],
+            self.seeds[idx],
+            self.files,
+            self.tracks,
+            self.n_obs,
+            self.scene,
+            None,
+        )
 
     def names(self) -> list[str]:
         """``"<track>@<start frame>"`` per window."""
@@ -307,7 +321,9 @@ def make_windows(paths, scene: str = "", protocol: BenchmarkProtocol = Benchmark
         first = np.nonzero(cut)[0]
         counts = np.diff(np.r_[first, len(times)])
         n_win = np.where(counts >= L, (counts - L) // protocol.stride + 1, 0)
-        starts = np.repeat(first, n_win) + protocol.stride * (np.arange(n_win.sum()) - np.repeat(np.cumsum(n_win) - n_win, n_win))
+        starts = np.repeat(first, n_win) + protocol.stride * (
+            np.arange(n_win.sum()) - np.repeat(np.cumsum(n_win) - n_win, n_win)
+        )
         rows = starts[:, None] + np.arange(L)[None, :]
         run_seg = seg[first]  # the loader's track of each run
         t_of_w = run_seg[run[starts]] if starts.size else np.zeros(0, dtype=np.int64)
@@ -327,13 +343,22 @@ def make_windows(paths, scene: str = "", protocol: BenchmarkProtocol = Benchmark
         stats["windows_per_file"][path.name] = int(starts.size)
     W = sum(int(a.shape[0]) for a in xys)
     if W == 0:
-        raise DataError(f"{', '.join(str(p) for p in paths)}: no pedestrian is present in {L} consecutive "
-                        f"annotated frames, so there is no window")
-    return Windows(xy=torch.from_numpy(np.concatenate(xys)).double(),
-                   start_frame=torch.from_numpy(np.concatenate(frames)).double(),
-                   file_index=torch.from_numpy(np.concatenate(fidx)), track_index=torch.from_numpy(np.concatenate(tidx)),
-                   seeds=torch.from_numpy(np.concatenate(seeds)), files=tuple(files), tracks=tuple(tracks),
-                   n_obs=protocol.n_obs, scene=scene, stats=stats)
+        raise DataError(
+            f"{', '.join(str(p) for p in paths)}: no pedestrian is present in {L} consecutive "
+            f"annotated frames, so there is no window"
+        )
+    return Windows(
+        xy=torch.from_numpy(np.concatenate(xys)).double(),
+        start_frame=torch.from_numpy(np.concatenate(frames)).double(),
+        file_index=torch.from_numpy(np.concatenate(fidx)),
+        track_index=torch.from_numpy(np.concatenate(tidx)),
+        seeds=torch.from_numpy(np.concatenate(seeds)),
+        files=tuple(files),
+        tracks=tuple(tracks),
+        n_obs=protocol.n_obs,
+        scene=scene,
+        stats=stats,
+    )
 
 
 def concat_windows(parts: list[Windows]) -> Windows:
@@ -349,6 +374,15 @@ def concat_windows(parts: list[Windows]) -> Windows:
         ti.append(p.track_index + len(tracks))
         files.extend(p.files)
         tracks.extend(p.tracks)
-    return Windows(torch.cat([p.xy for p in parts]), torch.cat([p.start_frame for p in parts]), torch.cat(fi),
-                   torch.cat(ti), torch.cat([p.seeds for p in parts]), tuple(files), tuple(tracks), n_obs,
-                   parts[0].scene, None)
+    return Windows(
+        torch.cat([p.xy for p in parts]),
+        torch.cat([p.start_frame for p in parts]),
+        torch.cat(fi),
+        torch.cat(ti),
+        torch.cat([p.seeds for p in parts]),
+        tuple(files),
+        tuple(tracks),
+        n_obs,
+        parts[0].scene,
+        None,
+    )

@@ -58,21 +58,46 @@ from ...baselines.cv import CVBaseline
 from ...data.eth_ucy import ETH_UCY_DEFAULTS
 from ...data.smoothing import TrackSettings, tracks_from_samples
 from ...inference.noise_bank import noise_bank_posterior
-from ...inference.rng import TrajectoryRNG
 from ...inference.predictions import geometric_median
+from ...inference.rng import TrajectoryRNG
 from ..sample_metrics import best_of_n, kde_hdr_coverage, kde_nll
 from .protocol import BenchmarkProtocol, Windows
 
-__all__ = ["METHODS", "PF_VARIANTS", "is_pf", "BenchmarkSettings", "SceneContext", "score_chunk", "fit_cv_spread", "cv_forecast",
-           "pf_forecast", "observe_windows", "PF_SALT", "CV_SALT", "COVERAGE_SALT", "ORDER_SALT", "SCORE_KEYS",
-           "shuffle_samples"]
+__all__ = [
+    "METHODS",
+    "PF_VARIANTS",
+    "is_pf",
+    "BenchmarkSettings",
+    "SceneContext",
+    "score_chunk",
+    "fit_cv_spread",
+    "cv_forecast",
+    "pf_forecast",
+    "observe_windows",
+    "PF_SALT",
+    "CV_SALT",
+    "COVERAGE_SALT",
+    "ORDER_SALT",
+    "SCORE_KEYS",
+    "shuffle_samples",
+]
 
 METHODS = ("pf", "cv", "cv-bank")
 """The base methods; further particle-forecast variants are named ``pf-<variant>`` (see
 :data:`PF_VARIANTS`) and need their model in :attr:`SceneContext.models`."""
 
-PF_VARIANTS = ("pf-thesis", "pf-no-habit", "pf-no-persistence", "pf-no-goal-family", "pf-no-proposals", "pf-no-grids", "pf-no-spread",
-               "pf-no-bank", "pf-no-bank-noise", "pf-mean-point")
+PF_VARIANTS = (
+    "pf-thesis",
+    "pf-no-habit",
+    "pf-no-persistence",
+    "pf-no-goal-family",
+    "pf-no-proposals",
+    "pf-no-grids",
+    "pf-no-spread",
+    "pf-no-bank",
+    "pf-no-bank-noise",
+    "pf-mean-point",
+)
 """Variants of ``pf``: the thesis's model beside the chosen one, and the fitted model with one part
 switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
 
@@ -80,6 +105,8 @@ switched off (:func:`navintent_torch.learn.fit_model.ablations`)."""
 def is_pf(method: str) -> bool:
     """Whether ``method`` is a particle forecast of a human model (``pf`` or a ``pf-`` variant)."""
     return method == "pf" or method in PF_VARIANTS
+
+
 """The benchmark's methods (``waca`` needs known goals and ``bf`` cannot forecast 12 steps: not included)."""
 
 PF_SALT = 0x5046
@@ -171,8 +198,9 @@ class SceneContext:
     def __post_init__(self):
         unknown = [m for m in self.methods if m not in METHODS and m not in PF_VARIANTS]
         if unknown or not self.methods:
-            raise ValueError(f"unknown or no methods {list(self.methods)}; choose from "
-                             f"{', '.join(METHODS + PF_VARIANTS)}")
+            raise ValueError(
+                f"unknown or no methods {list(self.methods)}; choose from {', '.join(METHODS + PF_VARIANTS)}"
+            )
         if "cv" in self.methods and self.cv is None:
             raise ValueError("method cv needs a fitted CV spread (SceneContext.cv)")
         if "cv-bank" in self.methods and self.cv_bank is None:
@@ -185,11 +213,14 @@ class SceneContext:
                 raise ValueError(f"method {m} needs a human model (SceneContext.model / models)")
             h = float(mdl.h)
             if abs(h - self.protocol.annotation_step) > 1e-9:
-                raise ValueError(f"the model's step h = {h} s differs from the annotation step "
-                                 f"{self.protocol.annotation_step} s; build it with h = {self.protocol.annotation_step}")
+                raise ValueError(
+                    f"the model's step h = {h} s differs from the annotation step "
+                    f"{self.protocol.annotation_step} s; build it with h = {self.protocol.annotation_step}"
+                )
 
 
 # -- constant velocity ----------------------------------------------------------------------------
+
 
 def _line(p: torch.Tensor, v: torch.Tensor, n_pred: int, step: float):
     """Mean ``(C, K, 2)``, heading cos/sin ``(C,)`` and velocity ``(C, 2)`` of the line from positions
@@ -225,8 +256,12 @@ def _line_of(velocity: str):
     return _LINES[velocity]
 
 
-def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtocol(), min_std: float = 0.05,
-                  velocity: str = "last_step") -> CVBaseline:
+def fit_cv_spread(
+    train: Windows,
+    protocol: BenchmarkProtocol = BenchmarkProtocol(),
+    min_std: float = 0.05,
+    velocity: str = "last_step",
+) -> CVBaseline:
     """The CV forecast's error spread, fitted on training windows.
 
     For every training window and horizon ``k`` the error ``e = p_(n_obs+k) - x_k`` of the CV line
@@ -251,17 +286,28 @@ def fit_cv_spread(train: Windows, protocol: BenchmarkProtocol = BenchmarkProtoco
     e = train.future - mean  # (W, K, 2)
     e_par = e[..., 0] * c[:, None] + e[..., 1] * s[:, None]
     e_perp = -e[..., 0] * s[:, None] + e[..., 1] * c[:, None]
-    vp, vq = (e_par ** 2).mean(0), (e_perp ** 2).mean(0)
+    vp, vq = (e_par**2).mean(0), (e_perp**2).mean(0)
     t2 = (step * torch.arange(1, protocol.n_pred + 1, dtype=torch.float64)) ** 2
     W = len(train)
-    return CVBaseline(rate_par=float(((e_par ** 2) / t2).mean().sqrt()), rate_perp=float(((e_perp ** 2) / t2).mean().sqrt()),
-                      min_std=min_std, horizons_s=tuple(step * k for k in range(1, protocol.n_pred + 1)),
-                      var_par=tuple(float(x) for x in vp), var_perp=tuple(float(x) for x in vq),
-                      n_samples=tuple([W] * protocol.n_pred))
+    return CVBaseline(
+        rate_par=float(((e_par**2) / t2).mean().sqrt()),
+        rate_perp=float(((e_perp**2) / t2).mean().sqrt()),
+        min_std=min_std,
+        horizons_s=tuple(step * k for k in range(1, protocol.n_pred + 1)),
+        var_par=tuple(float(x) for x in vp),
+        var_perp=tuple(float(x) for x in vq),
+        n_samples=tuple([W] * protocol.n_pred),
+    )
 
 
-def cv_forecast(obs: torch.Tensor, seeds: torch.Tensor, cv: CVBaseline, protocol: BenchmarkProtocol,
-                n_samples: int, velocity: str = "last_step") -> tuple[torch.Tensor, torch.Tensor]:
+def cv_forecast(
+    obs: torch.Tensor,
+    seeds: torch.Tensor,
+    cv: CVBaseline,
+    protocol: BenchmarkProtocol,
+    n_samples: int,
+    velocity: str = "last_step",
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The CV point forecast and samples.
 
     Args:
@@ -288,9 +334,14 @@ def cv_forecast(obs: torch.Tensor, seeds: torch.Tensor, cv: CVBaseline, protocol
 
 # -- particle forecast --------------------------------------------------------------------------
 
-_FRONT_END = TrackSettings(h=ETH_UCY_DEFAULTS["h"], accel_std=ETH_UCY_DEFAULTS["accel_std"],
-                           meas_std=ETH_UCY_DEFAULTS["meas_std"], speed_threshold=ETH_UCY_DEFAULTS["speed_threshold"],
-                           min_steps=2, causal=True)
+_FRONT_END = TrackSettings(
+    h=ETH_UCY_DEFAULTS["h"],
+    accel_std=ETH_UCY_DEFAULTS["accel_std"],
+    meas_std=ETH_UCY_DEFAULTS["meas_std"],
+    speed_threshold=ETH_UCY_DEFAULTS["speed_threshold"],
+    min_steps=2,
+    causal=True,
+)
 
 
 def observe_windows(obs: torch.Tensor, protocol: BenchmarkProtocol = BenchmarkProtocol()):
@@ -307,11 +358,14 @@ def observe_windows(obs: torch.Tensor, protocol: BenchmarkProtocol = BenchmarkPr
     """
     C, n, _ = obs.shape
     if abs(protocol.annotation_step - _FRONT_END.h) > 1e-12:
-        raise ValueError(f"the front end runs on the 0.4 s annotation step, the protocol has {protocol.annotation_step}")
+        raise ValueError(
+            f"the front end runs on the 0.4 s annotation step, the protocol has {protocol.annotation_step}"
+        )
     seg = torch.arange(C).repeat_interleave(n)
     times = (protocol.annotation_step * torch.arange(n, dtype=torch.float64)).repeat(C)
-    tracks, _ = tracks_from_samples(seg, times, obs.double().reshape(C * n, 2), [str(i) for i in range(C)],
-                                    _FRONT_END, "eth-ucy")
+    tracks, _ = tracks_from_samples(
+        seg, times, obs.double().reshape(C * n, 2), [str(i) for i in range(C)], _FRONT_END, "eth-ucy"
+    )
     if len(tracks) != C or any(len(t) != n for t in tracks):
         raise RuntimeError(f"the front end returned {len(tracks)} tracks for {C} windows of {n} positions")
     states = torch.stack([t.states for t in tracks])
@@ -343,8 +397,14 @@ def shuffle_samples(samples: torch.Tensor, seeds: torch.Tensor) -> torch.Tensor:
     return samples.gather(1, order.to(samples.device)[:, :, None, None].expand_as(samples))
 
 
-def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: BenchmarkProtocol,
-                settings: BenchmarkSettings, timings: dict | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+def pf_forecast(
+    obs: torch.Tensor,
+    seeds: torch.Tensor,
+    model,
+    protocol: BenchmarkProtocol,
+    settings: BenchmarkSettings,
+    timings: dict | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """The human model's particle forecast of each window.
 
     Args:
@@ -374,9 +434,16 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
     for k in range(protocol.n_obs - 1):  # loop over time
         belief = model.update(belief, states[:, k], controls[:, k], generator=rng, state_std=std[:, k])
     t2 = time.perf_counter()
-    preds = model.predict(states[:, -1], belief, protocol.n_pred, generator=rng, state_std=std[:, -1],
-                          recent_xy=obs.to(dtype), recent_dt=protocol.annotation_step,
-                          n_particles=settings.n_samples)
+    preds = model.predict(
+        states[:, -1],
+        belief,
+        protocol.n_pred,
+        generator=rng,
+        state_std=std[:, -1],
+        recent_xy=obs.to(dtype),
+        recent_dt=protocol.annotation_step,
+        n_particles=settings.n_samples,
+    )
     samples = torch.stack([preds[k].states[..., :2] for k in range(1, protocol.n_pred + 1)], 2)  # (C, S, K, 2)
     samples = shuffle_samples(samples, seeds)
     t3 = time.perf_counter()
@@ -388,16 +455,24 @@ def pf_forecast(obs: torch.Tensor, seeds: torch.Tensor, model, protocol: Benchma
 
 # -- a chunk ----------------------------------------------------------------------------------
 
+
 def _scores(point, samples, truth, seeds, settings: BenchmarkSettings) -> dict:
     err = torch.linalg.vector_norm(point.double() - truth, dim=-1)  # (C, K)
     ade_b, fde_b = best_of_n(samples, truth, settings.best_of)
     nll, singular, nll_steps = kde_nll(samples, truth, settings.log_pdf_floor, per_step=True)
     z = TrajectoryRNG(seeds ^ COVERAGE_SALT).randn((settings.coverage_draws, 2), dtype=torch.float64)
     cov = kde_hdr_coverage(samples[:, :, -1], truth[:, -1], z, settings.coverage_level)
-    return {"ade": err.mean(-1).numpy(), "fde": err[:, -1].numpy(), "ade_best": ade_b.numpy(),
-            "fde_best": fde_b.numpy(), "kde_nll": nll.numpy(), "nll_final": nll_steps[:, -1].numpy(),
-            "kde_singular": singular.numpy(),
-            "coverage90": cov.double().numpy(), "step_err": err.numpy()}
+    return {
+        "ade": err.mean(-1).numpy(),
+        "fde": err[:, -1].numpy(),
+        "ade_best": ade_b.numpy(),
+        "fde_best": fde_b.numpy(),
+        "kde_nll": nll.numpy(),
+        "nll_final": nll_steps[:, -1].numpy(),
+        "kde_singular": singular.numpy(),
+        "coverage90": cov.double().numpy(),
+        "step_err": err.numpy(),
+    }
 
 
 def score_chunk(xy: torch.Tensor, seeds: torch.Tensor, context: SceneContext) -> dict:
@@ -419,7 +494,7 @@ def score_chunk(xy: torch.Tensor, seeds: torch.Tensor, context: SceneContext) ->
     seeds = torch.as_tensor(seeds, dtype=torch.int64)
     if xy.dim() != 3 or xy.shape[1] != p.window_len or xy.shape[2] != 2 or seeds.shape != (xy.shape[0],):
         raise ValueError(f"need xy (C, {p.window_len}, 2) and seeds (C,), got {tuple(xy.shape)}, {tuple(seeds.shape)}")
-    obs, truth = xy[:, : p.n_obs], xy[:, p.n_obs:]
+    obs, truth = xy[:, : p.n_obs], xy[:, p.n_obs :]
     cpu0 = time.process_time()
     seconds: dict = {}
     out = {}
@@ -428,8 +503,14 @@ def score_chunk(xy: torch.Tensor, seeds: torch.Tensor, context: SceneContext) ->
             t0 = time.perf_counter()
             if m in ("cv", "cv-bank"):
                 bank = m == "cv-bank"
-                point, samples = cv_forecast(obs, seeds, context.cv_bank if bank else context.cv, p,
-                                             context.settings.n_samples, "noise_bank" if bank else "last_step")
+                point, samples = cv_forecast(
+                    obs,
+                    seeds,
+                    context.cv_bank if bank else context.cv,
+                    p,
+                    context.settings.n_samples,
+                    "noise_bank" if bank else "last_step",
+                )
                 seconds[m] = seconds.get(m, 0.0) + time.perf_counter() - t0
             else:
                 point, samples = pf_forecast(obs, seeds, context.model_of(m), p, context.settings, seconds)

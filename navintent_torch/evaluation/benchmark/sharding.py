@@ -26,8 +26,10 @@ import os
 
 __all__ = ["InProcessExecutor", "DaskExecutor", "require_dask", "DaskUnavailable", "DASK_MISSING"]
 
-DASK_MISSING = ("--workers and --scheduler need dask.distributed, which is not installed: "
-                "pip install 'navintent_torch[distributed]' (or pip install 'dask[distributed]')")
+DASK_MISSING = (
+    "--workers and --scheduler need dask.distributed, which is not installed: "
+    "pip install 'navintent_torch[distributed]' (or pip install 'dask[distributed]')"
+)
 
 
 class DaskUnavailable(RuntimeError):
@@ -80,8 +82,9 @@ class DaskExecutor:
 
     description = "dask"
 
-    def __init__(self, workers: int | None = None, scheduler: str | None = None, retries: int = 2,
-                 worker_threads: int = 1):
+    def __init__(
+        self, workers: int | None = None, scheduler: str | None = None, retries: int = 2, worker_threads: int = 1
+    ):
         if (workers is None) == (scheduler is None):
             raise ValueError("give exactly one of workers (a local cluster) or scheduler (an existing cluster)")
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
@@ -97,8 +100,14 @@ class DaskExecutor:
             self.client = dd.Client(self.scheduler)
         else:
             env = {"OMP_NUM_THREADS": str(self.worker_threads), "MKL_NUM_THREADS": str(self.worker_threads)}
-            self.cluster = dd.LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                           dashboard_address=":0", host="127.0.0.1", env=env)
+            self.cluster = dd.LocalCluster(
+                n_workers=self.workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=":0",
+                host="127.0.0.1",
+                env=env,
+            )
             self.client = dd.Client(self.cluster)
         return self
 
@@ -112,8 +121,12 @@ class DaskExecutor:
 
     def info(self) -> dict:
         workers = self.client.scheduler_info().get("workers", {}) if self.client is not None else {}
-        return {"executor": "dask", "scheduler": self.scheduler or "local cluster", "workers": len(workers),
-                "threads_per_worker": 1 if self.scheduler is None else None}
+        return {
+            "executor": "dask",
+            "scheduler": self.scheduler or "local cluster",
+            "workers": len(workers),
+            "threads_per_worker": 1 if self.scheduler is None else None,
+        }
 
     def run(self, fn, contexts: dict, tasks: list):
         """Submit every chunk, yield ``(i, result)`` as they finish."""
@@ -121,14 +134,18 @@ class DaskExecutor:
             raise RuntimeError("DaskExecutor.run outside its with-block")
         dd = self.dd
         import warnings
+
         with warnings.catch_warnings():  # a context holds the TTR table (~11 MB): sent once per scene, on purpose
             warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)
-            ctx_futures = {k: self.client.submit(_identity, v, key=f"navintent-context-{k}", pure=False)
-                           for k, v in contexts.items()}
+            ctx_futures = {
+                k: self.client.submit(_identity, v, key=f"navintent-context-{k}", pure=False)
+                for k, v in contexts.items()
+            }
         futures = {}
         for i, (key, xy, seeds) in enumerate(tasks):
-            f = self.client.submit(fn, xy, seeds, ctx_futures[key], key=f"navintent-chunk-{key}-{i}",
-                                   retries=self.retries, pure=False)
+            f = self.client.submit(
+                fn, xy, seeds, ctx_futures[key], key=f"navintent-chunk-{key}-{i}", retries=self.retries, pure=False
+            )
             futures[f] = i
         try:
             for f in dd.as_completed(list(futures)):

@@ -20,7 +20,9 @@ from navintent_torch.evaluation.benchmark.protocol import (
 )
 
 DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "eth_ucy"
-needs_data = pytest.mark.skipif(not (DATA / "biwi_hotel.txt").is_file(), reason=f"real ETH/UCY data not found at {DATA}")
+needs_data = pytest.mark.skipif(
+    not (DATA / "biwi_hotel.txt").is_file(), reason=f"real ETH/UCY data not found at {DATA}"
+)
 
 
 def _sgan_count(path: Path, seq_len: int = 20) -> tuple[int, int]:
@@ -88,7 +90,15 @@ def test_seeds_depend_on_the_window_only(tmp_path):
 
 
 def test_plan_scenes(tmp_path):
-    for stem in ("biwi_eth", "biwi_hotel", "students001", "students003", "crowds_zara01", "uni_examples", "crowds_zara03"):
+    for stem in (
+        "biwi_eth",
+        "biwi_hotel",
+        "students001",
+        "students003",
+        "crowds_zara01",
+        "uni_examples",
+        "crowds_zara03",
+    ):
         (tmp_path / f"{stem}.txt").write_text("0\t1\t0\t0\n")
         for split in ("train", "val"):
             (tmp_path / split).mkdir(exist_ok=True)

@@ -14,9 +14,19 @@ from navintent_torch.evaluation.benchmark.report import method_colours, plot_ben
 def _res(methods):
     scenes = {}
     for s in ("eth", "hotel"):
-        scenes[s] = {"n_windows": 3, "methods": {m: {"ade": 0.5 + i, "fde": 1.0 + i, "ade_best20": 0.3, "fde_best20": 0.6,
-                                                     "step_error": [0.1, 0.2, 0.3]} for i, m in enumerate(methods)}}
-    return {"methods": list(methods), "scenes": scenes, "settings": {"best_of": 20}, "protocol": {"annotation_step": 0.4}}
+        scenes[s] = {
+            "n_windows": 3,
+            "methods": {
+                m: {"ade": 0.5 + i, "fde": 1.0 + i, "ade_best20": 0.3, "fde_best20": 0.6, "step_error": [0.1, 0.2, 0.3]}
+                for i, m in enumerate(methods)
+            },
+        }
+    return {
+        "methods": list(methods),
+        "scenes": scenes,
+        "settings": {"best_of": 20},
+        "protocol": {"annotation_step": 0.4},
+    }
 
 
 def test_a_method_has_one_colour_in_both_figures(tmp_path, monkeypatch):

@@ -24,14 +24,24 @@ from navintent_torch.inference.human_model import HumanModel
 from navintent_torch.workflows.benchmark import run_benchmark
 
 DATA = Path(__file__).resolve().parents[3] / ".." / "shared" / "data" / "eth_ucy"
-needs_data = pytest.mark.skipif(not (DATA / "biwi_hotel.txt").is_file(), reason=f"real ETH/UCY data not found at {DATA}")
+needs_data = pytest.mark.skipif(
+    not (DATA / "biwi_hotel.txt").is_file(), reason=f"real ETH/UCY data not found at {DATA}"
+)
 P = BenchmarkProtocol()
 
 
 def _windows(xy: torch.Tensor, seeds=None) -> Windows:
     W = xy.shape[0]
-    return Windows(xy.double(), torch.zeros(W, dtype=torch.float64), torch.zeros(W, dtype=torch.int64),
-                   torch.arange(W), torch.arange(W) if seeds is None else seeds, ("f",), tuple(str(i) for i in range(W)), 8)
+    return Windows(
+        xy.double(),
+        torch.zeros(W, dtype=torch.float64),
+        torch.zeros(W, dtype=torch.int64),
+        torch.arange(W),
+        torch.arange(W) if seeds is None else seeds,
+        ("f",),
+        tuple(str(i) for i in range(W)),
+        8,
+    )
 
 
 def _walks(W=12, seed=0):
@@ -42,8 +52,14 @@ def _walks(W=12, seed=0):
     w = (torch.rand(W, generator=g, dtype=torch.float64) - 0.5) * 0.4
     t = 0.4 * torch.arange(20, dtype=torch.float64)
     th = th0[:, None] + w[:, None] * t
-    xy = torch.stack([torch.cumsum(0.4 * v[:, None] * torch.cos(th), 1), torch.cumsum(0.4 * v[:, None] * torch.sin(th), 1)], -1)
-    return xy + 0.02 * torch.randn(xy.shape, generator=g, dtype=torch.float64) + torch.tensor([3.0, -2.0], dtype=torch.float64)
+    xy = torch.stack(
+        [torch.cumsum(0.4 * v[:, None] * torch.cos(th), 1), torch.cumsum(0.4 * v[:, None] * torch.sin(th), 1)], -1
+    )
+    return (
+        xy
+        + 0.02 * torch.randn(xy.shape, generator=g, dtype=torch.float64)
+        + torch.tensor([3.0, -2.0], dtype=torch.float64)
+    )
 
 
 def test_cv_spread_closed_form():
@@ -90,6 +106,7 @@ def test_cv_forecast_line_and_sample_spread():
 
 def test_cv_bank_line_is_the_bank_mean_and_its_spread_is_fitted_around_it():
     from navintent_torch.inference.noise_bank import noise_bank_posterior
+
     xy = _walks(3)
     train = _windows(_walks(50, seed=1))
     cvb = fit_cv_spread(train, P, velocity="noise_bank")
@@ -130,8 +147,15 @@ def test_chunk_scores_do_not_depend_on_the_chunk(small_table):
     xy = _walks(6)
     train = _windows(_walks(40, seed=2))
     st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
-    ctx = SceneContext("t", P, st, ("pf", "cv", "cv-bank"), fit_cv_spread(train, P), model,
-                       cv_bank=fit_cv_spread(train, P, velocity="noise_bank"))
+    ctx = SceneContext(
+        "t",
+        P,
+        st,
+        ("pf", "cv", "cv-bank"),
+        fit_cv_spread(train, P),
+        model,
+        cv_bank=fit_cv_spread(train, P, velocity="noise_bank"),
+    )
     seeds = torch.tensor([11, 12, 13, 14, 15, 16])
     whole = score_chunk(xy, seeds, ctx)
     parts = [score_chunk(xy[i:j], seeds[i:j], ctx) for i, j in ((0, 1), (1, 4), (4, 6))]
@@ -144,7 +168,9 @@ def test_chunk_scores_do_not_depend_on_the_chunk(small_table):
         assert all(math.isfinite(x) for x in whole["methods"][m]["kde_nll"])
     # a different seed gives different pf samples (the scores are random, not constant)
     other = score_chunk(xy, seeds + 100, ctx)
-    assert not torch.equal(torch.as_tensor(other["methods"]["pf"]["kde_nll"]), torch.as_tensor(whole["methods"]["pf"]["kde_nll"]))
+    assert not torch.equal(
+        torch.as_tensor(other["methods"]["pf"]["kde_nll"]), torch.as_tensor(whole["methods"]["pf"]["kde_nll"])
+    )
     assert set(whole["seconds"]) >= {"front_end", "filter", "forecast", "metrics", "cv"}
 
 
@@ -177,6 +203,7 @@ def test_median_point_forecast_is_the_samples_geometric_median(small_table):
 
     from navintent_torch.evaluation.benchmark.runner import pf_forecast
     from navintent_torch.inference.predictions import geometric_median
+
     mean_m = HumanModel.thesis(small_table, h=0.4)
     med_m = HumanModel(mean_m.policy, mean_m.config, replace(mean_m.forecast, point="median"), name="median")
     xy = _walks(5)
@@ -196,10 +223,16 @@ def test_median_point_forecast_is_the_samples_geometric_median(small_table):
 
 def test_shuffle_samples_permutes_each_windows_paths_on_its_own_stream():
     from navintent_torch.evaluation.benchmark.runner import shuffle_samples
+
     C, S, K = 4, 500, 3
     idx = torch.arange(S, dtype=torch.float64)
-    x = torch.stack([idx[None, :, None].expand(C, S, K) + 1000 * torch.arange(C)[:, None, None],
-                     -idx[None, :, None].expand(C, S, K)], -1)  # (C, S, K, 2): path s of window c
+    x = torch.stack(
+        [
+            idx[None, :, None].expand(C, S, K) + 1000 * torch.arange(C)[:, None, None],
+            -idx[None, :, None].expand(C, S, K),
+        ],
+        -1,
+    )  # (C, S, K, 2): path s of window c
     seeds = torch.tensor([3, 9, 27, 81])
     y = shuffle_samples(x, seeds)
     for c in range(C):  # whole paths, a permutation of them
@@ -210,13 +243,14 @@ def test_shuffle_samples_permutes_each_windows_paths_on_its_own_stream():
     assert (first.mean(1) - (S - 1) / 2).abs().max() < 0.15 * S
     assert not torch.equal(y[0, :, 0, 1], y[1, :, 0, 1])  # each window its own order
     for c in range(C):  # a window's order does not depend on the others in its chunk
-        assert torch.equal(shuffle_samples(x[c:c + 1], seeds[c:c + 1])[0], y[c])
+        assert torch.equal(shuffle_samples(x[c : c + 1], seeds[c : c + 1])[0], y[c])
     with pytest.raises(ValueError, match="seeds"):
         shuffle_samples(x, seeds[:2])
 
 
 def test_pf_forecast_returns_its_samples_shuffled(small_table, monkeypatch):
     from navintent_torch.evaluation.benchmark import runner
+
     model = HumanModel.thesis(small_table, h=0.4)
     xy, seeds = _walks(3), torch.arange(3) + 11
     st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)

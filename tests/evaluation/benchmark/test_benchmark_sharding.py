@@ -20,11 +20,15 @@ def _scene_dir(tmp_path):
     rng = np.random.default_rng(0)
 
     def walk(pid, n, f0, x0, y0, th):
-        xy = np.array([x0, y0]) + np.cumsum(0.45 * np.stack([np.cos(th + 0.02 * np.arange(n)), np.sin(th + 0.02 * np.arange(n))], 1), 0)
+        xy = np.array([x0, y0]) + np.cumsum(
+            0.45 * np.stack([np.cos(th + 0.02 * np.arange(n)), np.sin(th + 0.02 * np.arange(n))], 1), 0
+        )
         xy += rng.normal(0, 0.02, xy.shape)
         return [f"{10 * (f0 + k)}\t{pid}\t{xy[k, 0]:.4f}\t{xy[k, 1]:.4f}" for k in range(n)]
 
-    rows = walk(1, 24, 0, 0, 0, 0.3) + walk(2, 22, 5, 3, 1, 2.0) + walk(3, 25, 2, -2, 4, -1.0) + walk(4, 26, 9, 1, -3, 1.0)
+    rows = (
+        walk(1, 24, 0, 0, 0, 0.3) + walk(2, 22, 5, 3, 1, 2.0) + walk(3, 25, 2, -2, 4, -1.0) + walk(4, 26, 9, 1, -3, 1.0)
+    )
     (tmp_path / "biwi_hotel.txt").write_text("\n".join(rows) + "\n")
     for split in ("train", "val"):
         (tmp_path / split).mkdir()
