@@ -34,10 +34,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="results/benchmark_timing.json")
     args = ap.parse_args(argv)
 
-    from navintent_torch.evaluation.benchmark import BenchmarkSettings
+    from navintent_torch.evaluation.benchmark import BenchmarkConfig
     from navintent_torch.workflows.benchmark import run_benchmark
 
-    st = replace(BenchmarkSettings(), n_samples=args.samples)
+    st = replace(BenchmarkConfig(), n_samples=args.samples)
     runs = {}
     for name, kw in (("in_process", {}), (f"dask_{args.workers}_workers", {"workers": args.workers})):
         print(f"== {name}", flush=True)

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     import torch
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol
-    from navintent_torch.evaluation.benchmark.runner import BenchmarkSettings, _scores, pf_forecast
+    from navintent_torch.evaluation.benchmark.runner import BenchmarkConfig, _scores, pf_forecast
     from navintent_torch.evaluation.metrics import coverage
     from navintent_torch.inference.predictions import ParticlePrediction
     from navintent_torch.learn.fit_model import FitModelConfig, _forecast_score
@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     obs, truth = w.observed.double(), w.xy[:, proto.n_obs :].double()
     out = {"fold": args.fold, "windows": len(w), "fit's validation score": fit_score, "benchmark": {}}
     for n in (300, 2000):
-        settings = BenchmarkSettings(n_samples=n)
+        settings = BenchmarkConfig(n_samples=n)
         point, samples = pf_forecast(obs.float(), w.seeds, model, proto, settings)
         sc = _scores(point, samples, truth, w.seeds, settings)
         out["benchmark"][f"{n} samples"] = {

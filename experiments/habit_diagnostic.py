@@ -32,11 +32,11 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
-    from navintent_torch.evaluation.benchmark.runner import BenchmarkSettings, pf_forecast
+    from navintent_torch.evaluation.benchmark.runner import BenchmarkConfig, pf_forecast
     from navintent_torch.inference.filter import FilterConfig
     from navintent_torch.inference.human_model import ForecastConfig, HumanModel
     from navintent_torch.learn.habit import fit_habit
-    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.habit import HabitConfig, HabitPrior
     from navintent_torch.model.policy import BoltzmannPolicy
     from navintent_torch.model.ttr import load_or_build
     from navintent_torch.model.value import QFunction
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
     w = w.index(torch.linspace(0, len(w) - 1, min(args.windows, len(w))).long())
     train = [p for p in plan.train_files if p.parent.name == "train"]
     q = QFunction(load_or_build(), h=proto.annotation_step)
-    hs = HabitSettings(kind="state_free", pseudo_count=1.0)
+    hs = HabitConfig(kind="state_free", pseudo_count=1.0)
     c = q.controls.double()
     out = {"scene": args.scene, "windows": len(w)}
 
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     pol = BoltzmannPolicy(q, habit=HabitPrior(hp.chain_log_table.float(), q.controls.float(), hs))
     for betas in ((0.1, 10.0), (0.0, 1.0)):
         m = HumanModel(pol, FilterConfig(betas=betas), ForecastConfig(start="last_step"))
-        point, _ = pf_forecast(o.float(), w.seeds, m, proto, BenchmarkSettings(n_samples=300))
+        point, _ = pf_forecast(o.float(), w.seeds, m, proto, BenchmarkConfig(n_samples=300))
         e = (point.double() - truth).norm(dim=-1)
         out[f"pf_betas_{betas}"] = {"ade": float(e.mean()), "fde": float(e[:, -1].mean())}
     print(json.dumps(out, indent=1))

@@ -33,7 +33,7 @@ def main(argv=None) -> int:
 
     from navintent_torch.evaluation.benchmark.protocol import make_windows
     from navintent_torch.evaluation.benchmark.runner import (
-        BenchmarkSettings,
+        BenchmarkConfig,
         _scores,
         cv_forecast,
         fit_cv_spread,
@@ -42,14 +42,14 @@ def main(argv=None) -> int:
     from navintent_torch.inference.human_model import HumanModel
     from navintent_torch.learn.fit_model import _observed_mask
     from navintent_torch.learn.habit import fit_habit
-    from navintent_torch.model.habit import HabitSettings
+    from navintent_torch.model.habit import HabitConfig
     from navintent_torch.model.policy import BoltzmannPolicy
     from navintent_torch.workflows.benchmark import benchmark_habit_data
 
     lams = [float(x) for x in args.persistences.split(",")]
     f = fold_validation(args.data, args.fold, args.windows)
     proto, train, w, model, obs, truth = f.protocol, f.train, f.windows, f.model, f.obs, f.truth
-    settings = BenchmarkSettings(n_samples=1000)
+    settings = BenchmarkConfig(n_samples=1000)
 
     def score(point, samples):
         s = _scores(point, samples, truth, w.seeds, settings)
@@ -65,7 +65,7 @@ def main(argv=None) -> int:
     hs = model.policy.habit.settings
     hab = benchmark_habit_data(train, 8000, 0)
     for lam in lams:  # a handful of settings, each a whole batched forecast
-        mk = HabitSettings(
+        mk = HabitConfig(
             "markov", speed_edges=hs.speed_edges, pseudo_count=hs.pseudo_count, floor=hs.floor, persistence=lam
         )
         hp = fit_habit(hab.states, hab.controls, _observed_mask(hab), model.policy.q.controls, mk)

@@ -79,7 +79,7 @@ def main(argv=None) -> int:
     from fold_validation import fold_plan
 
     from navintent_torch.learn.habit import fit_habit
-    from navintent_torch.model.habit import HabitSettings
+    from navintent_torch.model.habit import HabitConfig
     from navintent_torch.model.ttr import load_or_build
     from navintent_torch.model.value import QFunction
     from navintent_torch.workflows.benchmark import benchmark_habit_data
@@ -89,7 +89,7 @@ def main(argv=None) -> int:
     val = [p for p in plan.train_files if p.parent.name == "val"]
     hf, hv = benchmark_habit_data(train, args.tracks, 0), benchmark_habit_data(val, args.tracks, 1)
     controls = QFunction(load_or_build(progress=False), h=0.4).controls.double()
-    habit = fit_habit(hf.states.double(), hf.controls.double(), hf.mask, controls, HabitSettings("markov"))
+    habit = fit_habit(hf.states.double(), hf.controls.double(), hf.mask, controls, HabitConfig("markov"))
     kappas = torch.tensor(KAPPAS, dtype=torch.float64)
     tr, va = _pieces(hf), _pieces(hv)
     l_tr, l_va = _step_ll(habit, kappas, *tr), _step_ll(habit, kappas, *va)

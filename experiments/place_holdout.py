@@ -76,7 +76,7 @@ def main(argv=None) -> int:
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, ScenePlan, make_windows
     from navintent_torch.evaluation.benchmark.runner import (
-        BenchmarkSettings,
+        BenchmarkConfig,
         _scores,
         cv_forecast,
         fit_cv_spread,
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     )
     from navintent_torch.workflows.benchmark import place_of, scene_model
 
-    plan, proto, S = fold_plan(args.data, args.fold), BenchmarkProtocol(), BenchmarkSettings()
+    plan, proto, S = fold_plan(args.data, args.fold), BenchmarkProtocol(), BenchmarkConfig()
     places = sorted({place_of(p.name) for p in plan.train_files})
     out = {
         "fold": args.fold,

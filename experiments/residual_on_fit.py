@@ -112,14 +112,14 @@ def main(argv=None) -> int:
     import torch
 
     from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, plan_scenes
-    from navintent_torch.evaluation.benchmark.runner import BenchmarkSettings, fit_cv_spread
+    from navintent_torch.evaluation.benchmark.runner import BenchmarkConfig, fit_cv_spread
     from navintent_torch.learn.fit import FitConfig, fit_residual_on_model
     from navintent_torch.workflows.benchmark import scene_model
     from navintent_torch.workflows.fit_model import QUICK_FIT
 
     hidden = tuple(int(x) for x in args.hidden.split(","))
     protocol = BenchmarkProtocol()
-    settings = replace(BenchmarkSettings(), n_samples=args.samples)
+    settings = replace(BenchmarkConfig(), n_samples=args.samples)
     plans, skipped = plan_scenes(args.data, args.scenes)
     for s, why in skipped:
         print(f"skipping scene {s}: {why}", flush=True)

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     from navintent_torch.evaluation.benchmark.protocol import make_windows
     from navintent_torch.evaluation.benchmark.runner import (
         PF_SALT,
-        BenchmarkSettings,
+        BenchmarkConfig,
         cv_forecast,
         fit_cv_spread,
         observe_windows,
@@ -47,7 +47,7 @@ def main(argv=None) -> int:
 
     f = fold_validation(args.data, args.fold, args.windows)
     proto, train, w, model, obs, truth = f.protocol, f.train, f.windows, f.model, f.obs, f.truth
-    S = BenchmarkSettings(n_samples=1000)
+    S = BenchmarkConfig(n_samples=1000)
     step = obs[:, -1] - obs[:, -2]
     speed = torch.linalg.vector_norm(step, dim=-1) / proto.annotation_step
     along = step / torch.linalg.vector_norm(step, dim=-1, keepdim=True).clamp(min=1e-9)

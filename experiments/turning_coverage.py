@@ -35,7 +35,7 @@ def main(argv=None) -> int:
 
     from navintent_torch.evaluation.benchmark.protocol import make_windows
     from navintent_torch.evaluation.benchmark.runner import (
-        BenchmarkSettings,
+        BenchmarkConfig,
         _scores,
         cv_forecast,
         fit_cv_spread,
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
     )
 
     f = fold_validation(args.data, args.fold, args.windows)
-    S = BenchmarkSettings(n_samples=1000)
+    S = BenchmarkConfig(n_samples=1000)
     obs, truth, w, proto = f.obs, f.truth, f.windows, f.protocol
     pf_point, pf_samples = pf_forecast(obs.float(), w.seeds, f.model, proto, S)
     cv_point, cv_samples = cv_forecast(

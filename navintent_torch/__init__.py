@@ -16,7 +16,7 @@ from .inference.rng import TrajectoryRNG
 from .model.dynamics import A_MAX, DEFAULT_H, OMEGA_MAX, V_MAX, ControlSet, default_controls, step, wrap_angle
 from .model.policy import BoltzmannPolicy
 from .model.ttr import SMALL_SETTINGS, TTRTable, load_or_build
-from .model.ttr_solver import TTRSettings, solve_ttr
+from .model.ttr_solver import TTRConfig, solve_ttr
 from .model.value import QFunction, discounted_cost, to_goal_frame
 from .online.predictor import OnlineConfig, OnlinePrediction, OnlinePredictor
 from .utils.checkpoints import CheckpointError
@@ -32,7 +32,7 @@ __all__ = [
     "default_controls",
     "step",
     "wrap_angle",
-    "TTRSettings",
+    "TTRConfig",
     "solve_ttr",
     "TTRTable",
     "load_or_build",

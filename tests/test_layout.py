@@ -28,7 +28,7 @@ LAYERS = {
     "evaluation": 4,
     "online": 4,
     "learn": 5,
-    "bench": 6,
+    "perf": 6,
     "testing": 6,
     "workflows": 6,
     "cli": 7,
@@ -170,4 +170,4 @@ def test_cycle_checker_can_fail():
 def test_graph_sees_lazy_imports(tmp_path):
     # the real graph includes imports made inside functions (e.g. the CLI's command registry)
     g = import_graph()
-    assert "navintent_torch.cli.bench" in g["navintent_torch.cli"]
+    assert "navintent_torch.cli.perf" in g["navintent_torch.cli"]

@@ -17,12 +17,12 @@ __all__ = ["main", "build_parser"]
 
 def _registry():
     """The ``add_*`` function of every command module, in the order of ``navintent --help``."""
-    from .bench import add_bench
     from .benchmark import add_benchmark
     from .demo import add_demo
     from .evaluate import add_evaluate
     from .fit_model import add_fit_model
     from .fit_residual import add_fit_residual
+    from .perf import add_perf
     from .posterior_check import add_posterior_check
     from .replay import add_replay
     from .synth import add_synth
@@ -33,7 +33,7 @@ def _registry():
         add_evaluate,
         add_demo,
         add_posterior_check,
-        add_bench,
+        add_perf,
         add_benchmark,
         add_fit_model,
         add_fit_residual,

@@ -96,10 +96,10 @@ def add_benchmark(sub) -> None:
         from dataclasses import replace
 
         from ..evaluation.benchmark.report import markdown_report
-        from ..evaluation.benchmark.runner import BenchmarkSettings
+        from ..evaluation.benchmark.runner import BenchmarkConfig
         from ..workflows.benchmark import QUICK_SETTINGS, run_benchmark
 
-        base = QUICK_SETTINGS if args.quick else BenchmarkSettings()
+        base = QUICK_SETTINGS if args.quick else BenchmarkConfig()
         changes = {"seed": args.seed}
         if args.samples is not None:
             changes["n_samples"] = _ints(args.samples, "--samples")

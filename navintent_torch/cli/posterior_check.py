@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import json
 
-from ..offline.check import PosteriorCheckSettings, posterior_check_command
+from ..offline.check import PosteriorCheckConfig, posterior_check_command
 
 __all__ = ["add_posterior_check", "posterior_check_arguments", "posterior_check_main"]
 
 
 def posterior_check_arguments(p) -> None:
     """Add the ``posterior-check`` flags to an ``argparse`` parser."""
-    d = PosteriorCheckSettings()
+    d = PosteriorCheckConfig()
     p.add_argument("--out", required=True, help="output folder for report.json and the plots")
     p.add_argument(
         "--data", default=None, help="SFU-Store-Nav folder or translation CSV (default: ../shared/data/sfu_store_nav)"
@@ -40,8 +40,8 @@ def posterior_check_arguments(p) -> None:
     p.add_argument("--force", action="store_true", help="allow overwriting files tracked by git in --out")
 
 
-def _settings_from_args(args) -> PosteriorCheckSettings:
-    return PosteriorCheckSettings(
+def _settings_from_args(args) -> PosteriorCheckConfig:
+    return PosteriorCheckConfig(
         n_sbc=args.sbc_sims,
         sbc_steps=args.sbc_steps,
         sbc_draws=args.sbc_draws,

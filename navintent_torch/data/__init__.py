@@ -31,7 +31,7 @@ from .kalman import kalman_rts_smooth
 from .sfu_store_nav import load_sfu_store_nav, read_sfu_file
 from .smoothing import (
     UNRELIABLE_HEADING_STD,
-    TrackSettings,
+    TrackConfig,
     controls_from_states,
     heading_from_velocity,
     tracks_from_samples,
@@ -65,7 +65,7 @@ __all__ = [
     "kalman_rts_smooth",
     "heading_from_velocity",
     "controls_from_states",
-    "TrackSettings",
+    "TrackConfig",
     "tracks_from_samples",
     "UNRELIABLE_HEADING_STD",
     "load_sfu_store_nav",

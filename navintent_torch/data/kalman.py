@@ -81,12 +81,12 @@ def _ca_matrices(dt: torch.Tensor, q: float):
 
 
 GATE_QUANTILE = 0.9999
-"""Default level of the innovation gate (:data:`TrackSettings.gate_quantile`): a position
+"""Default level of the innovation gate (:data:`TrackConfig.gate_quantile`): a position
 measurement whose squared Mahalanobis innovation exceeds the 99.99 % quantile of the chi-square
 distribution with 2 degrees of freedom (18.42) is a ghost."""
 
 GATE_STD = 0.2
-"""Default :data:`TrackSettings.gate_std` (m): position errors the gate tolerates on top of the
+"""Default :data:`TrackConfig.gate_std` (m): position errors the gate tolerates on top of the
 filter's own innovation variance, ``d2 = |z - p|^2 / (P[0, 0] + meas_std^2 + gate_std^2)``. Without
 it the 99.99 % gate also drops samples of ``biwi_eth.txt`` that lie on the path with uneven
 spacing (annotation slips of 0.5-0.8 m along the path, one of them the first step of a person who
@@ -99,7 +99,7 @@ SUSPECT_QUANTILE = 0.99
 suspect, the suspect was the ghost (:func:`kalman_gate_step`)."""
 
 GATE_MAX_REJECTIONS = 3
-"""Default :data:`TrackSettings.gate_max_rejections`: a ghost lasts one or two samples; the
+"""Default :data:`TrackConfig.gate_max_rejections`: a ghost lasts one or two samples; the
 third consecutive outlier of a track means that the person really is there, and the filter
 re-starts from its last accepted state with all the held-back samples (see :func:`kalman_gate_step`)."""
 

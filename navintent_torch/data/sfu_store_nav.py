@@ -46,7 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from .kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD
-from .smoothing import TrackSettings, segment_durations, tracks_from_files
+from .smoothing import TrackConfig, segment_durations, tracks_from_files
 from .tracks import DataError, LoadResult, parse_files, read_numeric_table, resolve_files
 
 __all__ = ["load_sfu_store_nav", "read_sfu_file", "SFU_DEFAULTS", "SOURCE"]
@@ -174,7 +174,7 @@ def load_sfu_store_nav(
     """
     if not (max_gap > 0):
         raise ValueError(f"max_gap must be positive, got {max_gap}")
-    settings = TrackSettings(
+    settings = TrackConfig(
         h=h,
         accel_std=accel_std,
         meas_std=meas_std,

@@ -14,7 +14,7 @@ Three steps, each batched over tracks (loops run over time only):
    the track goes on) so they reach neither the causal estimates nor the smoothed
    truth, and re-initialises a track after ``max_rejections`` consecutive
    outliers (a real jump). :func:`tracks_from_samples` gates by default
-   (:class:`TrackSettings`: 99.99 % chi-square level, 0.2 m tolerance, re-start
+   (:class:`TrackConfig`: 99.99 % chi-square level, 0.2 m tolerance, re-start
    at the third outlier) and counts the ghosts in its stats.
 2. :func:`heading_from_velocity`: heading ``theta = atan2(vy, vx)`` where the
    estimated speed exceeds a threshold; elsewhere (standing) the heading is
@@ -32,7 +32,7 @@ Three steps, each batched over tracks (loops run over time only):
 smoother directly on the fixed output grid ``t_0 + k h`` (grid times are
 merged into the sample sequence as unobserved samples, so no interpolation).
 
-Two modes (``TrackSettings.causal``, the loaders' ``causal`` argument):
+Two modes (``TrackConfig.causal``, the loaders' ``causal`` argument):
 
 * **smoothed** (``causal=False``, the default): every estimate uses all the
   samples of its segment, past and future (RTS smoother). Use it for ground
@@ -88,7 +88,7 @@ __all__ = [
     "kalman_rts_smooth",
     "heading_from_velocity",
     "controls_from_states",
-    "TrackSettings",
+    "TrackConfig",
     "tracks_from_samples",
     "tracks_from_files",
     "segment_durations",
@@ -232,7 +232,7 @@ def controls_from_states(
 
 
 @dataclass(frozen=True)
-class TrackSettings:
+class TrackConfig:
     """How samples become tracks.
 
     Attributes:
@@ -344,7 +344,7 @@ def tracks_from_samples(
     times: torch.Tensor,
     xy: torch.Tensor,
     names: list[str],
-    settings: TrackSettings,
+    settings: TrackConfig,
     source: str,
     recording: str | list[str] = "",
     progress: bool = False,
@@ -370,7 +370,7 @@ def tracks_from_samples(
         times: ``(N,)`` float64 sample times (s), strictly increasing within a segment.
         xy: ``(N, 2)`` float64 positions (m).
         names: ``S`` track names.
-        settings: :class:`TrackSettings`.
+        settings: :class:`TrackConfig`.
         source: data set name for the tracks.
         recording: recording name (one for all, or one per segment).
         progress: show the smoother's progress bar.
@@ -608,9 +608,7 @@ def segment_durations(seg: np.ndarray, times: np.ndarray, n_seg: int) -> np.ndar
     return times[last] - times[first]
 
 
-def tracks_from_files(
-    parsed: list, names: list[list[str]], settings: TrackSettings, source: str, progress: bool = False
-):
+def tracks_from_files(parsed: list, names: list[list[str]], settings: TrackConfig, source: str, progress: bool = False):
     """:func:`tracks_from_samples` over the samples of several files, the recording of each
     track being its file's name.
 

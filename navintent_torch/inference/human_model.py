@@ -23,7 +23,7 @@ import torch
 from ..model.dynamics import DEFAULT_H
 from .belief import Belief
 from .filter import FilterConfig, IntentFilter
-from .noise_bank import DEFAULT_NOISE_BANK, NoiseBankSettings, noise_bank_posterior
+from .noise_bank import DEFAULT_NOISE_BANK, NoiseBankConfig, noise_bank_posterior
 from .predict import _make_generator, predict_pf
 from .predictions import POINT_KINDS, ParticlePrediction
 from .rng import TrajectoryRNG
@@ -118,7 +118,7 @@ class ForecastConfig:
             posterior) is forecast with a wider spread, a steady walker with a narrower one. 0
             (the default): none. No effect with another start or with one position.
         noise_bank: the bank's hypotheses, priors and window (a
-            :class:`~navintent_torch.inference.noise_bank.NoiseBankSettings`; default
+            :class:`~navintent_torch.inference.noise_bank.NoiseBankConfig`; default
             :data:`~navintent_torch.inference.noise_bank.DEFAULT_NOISE_BANK`), part of the model,
             so a checkpoint keeps the bank it was fitted with. Used with ``start="noise_bank"``.
     """
@@ -134,11 +134,11 @@ class ForecastConfig:
     habit_start: str = "tracker"
     cell_jitter: bool = False
     bank_accel_scale: float = 0.0
-    noise_bank: NoiseBankSettings = DEFAULT_NOISE_BANK
+    noise_bank: NoiseBankConfig = DEFAULT_NOISE_BANK
 
     def __post_init__(self):
-        if not isinstance(self.noise_bank, NoiseBankSettings):
-            raise ValueError(f"noise_bank must be a NoiseBankSettings, got {type(self.noise_bank).__name__}")
+        if not isinstance(self.noise_bank, NoiseBankConfig):
+            raise ValueError(f"noise_bank must be a NoiseBankConfig, got {type(self.noise_bank).__name__}")
         if (
             isinstance(self.bank_accel_scale, bool)
             or not isinstance(self.bank_accel_scale, (int, float))

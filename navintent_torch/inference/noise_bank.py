@@ -6,7 +6,7 @@ walk: on one street the positions are smooth (the last step is the best velocity
 they jitter by centimetres, so that the last step's velocity is mostly noise and a velocity
 averaged over several steps forecasts better. A single tracker tuned on pooled training data
 fits the majority of it. The bank instead runs, for every pair ``(sigma_a, sigma_r)`` of
-:class:`NoiseBankSettings` (white acceleration noise, m/s^2 per sqrt(s), and position noise,
+:class:`NoiseBankConfig` (white acceleration noise, m/s^2 per sqrt(s), and position noise,
 m), the same two-axis constant-velocity Kalman filter over a person's last positions, and weighs
 the hypotheses by their marginal likelihood of those positions (the prediction-error
 decomposition) under a prior over the grid (default uniform):
@@ -44,11 +44,11 @@ import torch
 from ..model.dynamics import V_MAX
 from .rng import _normal, _uniform
 
-__all__ = ["NoiseBankSettings", "NoiseBankEstimate", "noise_bank_posterior", "DEFAULT_NOISE_BANK"]
+__all__ = ["NoiseBankConfig", "NoiseBankEstimate", "noise_bank_posterior", "DEFAULT_NOISE_BANK"]
 
 
 @dataclass(frozen=True)
-class NoiseBankSettings:
+class NoiseBankConfig:
     """The hypotheses of the noise bank and its priors.
 
     Attributes:
@@ -105,7 +105,7 @@ class NoiseBankSettings:
         return lp - torch.logsumexp(lp, 0)
 
 
-DEFAULT_NOISE_BANK = NoiseBankSettings()
+DEFAULT_NOISE_BANK = NoiseBankConfig()
 """The bank a model with ``ForecastConfig.start = "noise_bank"`` uses: 6 x 6 hypotheses from
 nearly constant velocity (0.05) to 4 m/s^2 per sqrt(s), and from 3 mm to 20 cm of position noise,
 uniform prior, the last 8 positions (the ETH/UCY observation). It is not stored with a model (a
@@ -202,7 +202,7 @@ class NoiseBankEstimate:
 
 
 def noise_bank_posterior(
-    positions: torch.Tensor, dt: float, settings: NoiseBankSettings = DEFAULT_NOISE_BANK
+    positions: torch.Tensor, dt: float, settings: NoiseBankConfig = DEFAULT_NOISE_BANK
 ) -> NoiseBankEstimate:
     """Run the bank over each person's latest positions.
 
@@ -216,7 +216,7 @@ def noise_bank_posterior(
             (:meth:`~navintent_torch.inference.human_model.HumanModel.predict` starts from the
             tracker's state with fewer than two positions).
         dt: seconds between consecutive positions (> 0).
-        settings: the :class:`NoiseBankSettings`.
+        settings: the :class:`NoiseBankConfig`.
 
     Returns:
         A :class:`NoiseBankEstimate` (float64, on ``positions``' device).
@@ -229,8 +229,8 @@ def noise_bank_posterior(
         raise ValueError(f"positions must be (B, n >= 1, 2), got {tuple(positions.shape)}")
     if not (dt > 0 and math.isfinite(dt)):
         raise ValueError(f"dt must be positive and finite, got {dt}")
-    if not isinstance(settings, NoiseBankSettings):
-        raise TypeError(f"settings must be a NoiseBankSettings, got {type(settings).__name__}")
+    if not isinstance(settings, NoiseBankConfig):
+        raise TypeError(f"settings must be a NoiseBankConfig, got {type(settings).__name__}")
     z = positions[:, -settings.window :].double()
     nan = torch.isnan(z)
     if bool(torch.isinf(z).any()) or bool((nan[..., 0] != nan[..., 1]).any()):

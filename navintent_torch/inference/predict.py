@@ -24,7 +24,7 @@ hypotheses chunk by chunk, so only ``U^k`` weights, states and sequences are
 stored there (about ``(U^(k-1) H + 8 U^k) B`` numbers: 0.6 M for ``k = 3,
 G = 50, Nb = Ng = 2, B = 1``), plus the work of one policy call of at most
 ``BF_CHUNK_POINTS`` look-ups (~100 MB). Time and memory grow linearly in
-``B`` and ``G``; ``navintent bench`` measures both predictors (the default
+``B`` and ``G``; ``navintent perf`` measures both predictors (the default
 table, ``B = 1, G = 50``: of the order of 1 / 5 / 120 ms for ``k = 1 / 2 / 3``, and
 about 1 ms per step for the particle forecast with ``M = 200``).
 

@@ -60,7 +60,7 @@ from ..inference.human_model import FORECAST_STARTS, HABIT_STARTS, ForecastConfi
 from ..inference.predictions import POINT_KINDS
 from ..inference.proposals import ProposalConfig
 from ..inference.rng import TrajectoryRNG
-from ..model.habit import HabitPrior, HabitSettings
+from ..model.habit import HabitConfig, HabitPrior
 from ..model.policy import BoltzmannPolicy
 from ..model.ttr import PRESETS, TTRTable, load_or_build
 from ..model.value import QFunction
@@ -105,10 +105,10 @@ class FitModelConfig:
             forecasts each kind's best prior at the fixed edges and its best at quantile bins.
             Default ``()``, none: measured as not helping (README, "What did not help").
         habit_pool_chains: for a Markov habit with speed bins, whether its previous-control rows
-            are counted over all bins together (``HabitSettings.pool_chain``): ``(False,)`` (the
+            are counted over all bins together (``HabitConfig.pool_chain``): ``(False,)`` (the
             default) a chain per bin, ``(True,)`` one pooled chain, ``(False, True)`` both, each a
             candidate of step 1 and its own kind in step 6. Measured as not helping (README).
-        habit_persistences: a Markov habit's persistence candidates (``HabitSettings.persistence``):
+        habit_persistences: a Markov habit's persistence candidates (``HabitConfig.persistence``):
             step 1 counts the plain chain (1); each other value is one more habit of step 6, chosen
             by its forecast like the kinds.
         targets, v_maxes: TTR goal families (``"pose"``, ``"position"``) and preferred top speeds (m/s).
@@ -170,7 +170,7 @@ class FitModelConfig:
             (``episode = None``).
         horizons: forecast horizons (s) of the spread criterion (``None``: one step, a quarter, half
             and all of 4.8 s, or of the episode's predicted steps).
-        preset: TTR table size (``TTRSettings`` of ``PRESETS[preset]`` with each target and ``v_max``).
+        preset: TTR table size (``TTRConfig`` of ``PRESETS[preset]`` with each target and ``v_max``).
         seed: every random draw.
     """
 
@@ -713,7 +713,7 @@ def _fit(
     for kind, edges, at_quantiles, pool in combos:
         for pc in cfg.pseudo_counts:
             for em in cfg.habit_em_iterations:
-                hs = HabitSettings(kind=kind, speed_edges=tuple(edges), pseudo_count=pc, pool_chain=pool)
+                hs = HabitConfig(kind=kind, speed_edges=tuple(edges), pseudo_count=pc, pool_chain=pool)
                 hp = fit_habit(hab_f.states, hab_f.controls, _observed_mask(hab_f), controls, hs, em_iterations=em)
                 ll = habit_log_likelihood(hp, hab_v.states, hab_v.controls, _observed_mask(hab_v))
                 scores.append({"habit": _jsonable(asdict(hs)), "em_iterations": em, "val_ll": ll})

@@ -17,7 +17,7 @@ import torch
 
 from ..inference.controls import control_log_likelihood
 from ..model.control_grid import control_grid, interpolation_weights
-from ..model.habit import HabitPrior, HabitSettings
+from ..model.habit import HabitConfig, HabitPrior
 from ..utils.validation import check_int
 
 __all__ = ["transition_counts", "fit_habit", "habit_log_likelihood", "speed_quantile_edges", "check_quantile_levels"]
@@ -37,7 +37,7 @@ def transition_counts(
     controls: torch.Tensor,
     mask: torch.Tensor | None,
     control_set: torch.Tensor,
-    settings: HabitSettings,
+    settings: HabitConfig,
     tolerance: float = 1e-3,
     log_table: torch.Tensor | None = None,
 ) -> torch.Tensor:
@@ -49,7 +49,7 @@ def transition_counts(
         mask: ``(B, T)`` bool valid states (``None`` = all); a control counts where both of its
             states are valid.
         control_set: ``(U, 2)`` the product control grid.
-        settings: the :class:`~navintent_torch.model.habit.HabitSettings` (conditioning).
+        settings: the :class:`~navintent_torch.model.habit.HabitConfig` (conditioning).
         tolerance: see :func:`~navintent_torch.model.control_grid.interpolation_weights`.
         log_table: optional ``(S, C, U)`` log-probabilities of a current estimate (a prior's
             ``chain_log_table``): each control's (or transition's) unit count is then shared among
@@ -125,7 +125,7 @@ def fit_habit(
     controls: torch.Tensor,
     mask: torch.Tensor | None,
     control_set: torch.Tensor,
-    settings: HabitSettings,
+    settings: HabitConfig,
     em_iterations: int = 0,
 ) -> HabitPrior:
     """The :class:`~navintent_torch.model.habit.HabitPrior` of ``settings`` estimated from the
@@ -176,7 +176,7 @@ def speed_quantile_edges(
             short numbers.
 
     Returns:
-        Strictly increasing positive edges for :class:`~navintent_torch.model.habit.HabitSettings`:
+        Strictly increasing positive edges for :class:`~navintent_torch.model.habit.HabitConfig`:
         rounded, repeats and edges at or below 0 dropped (the speed of people at rest), so fewer
         than ``len(quantiles)`` where the speeds pile up; ``()`` where none is left.
 

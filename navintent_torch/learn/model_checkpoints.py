@@ -21,12 +21,12 @@ import torch
 from ..inference.filter import FilterConfig
 from ..inference.human_model import ForecastConfig, HumanModel
 from ..inference.moves import MoveConfig
-from ..inference.noise_bank import NoiseBankSettings
+from ..inference.noise_bank import NoiseBankConfig
 from ..inference.proposals import ProposalConfig
-from ..model.habit import HabitPrior, HabitSettings
+from ..model.habit import HabitConfig, HabitPrior
 from ..model.policy import BoltzmannPolicy
 from ..model.ttr import TTRTable, load_or_build
-from ..model.ttr_solver import TTRSettings
+from ..model.ttr_solver import TTRConfig
 from ..model.value import QFunction
 from ..utils.checkpoints import CheckpointError, read_versioned, write_versioned
 
@@ -76,7 +76,7 @@ def _from_dict(cls, d: dict):
     if cls is FilterConfig and isinstance(kw.get("moves"), dict):
         kw["moves"] = _from_dict(MoveConfig, kw["moves"])
     if cls is ForecastConfig and isinstance(kw.get("noise_bank"), dict):  # absent in older files: the default
-        kw["noise_bank"] = _from_dict(NoiseBankSettings, kw["noise_bank"])
+        kw["noise_bank"] = _from_dict(NoiseBankConfig, kw["noise_bank"])
     return cls(**kw)
 
 
@@ -136,7 +136,7 @@ def load_human_model(path: str | os.PathLike, table: TTRTable | None = None, pro
         finite=True,
     )
     try:
-        settings = TTRSettings.from_dict(payload["table"]["settings"])
+        settings = TTRConfig.from_dict(payload["table"]["settings"])
         if settings.key() != payload["table"]["key"]:
             raise CheckpointError(f"{path}: the stored table settings do not give the stored key")
         if table is None:
@@ -154,7 +154,7 @@ def load_human_model(path: str | os.PathLike, table: TTRTable | None = None, pro
             lt = payload["habit"]["log_table"]
             if not isinstance(lt, torch.Tensor) or not bool(torch.isfinite(lt).all()):
                 raise CheckpointError(f"{path}: the habit prior is not a finite tensor")
-            hs = _from_dict(HabitSettings, payload["habit"]["settings"])
+            hs = _from_dict(HabitConfig, payload["habit"]["settings"])
             habit = HabitPrior(lt.to(dtype), controls.to(dtype), hs)
         pol = BoltzmannPolicy(QFunction(table, controls.to(dtype), h=float(payload["h"])), habit=habit)
         fc = _from_dict(FilterConfig, payload["filter"])

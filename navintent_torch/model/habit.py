@@ -9,7 +9,7 @@ With a habit prior the Boltzmann policy becomes::
 with large ``beta`` the value still dominates. Without a habit prior (``p0`` uniform) the policy
 is the thesis's.
 
-Contexts ``c`` (:class:`HabitSettings`):
+Contexts ``c`` (:class:`HabitConfig`):
 
 * ``kind="state_free"``: one context, ``p0(u)``;
 * ``kind="markov"``: the previous control, ``p0(u | u_prev)``: ``U`` contexts plus one for "no
@@ -47,13 +47,13 @@ import torch
 
 from .control_grid import control_grid, interpolation_weights
 
-__all__ = ["HabitSettings", "HabitPrior", "KINDS"]
+__all__ = ["HabitConfig", "HabitPrior", "KINDS"]
 
 KINDS = ("state_free", "markov")
 
 
 @dataclass(frozen=True)
-class HabitSettings:
+class HabitConfig:
     """How a :class:`HabitPrior` is conditioned and smoothed.
 
     Attributes:
@@ -118,13 +118,13 @@ class HabitPrior(torch.nn.Module):
             chain's (persistence 1); the prior's own rows mix it with ``settings.persistence``
             (kept as ``chain_log_table``, the prior used everywhere as ``log_table``).
         controls: ``(U, 2)`` the control set (omega-major product grid, rad/s and m/s^2).
-        settings: the :class:`HabitSettings`.
+        settings: the :class:`HabitConfig`.
     """
 
-    def __init__(self, log_table: torch.Tensor, controls: torch.Tensor, settings: HabitSettings):
+    def __init__(self, log_table: torch.Tensor, controls: torch.Tensor, settings: HabitConfig):
         super().__init__()
-        if not isinstance(settings, HabitSettings):
-            raise TypeError(f"settings must be a HabitSettings, got {type(settings).__name__}")
+        if not isinstance(settings, HabitConfig):
+            raise TypeError(f"settings must be a HabitConfig, got {type(settings).__name__}")
         U = controls.shape[0]
         expect = (settings.n_speed_bins, settings.n_contexts(U), U)
         if tuple(log_table.shape) != expect:
@@ -154,7 +154,7 @@ class HabitPrior(torch.nn.Module):
 
     # -- construction ----------------------------------------------------------------------
     @classmethod
-    def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitSettings) -> HabitPrior:
+    def from_counts(cls, counts: torch.Tensor, controls: torch.Tensor, settings: HabitConfig) -> HabitPrior:
         """The prior from transition counts ``(S, C, U)`` (non-negative; fractional counts of
         interpolated controls are fine): ``(counts + pseudo_count)`` normalized per row, floored,
         then (a Markov prior) each previous-control row mixed with its speed bin's "no previous
@@ -168,7 +168,7 @@ class HabitPrior(torch.nn.Module):
         return cls(p.log().to(counts.dtype if counts.is_floating_point() else torch.float64), controls, settings)
 
     @classmethod
-    def uniform(cls, controls: torch.Tensor, settings: HabitSettings = HabitSettings("state_free")) -> HabitPrior:
+    def uniform(cls, controls: torch.Tensor, settings: HabitConfig = HabitConfig("state_free")) -> HabitPrior:
         """The uniform prior (the thesis's policy, for tests)."""
         U = controls.shape[0]
         shape = (settings.n_speed_bins, settings.n_contexts(U), U)

@@ -2,7 +2,7 @@
 ``grid_sample`` lookup, and the on-disk cache under ``checkpoints/``.
 
 Lookup (goal-frame states, the goal at the origin: the pose at rest, or for a pass-through table
-the position at any heading and speed, see :class:`~navintent_torch.model.ttr_solver.TTRSettings`):
+the position at any heading and speed, see :class:`~navintent_torch.model.ttr_solver.TTRConfig`):
 
 * on the target itself (the ball, or the disc), exactly 0;
 * inside the grid, multilinear interpolation in the grid coordinates (warped
@@ -32,7 +32,7 @@ from ..utils.checkpoints import CheckpointError, CheckpointVersionError, read_ve
 from ..utils.paths import repo_checkpoint_dir
 from . import ttr_solver
 from .dynamics import check_states, wrap_angle
-from .ttr_solver import SOLVER_VERSION, TTRSettings, solve_ttr
+from .ttr_solver import SOLVER_VERSION, TTRConfig, solve_ttr
 
 __all__ = [
     "successor_lookup_available",
@@ -52,14 +52,14 @@ FILE_FORMAT = "navintent-ttr-table"
 FILE_VERSION = 2
 """2: the checksum covers the whole file (settings, key, versions, info and values), not the values only."""
 
-SMALL_SETTINGS = TTRSettings(n_xy=25, n_theta=16, n_v=8, theta_steps=1, max_sweeps=80, tol=1e-3)
+SMALL_SETTINGS = TTRConfig(n_xy=25, n_theta=16, n_v=8, theta_steps=1, max_sweeps=80, tol=1e-3)
 """A coarse table that builds in a few seconds: for tests and quick runs only."""
 
 PRESETS = {
     "small": SMALL_SETTINGS,
-    "coarse": TTRSettings(n_xy=41, n_theta=32, n_v=12, theta_steps=1),
-    "default": TTRSettings(),
-    "fine": TTRSettings(n_xy=71, n_theta=56, n_v=18, theta_steps=2),
+    "coarse": TTRConfig(n_xy=41, n_theta=32, n_v=12, theta_steps=1),
+    "default": TTRConfig(),
+    "fine": TTRConfig(n_xy=71, n_theta=56, n_v=18, theta_steps=2),
 }
 """Named table settings: ``default`` is what the package uses; ``coarse`` and ``fine``
 bracket it in the accuracy benchmark; ``small`` is for tests."""
@@ -71,16 +71,16 @@ class TTRTable(torch.nn.Module):
     Args:
         values: ``(n_theta, n_v, n_xy, n_xy)`` TTR (s) at the nodes (heading,
             speed, x, y), as returned by :func:`~navintent_torch.model.ttr_solver.solve_ttr`.
-        settings: the :class:`TTRSettings` the values were solved with.
+        settings: the :class:`TTRConfig` the values were solved with.
 
     ``values`` is a buffer, so ``.to(device)``, ``.double()`` and ``state_dict``
     work as for any module.
     """
 
-    def __init__(self, values: torch.Tensor, settings: TTRSettings = TTRSettings()):
+    def __init__(self, values: torch.Tensor, settings: TTRConfig = TTRConfig()):
         super().__init__()
-        if not isinstance(settings, TTRSettings):
-            raise TypeError(f"settings must be a TTRSettings, got {type(settings).__name__}")
+        if not isinstance(settings, TTRConfig):
+            raise TypeError(f"settings must be a TTRConfig, got {type(settings).__name__}")
         if not isinstance(values, torch.Tensor) or not values.is_floating_point():
             raise TypeError(
                 f"TTR values must be a floating-point tensor, got {getattr(values, 'dtype', type(values).__name__)}"
@@ -96,7 +96,7 @@ class TTRTable(torch.nn.Module):
         self.register_buffer("values", values)
 
     @classmethod
-    def build(cls, settings: TTRSettings = TTRSettings(), progress: bool = True) -> TTRTable:
+    def build(cls, settings: TTRConfig = TTRConfig(), progress: bool = True) -> TTRTable:
         """Solve a new table (see :func:`solve_ttr`); no caching."""
         values, info = solve_ttr(settings, progress=progress)
         table = cls(values, settings)
@@ -367,7 +367,7 @@ class TTRTable(torch.nn.Module):
         write_versioned(path, payload)  # with the checksum of the whole payload, atomically
 
     @classmethod
-    def load(cls, path: str | os.PathLike, settings: TTRSettings | None = None, check_solver: bool = True) -> TTRTable:
+    def load(cls, path: str | os.PathLike, settings: TTRConfig | None = None, check_solver: bool = True) -> TTRTable:
         """Read a table file, checking format, versions, the checksum of everything in it, that its
         values are finite and (if given) its settings.
 
@@ -410,7 +410,7 @@ class TTRTable(torch.nn.Module):
                 f"this code's {ttr_solver.solver_fingerprint()[:10]}): rebuild it (navintent ttr build --rebuild)"
             )
         try:
-            file_settings = TTRSettings.from_dict(payload["settings"])
+            file_settings = TTRConfig.from_dict(payload["settings"])
         except Exception as exc:  # noqa: BLE001
             raise CheckpointError(f"{path} has unreadable settings: {exc}") from exc
         if settings is not None and file_settings != settings:
@@ -453,10 +453,10 @@ def default_cache_dir() -> Path:
     return Path.home() / ".cache" / "navintent_torch"
 
 
-def cache_key(settings: TTRSettings) -> str:
+def cache_key(settings: TTRConfig) -> str:
     """The cache's key of a table: ``<settings.key()>-<first 10 hex digits of the solver fingerprint>``.
 
-    :meth:`TTRSettings.key` names the settings (and :data:`~navintent_torch.model.ttr_solver.SOLVER_VERSION`);
+    :meth:`TTRConfig.key` names the settings (and :data:`~navintent_torch.model.ttr_solver.SOLVER_VERSION`);
     :func:`~navintent_torch.model.ttr_solver.solver_fingerprint` hashes the solver's and the grid's
     code, so any edit of them (other than of comments, docstrings or formatting) gives new file names:
     the tables are rebuilt once on first use, and the old files stay unused on disk (they may be deleted).
@@ -464,13 +464,13 @@ def cache_key(settings: TTRSettings) -> str:
     return f"{settings.key()}-{ttr_solver.solver_fingerprint()[:10]}"
 
 
-def cache_path(settings: TTRSettings, cache_dir: str | os.PathLike | None = None) -> Path:
+def cache_path(settings: TTRConfig, cache_dir: str | os.PathLike | None = None) -> Path:
     """File name of the cached table for ``settings``: ``ttr-<cache_key(settings)>.pt``."""
     return Path(cache_dir or default_cache_dir()) / f"ttr-{cache_key(settings)}.pt"
 
 
 def load_or_build(
-    settings: TTRSettings = TTRSettings(),
+    settings: TTRConfig = TTRConfig(),
     cache_dir: str | os.PathLike | None = None,
     rebuild: bool = False,
     progress: bool = True,

@@ -6,7 +6,7 @@
 * the lower bounds every correct TTR satisfies;
 * a reader for ``shared/reference/ttr_reference.json`` (states computed by
   trajectory optimisation, without a grid);
-* for the pass-through target (``TTRSettings.target = "position"``, the disc ``x^2 + y^2 <= r^2``
+* for the pass-through target (``TTRConfig.target = "position"``, the disc ``x^2 + y^2 <= r^2``
   at any heading and speed): the straight-run closed form :func:`position_ray_ttr` (heading at the
   goal: accelerate to ``v_max`` and keep it), which is also a lower bound for every heading
   (:func:`position_lower_bound`), and :func:`position_reference_errors`.

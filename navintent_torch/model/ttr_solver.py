@@ -2,7 +2,7 @@
 
 Problem: the least time ``T(z)`` to bring the extended Dubins car from ``z`` into
 the target with ``|a| <= a_max``, ``|omega| <= omega_max``, ``0 <= v <= v_max``, on
-``|x|, |y| <= extent``. Two targets (``TTRSettings.target``):
+``|x|, |y| <= extent``. Two targets (``TTRConfig.target``):
 
 * ``"pose"`` (the thesis's): the goal pose at rest, the ball ``||(x, y, wrap(theta), v)|| <= r``
   (r = 0.2);
@@ -61,7 +61,7 @@ import torch.nn.functional as F
 from .grid import ExpAxis, PeriodicAxis, SinhAxis
 
 __all__ = [
-    "TTRSettings",
+    "TTRConfig",
     "solve_ttr",
     "UNREACHED",
     "TARGETS",
@@ -75,13 +75,13 @@ UNREACHED = 1.0e4
 """Value (s) used for not-yet-reached states during the iteration."""
 
 SOLVER_VERSION = 1
-"""Deliberate version of the solver's numbers: part of :meth:`TTRSettings.key`, so bumping it also
+"""Deliberate version of the solver's numbers: part of :meth:`TTRConfig.key`, so bumping it also
 invalidates what was fitted on a table (e.g. value residuals, which record the key). Any edit of
 the solver's code rebuilds cached tables without it, through :func:`solver_fingerprint`."""
 
 _FINGERPRINT_SOURCES = ("ttr_solver.py", "grid.py")
 """The modules of :mod:`navintent_torch.model` whose code determines a table's values: the solver and
-the grid axes it solves on (the settings themselves are in :meth:`TTRSettings.key`)."""
+the grid axes it solves on (the settings themselves are in :meth:`TTRConfig.key`)."""
 
 
 def normalized_source(source: str) -> str:
@@ -145,7 +145,7 @@ TARGETS = ("pose", "position")
 
 
 @dataclass(frozen=True)
-class TTRSettings:
+class TTRConfig:
     """Everything that determines a TTR table. Frozen: it keys the on-disk cache.
 
     Attributes:
@@ -230,7 +230,7 @@ class TTRSettings:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict) -> "TTRSettings":  # noqa: UP037 (kept: part of the solver fingerprint)
+    def from_dict(cls, d: dict) -> "TTRConfig":  # noqa: UP037 (kept: part of the solver fingerprint)
         d = dict(d)
         d["durations"] = tuple(d["durations"])
         d["accels"] = tuple(d["accels"])
@@ -271,7 +271,7 @@ def _segment_paths(th0, v0, omega, accel, tau, n_sub, v_max):
 
 
 def solve_ttr(
-    settings: TTRSettings = TTRSettings(), progress: bool = True, dtype: torch.dtype = torch.float32, device=None
+    settings: TTRConfig = TTRConfig(), progress: bool = True, dtype: torch.dtype = torch.float32, device=None
 ) -> tuple[torch.Tensor, dict]:
     """Solve for the TTR on the grid of ``settings``.
 

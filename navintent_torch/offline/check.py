@@ -13,14 +13,14 @@ from pathlib import Path
 
 import torch
 
-from ..model.habit import HabitPrior, HabitSettings
+from ..model.habit import HabitConfig, HabitPrior
 from ..utils.paths import default_data_dir
 from .calibration import SBCResult, simulation_based_calibration
 from .exact import agreement_check, direct_log_posterior, joint_marginals
 from .model import area_goal_grid, make_goal_grid, make_problem, track_windows
 from .predictive import online_vs_offline, posterior_predictive_check
 
-__all__ = ["PosteriorCheckSettings", "posterior_check_command", "default_data_path"]
+__all__ = ["PosteriorCheckConfig", "posterior_check_command", "default_data_path"]
 
 
 # -- plots ---------------------------------------------------------------------------------
@@ -107,7 +107,7 @@ def agreement_habit(controls: torch.Tensor, keep: float = 20.0) -> HabitPrior:
     """A fixed Markov habit prior for the agreement checks: ``p0(u | c) ∝ 1 + keep [u = c]`` (and
     uniform without a previous control), in the dtype of ``controls (U, 2)``."""
     U = controls.shape[0]
-    settings = HabitSettings("markov", pseudo_count=1.0)
+    settings = HabitConfig("markov", pseudo_count=1.0)
     counts = torch.zeros(1, U + 1, U, dtype=torch.float64)
     counts[0, torch.arange(U), torch.arange(U)] = keep
     return HabitPrior.from_counts(counts, controls.double(), settings).to(controls.dtype)
@@ -119,7 +119,7 @@ def default_data_path() -> Path:
 
 
 @dataclass(frozen=True)
-class PosteriorCheckSettings:
+class PosteriorCheckConfig:
     """Sizes of :func:`posterior_check_command` (defaults: a few minutes on 2 CPU cores).
 
     Attributes:
@@ -208,7 +208,7 @@ def posterior_check_command(
     seed: int = 0,
     table=None,
     progress: bool = True,
-    settings: PosteriorCheckSettings | None = None,
+    settings: PosteriorCheckConfig | None = None,
     force: bool = False,
 ) -> dict:
     """Run all offline posterior checks and write ``out_dir/report.json`` and the plots.
@@ -232,7 +232,7 @@ def posterior_check_command(
         seed: seeds everything.
         table: the :class:`~navintent_torch.model.ttr.TTRTable`; default the cached ``default`` table.
         progress: progress bars.
-        settings: :class:`PosteriorCheckSettings` (default sizes).
+        settings: :class:`PosteriorCheckConfig` (default sizes).
         force: allow overwriting files tracked by git in ``out_dir``.
 
     Raises:
@@ -253,9 +253,9 @@ def posterior_check_command(
     from ..utils.outputs import check_output_dir, write_text_atomic
     from ..utils.validation import check_seed
 
-    s = settings or PosteriorCheckSettings()
+    s = settings or PosteriorCheckConfig()
     if n_sbc is not None:
-        s = PosteriorCheckSettings(**{**asdict(s), "n_sbc": n_sbc})
+        s = PosteriorCheckConfig(**{**asdict(s), "n_sbc": n_sbc})
     check_seed(seed, "--seed")
     if data is not None and data is not False and not Path(data).exists():
         raise FileNotFoundError(

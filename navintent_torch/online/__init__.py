@@ -4,7 +4,6 @@
   :class:`OnlineConfig`, :class:`OnlinePrediction`;
 * :mod:`.tracker`: the streaming front end (per-person causal Kalman filters resampled onto the
   model's step, the loaders' filter, heading and controls);
-* :mod:`.rng`: per-person random streams (:class:`SlotRNG`, :func:`person_seed`, :func:`forecast_seed`);
 * :mod:`.crowd`: a synthetic crowd of people coming and going (detections for examples, tests and
   the benchmark);
 * :mod:`.replay`: ``navintent replay``: a recorded file streamed frame by frame, drawn as an animation.
@@ -12,18 +11,13 @@
 
 from .crowd import synthetic_crowd
 from .predictor import OnlineConfig, OnlinePrediction, OnlinePredictor
-from .rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
-from .tracker import StreamingTracker, TrackerSettings
+from .tracker import StreamingTracker, TrackerConfig
 
 __all__ = [
     "OnlinePredictor",
     "OnlineConfig",
     "OnlinePrediction",
     "StreamingTracker",
-    "TrackerSettings",
-    "SlotRNG",
-    "person_seed",
-    "forecast_seed",
-    "FORECAST_COUNTER_STRIDE",
+    "TrackerConfig",
     "synthetic_crowd",
 ]

@@ -36,7 +36,7 @@ How it works
   their state at the last tick (``OnlinePrediction.t``), started from the tracker's uncertainty
   (``position_std``, the tracker's heading standard deviation, ``speed_std``: as
   :meth:`EvalData.from_tracks <navintent_torch.evaluation.harness.EvalData.from_tracks>`).
-* **Randomness.** Every person has their own streams (:mod:`navintent_torch.online.rng`), keyed by
+* **Randomness.** Every person has their own streams (:mod:`navintent_torch.inference.rng`), keyed by
   the predictor's seed, their id and the tick of their first state, so a person's beliefs and
   forecasts do not depend on who else is present, on the slot they hold or on the capacity: they
   are those of :func:`~navintent_torch.inference.filter.run_filter` on the person's track with
@@ -79,8 +79,8 @@ from ..inference.belief import Belief
 from ..inference.human_model import HumanModel
 from ..inference.predict import occupancy_grid
 from ..inference.predictions import ParticlePrediction
-from .rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
-from .tracker import SAME_TIME, StreamingTracker, TrackerSettings
+from ..inference.rng import FORECAST_COUNTER_STRIDE, SlotRNG, forecast_seed, person_seed
+from .tracker import SAME_TIME, StreamingTracker, TrackerConfig
 
 __all__ = ["OnlineConfig", "OnlinePredictor", "OnlinePrediction", "STATE_VERSION"]
 
@@ -133,7 +133,7 @@ class OnlineConfig:
             None: a histogram of the particles.
         reuse_memory: how many dropped ids are remembered to count ``ids_reused``.
         gate_quantile, gate_max_rejections, gate_std: the front end's innovation gate against ghost
-            detections, the loaders' (:class:`~navintent_torch.data.smoothing.TrackSettings`);
+            detections, the loaders' (:class:`~navintent_torch.data.smoothing.TrackConfig`);
             ``gate_quantile`` None: no gate.
 
     The front-end defaults are the ETH/UCY loader's (:meth:`for_dataset` gives SFU-Store-Nav's).
@@ -177,9 +177,9 @@ class OnlineConfig:
             raise ValueError(f"reuse_memory must be an int >= 0, got {self.reuse_memory!r}")
         self.tracker_settings(0.2)  # checks the front-end values
 
-    def tracker_settings(self, h: float) -> TrackerSettings:
-        """The front end's :class:`~navintent_torch.online.tracker.TrackerSettings` for the model step ``h`` (s)."""
-        return TrackerSettings(
+    def tracker_settings(self, h: float) -> TrackerConfig:
+        """The front end's :class:`~navintent_torch.online.tracker.TrackerConfig` for the model step ``h`` (s)."""
+        return TrackerConfig(
             h=h,
             accel_std=self.accel_std,
             meas_std=self.meas_std,

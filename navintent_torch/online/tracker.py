@@ -4,7 +4,7 @@ resampled onto the model's step, with heading, speed and controls exactly as the
 :class:`StreamingTracker` keeps ``C`` slots (one person each) in batched float64 tensors and
 does, one detection or one model step at a time, what
 :func:`~navintent_torch.data.smoothing.tracks_from_samples` does to a whole segment in causal
-mode (``TrackSettings(causal=True)``):
+mode (``TrackConfig(causal=True)``):
 
 * the Kalman filter is the loaders' own, one step at a time
   (:class:`~navintent_torch.data.kalman.KalmanState`,
@@ -42,7 +42,7 @@ from ..data.kalman import GATE_MAX_REJECTIONS, GATE_QUANTILE, GATE_STD, KalmanSt
 from ..data.smoothing import UNRELIABLE_HEADING_STD, controls_from_states, heading_from_velocity
 from ..model.dynamics import V_MAX, wrap_angle
 
-__all__ = ["TrackerSettings", "StreamingTracker", "SAME_TIME"]
+__all__ = ["TrackerConfig", "StreamingTracker", "SAME_TIME"]
 
 SAME_TIME = 1e-6
 """Two times closer than this (s) are the same time: a model step within 1 us of a detection
@@ -52,8 +52,8 @@ _F64 = torch.float64
 
 
 @dataclass(frozen=True)
-class TrackerSettings:
-    """Settings of the streaming front end (the loaders' :class:`~navintent_torch.data.smoothing.TrackSettings`).
+class TrackerConfig:
+    """Settings of the streaming front end (the loaders' :class:`~navintent_torch.data.smoothing.TrackConfig`).
 
     Attributes:
         h: the model's step (s).
@@ -62,7 +62,7 @@ class TrackerSettings:
         speed_threshold: speed (m/s) above which the velocity gives the heading.
         detected_heading_std: standard deviation (rad) of a detected heading.
         gate_quantile, gate_max_rejections, gate_std: the innovation gate (see
-            :class:`~navintent_torch.data.smoothing.TrackSettings`; ``gate_quantile`` None: no gate).
+            :class:`~navintent_torch.data.smoothing.TrackConfig`; ``gate_quantile`` None: no gate).
     """
 
     h: float = 0.2
@@ -127,14 +127,14 @@ class StreamingTracker:
     indices ``rows (n,)`` int64; the caller (the predictor) decides which slots are in use.
 
     Args:
-        settings: :class:`TrackerSettings`.
+        settings: :class:`TrackerConfig`.
         capacity: number of slots.
         device: torch device.
     """
 
-    def __init__(self, settings: TrackerSettings, capacity: int, device=None):
-        if not isinstance(settings, TrackerSettings):
-            raise TypeError(f"settings must be a TrackerSettings, got {type(settings).__name__}")
+    def __init__(self, settings: TrackerConfig, capacity: int, device=None):
+        if not isinstance(settings, TrackerConfig):
+            raise TypeError(f"settings must be a TrackerConfig, got {type(settings).__name__}")
         self.settings = settings
         self.device = torch.device(device) if device is not None else torch.device("cpu")
         self._fields = {**_kalman_fields(settings.gate_max_rejections), **_OWN_FIELDS}

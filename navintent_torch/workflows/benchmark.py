@@ -38,7 +38,7 @@ from ..evaluation.benchmark.protocol import BenchmarkProtocol, make_windows, pla
 from ..evaluation.benchmark.runner import (
     METHODS,
     PF_VARIANTS,
-    BenchmarkSettings,
+    BenchmarkConfig,
     SceneContext,
     fit_cv_spread,
     is_pf,
@@ -207,7 +207,7 @@ def benchmark_fit_data(
     truth[..., :2] = w.xy
     truth[:, :n_obs] = states
     std = torch.zeros(C, L, 4, dtype=torch.float64)
-    settings = BenchmarkSettings()
+    settings = BenchmarkConfig()
     std[..., 0] = settings.position_std
     std[..., 1] = settings.position_std
     std[..., 3] = settings.speed_std
@@ -328,7 +328,7 @@ def scene_model(
     return model
 
 
-QUICK_SETTINGS = BenchmarkSettings(n_samples=300, best_of=20, coverage_draws=64, chunk_size=64)
+QUICK_SETTINGS = BenchmarkConfig(n_samples=300, best_of=20, coverage_draws=64, chunk_size=64)
 """``--quick``: fewer samples (a development run, not the benchmark)."""
 
 QUICK_MAX_WINDOWS = 60
@@ -458,7 +458,7 @@ def run_benchmark(
     workers: int | None = None,
     scheduler: str | None = None,
     quick: bool = False,
-    settings: BenchmarkSettings | None = None,
+    settings: BenchmarkConfig | None = None,
     protocol: BenchmarkProtocol = BenchmarkProtocol(),
     max_windows: int | None = None,
     progress: bool = True,
@@ -482,7 +482,7 @@ def run_benchmark(
         scheduler: or on the existing Dask cluster at this address.
         quick: a development run: :data:`QUICK_SETTINGS` and at most :data:`QUICK_MAX_WINDOWS`
             windows per scene.
-        settings: sample counts etc. (default :class:`~.runner.BenchmarkSettings`, or the quick ones).
+        settings: sample counts etc. (default :class:`~.runner.BenchmarkConfig`, or the quick ones).
         protocol: the window protocol.
         max_windows: score at most this many windows per scene, evenly spread (not the benchmark;
             a window's numbers are those it has in the full run).
@@ -518,7 +518,7 @@ def run_benchmark(
     if any(is_pf(m) and m != "pf-thesis" for m in methods):
         model = check_model_spec(model)
     if settings is None:
-        settings = QUICK_SETTINGS if quick else BenchmarkSettings()
+        settings = QUICK_SETTINGS if quick else BenchmarkConfig()
     if quick and max_windows is None:
         max_windows = QUICK_MAX_WINDOWS
     if max_windows is not None and (

@@ -182,7 +182,7 @@ def test_synth_checks_its_arguments_and_output_before_the_work(capsys, tmp_path)
 def test_bench_and_posterior_check_check_outputs_first(capsys, tmp_path):
     folder = tmp_path / "d.json"
     folder.mkdir()
-    _fails(capsys, ["bench", "--out", str(folder), "--quick", "--quiet"], "is a folder")
+    _fails(capsys, ["perf", "--out", str(folder), "--quick", "--quiet"], "is a folder")
     blocker = tmp_path / "file"
     blocker.write_text("x")
     _fails(capsys, ["posterior-check", "--out", str(blocker), "--preset", "small", "--quiet", "--no-data"], "is a file")

@@ -14,7 +14,7 @@ from walk_helpers import assert_close, gentle_walk
 
 from navintent_torch.data.smoothing import (
     UNRELIABLE_HEADING_STD,
-    TrackSettings,
+    TrackConfig,
     controls_from_states,
     heading_from_velocity,
     tracks_from_samples,
@@ -87,7 +87,7 @@ def test_tracks_from_samples_grid_and_validation():
     times = torch.cat([t_a, t_b])
     xy = torch.stack([times, torch.zeros_like(times)], -1)
     seg = torch.cat([torch.zeros(len(t_a), dtype=torch.int64), torch.ones(2, dtype=torch.int64)])
-    st = TrackSettings(h=0.2, meas_std=0.01, accel_std=1.0)
+    st = TrackConfig(h=0.2, meas_std=0.01, accel_std=1.0)
     tracks, stats = tracks_from_samples(seg, times, xy, ["a", "b"], st, "test", "rec")
     assert [t.name for t in tracks] == ["a"] and stats["dropped_short"] == 1
     tr = tracks[0]
@@ -99,7 +99,7 @@ def test_tracks_from_samples_grid_and_validation():
     with pytest.raises(ValueError, match="sorted"):
         tracks_from_samples(seg, times.flip(0), xy, ["a", "b"], st, "test")
     with pytest.raises(ValueError, match="min_steps"):
-        TrackSettings(min_steps=1)
+        TrackConfig(min_steps=1)
 
 
 # ---------------------------------------------------------------- causal mode
@@ -160,7 +160,7 @@ def test_causal_track_of_a_noisy_walk_lags_and_errs_more_but_boundedly(seed):
     seg = torch.zeros(len(t), dtype=torch.int64)
     err = {}
     for causal in (False, True):
-        st = TrackSettings(h=0.2, accel_std=0.5, meas_std=noise, causal=causal)
+        st = TrackConfig(h=0.2, accel_std=0.5, meas_std=noise, causal=causal)
         (tr,), stats = tracks_from_samples(seg, t, z, ["walk"], st, "test")
         assert stats["causal"] is causal and tr.meta["estimate"] == ("causal" if causal else "smoothed")
         tt = tr.times
@@ -209,7 +209,7 @@ SHARED = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 )
 def test_gate_settings_are_checked(bad, match):
     with pytest.raises(ValueError, match=match):
-        TrackSettings(**bad)
+        TrackConfig(**bad)
 
 
 def test_tracks_count_ghosts_and_the_truth_is_that_without_them():
@@ -220,7 +220,7 @@ def test_tracks_count_ghosts_and_the_truth_is_that_without_them():
     keep = torch.ones(len(t), dtype=torch.bool)
     keep[[30, 70, 71]] = False
     for causal in (False, True):
-        st = TrackSettings(h=0.2, accel_std=1.0, meas_std=0.05, causal=causal)
+        st = TrackConfig(h=0.2, accel_std=1.0, meas_std=0.05, causal=causal)
         (a,), sa = tracks_from_samples(seg, t, ghost, ["w"], st, "test")
         (b,), sb = tracks_from_samples(seg[keep], t[keep], xy[keep], ["w"], st, "test")
         assert sa["ghosts_gated"] == 3 and sb["ghosts_gated"] == 0 and a.meta["ghosts_gated"] == 3
@@ -329,7 +329,7 @@ def test_measured_positions_at_the_steps():
     )
     xy = torch.stack([t, torch.zeros_like(t)], -1)
     xy[8] = torch.tensor([6.0, 6.0], dtype=torch.float64)  # the ghost
-    st = TrackSettings(h=0.2, meas_std=0.01, accel_std=1.0, causal=True)
+    st = TrackConfig(h=0.2, meas_std=0.01, accel_std=1.0, causal=True)
     (tr,), stats = tracks_from_samples(torch.zeros(len(t), dtype=torch.int64), t, xy, ["a"], st, "test", "rec")
     assert stats["ghosts_gated"] == 1
     m = tr.measured

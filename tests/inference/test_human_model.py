@@ -125,13 +125,13 @@ def test_habit_start_marginal_is_the_no_context_row(small_q):
     """habit_start='marginal' forecasts as if the belief had no last control (the habit's "no
     previous control" row at the first step); 'tracker' uses the belief's; both checked."""
     from navintent_torch.inference.human_model import HABIT_STARTS
-    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.habit import HabitConfig, HabitPrior
     from navintent_torch.model.policy import BoltzmannPolicy
 
     assert HABIT_STARTS == ("tracker", "marginal")
     with pytest.raises(ValueError, match="habit_start"):
         ForecastConfig(habit_start="last")
-    s = HabitSettings("markov")
+    s = HabitConfig("markov")
     g = torch.Generator().manual_seed(2)
     counts = torch.rand(1, 36, 35, generator=g, dtype=torch.float64) ** 8 * 50  # peaked transitions
     pol = BoltzmannPolicy(small_q, habit=HabitPrior.from_counts(counts.float(), small_q.controls, s))

@@ -14,7 +14,7 @@ from navintent_torch.inference.belief import Belief
 from navintent_torch.inference.filter import FilterConfig, IntentFilter, run_filter
 from navintent_torch.inference.moves import MoveConfig, move_goals, window_log_likelihood
 from navintent_torch.inference.rng import TrajectoryRNG
-from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.habit import HabitConfig, HabitPrior
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.model.value import QFunction
 from navintent_torch.offline.model import make_goal_grid, observation_terms
@@ -34,7 +34,7 @@ def habit_policy64(policy64):
     U = policy64.controls.shape[0]
     g = torch.Generator().manual_seed(3)
     lt = torch.log_softmax(torch.randn(2, U + 1, U, generator=g, dtype=torch.float64), -1)
-    return BoltzmannPolicy(policy64.q, habit=HabitPrior(lt, policy64.controls, HabitSettings("markov", (0.8,))))
+    return BoltzmannPolicy(policy64.q, habit=HabitPrior(lt, policy64.controls, HabitConfig("markov", (0.8,))))
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ from navintent_torch import FilterConfig, ForecastConfig, HumanModel, Trajectory
 from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.inference.noise_bank import (
     DEFAULT_NOISE_BANK,
-    NoiseBankSettings,
+    NoiseBankConfig,
     noise_bank_posterior,
 )
 from navintent_torch.testing import assert_close
@@ -78,7 +78,7 @@ def test_each_hypothesis_is_the_joint_gaussian():
     xy = torch.stack([1.1 * t + 0.3, -0.4 * t + 0.1 * t**2], -1) + 0.03 * torch.randn(
         8, 2, generator=g, dtype=torch.float64
     )
-    s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
+    s = NoiseBankConfig(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
     est = noise_bank_posterior(xy[None], 0.4, s)
     _assert_each_hypothesis_is_the_joint_gaussian(est, xy, s)
     post = torch.softmax(est.log_evidence[0], -1)  # uniform prior
@@ -95,7 +95,7 @@ def test_missed_measurements_are_predicted_through():
     )
     gappy = xy.clone()
     gappy[[0, 1, 4, 6]] = math.nan  # two leading, two inside
-    s = NoiseBankSettings(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
+    s = NoiseBankConfig(accel_stds=(0.1, 1.5), meas_stds=(0.005, 0.08), velocity_std=1.2)
     est = noise_bank_posterior(torch.stack([gappy, xy]), 0.4, s)
     _assert_each_hypothesis_is_the_joint_gaussian(est, gappy, s)
     full = noise_bank_posterior(xy[None], 0.4, s)  # the gap-free row as computed alone (shared covariance)
@@ -110,7 +110,7 @@ def test_missed_measurements_are_predicted_through():
 def test_prior_enters_the_posterior():
     xy = torch.randn(3, 6, 2, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     lp = (0.0, -1.0, -2.0, math.log(0.5))
-    s = NoiseBankSettings(accel_stds=(0.2, 2.0), meas_stds=(0.01, 0.1), log_prior=lp)
+    s = NoiseBankConfig(accel_stds=(0.2, 2.0), meas_stds=(0.01, 0.1), log_prior=lp)
     est = noise_bank_posterior(xy, 0.4, s)
     ref = torch.log_softmax(est.log_evidence + torch.tensor(lp, dtype=torch.float64), -1)
     assert_close(est.log_post, ref, atol=1e-9, rtol=1e-12)
@@ -226,7 +226,7 @@ def test_sample_scale_and_tail():
 )
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
-        NoiseBankSettings(**kw)
+        NoiseBankConfig(**kw)
 
 
 def test_bad_input():
@@ -440,7 +440,7 @@ def test_the_bank_start_with_missed_positions(small_policy):
     assert_close(pm[2].states[:1], alone0[2].states, atol=0, rtol=0)
     assert_close(pm[2].states[1:], alone1[2].states, atol=0, rtol=0)
     assert gm.counter == max(g0.counter, g1.counter) > 0
-    from navintent_torch.online.rng import SlotRNG  # per-row counters: each row's own moves on
+    from navintent_torch.inference.rng import SlotRNG  # per-row counters: each row's own moves on
 
     sr = SlotRNG(torch.tensor([5, 6]), torch.tensor([0, 10]))
     ps = model.predict(s[:, 3], bel, 2, generator=sr, state_std=sd1, recent_xy=mixed, recent_dt=0.2)

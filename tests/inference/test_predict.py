@@ -669,12 +669,12 @@ def test_a_float32_belief_works_with_float64_states(small_policy, cast):
 
 def _peaked_habit_policy(q, u: int = 17):
     """A state-free habit with all but 1e-8 of its mass on control ``u`` (omega = a = 0 for 17)."""
-    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.habit import HabitConfig, HabitPrior
 
     lp = torch.full((1, 1, U), -30.0, dtype=torch.float64)
     lp[0, 0, u] = 0.0
     lp = lp - torch.logsumexp(lp, -1, keepdim=True)
-    return BoltzmannPolicy(q, habit=HabitPrior(lp.to(q.controls.dtype), q.controls, HabitSettings("state_free")))
+    return BoltzmannPolicy(q, habit=HabitPrior(lp.to(q.controls.dtype), q.controls, HabitConfig("state_free")))
 
 
 def test_cell_jitter_is_the_grid_hat_around_the_sampled_control(policy):

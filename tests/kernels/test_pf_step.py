@@ -10,12 +10,12 @@ import torch
 from navintent_torch import FilterConfig, IntentFilter, predict_pf
 from navintent_torch.data.synthetic import make_dataset
 from navintent_torch.inference.fused_step import pf_step_table
-from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.habit import HabitConfig, HabitPrior
 from navintent_torch.model.policy import BoltzmannPolicy
 
 
 def _habit(q, seed=0):
-    s = HabitSettings("markov", speed_edges=(0.5, 1.2))
+    s = HabitConfig("markov", speed_edges=(0.5, 1.2))
     counts = torch.rand(3, 36, 35, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) * 3
     counts[:, torch.arange(35), torch.arange(35)] += 30
     return HabitPrior.from_counts(counts, q.controls.double(), s).to(q.controls.dtype)

@@ -23,7 +23,7 @@ from navintent_torch.learn.fit_model import (
     save_human_model,
 )
 from navintent_torch.learn.habit import fit_habit, habit_log_likelihood, speed_quantile_edges, transition_counts
-from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.habit import HabitConfig, HabitPrior
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.testing import assert_close
 from navintent_torch.utils.checkpoints import CheckpointError
@@ -44,13 +44,13 @@ def _track_batch(ctrl_idx, controls, T_extra=0):
 def test_transition_counts_on_grid(small_q):
     ctrl = small_q.controls.double()
     s, c, m = _track_batch([3, 3, 17, 3], ctrl, T_extra=2)  # padding must not count
-    counts = transition_counts(s, c, m, ctrl, HabitSettings("markov"))
+    counts = transition_counts(s, c, m, ctrl, HabitConfig("markov"))
     assert counts.shape == (1, 36, 35)
     marg = counts[0, 35]
     assert float(marg[3]) == 3.0 and float(marg[17]) == 1.0 and float(marg.sum()) == 4.0
     assert float(counts[0, 3, 3]) == 1.0 and float(counts[0, 3, 17]) == 1.0 and float(counts[0, 17, 3]) == 1.0
     assert float(counts[0, :35].sum()) == 3.0  # three transitions
-    free = transition_counts(s, c, m, ctrl, HabitSettings("state_free"))
+    free = transition_counts(s, c, m, ctrl, HabitConfig("state_free"))
     assert_close(free[0, 0], marg, atol=0)
 
 
@@ -58,7 +58,7 @@ def test_transition_counts_fractional(small_q):
     ctrl = small_q.controls.double()
     s, c, m = _track_batch([0, 0], ctrl)
     c[0, 1] = 0.5 * (ctrl[0] + ctrl[1])  # halfway between controls 0 and 1 (a = -1 and -0.5)
-    counts = transition_counts(s, c, m, ctrl, HabitSettings("markov"))
+    counts = transition_counts(s, c, m, ctrl, HabitConfig("markov"))
     assert_close(counts[0, 0, :2], torch.tensor([0.5, 0.5], dtype=torch.float64), atol=1e-12)
     assert float(counts.sum()) == pytest.approx(2.0 + 1.0)  # 2 marginal + 1 transition
 
@@ -67,7 +67,7 @@ def test_speed_bins(small_q):
     ctrl = small_q.controls.double()
     s, c, m = _track_batch([5, 5, 5], ctrl)
     s[0, :, 3] = torch.tensor([0.1, 0.1, 2.0, 2.0])
-    counts = transition_counts(s, c, m, ctrl, HabitSettings("state_free", speed_edges=(1.0,)))
+    counts = transition_counts(s, c, m, ctrl, HabitConfig("state_free", speed_edges=(1.0,)))
     assert float(counts[0, 0, 5]) == 2.0 and float(counts[1, 0, 5]) == 1.0
 
 
@@ -85,8 +85,8 @@ def test_a_pooled_chain_counts_every_bin_together(small_q, em):
     c = lo + (hi - lo) * torch.rand(6, 11, 2, generator=g, dtype=torch.float64)
     m = torch.ones(6, 12, dtype=torch.bool)
     m[2, 7:] = False
-    per = HabitSettings("markov", speed_edges=(0.5, 1.2))
-    pooled = HabitSettings("markov", speed_edges=(0.5, 1.2), pool_chain=True)
+    per = HabitConfig("markov", speed_edges=(0.5, 1.2))
+    pooled = HabitConfig("markov", speed_edges=(0.5, 1.2), pool_chain=True)
     a = transition_counts(s, c, m, ctrl, per)
     b = transition_counts(s, c, m, ctrl, pooled)
     assert_close(b[:, :35], a[:, :35].sum(0, keepdim=True).expand(3, -1, -1), atol=1e-12, rtol=0)
@@ -142,13 +142,13 @@ def test_speed_quantile_edges_by_hand():
 def test_habit_log_likelihood_by_hand(small_q):
     ctrl = small_q.controls.double()
     s, c, m = _track_batch([3, 3, 17], ctrl)
-    hp = fit_habit(s, c, m, ctrl, HabitSettings("markov", pseudo_count=1.0))
+    hp = fit_habit(s, c, m, ctrl, HabitConfig("markov", pseudo_count=1.0))
     got = habit_log_likelihood(hp, s, c, m)
     t = hp.log_table[0]
     expect = (t[35, 3] + t[3, 3] + t[3, 17]) / 3
     assert got == pytest.approx(float(expect), abs=1e-10)
     # a sharper prior fits the same data better
-    hp2 = fit_habit(s, c, m, ctrl, HabitSettings("markov", pseudo_count=0.01))
+    hp2 = fit_habit(s, c, m, ctrl, HabitConfig("markov", pseudo_count=0.01))
     assert habit_log_likelihood(hp2, s, c, m) > got
 
 
@@ -157,7 +157,7 @@ def test_em_step_by_hand(small_q):
     ctrl = small_q.controls.double()
     s, c, m = _track_batch([0, 3], ctrl)
     c[0, 0] = 0.5 * (ctrl[0] + ctrl[1])  # halfway between controls 0 and 1
-    settings = HabitSettings("markov")
+    settings = HabitConfig("markov")
     p = torch.full((1, 36, 35), 1 / 35, dtype=torch.float64)
     p[0, 35] = 0.05 / 33
     p[0, 35, 0], p[0, 35, 1] = 0.8, 0.15  # the marginal row: 0 much likelier than 1
@@ -194,7 +194,7 @@ def test_em_step_against_a_loop_over_every_control(small_q):
     m = torch.ones(B, T, dtype=torch.bool)
     m[0, 4] = False  # a gap: controls 3 and 4 of track 0 do not count
     m[1, 7:] = False  # padding
-    st = HabitSettings("markov", speed_edges=(0.7, 1.4))
+    st = HabitConfig("markov", speed_edges=(0.7, 1.4))
     lt = torch.log_softmax(torch.randn(3, 36, 35, generator=g, dtype=torch.float64) * 2, -1)
     got = transition_counts(s, c, m, ctrl, st, log_table=lt)
     expect = torch.zeros(3, 36, 35, dtype=torch.float64)
@@ -230,7 +230,7 @@ def test_em_from_a_uniform_table_is_the_weight_count(small_q):
         ],
         -1,
     )
-    for st in (HabitSettings("markov", speed_edges=(1.0,)), HabitSettings("state_free")):
+    for st in (HabitConfig("markov", speed_edges=(1.0,)), HabitConfig("state_free")):
         flat = torch.full((st.n_speed_bins, st.n_contexts(35), 35), -math.log(35), dtype=torch.float64)
         assert_close(
             transition_counts(s, c, None, ctrl, st, log_table=flat), transition_counts(s, c, None, ctrl, st), atol=1e-12
@@ -252,7 +252,7 @@ def test_em_never_lowers_the_likelihood(small_q, kind):
         ],
         -1,
     )
-    st = HabitSettings(kind, pseudo_count=1e-9, floor=1e-12)
+    st = HabitConfig(kind, pseudo_count=1e-9, floor=1e-12)
     lls = [habit_log_likelihood(fit_habit(s, c, None, ctrl, st, em_iterations=k), s, c) for k in range(6)]
     assert all(b >= a - 1e-9 for a, b in zip(lls, lls[1:])), lls
     assert lls[-1] > lls[0] + 0.05  # continuous controls between grid nodes: EM sharpens toward the nodes
@@ -359,7 +359,7 @@ def test_fit_never_worse_than_its_start(tiny_fit):
         s6["chosen"]["habit"]["kind"],
         tuple(s6["chosen"]["betas"]),
     )
-    assert model.policy.habit.settings == HabitSettings(
+    assert model.policy.habit.settings == HabitConfig(
         **{k: tuple(v) if isinstance(v, list) else v for k, v in s6["chosen"]["habit"].items()}
     )
     assert tuple(model.config.betas) == tuple(s6["chosen"]["betas"])
@@ -429,9 +429,9 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     assert back.forecast.start == "last_step" and back.forecast == last.forecast
     # the noise bank's settings travel with the model (a prior, a window): the same forecast back;
     # a file from before the field loads with the default bank, as it was fitted with
-    from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK, NoiseBankSettings
+    from navintent_torch.inference.noise_bank import DEFAULT_NOISE_BANK, NoiseBankConfig
 
-    nb = NoiseBankSettings(
+    nb = NoiseBankConfig(
         accel_stds=(0.1, 1.0), meas_stds=(0.01, 0.05), window=5, log_prior=(0.0, -1.0, -2.0, -math.inf)
     )
     bm = HumanModel(model.policy, model.config, replace(model.forecast, start="noise_bank", noise_bank=nb), name="fit")
@@ -457,7 +457,7 @@ def test_checkpoint_round_trip(tiny_fit, small_table, tmp_path):
     with pytest.raises(ValueError, match="noise_bank"):
         ForecastConfig(noise_bank={"window": 5})
     # a persistent Markov habit travels as its chain and its persistence: the same prior back
-    lam = HabitSettings("markov", persistence=0.4)
+    lam = HabitConfig("markov", persistence=0.4)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(1), dtype=torch.float64) * 5
     hp = HabitPrior.from_counts(counts, model.policy.q.controls.double(), lam)
     pm = HumanModel(
@@ -560,7 +560,7 @@ def test_the_habit_is_counted_on_its_own_pieces(small_table, small_policy):
         habit_fit=hab_f,
         habit_val=hab_v,
     )
-    hs = HabitSettings(kind="state_free", pseudo_count=1.0)
+    hs = HabitConfig(kind="state_free", pseudo_count=1.0)
     want = fit_habit(hab_f.states, hab_f.controls, hab_f.mask, small_policy.controls, hs)
     other = fit_habit(fit_p.states, fit_p.controls, fit_p.mask, small_policy.controls, hs)
     assert_close(m.policy.habit.log_table, want.log_table.to(m.policy.habit.log_table.dtype), atol=1e-6)

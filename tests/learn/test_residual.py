@@ -22,7 +22,7 @@ from navintent_torch.learn.windows import ControlData, control_windows, filter_w
 from navintent_torch.model.dynamics import step
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.model.ttr import TTRTable
-from navintent_torch.model.ttr_solver import TTRSettings
+from navintent_torch.model.ttr_solver import TTRConfig
 from navintent_torch.model.value import QFunction, to_goal_frame
 from navintent_torch.testing import assert_close, assert_grid_matches_calls
 from navintent_torch.utils.checkpoints import CheckpointError, payload_checksum
@@ -563,7 +563,7 @@ def test_non_finite_weights_are_neither_saved_nor_loaded(saved, q64, tmp_path):
 
 def test_other_table_step_controls_and_bad_files_are_refused(saved, q64, tmp_path):
     path, _ = saved
-    other = TTRTable(torch.zeros(TTRSettings(n_xy=5, n_theta=4, n_v=2).shape), TTRSettings(n_xy=5, n_theta=4, n_v=2))
+    other = TTRTable(torch.zeros(TTRConfig(n_xy=5, n_theta=4, n_v=2).shape), TTRConfig(n_xy=5, n_theta=4, n_v=2))
     with pytest.raises(CheckpointError, match=f"the table in use is {other.settings.key()}"):
         ResidualPolicy.from_checkpoint(path, QFunction(other))
     with pytest.raises(CheckpointError, match="h = 0.4 s"):
@@ -620,7 +620,7 @@ def test_fit_residual_command_on_sfu_store_nav(tmp_path, small_table):
     with pytest.raises(CheckpointError, match="TTR table"):
         load_residual(
             out,
-            TTRTable(torch.zeros(TTRSettings(n_xy=5, n_theta=4, n_v=2).shape), TTRSettings(n_xy=5, n_theta=4, n_v=2)),
+            TTRTable(torch.zeros(TTRConfig(n_xy=5, n_theta=4, n_v=2).shape), TTRConfig(n_xy=5, n_theta=4, n_v=2)),
         )
 
 

@@ -28,7 +28,7 @@ from navintent_torch.learn.residual_model import (
     residual_model,
 )
 from navintent_torch.learn.windows import filter_windows
-from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.habit import HabitConfig, HabitPrior
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.model.value import QFunction
 from navintent_torch.testing import assert_close
@@ -41,7 +41,7 @@ def _habit(controls: torch.Tensor, seed: int, kind: str = "markov") -> HabitPrio
     """A peaked, random habit prior (keeping the previous control is likely), as a fit makes."""
     U = controls.shape[0]
     g = torch.Generator().manual_seed(seed)
-    st = HabitSettings(kind, speed_edges=(0.8,))
+    st = HabitConfig(kind, speed_edges=(0.8,))
     counts = torch.rand(st.n_speed_bins, st.n_contexts(U), U, generator=g, dtype=torch.float64) * 3.0
     if kind == "markov":
         counts[:, torch.arange(U), torch.arange(U)] += 20.0
@@ -207,7 +207,7 @@ def test_fingerprint_survives_a_save_and_float32(base, small_table, tmp_path):
 
 
 def residual_parts_without_persistence(model):
-    """The fingerprinted parts as they were before ``HabitSettings.persistence`` existed."""
+    """The fingerprinted parts as they were before ``HabitConfig.persistence`` existed."""
     from dataclasses import asdict
 
     from navintent_torch.learn.model_checkpoints import _jsonable

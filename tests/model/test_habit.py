@@ -19,12 +19,12 @@ from navintent_torch.data.synthetic import make_dataset, simulate
 from navintent_torch.inference.belief import Belief
 from navintent_torch.inference.fused_step import filter_terms_available
 from navintent_torch.model.control_grid import interpolation_weights
-from navintent_torch.model.habit import HabitPrior, HabitSettings
+from navintent_torch.model.habit import HabitConfig, HabitPrior
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.testing import assert_close
 
 
-def _peaked_counts(U: int, settings: HabitSettings, seed: int = 0, dtype=torch.float64) -> torch.Tensor:
+def _peaked_counts(U: int, settings: HabitConfig, seed: int = 0, dtype=torch.float64) -> torch.Tensor:
     """Counts that favour keeping the previous control (and control 17, omega = a = 0, with no context)."""
     g = torch.Generator().manual_seed(seed)
     S, C = settings.n_speed_bins, settings.n_contexts(U)
@@ -37,13 +37,13 @@ def _peaked_counts(U: int, settings: HabitSettings, seed: int = 0, dtype=torch.f
 
 @pytest.fixture(scope="module")
 def habit_policy(small_q):
-    s = HabitSettings("markov", speed_edges=(0.5, 1.2), pseudo_count=0.5)
+    s = HabitConfig("markov", speed_edges=(0.5, 1.2), pseudo_count=0.5)
     habit = HabitPrior.from_counts(_peaked_counts(35, s), small_q.controls, s)
     return BoltzmannPolicy(small_q, habit=habit)
 
 
 def test_from_counts_normalized_and_floored(small_q):
-    s = HabitSettings("markov", speed_edges=(0.7,), pseudo_count=1e-6, floor=1e-3)
+    s = HabitConfig("markov", speed_edges=(0.7,), pseudo_count=1e-6, floor=1e-3)
     counts = torch.zeros(2, 36, 35, dtype=torch.float64)
     counts[:, :, 0] = 1e6
     hp = HabitPrior.from_counts(counts, small_q.controls.double(), s)
@@ -77,13 +77,13 @@ def test_from_counts_normalized_and_floored(small_q):
 )
 def test_settings_reject(kw):
     with pytest.raises(ValueError):
-        HabitSettings(**kw)
+        HabitConfig(**kw)
 
 
 @pytest.mark.parametrize("lam", [0.0, 0.3, 1.0])
 def test_persistence_mixes_each_row_with_the_marginal(small_q, lam):
     # closed form: row c = lam * (its own normalized counts) + (1 - lam) * (the no-context row), per speed bin
-    s = HabitSettings("markov", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12, persistence=lam)
+    s = HabitConfig("markov", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12, persistence=lam)
     counts = _peaked_counts(35, s, seed=3)
     p = HabitPrior.from_counts(counts, small_q.controls.double(), s).log_table.exp()
     own = (counts + 0.5) / (counts + 0.5).sum(-1, keepdim=True)
@@ -97,13 +97,13 @@ def test_persistence_mixes_each_row_with_the_marginal(small_q, lam):
     assert chain.settings.persistence == 1.0 and (chain is hp) == (lam == 1.0)
     assert_close(chain.log_table.exp(), own, atol=1e-12)
     # the floor survives the mixture: no control below floor x its row's largest
-    s2 = HabitSettings("markov", pseudo_count=1e-9, floor=1e-3, persistence=lam)
+    s2 = HabitConfig("markov", pseudo_count=1e-9, floor=1e-3, persistence=lam)
     c2 = torch.zeros(1, 36, 35, dtype=torch.float64)
     c2[0, torch.arange(36), torch.arange(36) % 35] = 1e6
     p2 = HabitPrior.from_counts(c2, small_q.controls.double(), s2).log_table.exp()
     assert float((p2 / p2.amax(-1, keepdim=True)).min()) >= 1e-3 * (1 - 1e-9)
     if lam == 0.0:  # every context forecasts as the state-free prior counted on the same controls
-        free = HabitSettings("state_free", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12)
+        free = HabitConfig("state_free", speed_edges=(0.7,), pseudo_count=0.5, floor=1e-12)
         pf = HabitPrior.from_counts(counts[:, -1:], small_q.controls.double(), free)
         speeds = torch.tensor([0.2, 0.9, 1.5], dtype=torch.float64)
         prev = torch.tensor([[0.5, -1.0], [float("nan"), 0.0], [-1.2, 0.3]], dtype=torch.float64)
@@ -111,7 +111,7 @@ def test_persistence_mixes_each_row_with_the_marginal(small_q, lam):
 
 
 def test_table_checks(small_q):
-    s = HabitSettings("state_free")
+    s = HabitConfig("state_free")
     with pytest.raises(ValueError, match="must be"):
         HabitPrior(torch.zeros(1, 2, 35), small_q.controls, s)
     with pytest.raises(ValueError, match="normalized"):
@@ -154,7 +154,7 @@ def test_mixture_row_of_a_continuous_control(habit_policy):
 
 def test_uniform_prior_is_the_thesis_policy(small_q):
     base = BoltzmannPolicy(small_q)
-    uni = BoltzmannPolicy(small_q, habit=HabitPrior.uniform(small_q.controls, HabitSettings("markov")))
+    uni = BoltzmannPolicy(small_q, habit=HabitPrior.uniform(small_q.controls, HabitConfig("markov")))
     people = make_dataset(3, seed=5, policy=base, progress=False)
     s, c = people.states, people.controls
     g = people.goals[:, None, :].expand(3, 4, 3)
@@ -271,7 +271,7 @@ def test_pf_one_step_histogram_matches_bf(habit_policy):
 
 
 def test_simulate_follows_the_transitions(small_q):
-    s = HabitSettings("markov")
+    s = HabitConfig("markov")
     habit = HabitPrior.from_counts(_peaked_counts(35, s, seed=4), small_q.controls, s)
     pol = BoltzmannPolicy(small_q, habit=habit)
     B = 400

@@ -16,7 +16,7 @@ from navintent_torch.model.ttr_reference import (
     ray_ttr,
     reference_errors,
 )
-from navintent_torch.model.ttr_solver import TTRSettings
+from navintent_torch.model.ttr_solver import TTRConfig
 from navintent_torch.testing import assert_close
 from navintent_torch.utils.checkpoints import CheckpointError
 
@@ -321,7 +321,7 @@ class TestCheckpoint:
         t = load_or_build(SMALL_SETTINGS, progress=False)
         p = tmp_path / "t.pt"
         t.save(p)
-        other = TTRSettings(**{**SMALL_SETTINGS.to_dict(), "durations": (1, 2), "accels": tuple(SMALL_SETTINGS.accels)})
+        other = TTRConfig(**{**SMALL_SETTINGS.to_dict(), "durations": (1, 2), "accels": tuple(SMALL_SETTINGS.accels)})
         with pytest.raises(CheckpointError, match="other settings"):
             TTRTable.load(p, other)
 
@@ -354,7 +354,7 @@ class TestCheckpoint:
     def test_single_bit_flips_never_load_altered(self, tmp_path):
         """The checksum covers the whole file: a table with one bit flipped anywhere is refused or
         loads exactly the original settings, metadata and values."""
-        s = TTRSettings(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
+        s = TTRConfig(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
         t = TTRTable.build(s, progress=False)
         p = tmp_path / "t.pt"
         t.save(p)
@@ -388,7 +388,7 @@ class TestCheckpoint:
             TTRTable.load(p)
 
     def test_a_stale_cache_file_is_rebuilt_and_a_file_for_a_folder_refused(self, tmp_path, capsys):
-        s = TTRSettings(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
+        s = TTRConfig(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
         p = cache_path(s, tmp_path)
         TTRTable.build(s, progress=False).save(p)
         payload = torch.load(p, weights_only=True)
@@ -408,10 +408,10 @@ class TestCheckpoint:
         "values,settings,err,match",
         [
             (torch.zeros(0, 4), None, ValueError, r"shape \(0, 4\)"),
-            (torch.zeros(4, 2, 5, 5, dtype=torch.long), TTRSettings(n_xy=5, n_theta=4, n_v=2), TypeError, "floating"),
+            (torch.zeros(4, 2, 5, 5, dtype=torch.long), TTRConfig(n_xy=5, n_theta=4, n_v=2), TypeError, "floating"),
             ([[0.0]], None, TypeError, "floating-point tensor"),
-            (torch.full((4, 2, 5, 5), float("nan")), TTRSettings(n_xy=5, n_theta=4, n_v=2), ValueError, "NaN"),
-            (torch.zeros(4, 2, 5, 5), {"n_xy": 5}, TypeError, "TTRSettings"),
+            (torch.full((4, 2, 5, 5), float("nan")), TTRConfig(n_xy=5, n_theta=4, n_v=2), ValueError, "NaN"),
+            (torch.zeros(4, 2, 5, 5), {"n_xy": 5}, TypeError, "TTRConfig"),
         ],
     )
     def test_bad_tables_are_clear_errors(self, values, settings, err, match):
@@ -420,7 +420,7 @@ class TestCheckpoint:
 
     def test_cache_key_depends_on_settings(self, tmp_path):
         a = cache_path(SMALL_SETTINGS, tmp_path)
-        b = cache_path(TTRSettings(**{**SMALL_SETTINGS.to_dict(), "n_xy": 27, "durations": (1, 2, 4, 8)}), tmp_path)
+        b = cache_path(TTRConfig(**{**SMALL_SETTINGS.to_dict(), "n_xy": 27, "durations": (1, 2, 4, 8)}), tmp_path)
         assert a != b and a.parent == tmp_path
 
     def test_cache_key_carries_the_solver_fingerprint(self, tmp_path, monkeypatch, small_table):
@@ -491,7 +491,7 @@ class TestCheckpoint:
         assert fingerprint(grid=[("torch.sinh(self.warp * s)", "torch.sinh(-self.warp * s)")]) != base
 
     def test_rebuild_replaces_a_corrupt_cache(self, tmp_path):
-        s = TTRSettings(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
+        s = TTRConfig(n_xy=9, n_theta=8, n_v=4, theta_steps=1, durations=(1, 2), max_sweeps=30, tol=1e-2)
         p = cache_path(s, tmp_path)
         p.write_bytes(b"garbage")
         with pytest.raises(CheckpointError):
@@ -503,7 +503,7 @@ class TestCheckpoint:
 def test_solver_refines_toward_reference(reference):
     """A finer grid is closer to the grid-free values than a coarser one (the solver converges)."""
     coarse = TTRTable.build(
-        TTRSettings(n_xy=17, n_theta=12, n_v=6, theta_steps=1, max_sweeps=60, tol=1e-3), progress=False
+        TTRConfig(n_xy=17, n_theta=12, n_v=6, theta_steps=1, max_sweeps=60, tol=1e-3), progress=False
     ).double()
     fine = load_or_build(SMALL_SETTINGS, progress=False).double()
     assert reference_errors(fine, reference)["mae"] < reference_errors(coarse, reference)["mae"]

@@ -15,7 +15,7 @@ import torch
 from navintent_torch.kernels import ops as kernel_ops
 from navintent_torch.model.ttr import SMALL_SETTINGS, load_or_build
 from navintent_torch.model.ttr_reference import position_lower_bound, position_ray_ttr, position_reference_errors
-from navintent_torch.model.ttr_solver import TTRSettings
+from navintent_torch.model.ttr_solver import TTRConfig
 from navintent_torch.testing import assert_close
 
 
@@ -95,8 +95,8 @@ def test_fused_lookup_matches_grid_sample(position_table):
 
 
 def test_settings_keys():
-    assert TTRSettings(target="position").key() != TTRSettings().key()
-    assert "target" not in TTRSettings().to_dict()  # the thesis's tables keep their keys
-    assert TTRSettings.from_dict(TTRSettings(target="position").to_dict()).target == "position"
+    assert TTRConfig(target="position").key() != TTRConfig().key()
+    assert "target" not in TTRConfig().to_dict()  # the thesis's tables keep their keys
+    assert TTRConfig.from_dict(TTRConfig(target="position").to_dict()).target == "position"
     with pytest.raises(ValueError, match="target"):
-        TTRSettings(target="ring")
+        TTRConfig(target="ring")

@@ -26,7 +26,7 @@ from navintent_torch.offline.calibration import (
     randomized_ranks,
     simulation_based_calibration,
 )
-from navintent_torch.offline.check import PosteriorCheckSettings, posterior_check_command
+from navintent_torch.offline.check import PosteriorCheckConfig, posterior_check_command
 from navintent_torch.offline.exact import (
     agreement_check,
     direct_log_evidence,
@@ -463,7 +463,7 @@ def test_bad_input_is_named(policy64, grid, data):
 
 
 # -- the command --------------------------------------------------------------------------
-TINY = PosteriorCheckSettings(
+TINY = PosteriorCheckConfig(
     n_sbc=12,
     sbc_steps=6,
     sbc_draws=9,

@@ -21,10 +21,11 @@ import pytest
 import torch
 
 from navintent_torch import Belief, HumanModel, OnlineConfig, OnlinePredictor, TrajectoryRNG, run_filter
-from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
+from navintent_torch.data.smoothing import TrackConfig, tracks_from_samples
 from navintent_torch.inference.human_model import ForecastConfig
 from navintent_torch.inference.proposals import ProposalConfig
-from navintent_torch.online import FORECAST_COUNTER_STRIDE, forecast_seed, person_seed, synthetic_crowd
+from navintent_torch.inference.rng import FORECAST_COUNTER_STRIDE, forecast_seed, person_seed
+from navintent_torch.online import synthetic_crowd
 from navintent_torch.utils.paths import default_data_dir
 
 
@@ -242,7 +243,7 @@ def test_streaming_equals_batch_on_synthetic_samples(small_table, extended):
             name=extended,
         )
     people = _samples()
-    settings = TrackSettings(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
+    settings = TrackConfig(h=0.4, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     seg = np.concatenate([np.full(t.size, i) for i, (_, t, _) in enumerate(people)])
     tracks, _ = tracks_from_samples(
         torch.from_numpy(seg),
@@ -633,7 +634,7 @@ def test_the_bank_window_is_the_loaders_measured_through_ghosts_and_jumps(model_
     xy = np.stack([0.9 * t, 0.2 * np.sin(t)], -1) + rng.normal(0, 0.02, (t.size, 2))
     xy[20] += np.array([3.0, -2.0])  # a ghost
     xy[50:] += np.array([4.0, 0.0])  # a real jump
-    settings = TrackSettings(h=0.2, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
+    settings = TrackConfig(h=0.2, accel_std=1.0, meas_std=0.05, speed_threshold=0.15, causal=True)
     (tr,), stats = tracks_from_samples(
         torch.zeros(t.size, dtype=torch.int64), torch.from_numpy(t), torch.from_numpy(xy), ["1"], settings, "test"
     )

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from navintent_torch.data.smoothing import TrackSettings, tracks_from_samples
-from navintent_torch.online.tracker import SAME_TIME, StreamingTracker, TrackerSettings
+from navintent_torch.data.smoothing import TrackConfig, tracks_from_samples
+from navintent_torch.online.tracker import SAME_TIME, StreamingTracker, TrackerConfig
 
 
 def _people(seed=0):
@@ -43,7 +43,7 @@ def _people(seed=0):
     return out
 
 
-def _batch_tracks(people, settings: TrackSettings):
+def _batch_tracks(people, settings: TrackConfig):
     seg = np.concatenate([np.full(t.size, i) for i, (t, _) in enumerate(people)])
     times = np.concatenate([t for t, _ in people])
     xy = np.concatenate([p for _, p in people])
@@ -58,7 +58,7 @@ def _batch_tracks(people, settings: TrackSettings):
     return tracks
 
 
-def _stream(people, settings: TrackerSettings, meas_std: float):
+def _stream(people, settings: TrackerConfig, meas_std: float):
     """Drive one StreamingTracker over every person at once: each person's grid t0 + k h; events
     in time order, a grid time after a sample within 1 us of it."""
     tr = StreamingTracker(settings, capacity=len(people))
@@ -96,10 +96,10 @@ def _stream(people, settings: TrackerSettings, meas_std: float):
 
 def test_streaming_front_end_is_the_loaders_causal_path():
     people = _people()
-    ts = TrackSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
+    ts = TrackConfig(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
     tracks = _batch_tracks(people, ts)
     states, controls, hstd = _stream(
-        people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
+        people, TrackerConfig(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
     )
     clipped = 0
     for i, track in enumerate(tracks):
@@ -122,10 +122,10 @@ def test_ghost_detections_are_gated_as_the_loaders_gate_them():
     xy[9] += np.array([3.0, -1.0])  # one ghost
     xy[17:] += np.array([4.0, 0.0])  # the person really is elsewhere from here on
     people[2] = (t, xy)
-    ts = TrackSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
+    ts = TrackConfig(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, causal=True)
     tracks = _batch_tracks(people, ts)
     states, controls, hstd = _stream(
-        people, TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
+        people, TrackerConfig(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15), 0.05
     )
     for i, track in enumerate(tracks):
         torch.testing.assert_close(torch.stack(states[i]), track.states, atol=1e-12, rtol=0)
@@ -133,7 +133,7 @@ def test_ghost_detections_are_gated_as_the_loaders_gate_them():
     # the ghost did not pull the estimate (the loaders' gate at work), the jump was followed
     assert float((tracks[2].states[9, :2] - torch.as_tensor(people[2][1][9])).norm()) > 2.0
     assert float((tracks[2].states[-1, :2] - torch.as_tensor(people[2][1][-1])).norm()) < 0.3
-    nogate = TrackerSettings(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, gate_quantile=None)
+    nogate = TrackerConfig(h=0.2, accel_std=0.5, meas_std=0.05, speed_threshold=0.15, gate_quantile=None)
     plain, _, _ = _stream(people, nogate, 0.05)
     assert float((plain[2][9][:2] - tracks[2].states[9, :2]).norm()) > 0.5  # without the gate it differs
 
@@ -141,7 +141,7 @@ def test_ghost_detections_are_gated_as_the_loaders_gate_them():
 def test_detected_heading_stands_in_while_standing():
     """A standing person's held heading follows a detected heading (with its std); a walking
     person's heading comes from the velocity whatever is detected."""
-    s = TrackerSettings(h=0.2, detected_heading_std=0.25)
+    s = TrackerConfig(h=0.2, detected_heading_std=0.25)
     tr = StreamingTracker(s, capacity=2)
     var = torch.full((2,), 0.05, dtype=torch.float64)
     xy = torch.tensor([[0.0, 0.0], [5.0, 0.0]], dtype=torch.float64)
@@ -175,7 +175,7 @@ def test_detected_heading_stands_in_while_standing():
 
 
 def test_tracker_state_dict_round_trip():
-    s = TrackerSettings()
+    s = TrackerConfig()
     tr = StreamingTracker(s, capacity=3)
     tr.start(
         torch.tensor([1]),

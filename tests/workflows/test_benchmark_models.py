@@ -55,12 +55,12 @@ def test_every_pf_variant_has_its_model(small_table):
     from navintent_torch.evaluation.benchmark.runner import PF_VARIANTS
     from navintent_torch.inference.filter import FilterConfig
     from navintent_torch.inference.human_model import ForecastConfig, HumanModel
-    from navintent_torch.model.habit import HabitPrior, HabitSettings
+    from navintent_torch.model.habit import HabitConfig, HabitPrior
     from navintent_torch.model.policy import BoltzmannPolicy
 
     thesis = scene_model("thesis", table=small_table, h=0.4)
     q = thesis.policy.q
-    hs = HabitSettings("markov", persistence=0.5)
+    hs = HabitConfig("markov", persistence=0.5)
     counts = torch.rand(1, 36, 35, generator=torch.Generator().manual_seed(0), dtype=torch.float64) * 5
     habit = HabitPrior.from_counts(counts, q.controls.double(), hs)
     habit = HabitPrior(habit.chain_log_table.to(q.controls), q.controls, hs)

@@ -14,7 +14,7 @@ are in :mod:`navintent_torch.evaluation.sample_metrics`.
 """
 
 from .protocol import SCENES, TRAINING_ONLY, BenchmarkProtocol, Windows, make_windows, plan_scenes
-from .runner import METHODS, BenchmarkSettings, SceneContext, fit_cv_spread, score_chunk
+from .runner import METHODS, BenchmarkConfig, SceneContext, fit_cv_spread, score_chunk
 
 __all__ = [
     "SCENES",
@@ -24,7 +24,7 @@ __all__ = [
     "make_windows",
     "plan_scenes",
     "METHODS",
-    "BenchmarkSettings",
+    "BenchmarkConfig",
     "SceneContext",
     "fit_cv_spread",
     "score_chunk",

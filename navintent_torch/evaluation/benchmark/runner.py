@@ -56,7 +56,7 @@ import torch
 
 from ...baselines.cv import CVBaseline
 from ...data.eth_ucy import ETH_UCY_DEFAULTS
-from ...data.smoothing import TrackSettings, tracks_from_samples
+from ...data.smoothing import TrackConfig, tracks_from_samples
 from ...inference.noise_bank import noise_bank_posterior
 from ...inference.predictions import geometric_median
 from ...inference.rng import TrajectoryRNG
@@ -67,7 +67,7 @@ __all__ = [
     "METHODS",
     "PF_VARIANTS",
     "is_pf",
-    "BenchmarkSettings",
+    "BenchmarkConfig",
     "SceneContext",
     "score_chunk",
     "fit_cv_spread",
@@ -120,7 +120,7 @@ SCORE_KEYS = ("ade", "fde", "ade_best", "fde_best", "kde_nll", "coverage90")
 
 
 @dataclass(frozen=True)
-class BenchmarkSettings:
+class BenchmarkConfig:
     """Sample counts and scoring settings.
 
     Attributes:
@@ -173,7 +173,7 @@ class SceneContext:
     Attributes:
         scene: the scene's name.
         protocol: the :class:`~.protocol.BenchmarkProtocol`.
-        settings: the :class:`BenchmarkSettings`.
+        settings: the :class:`BenchmarkConfig`.
         methods: the methods to score (a subset of :data:`METHODS`).
         cv: the fitted CV spread (a :class:`~navintent_torch.baselines.cv.CVBaseline` whose
             per-horizon variances are used), needed for ``cv``.
@@ -184,7 +184,7 @@ class SceneContext:
 
     scene: str
     protocol: BenchmarkProtocol
-    settings: BenchmarkSettings
+    settings: BenchmarkConfig
     methods: tuple
     cv: CVBaseline | None = None
     model: object | None = None
@@ -334,7 +334,7 @@ def cv_forecast(
 
 # -- particle forecast --------------------------------------------------------------------------
 
-_FRONT_END = TrackSettings(
+_FRONT_END = TrackConfig(
     h=ETH_UCY_DEFAULTS["h"],
     accel_std=ETH_UCY_DEFAULTS["accel_std"],
     meas_std=ETH_UCY_DEFAULTS["meas_std"],
@@ -402,7 +402,7 @@ def pf_forecast(
     seeds: torch.Tensor,
     model,
     protocol: BenchmarkProtocol,
-    settings: BenchmarkSettings,
+    settings: BenchmarkConfig,
     timings: dict | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The human model's particle forecast of each window.
@@ -456,7 +456,7 @@ def pf_forecast(
 # -- a chunk ----------------------------------------------------------------------------------
 
 
-def _scores(point, samples, truth, seeds, settings: BenchmarkSettings) -> dict:
+def _scores(point, samples, truth, seeds, settings: BenchmarkConfig) -> dict:
     err = torch.linalg.vector_norm(point.double() - truth, dim=-1)  # (C, K)
     ade_b, fde_b = best_of_n(samples, truth, settings.best_of)
     nll, singular, nll_steps = kde_nll(samples, truth, settings.log_pdf_floor, per_step=True)
@@ -520,7 +520,7 @@ def score_chunk(xy: torch.Tensor, seeds: torch.Tensor, context: SceneContext) ->
     return {"n": int(xy.shape[0]), "methods": out, "seconds": seconds, "cpu_seconds": time.process_time() - cpu0}
 
 
-def settings_dict(settings: BenchmarkSettings) -> dict:
+def settings_dict(settings: BenchmarkConfig) -> dict:
     """The settings as a JSON-serialisable dict."""
     return asdict(settings)
 

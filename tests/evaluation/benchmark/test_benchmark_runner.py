@@ -13,7 +13,7 @@ from navintent_torch.data import load_eth_ucy
 from navintent_torch.evaluation.benchmark.protocol import BenchmarkProtocol, Windows
 from navintent_torch.evaluation.benchmark.report import PUBLISHED
 from navintent_torch.evaluation.benchmark.runner import (
-    BenchmarkSettings,
+    BenchmarkConfig,
     SceneContext,
     cv_forecast,
     fit_cv_spread,
@@ -146,7 +146,7 @@ def test_chunk_scores_do_not_depend_on_the_chunk(small_table):
     model = HumanModel.thesis(small_table, h=0.4)
     xy = _walks(6)
     train = _windows(_walks(40, seed=2))
-    st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
+    st = BenchmarkConfig(n_samples=64, best_of=20, coverage_draws=16)
     ctx = SceneContext(
         "t",
         P,
@@ -175,7 +175,7 @@ def test_chunk_scores_do_not_depend_on_the_chunk(small_table):
 
 
 def test_context_checks(small_table):
-    st = BenchmarkSettings(n_samples=32, best_of=20, coverage_draws=8)
+    st = BenchmarkConfig(n_samples=32, best_of=20, coverage_draws=8)
     with pytest.raises(ValueError, match="step"):
         SceneContext("t", P, st, ("pf",), None, HumanModel.thesis(small_table, h=0.2))
     with pytest.raises(ValueError, match="unknown"):
@@ -183,12 +183,12 @@ def test_context_checks(small_table):
     with pytest.raises(ValueError, match="cv-bank"):
         SceneContext("t", P, st, ("cv-bank",), fit_cv_spread(_windows(_walks(10)), P))
     with pytest.raises(ValueError, match="best_of"):
-        BenchmarkSettings(n_samples=10, best_of=20)
+        BenchmarkConfig(n_samples=10, best_of=20)
 
 
 @needs_data
 def test_cv_row_matches_the_published_constant_velocity_figures():
-    st = BenchmarkSettings(n_samples=20, best_of=20, coverage_draws=8, chunk_size=2048)
+    st = BenchmarkConfig(n_samples=20, best_of=20, coverage_draws=8, chunk_size=2048)
     res = run_benchmark(DATA, None, ["eth", "hotel", "zara1"], ["cv"], settings=st, progress=False)
     for scene in ("eth", "hotel", "zara1"):
         ours, pub = res["scenes"][scene]["methods"]["cv"], PUBLISHED["cv_linear"]["scenes"][scene]
@@ -208,7 +208,7 @@ def test_median_point_forecast_is_the_samples_geometric_median(small_table):
     med_m = HumanModel(mean_m.policy, mean_m.config, replace(mean_m.forecast, point="median"), name="median")
     xy = _walks(5)
     seeds = torch.arange(5) + 7
-    st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
+    st = BenchmarkConfig(n_samples=64, best_of=20, coverage_draws=16)
     p_mean, s_mean = pf_forecast(xy[:, :8], seeds, mean_m, P, st)
     p_med, s_med = pf_forecast(xy[:, :8], seeds, med_m, P, st)
     assert torch.equal(s_mean, s_med) and torch.equal(p_mean, s_mean.mean(1))
@@ -253,7 +253,7 @@ def test_pf_forecast_returns_its_samples_shuffled(small_table, monkeypatch):
 
     model = HumanModel.thesis(small_table, h=0.4)
     xy, seeds = _walks(3), torch.arange(3) + 11
-    st = BenchmarkSettings(n_samples=64, best_of=20, coverage_draws=16)
+    st = BenchmarkConfig(n_samples=64, best_of=20, coverage_draws=16)
     shuffle = runner.shuffle_samples
     _, shuffled = runner.pf_forecast(xy[:, :8], seeds, model, P, st)
     monkeypatch.setattr(runner, "shuffle_samples", lambda s, _seeds: s)

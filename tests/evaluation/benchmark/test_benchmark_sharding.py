@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from navintent_torch.evaluation.benchmark import BenchmarkSettings
+from navintent_torch.evaluation.benchmark import BenchmarkConfig
 from navintent_torch.evaluation.benchmark.runner import score_chunk
 from navintent_torch.evaluation.benchmark.sharding import DaskUnavailable
 from navintent_torch.testing import DieOnce
@@ -39,7 +39,7 @@ def _scene_dir(tmp_path):
 
 def _run(data, table, **kw):
     chunk = kw.pop("chunk_size", 8)
-    st = BenchmarkSettings(n_samples=48, best_of=20, coverage_draws=12, chunk_size=chunk)
+    st = BenchmarkConfig(n_samples=48, best_of=20, coverage_draws=12, chunk_size=chunk)
     return run_benchmark(data, None, ["hotel"], ["pf", "cv"], "thesis", settings=st, progress=False, table=table, **kw)
 
 

@@ -1,4 +1,4 @@
-"""Performance benchmark: ``navintent bench --out FILE.json``.
+"""Performance benchmark: ``navintent perf --out FILE.json``.
 
 Measures, in one run on the machine at hand (wall-clock ``time.perf_counter``,
 after warm-up calls, medians of repeated calls), on synthetic people walking to
@@ -65,7 +65,7 @@ from pathlib import Path
 
 import torch
 
-from .settings import FULL, QUICK, TARGETS, BenchSettings
+from .settings import FULL, QUICK, TARGETS, PerfConfig
 from .workload import (
     _bf_case,
     _latency_case,
@@ -85,7 +85,7 @@ from .workload import (
     _Workload,
 )
 
-__all__ = ["run_bench"]
+__all__ = ["run_perf"]
 
 
 # -- the plot ----------------------------------------------------------------------------
@@ -137,7 +137,7 @@ def _plot(result: dict, path: Path) -> Path:
         ax.legend(fontsize=8)
     model = result["settings"].get("model") or {}
     fig.suptitle(
-        f"navintent bench, model {model.get('name', 'thesis')}: {result['machine']['cpu_model']}, "
+        f"navintent perf, model {model.get('name', 'thesis')}: {result['machine']['cpu_model']}, "
         f"{result['machine']['threads']} thread(s), torch {result['machine']['torch']}",
         fontsize=9,
     )
@@ -165,14 +165,14 @@ def _targets(result: dict) -> dict:
     return out
 
 
-def run_bench(
+def run_perf(
     out_path,
     quick: bool = False,
     table=None,
     progress: bool = True,
     preset: str | None = None,
     threads: int | None = None,
-    settings: BenchSettings | None = None,
+    settings: PerfConfig | None = None,
     force: bool = False,
     model=None,
 ) -> dict:
@@ -252,7 +252,7 @@ def run_bench(
 
 
 def _bench_model(model, progress: bool):
-    """``(HumanModel or None, record)`` for :func:`run_bench`'s ``model``."""
+    """``(HumanModel or None, record)`` for :func:`run_perf`'s ``model``."""
     if model is None or (isinstance(model, str) and model == "thesis"):
         return None, {"spec": "thesis", "name": "thesis", "habit": None}
     from ..inference.human_model import HumanModel
@@ -281,7 +281,7 @@ def _bench_model(model, progress: bool):
     }
 
 
-def _run(out_path: Path, table, s: BenchSettings, progress: bool, progress_bar, model=None) -> dict:
+def _run(out_path: Path, table, s: PerfConfig, progress: bool, progress_bar, model=None) -> dict:
     threads = torch.get_num_threads()
     result = {"machine": _machine(threads), "settings": asdict(s)}
     stages = (
@@ -299,7 +299,7 @@ def _run(out_path: Path, table, s: BenchSettings, progress: bool, progress_bar, 
             "online memory",
         ]
     )
-    bar = progress_bar(total=len(stages), desc="bench", disable=not progress)
+    bar = progress_bar(total=len(stages), desc="perf", disable=not progress)
 
     def stage(name):
         bar.set_postfix_str(name)

@@ -1,4 +1,4 @@
-"""Sizes of the benchmark runs (:class:`BenchSettings`, :data:`FULL`, :data:`QUICK`) and the
+"""Sizes of the benchmark runs (:class:`PerfConfig`, :data:`FULL`, :data:`QUICK`) and the
 performance targets (:data:`TARGETS`).
 """
 
@@ -6,11 +6,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["BenchSettings", "FULL", "QUICK", "TARGETS"]
+__all__ = ["PerfConfig", "FULL", "QUICK", "TARGETS"]
 
 
 @dataclass(frozen=True)
-class BenchSettings:
+class PerfConfig:
     """Sizes of a benchmark run.
 
     Attributes:
@@ -107,10 +107,10 @@ class BenchSettings:
             raise ValueError(f"lookup_batch {self.lookup_batch} must be one of batch_sizes {self.batch_sizes}")
 
 
-FULL = BenchSettings()
+FULL = PerfConfig()
 """The sizes of issue 7."""
 
-QUICK = BenchSettings(
+QUICK = PerfConfig(
     batch_sizes=(1, 8),
     n_goals=10,
     reference_trajectories=4,

@@ -1,4 +1,4 @@
-"""The performance benchmark (``navintent bench``) and the fast paths it measures.
+"""The performance benchmark (``navintent perf``) and the fast paths it measures.
 
 The benchmark itself is not timed here: one ``--quick`` run (tiny sizes, small
 table) checks that the JSON holds every figure of issue 7 and that the
@@ -17,28 +17,28 @@ import numpy as np
 import pytest
 import torch
 
-from navintent_torch import bench
-from navintent_torch.bench.workload import _percentile
-from navintent_torch.cli.bench import _cmd_bench, main_from_args
+from navintent_torch import perf
+from navintent_torch.cli.perf import _cmd_perf, main_from_args
 from navintent_torch.model.dynamics import default_controls, step
 from navintent_torch.model.policy import BoltzmannPolicy
 from navintent_torch.model.value import QFunction, discounted_cost, to_goal_frame
+from navintent_torch.perf.workload import _percentile
 from navintent_torch.testing import assert_close
 
 
-def _cli_has_bench() -> bool:
+def _cli_has_perf() -> bool:
     from navintent_torch import cli
 
     sub = next(a for a in cli.build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
-    return "bench" in sub.choices
+    return "perf" in sub.choices
 
 
 @pytest.fixture(scope="module")
 def quick_run(tmp_path_factory, small_table):
-    """One ``navintent bench --quick`` run: through the CLI when ``bench`` is registered there."""
+    """One ``navintent perf --quick`` run: through the CLI when ``perf`` is registered there."""
     out = tmp_path_factory.mktemp("bench") / "bench.json"
-    argv = ["bench", "--quick", "--quiet", "--threads", "1", "--out", str(out)]
-    if _cli_has_bench():
+    argv = ["perf", "--quick", "--quiet", "--threads", "1", "--out", str(out)]
+    if _cli_has_perf():
         from navintent_torch.cli import main
 
         code = main(argv)
@@ -51,7 +51,7 @@ def quick_run(tmp_path_factory, small_table):
 # -- the JSON -------------------------------------------------------------------------
 def test_update_figures_for_every_batch_size(quick_run):
     _, r = quick_run
-    assert set(r["update"]) == {str(b) for b in bench.QUICK.batch_sizes}
+    assert set(r["update"]) == {str(b) for b in perf.QUICK.batch_sizes}
     for B, f in r["update"].items():
         for key in ("batched_steps_per_s", "reference_steps_per_s", "speedup"):
             assert math.isfinite(f[key]) and f[key] > 0, (B, key)
@@ -59,12 +59,12 @@ def test_update_figures_for_every_batch_size(quick_run):
         # throughput is B over the median step time
         n = f["reference_trajectories_timed"]
         ratios = [(int(B) / b) / (n / r) for b, r in zip(f["batched_step_ms_each"], f["reference_loop_ms_each"])]
-        assert len(ratios) == bench.QUICK.repeats
+        assert len(ratios) == perf.QUICK.repeats
         assert f["speedup"] == pytest.approx(float(np.median(ratios)), rel=1e-9)
         assert f["batched_step_ms"] == pytest.approx(float(np.median(f["batched_step_ms_each"])), rel=1e-9)
         assert f["batched_steps_per_s"] == pytest.approx(int(B) / (1e-3 * f["batched_step_ms"]), rel=1e-9)
-        assert f["reference_trajectories_timed"] == min(int(B), bench.QUICK.reference_trajectories)
-        assert f["lookups_per_update"] == int(B) * bench.QUICK.n_goals * 35
+        assert f["reference_trajectories_timed"] == min(int(B), perf.QUICK.reference_trajectories)
+        assert f["lookups_per_update"] == int(B) * perf.QUICK.n_goals * 35
 
 
 def test_reference_path_does_the_same_work(quick_run):
@@ -78,8 +78,8 @@ def test_latency_bf_memory_and_lookup_figures(quick_run):
     _, r = quick_run
     lat = r["latency_ms"]
     assert 0 < lat["min"] <= lat["median"] <= lat["p95"] <= lat["max"]
-    assert lat["calls"] == bench.QUICK.latency_repeats
-    assert lat["horizon_steps"] == 15 and lat["particles"] == bench.QUICK.latency_particles
+    assert lat["calls"] == perf.QUICK.latency_repeats
+    assert lat["horizon_steps"] == 15 and lat["particles"] == perf.QUICK.latency_particles
     core = r["latency_per_core_ms"]
     assert 0 < core["min"] <= core["median"] <= core["p95"] <= core["max"] and core["threads"] == 1
     assert r["targets"]["latency_median_ms"]["value"] == core["median"]
@@ -87,16 +87,16 @@ def test_latency_bf_memory_and_lookup_figures(quick_run):
     assert rt["one_at_a_time"] == pytest.approx(0.2 / (1e-3 * lat["median"]), rel=1e-9)
     assert rt["per_core_one_at_a_time"] == pytest.approx(0.2 / (1e-3 * core["median"]), rel=1e-9)
     together = r["latency_people_ms"]
-    assert set(together) == {str(p) for p in bench.QUICK.latency_people if p > 1}
+    assert set(together) == {str(p) for p in perf.QUICK.latency_people if p > 1}
     for P, v in together.items():
         assert rt[f"batched_{P}"] == pytest.approx(int(P) * 0.2 / (1e-3 * v["median"]), rel=1e-9)
     assert rt["per_process"] == max(v for k, v in rt.items() if k == "one_at_a_time" or k.startswith("batched_"))
     assert set(r["bf_ms"]) == {"1", "2", "3"} and all(v > 0 for v in r["bf_ms"].values())
-    assert r["peak_memory_batch"] == bench.QUICK.memory_batch
+    assert r["peak_memory_batch"] == perf.QUICK.memory_batch
     # the child's peak covers its own memory before the updates, and torch alone takes tens of MB
     assert r["peak_memory_mb"] >= r["memory"]["before_updates_mb"] > 20
     lk = r["lookup"]
-    assert lk["lookups"] == bench.QUICK.lookup_batch * bench.QUICK.n_goals * 35
+    assert lk["lookups"] == perf.QUICK.lookup_batch * perf.QUICK.n_goals * 35
     per_step = [a / u for a, u in zip(lk["alone_ms_each"], lk["update_ms_each"])]
     assert r["lookup_ratio"] == pytest.approx(float(np.median(per_step)), rel=1e-9)
     assert lk["alone_per_s"] == pytest.approx(lk["lookups"] / (1e-3 * float(np.median(lk["alone_ms_each"]))), rel=1e-9)
@@ -112,18 +112,18 @@ def test_machine_scaling_targets_and_plot(quick_run):
     assert m["torch"] == torch.__version__ and m["threads"] == 1
     assert "loadavg_start" in m and "loadavg_end" in m
     sc = r["scaling"]
-    assert sc["batch"]["values"] == list(bench.QUICK.batch_sizes)
-    assert sc["goals"]["values"] == list(bench.QUICK.scaling_goals)
-    assert sc["particles"]["values"] == list(bench.QUICK.scaling_particles)
+    assert sc["batch"]["values"] == list(perf.QUICK.batch_sizes)
+    assert sc["goals"]["values"] == list(perf.QUICK.scaling_goals)
+    assert sc["particles"]["values"] == list(perf.QUICK.scaling_particles)
     for part in sc.values():
         assert len(part["ms"]) == len(part["values"]) and all(v > 0 for v in part["ms"])
-    assert set(r["targets"]) == set(bench.TARGETS)
+    assert set(r["targets"]) == set(perf.TARGETS)
     assert r["targets"]["speedup_at_1024"]["met"] is None  # no B = 1024 in a quick run
     assert r["targets"]["lookup_ratio"]["met"] == (r["lookup_ratio"] >= 0.5)
     png = out.with_name(r["plot"])
     assert png.exists() and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert r["profile_top_ops"]["ops"] and r["settings"]["quick"] is True
-    text = bench.summary(r)
+    text = perf.summary(r)
     assert f"{r['lookup_ratio']:.2f}" in text
 
 
@@ -132,7 +132,7 @@ def test_online_figures(quick_run):
     with the reference beside it, and memory sampled over the stream."""
     _, r = quick_run
     on = r["online"]
-    q = bench.QUICK
+    q = perf.QUICK
     assert on["people"] == q.online_people and on["particles"] == q.online_particles
     assert on["horizons_s"][-1] == pytest.approx(q.horizon_s)
     assert "1" in on["latency"] and ("2" in on["latency"]) == (r["machine"]["cores_available"] >= 2)
@@ -149,16 +149,16 @@ def test_online_figures(quick_run):
     assert all(x["capacity"] >= x["present"] for x in mem["samples"])
     assert mem["rss_growth_mb"] == pytest.approx(mem["samples"][-1]["rss_mb"] - mem["rss_base_mb"])
     assert r["targets"]["online_median_ms"]["met"] is None  # not 50 people in a quick run
-    assert "Streaming predictor" in bench.summary(r)
+    assert "Streaming predictor" in perf.summary(r)
 
 
 def test_cli_registration():
-    if not _cli_has_bench():
-        pytest.skip("bench is not registered in navintent_torch.cli yet")
+    if not _cli_has_perf():
+        pytest.skip("perf is not registered in navintent_torch.cli yet")
     from navintent_torch.cli import build_parser
 
-    args = build_parser().parse_args(["bench", "--quick", "--out", "x.json"])
-    assert args.func is _cmd_bench and args.quick
+    args = build_parser().parse_args(["perf", "--quick", "--out", "x.json"])
+    assert args.func is _cmd_perf and args.quick
 
 
 # -- helpers and bad input --------------------------------------------------------------
@@ -181,16 +181,16 @@ def test_percentile_matches_numpy(q):
 )
 def test_bad_settings(kw, match):
     with pytest.raises(ValueError, match=match):
-        bench.BenchSettings(**kw)
+        perf.PerfConfig(**kw)
 
 
 def test_bad_output_preset_threads(tmp_path):
     with pytest.raises(ValueError, match="json"):
-        bench.run_bench(tmp_path / "out.txt", quick=True)
+        perf.run_perf(tmp_path / "out.txt", quick=True)
     with pytest.raises(ValueError, match="preset"):
-        bench.run_bench(tmp_path / "out.json", quick=True, preset="huge")
+        perf.run_perf(tmp_path / "out.json", quick=True, preset="huge")
     with pytest.raises(ValueError, match="threads"):
-        bench.run_bench(tmp_path / "out.json", quick=True, threads=0)
+        perf.run_perf(tmp_path / "out.json", quick=True, threads=0)
 
 
 # -- the fast paths compute the plain numbers ----------------------------------------------
@@ -332,16 +332,16 @@ def test_a_fitted_model_is_what_the_bench_runs(tmp_path, small_table):
     from navintent_torch import FilterConfig, ForecastConfig, HumanModel
     from navintent_torch.data.synthetic import make_dataset
     from navintent_torch.learn.habit import fit_habit
-    from navintent_torch.model.habit import HabitSettings
+    from navintent_torch.model.habit import HabitConfig
 
     pol = BoltzmannPolicy(QFunction(small_table))
     people = make_dataset(6, seed=2, policy=pol, progress=False)
-    hs = HabitSettings(kind="markov", pseudo_count=1.0)
+    hs = HabitConfig(kind="markov", pseudo_count=1.0)
     hp = fit_habit(people.states, people.controls, None, pol.controls, hs)
     model = HumanModel(BoltzmannPolicy(pol.q, habit=hp), FilterConfig(betas=(0.0, 1.0)), ForecastConfig(), name="fit")
-    res = bench.run_bench(tmp_path / "b.json", quick=True, progress=False, threads=1, model=model)
+    res = perf.run_perf(tmp_path / "b.json", quick=True, progress=False, threads=1, model=model)
     rec = res["settings"]["model"]
     assert rec["name"] == "fit" and rec["habit"] == "markov" and rec["betas"] == [0.0, 1.0]
     assert res["memory"]["peak_memory_mb"] > 0 and res["online"]
     with pytest.raises(FileNotFoundError, match="no such file"):
-        bench.run_bench(tmp_path / "c.json", quick=True, progress=False, model=str(tmp_path / "none.pt"))
+        perf.run_perf(tmp_path / "c.json", quick=True, progress=False, model=str(tmp_path / "none.pt"))

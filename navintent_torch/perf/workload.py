@@ -1,6 +1,6 @@
 """The benchmark's workload (synthetic people walking to goals) and its timed cases: filter updates
 against the B = 1 reference loop, latency, BF, look-ups alone, a profile and peak memory (in a
-child process: ``python -m navintent_torch.bench.workload --_memory-child SPEC``).
+child process: ``python -m navintent_torch.perf.workload --_memory-child SPEC``).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from .settings import BenchSettings
+from .settings import PerfConfig
 
 
 # -- timing helpers ----------------------------------------------------------------
@@ -84,7 +84,7 @@ def _machine(threads: int) -> dict:
 class _Workload:
     """The table, policy and synthetic trajectories shared by every measurement."""
 
-    def __init__(self, table, settings: BenchSettings, progress: bool, model=None):
+    def __init__(self, table, settings: PerfConfig, progress: bool, model=None):
         from ..data.synthetic import make_dataset
         from ..inference.filter import FilterConfig
         from ..model.policy import BoltzmannPolicy
@@ -347,7 +347,7 @@ def _online_model(w: _Workload):
         w.policy,
         replace(w.filter_config, n_goals=s.n_goals),
         ForecastConfig(n_particles=s.online_particles),
-        name="bench",
+        name="perf",
     )
 
 
@@ -362,9 +362,9 @@ def _online_latency(w: _Workload, threads: int) -> dict:
     :class:`~navintent_torch.online.OnlinePredictor` with ``online_people`` people in view, at
     ``threads`` torch threads; beside each frame, the reference: the same model work done directly
     (one ``HumanModel.update`` and one ``HumanModel.predict`` on exactly the people present)."""
+    from ..inference.rng import SlotRNG
     from ..online.crowd import synthetic_crowd
     from ..online.predictor import OnlineConfig, OnlinePredictor
-    from ..online.rng import SlotRNG
 
     s = w.settings
     P = s.online_people
@@ -494,7 +494,7 @@ def _memory_child(spec_path: str) -> dict:
     """Run only the updates of the memory case described in ``spec_path`` (see :func:`_memory_case`)."""
     from ..inference.filter import FilterConfig, IntentFilter
     from ..inference.rng import TrajectoryRNG
-    from ..model.habit import HabitPrior, HabitSettings
+    from ..model.habit import HabitConfig, HabitPrior
     from ..model.policy import BoltzmannPolicy
     from ..model.ttr import TTRTable
     from ..model.value import QFunction
@@ -509,7 +509,7 @@ def _memory_child(spec_path: str) -> dict:
         habit = HabitPrior(
             hb["log_table"],
             hb["controls"],
-            HabitSettings(
+            HabitConfig(
                 kind=hb["kind"],
                 speed_edges=tuple(hb["speed_edges"]),
                 pseudo_count=float(hb["pseudo_count"]),
@@ -567,7 +567,7 @@ def _memory_case(w: _Workload, B: int, threads: int) -> dict:
         spec_path = Path(tmp) / "spec.pt"
         torch.save(spec, spec_path)
         proc = subprocess.run(
-            [sys.executable, "-m", "navintent_torch.bench.workload", "--_memory-child", str(spec_path)],
+            [sys.executable, "-m", "navintent_torch.perf.workload", "--_memory-child", str(spec_path)],
             capture_output=True,
             text=True,
             cwd=str(Path(__file__).resolve().parents[2]),
@@ -588,4 +588,4 @@ if __name__ == "__main__":  # the peak-memory child process of _memory_case
     if len(sys.argv) == 3 and sys.argv[1] == "--_memory-child":
         print("RESULT " + json.dumps(_memory_child(sys.argv[2])))
         sys.exit(0)
-    sys.exit("usage: python -m navintent_torch.bench.workload --_memory-child SPEC")
+    sys.exit("usage: python -m navintent_torch.perf.workload --_memory-child SPEC")

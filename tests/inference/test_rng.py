@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from navintent_torch.inference.rng import TrajectoryRNG
-from navintent_torch.online.rng import SlotRNG, forecast_seed, person_seed
+from navintent_torch.inference.rng import SlotRNG, TrajectoryRNG, forecast_seed, person_seed
 
 
 def test_rows_are_trajectory_streams_at_their_own_counters():

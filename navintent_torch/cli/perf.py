@@ -1,17 +1,17 @@
-"""``navintent bench``: arguments for :func:`~navintent_torch.bench.run_bench`."""
+"""``navintent perf``: arguments for :func:`~navintent_torch.perf.run_perf`."""
 
 from __future__ import annotations
 
 import argparse
 import sys
 
-from ..bench.runner import run_bench, summary
+from ..perf.runner import run_perf, summary
 
-__all__ = ["add_bench", "main_from_args"]
+__all__ = ["add_perf", "main_from_args"]
 
 
-def _cmd_bench(args) -> int:
-    res = run_bench(
+def _cmd_perf(args) -> int:
+    res = run_perf(
         args.out,
         quick=args.quick,
         progress=not args.quiet,
@@ -25,10 +25,10 @@ def _cmd_bench(args) -> int:
     return 0
 
 
-def add_bench(subparsers) -> None:
-    """Register ``bench`` on an ``argparse`` sub-parser collection."""
+def add_perf(subparsers) -> None:
+    """Register ``perf`` on an ``argparse`` sub-parser collection."""
     p = subparsers.add_parser(
-        "bench",
+        "perf",
         help="measure filter throughput, latency, memory and scaling (JSON)",
         description=__doc__.splitlines()[0],
     )
@@ -47,19 +47,19 @@ def add_bench(subparsers) -> None:
         "--model",
         default="thesis",
         help="thesis (default), or a model file from navintent fit-model: its policy, habit prior, table "
-        "and grids are what the bench runs",
+        "and grids are what the speed benchmark runs",
     )
-    p.set_defaults(func=_cmd_bench)
+    p.set_defaults(func=_cmd_perf)
 
 
 def main_from_args(argv: list[str] | None = None) -> int:
-    """``navintent bench ...`` without the rest of the command line: ``argv`` holds the bench options."""
+    """``navintent perf ...`` without the rest of the command line: ``argv`` holds the perf options."""
     parser = argparse.ArgumentParser(prog="navintent")
     sub = parser.add_subparsers(dest="cmd", required=True)
-    add_bench(sub)
+    add_perf(sub)
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] != "bench":
-        argv = ["bench"] + argv
+    if not argv or argv[0] != "perf":
+        argv = ["perf"] + argv
     args = parser.parse_args(argv)
     return int(args.func(args) or 0)
 
